@@ -1,0 +1,118 @@
+"""Configuration schemas (pydantic v2) of experiments, data, training and open-loop evaluation."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class DataConfig(_Strict):
+    """Data collection (the paper's Appendix): ``n_trajectories`` of ``duration`` s sampled every ``dt`` s
+    on the plant, ``x(0) ~ U[x0_low, x0_high]``, a fresh ``u ~ U[u_low, u_high]`` held over each step."""
+
+    n_trajectories: int = Field(gt=0)
+    duration: float = Field(gt=0)
+    dt: float = Field(0.01, gt=0)
+    x0_low: list[float]
+    x0_high: list[float]
+    u_low: list[float]
+    u_high: list[float]
+
+    @property
+    def n_steps(self) -> int:
+        n = round(self.duration / self.dt)
+        if n < 1 or abs(n * self.dt - self.duration) > 1e-9 * max(1.0, self.duration):
+            raise ValueError(f"duration {self.duration} s is not a whole number of steps of {self.dt} s")
+        return n
+
+    @model_validator(mode="after")
+    def _boxes(self) -> "DataConfig":
+        for name, lo, hi in (("x0", self.x0_low, self.x0_high), ("u", self.u_low, self.u_high)):
+            if len(lo) != len(hi):
+                raise ValueError(f"{name}_low has {len(lo)} entries but {name}_high has {len(hi)}")
+            bad = [i for i, (a, b) in enumerate(zip(lo, hi)) if a > b]
+            if bad:
+                raise ValueError(f"{name}_low > {name}_high at entries {bad}: {[lo[i] for i in bad]} > "
+                                 f"{[hi[i] for i in bad]}")
+        self.n_steps  # noqa: B018 - validates duration / dt
+        return self
+
+
+class TrainConfig(_Strict):
+    """The shared trainer (Section 5, eq. ``loss-fn``): Adam on the squared residual error.
+
+    ``targets``: ``"euler"`` is the paper's one-step finite difference
+    ``(x_{k+1} − x_k)/dt − f̄(x_k, u_k)``; ``"rk4"`` is the published implementation's
+    ``(x_{k+1} − RK4_f̄(x_k, u_k))/dt``, which removes the discretisation bias of the
+    nominal part.
+    The loss is eq. ``loss-fn`` with each output dimension divided by its standard
+    deviation on the training set (``normalise=True``): the same minimiser for an
+    exact fit, and a loss of order one, which Adam needs — on the raw scale (targets of
+    order 1e-2 m/s²) the gradients fall to the size of Adam's ε and the fit stalls at a
+    relative error of about 1e-2 (measured on the quadrotor: raw-scale MSE 7.7e-6 vs
+    3e-8 with the normalised loss, clean targets, same 20 epochs).  ``loss="raw"`` keeps the
+    raw scale, as the published implementation does, to reproduce its figures.
+    """
+
+    hidden: list[int] = [32]
+    activation: str = "gelu"
+    lr: float = Field(4e-3, gt=0)
+    weight_decay: float = Field(3e-6, ge=0)
+    batch_size: int = Field(128, gt=0)
+    epochs: int = Field(20, gt=0)
+    val_fraction: float = Field(0.2, ge=0, lt=1)
+    targets: Literal["euler", "rk4"] = "euler"
+    dtype: Literal["float32", "float64"] = "float32"
+    normalise: bool = True
+    loss: Literal["normalised", "raw"] = "normalised"
+
+    @field_validator("hidden")
+    @classmethod
+    def _hidden(cls, v: list[int]) -> list[int]:
+        if not v or any(h < 1 for h in v):
+            raise ValueError(f"hidden must list at least one positive layer width, got {v}")
+        return v
+
+
+class OpenLoopConfig(_Strict):
+    """Open-loop evaluation (Section 6.1): RK4 step ``dt`` of the rollout on the true dynamics."""
+
+    dt: float = Field(0.01, gt=0)
+
+
+class ReferenceConfig(_Strict):
+    """A reference trajectory by name with its parameters (a plugin turns it into a :class:`Reference`)."""
+
+    name: str
+    period: float = Field(gt=0)
+    params: dict[str, float] = {}
+
+
+class PaperFigure(_Strict):
+    """A figure the paper reports, to print beside flatres' own."""
+
+    reference: str
+    model: str
+    mean: float
+    std: float | None = None
+    source: str = "paper, Table 1"
+
+
+class ExperimentConfig(_Strict):
+    """One named configuration of a system's experiment (DESIGN.md §5: ``paper`` and ``paper-text`` for quad2d)."""
+
+    system: str
+    name: str
+    description: str = ""
+    params: dict[str, float | str] = {}
+    residual: dict[int, list[int]]
+    data: DataConfig
+    train: TrainConfig = TrainConfig()
+    open_loop: OpenLoopConfig = OpenLoopConfig()
+    references: list[ReferenceConfig]
+    paper_figures: list[PaperFigure] = []

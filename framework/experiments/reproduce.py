@@ -1,0 +1,182 @@
+"""``flatres reproduce SYSTEM --part open-loop``: the paper's open-loop experiment (Section 6.1, Table 1) over seeds.
+
+For each seed ``s``: sample the plant data with seed ``s`` (Appendix protocol), train
+``Δ̂_Θ`` with seed ``s`` (Section 5), compose ``(Φ̂, Ψ̂)`` (Theorem 3) and evaluate it
+open loop on every reference; the nominal and true-residual maps are evaluated
+once (they do not depend on the seed).  Results go to ``open_loop.json``,
+``open_loop.md`` and ``open_loop.png`` in the output folder, each written
+atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel
+from tqdm.auto import tqdm
+
+from .. import __version__
+from ..config import ExperimentConfig
+from ..flatmap import compose
+from ..plugins import get_system
+from ..simulate import sample_dataset
+from ..train import load_checkpoint, save_checkpoint, train_residual
+from .open_loop import evaluate_open_loop
+
+MODELS = ("nominal", "true", "learned")
+
+
+class OpenLoopRow(BaseModel):
+    """One (reference, model) cell of Table 1: error ``e`` in flat-output units (metres for quad2d)."""
+
+    reference: str
+    model: Literal["nominal", "true", "learned"]
+    error_mean: float
+    error_std: float
+    n_seeds: int
+    errors: list[float]
+    saturations: int
+
+
+class OpenLoopResults(BaseModel):
+    """Contents of ``open_loop.json``."""
+
+    system: str
+    part: Literal["open-loop"] = "open-loop"
+    config: ExperimentConfig
+    seeds: list[int]
+    rows: list[OpenLoopRow]
+    train_time_s: list[float]
+    command: str
+    flatres_version: str = __version__
+
+
+def write_atomic(path: Path, data: bytes | str) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data.encode() if isinstance(data, str) else data)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def sample_data(plugin, config: ExperimentConfig, seed: int):
+    """Plant data of the configuration's sampling protocol with ``seed`` (true residual in the plant)."""
+    system = plugin.build(config)
+    d = config.data
+    return sample_dataset(
+        system.plant_dynamics(plugin.true_residual(config)),
+        n_trajectories=d.n_trajectories, n_steps=d.n_steps, dt=d.dt,
+        x0_low=np.array(d.x0_low), x0_high=np.array(d.x0_high),
+        u_low=np.array(d.u_low), u_high=np.array(d.u_high), seed=seed,
+        u_clip=system.plant_input_bounds,
+    )
+
+
+def trained_model(system_name: str, config: ExperimentConfig, seed: int, models_dir: Path | None,
+                  progress: bool = False):
+    """Train (or reload, when a checkpoint of the same configuration and seed exists) the residual of ``seed``."""
+    plugin = get_system(system_name)
+    cfg_dump = config.model_dump(mode="json")
+    ckpt = models_dir / f"{config.name}-seed{seed}.pt" if models_dir is not None else None
+    if ckpt is not None and ckpt.is_file():
+        res, meta = load_checkpoint(ckpt)
+        if meta["config"] == cfg_dump and meta["system"] == system_name:
+            return res, float(meta["report"]["wall_time_s"]), True
+    system = plugin.build(config)
+    data = sample_data(plugin, config, seed)
+    res, report = train_residual(system, data, plugin.residual_structure(config), config.train, seed,
+                                 progress=progress, desc=f"seed {seed}")
+    if ckpt is not None:
+        save_checkpoint(ckpt, res, system=system_name, config=cfg_dump, report=report)
+    return res, report.wall_time_s, False
+
+
+def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, list], float]:
+    system_name, config_json, seed, models_dir, threads = args
+    import torch
+
+    torch.set_num_threads(threads)
+    config = ExperimentConfig.model_validate_json(config_json)
+    plugin = get_system(system_name)
+    system = plugin.build(config)
+    res, t_train, _ = trained_model(system_name, config, seed, Path(models_dir) if models_dir else None)
+    fm = compose(system, res)
+    true = plugin.true_residual(config)
+    errs, sats, paths = {}, {}, {}
+    for ref in plugin.references(config):
+        r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt)
+        errs[ref.name], sats[ref.name], paths[ref.name] = r.error, r.saturations, r.path.tolist()
+    return seed, errs, sats, paths, t_train
+
+
+def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: Path, jobs: int = 1,
+                  command: str = "", progress: bool | None = None) -> OpenLoopResults:
+    """Run the open-loop experiment over seeds ``0 … seeds−1`` and write the results into ``out``."""
+    if seeds < 1:
+        raise ValueError(f"--seeds must be at least 1, got {seeds}")
+    if progress is None:
+        progress = sys.stderr.isatty()
+    plugin = get_system(system_name)
+    system = plugin.build(config)
+    true = plugin.true_residual(config)
+    refs = plugin.references(config)
+    rows: list[OpenLoopRow] = []
+    paths: dict[tuple[str, str], np.ndarray] = {}
+    for label, res in (("nominal", None), ("true", true)):
+        fm = compose(system, res)
+        for ref in refs:
+            r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt)
+            rows.append(OpenLoopRow(reference=ref.name, model=label, error_mean=r.error, error_std=0.0, n_seeds=1,
+                                    errors=[r.error], saturations=r.saturations))
+            paths[(ref.name, label)] = r.path
+            paths[(ref.name, "reference")] = r.reference
+    models_dir = out / "models"
+    jobs = max(1, min(jobs, seeds))
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    args = [(system_name, config.model_dump_json(), s, str(models_dir), threads) for s in range(seeds)]
+    results = []
+    bar = tqdm(total=seeds, desc=f"{system_name} {config.name}: train + open loop", unit="seed",
+               disable=not progress)
+    if jobs == 1:
+        for a in args:
+            results.append(_seed_job(a))
+            bar.update(1)
+    else:
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as ex:
+            for r in ex.map(_seed_job, args):
+                results.append(r)
+                bar.update(1)
+    bar.close()
+    results.sort(key=lambda r: r[0])
+    for ref in refs:
+        e = np.array([r[1][ref.name] for r in results])
+        rows.append(OpenLoopRow(reference=ref.name, model="learned", error_mean=float(e.mean()),
+                                error_std=float(e.std(ddof=1)) if e.size > 1 else 0.0, n_seeds=e.size,
+                                errors=e.tolist(), saturations=int(sum(r[2][ref.name] for r in results))))
+        # the representative learned path: the seed with the median error
+        med = int(np.argsort(e)[len(e) // 2])
+        paths[(ref.name, "learned")] = np.asarray(results[med][3][ref.name])
+        paths[(ref.name, "learned-seed")] = np.array([results[med][0]])
+    out_res = OpenLoopResults(system=system_name, config=config, seeds=list(range(seeds)), rows=rows,
+                              train_time_s=[r[4] for r in results], command=command)
+    from .report import open_loop_figure, open_loop_markdown
+
+    out.mkdir(parents=True, exist_ok=True)
+    write_atomic(out / "open_loop.json", json.dumps(out_res.model_dump(mode="json"), indent=2))
+    write_atomic(out / "open_loop.md", open_loop_markdown(out_res))
+    open_loop_figure(out_res, paths, out / "open_loop.png")
+    return out_res

@@ -1,0 +1,106 @@
+"""The composer: augmented flat maps ``Φ̂_1 … Φ̂_r``, ``Ψ̂`` (the paper's Theorem 3, eq. ``pert-flat-map-construction``)
+and the forward map from a state to the flat jet.
+
+Everything is built symbolically with CasADi from the plugin's nominal inverse
+maps ``h_k`` and the residual's blocks ``Δ̂_k``; time derivatives along the jet
+are Jacobian-vector products (``casadi.jtimes``), never hand-derived.  The same
+code handles SX expressions and MX graphs that call external Functions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from .residual import LowerTriangularResidual
+from .system import PureFeedbackSystem
+
+Expr = Any
+
+
+def _shift(J: Expr, m: int, r: int, sym) -> Expr:
+    """Time derivative of the jet ``[y; ẏ; …; y^(r)]`` as far as it is known: ``[ẏ; …; y^(r); 0]``."""
+    return ca.vertcat(J[m:], sym.zeros(m))
+
+
+@dataclass
+class FlatMap:
+    """The flatness diffeomorphism ``(Φ̂, Ψ̂)`` of ``f̄ + Δ̂`` and the forward map (Theorem 3).
+
+    * ``phi(jet) -> x`` with ``jet = [y; ẏ; …; y^(r-1)]`` (``r m`` entries), ``x_k = Φ̂_k``;
+    * ``psi(jet) -> u`` with ``jet = [y; …; y^(r)]`` (``(r+1) m`` entries), ``u = Ψ̂ = Φ̂_{r+1}``;
+    * ``flat(jet) -> (x, u)`` both at once, on the full jet;
+    * ``forward(x) -> jet`` with ``z_1 = x_1``, ``z_{k+1} = Σ_j ∂z_k/∂x_j (f̄_j + Δ̂_j)``,
+      the jet ``y … y^(r-1)`` of the state under the augmented model;
+    * ``forward_full(x, u) -> jet`` including ``y^(r)``.
+    """
+
+    system: PureFeedbackSystem
+    residual: LowerTriangularResidual | None
+    phi: ca.Function
+    psi: ca.Function
+    flat: ca.Function
+    forward: ca.Function
+    forward_full: ca.Function
+
+    def state_and_input(self, jets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Evaluate ``(Φ̂, Ψ̂)`` on a batch of jets, shape ``(N, (r+1) m)``; returns ``(N, n)`` and ``(N, m)``."""
+        jets = np.atleast_2d(np.asarray(jets, float))
+        want = (self.system.r + 1) * self.system.m
+        if jets.shape[1] != want:
+            raise ValueError(f"jets have {jets.shape[1]} entries per point, expected (r+1) m = {want}")
+        x, u = self.flat.map(jets.shape[0])(jets.T)
+        return np.asarray(x).T, np.asarray(u).T
+
+
+def compose(system: PureFeedbackSystem, residual: LowerTriangularResidual | None = None) -> FlatMap:
+    """Build ``Φ̂_k`` recursively (Theorem 3, eq. ``pert-flat-map-construction``):
+
+    ``Φ̂_1(y) = y``,
+    ``Φ̂_k = h_{k-1}(Φ̂_1 … Φ̂_{k-1}, DΦ̂_{k-1}·[ẏ; …; y^(k-1)] − Δ̂_{k-1}(Φ̂_1 … Φ̂_{k-1}))``
+    for ``k = 2 … r+1``, with ``Ψ̂ = Φ̂_{r+1}``.  With ``residual=None`` this is the
+    nominal flat map ``(Φ̄, Ψ̄)`` of Theorem 1.
+    """
+    m, r, sym = system.m, system.r, system.symbolic
+    if residual is not None:
+        if residual.m != m or residual.structure.r != r:
+            raise ValueError(
+                f"residual has m={residual.m}, r={residual.structure.r}; system {system.name} has m={m}, r={r}"
+            )
+    J = sym.sym("jet", (r + 1) * m)
+    Jdot = _shift(J, m, r, sym)
+    phis = [J[:m]]
+    for k in range(2, r + 2):
+        prev = phis[k - 2]
+        dprev = ca.jtimes(prev, J, Jdot)
+        d = residual.block(k - 1, phis[: k - 1]) if residual is not None else None
+        arg = dprev - d if d is not None else dprev
+        phis.append(system.h[k - 2](phis[: k - 1], arg))
+    x = ca.vertcat(*phis[:r])
+    u = phis[r]
+    if any(c >= r * m for c in ca.jacobian_sparsity(x, J).get_col()):
+        raise RuntimeError(f"system {system.name}: Φ̂_1 … Φ̂_r depend on y^(r); an h_k reads beyond its arguments")
+    name = system.name
+    Jx = sym.sym("jet", r * m)
+    # Φ̂_1 … Φ̂_r do not read y^(r); evaluate them with y^(r) = 0 (inlined for SX)
+    x_of_jx = ca.Function("phi_full", [J], [x])(ca.vertcat(Jx, sym.zeros(m)))
+    phi = ca.Function(f"{name}_phi", [Jx], [x_of_jx], ["jet"], ["x"])
+    psi = ca.Function(f"{name}_psi", [J], [u], ["jet"], ["u"])
+    flat = ca.Function(f"{name}_flat", [J], [x, u], ["jet"], ["x", "u"])
+
+    # forward map: state -> jet under the augmented dynamics
+    xs, _ = system.symbols()
+    xv = ca.vertcat(*xs[:r])
+    uv = xs[r]
+    fhat = ca.vertcat(*system.f_hat_blocks(xs, residual))
+    zs = [xs[0]]
+    for _k in range(1, r + 1):
+        zs.append(ca.jtimes(zs[-1], xv, fhat))
+    forward = ca.Function(f"{name}_forward", [xv], [ca.vertcat(*zs[:r])], ["x"], ["jet"])
+    if ca.depends_on(ca.vertcat(*zs[:r]), uv):
+        raise RuntimeError(f"system {name}: y … y^(r-1) depend on u; the system is not in pure-feedback form")
+    forward_full = ca.Function(f"{name}_forward_full", [xv, uv], [ca.vertcat(*zs)], ["x", "u"], ["jet"])
+    return FlatMap(system, residual, phi, psi, flat, forward, forward_full)

@@ -1,0 +1,80 @@
+"""Reference trajectories of the flat output as CasADi expressions of ``t`` (Section 6 of the paper).
+
+The jet ``y_ref, ẏ_ref, …, y_ref^(k)`` is obtained by repeated symbolic
+differentiation with respect to ``t``; no derivative is written by hand.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+Expr = Any
+
+
+@dataclass(frozen=True)
+class Reference:
+    """A flat-output reference ``y_ref(t)``, ``t ∈ [0, T]``; ``expr(t)`` returns an ``m``-vector SX expression."""
+
+    name: str
+    m: int
+    duration: float
+    expr: Callable[[Expr], Expr] = field(compare=False)
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        if not (self.duration > 0 and math.isfinite(self.duration)):
+            raise ValueError(f"reference {self.name}: duration must be positive and finite, got {self.duration}")
+        t = ca.SX.sym("t")
+        y = self.expr(t)
+        if y.shape != (self.m, 1):
+            raise ValueError(f"reference {self.name}: expression has shape {y.shape}, expected ({self.m}, 1)")
+
+    def jet_function(self, order: int) -> ca.Function:
+        """``t ↦ [y_ref; ẏ_ref; …; y_ref^(order)]`` by symbolic differentiation in ``t``."""
+        return _jet_function(self, order)
+
+    def jet(self, t: np.ndarray | float, order: int) -> np.ndarray:
+        """The jet at times ``t``: shape ``(len(t), (order+1) m)``."""
+        t = np.atleast_1d(np.asarray(t, float))
+        f = self.jet_function(order)
+        return np.asarray(f.map(t.size)(t.reshape(1, -1))).T
+
+
+@lru_cache(maxsize=64)
+def _jet_function(ref: Reference, order: int) -> ca.Function:
+    if order < 0:
+        raise ValueError(f"jet order must be non-negative, got {order}")
+    t = ca.SX.sym("t")
+    ders = [ref.expr(t)]
+    for _ in range(order):
+        ders.append(ca.jacobian(ders[-1], t))
+    return ca.Function(f"{ref.name}_jet{order}", [t], [ca.vertcat(*ders)], ["t"], ["jet"])
+
+
+def circle(period: float = 14.0, radius: float = 1.0, duration: float | None = None) -> Reference:
+    """Circle ``p_circ(t) = R (cos ωt, sin ωt)``, ``ω = 2π/T`` (the paper's Section 6)."""
+    w = 2 * math.pi / period
+    return Reference(
+        "circle", 2, duration if duration is not None else period,
+        lambda t: radius * ca.vertcat(ca.cos(w * t), ca.sin(w * t)),
+        f"circle of radius {radius} m, period {period} s",
+    )
+
+
+def lemniscate(period: float = 14.0, a: float = 1.0, b: float = 0.6, duration: float | None = None) -> Reference:
+    """Lemniscate ``(a cos ωt / (1 + sin² ωt), b sin ωt cos ωt / (1 + sin² ωt))``, ``ω = 2π/T`` (Section 6)."""
+    w = 2 * math.pi / period
+
+    def expr(t):
+        s, c = ca.sin(w * t), ca.cos(w * t)
+        return ca.vertcat(a * c / (1 + s**2), b * s * c / (1 + s**2))
+
+    return Reference("lemniscate", 2, duration if duration is not None else period, expr,
+                     f"lemniscate a={a} m, b={b} m, period {period} s")

@@ -1,0 +1,219 @@
+"""Lower-triangular residual dynamics (the paper's Definition 1, eq. ``perturbed-PFF``).
+
+``Δ(x) = [Δ_1(x_1); Δ_2(x_1, x_2); …; Δ_r(x_1 … x_r)]``.  A
+:class:`ResidualStructure` records which blocks are present and on which
+sub-states each depends; it refuses, at construction, a block ``i`` that would
+depend on ``x_{i+1}`` or later, because such a residual breaks the pure-feedback
+form and with it flatness (Theorem 2 needs ``D_{x_{i+1}} Δ_i = 0``).
+
+Two kinds of residual share the interface :meth:`LowerTriangularResidual.block`:
+
+* :class:`AnalyticResidual`: CasADi-traceable callables (a plugin's true residual);
+* :class:`NeuralResidual`: one PyTorch MLP per block with smooth activations
+  (Section 5), and its exact CasADi twin built from the same weights.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import casadi as ca
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, field_validator, model_validator
+
+Expr = Any
+
+
+class ResidualStructure(BaseModel):
+    """Which residual blocks ``Δ_i`` exist and which sub-states ``x_j`` (``j ≤ i``) each reads (Definition 1).
+
+    ``blocks`` maps a 1-based block index ``i`` to the 1-based sub-state indices it depends on.
+    """
+
+    model_config = ConfigDict(frozen=True)
+
+    r: int
+    blocks: dict[int, tuple[int, ...]]
+
+    @field_validator("r")
+    @classmethod
+    def _positive(cls, v: int) -> int:
+        if v < 1:
+            raise ValueError(f"r must be at least 1, got {v}")
+        return v
+
+    @model_validator(mode="after")
+    def _lower_triangular(self) -> "ResidualStructure":
+        if not self.blocks:
+            raise ValueError("a residual structure needs at least one block")
+        for i, deps in self.blocks.items():
+            if not 1 <= i <= self.r:
+                raise ValueError(f"residual block {i} does not exist: blocks are numbered 1 … r = {self.r}")
+            if not deps:
+                raise ValueError(f"residual block {i} depends on no sub-state; give at least one of x_1 … x_{i}")
+            if len(set(deps)) != len(deps):
+                raise ValueError(f"residual block {i} lists a sub-state twice: {deps}")
+            for j in deps:
+                if j < 1:
+                    raise ValueError(f"residual block {i} depends on x_{j}: sub-states are numbered from 1")
+                if j > i:
+                    raise ValueError(
+                        f"residual block {i} cannot depend on x_{j}: Definition 1 (lower-triangular residual) "
+                        f"allows Δ_{i} to depend on x_1 … x_{i} only; a dependence on x_{j} would make "
+                        f"D_x{i + 1}(f̄_{i} + Δ_{i}) differ from D_x{i + 1} f̄_{i} and can destroy flatness"
+                    )
+        return self
+
+    @property
+    def learned_blocks(self) -> list[int]:
+        return sorted(self.blocks)
+
+
+class LowerTriangularResidual:
+    """Base of all residuals: ``block(i, xs)`` returns ``Δ_i(x_1 … x_i)`` or ``None`` (Definition 1)."""
+
+    structure: ResidualStructure
+    m: int
+
+    def block(self, i: int, xs: Sequence[Expr]) -> Expr | None:
+        """``Δ_i`` evaluated on the sub-states ``xs = [x_1, x_2, …]`` (only ``x_j`` in the structure are read)."""
+        deps = self.structure.blocks.get(i)
+        if deps is None:
+            return None
+        if len(xs) < max(deps):
+            raise ValueError(f"residual block {i} needs x_{max(deps)}, only {len(xs)} sub-states given")
+        return self._block_expr(i, [xs[j - 1] for j in deps])
+
+    def _block_expr(self, i: int, deps: list[Expr]) -> Expr:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def function(self, r: int, symbolic=ca.SX) -> ca.Function:
+        """The stacked residual ``Δ(x)`` (eq. ``perturbed-PFF``) as a CasADi Function of ``x ∈ R^{rm}``."""
+        x = symbolic.sym("x", r * self.m)
+        xs = [x[i * self.m : (i + 1) * self.m] for i in range(r)]
+        blocks = []
+        for i in range(1, r + 1):
+            d = self.block(i, xs)
+            blocks.append(d if d is not None else symbolic.zeros(self.m))
+        return ca.Function("delta", [x], [ca.vertcat(*blocks)], ["x"], ["delta"])
+
+
+class AnalyticResidual(LowerTriangularResidual):
+    """A residual given by CasADi-traceable callables, ``funcs[i](*deps) = Δ_i`` (Definition 1).
+
+    Each callable receives exactly the sub-states its structure lists, so it
+    cannot depend on anything else.
+    """
+
+    def __init__(self, structure: ResidualStructure, m: int, funcs: dict[int, Callable[..., Expr]],
+                 name: str = "analytic"):
+        missing = set(structure.blocks) ^ set(funcs)
+        if missing:
+            raise ValueError(f"analytic residual {name}: blocks {sorted(missing)} have a structure or a "
+                             "function but not both")
+        self.structure = structure
+        self.m = m
+        self.funcs = dict(funcs)
+        self.name = name
+
+    def _block_expr(self, i: int, deps: list[Expr]) -> Expr:
+        out = self.funcs[i](*deps)
+        if out.shape != (self.m, 1):
+            raise ValueError(f"residual {self.name}: block {i} returned shape {out.shape}, expected ({self.m}, 1)")
+        return out
+
+
+# --------------------------------------------------------------------------- activations
+def _softplus_ca(x):
+    return ca.if_else(x > 20, x, ca.log1p(ca.exp(x)))
+
+
+#: smooth activations: name -> (torch callable, CasADi callable); the same formula in both.
+ACTIVATIONS: dict[str, tuple[Callable, Callable]] = {
+    # exact GELU, x Φ(x) with the Gaussian CDF via erf (torch's default approximate='none')
+    "gelu": (torch.nn.functional.gelu, lambda x: 0.5 * x * (1 + ca.erf(x / math.sqrt(2.0)))),
+    "tanh": (torch.tanh, ca.tanh),
+    "silu": (torch.nn.functional.silu, lambda x: x / (1 + ca.exp(-x))),
+    "softplus": (lambda x: torch.nn.functional.softplus(x, beta=1.0, threshold=20.0), _softplus_ca),
+}
+
+
+class BlockMLP(torch.nn.Module):
+    """One residual block ``Δ̂_i(x_1 … x_i; θ_i)`` (Section 5): a smooth MLP with input/output normalisation.
+
+    ``Δ̂_i(z) = σ_out ⊙ MLP((z − μ_in) / σ_in) + μ_out`` with ``z`` the stacked dependencies.
+    """
+
+    def __init__(self, n_in: int, n_out: int, hidden: Sequence[int], activation: str = "gelu"):
+        super().__init__()
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation {activation!r} is not smooth or not known; choose one of "
+                             f"{sorted(ACTIVATIONS)}")
+        if any(h < 1 for h in hidden):
+            raise ValueError(f"hidden layer sizes must be positive, got {list(hidden)}")
+        self.n_in, self.n_out, self.hidden, self.activation = n_in, n_out, list(hidden), activation
+        dims = [n_in, *hidden, n_out]
+        self.layers = torch.nn.ModuleList(torch.nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.register_buffer("in_mean", torch.zeros(n_in))
+        self.register_buffer("in_std", torch.ones(n_in))
+        self.register_buffer("out_mean", torch.zeros(n_out))
+        self.register_buffer("out_std", torch.ones(n_out))
+
+    def set_normalisation(self, in_mean, in_std, out_mean, out_std) -> None:
+        with torch.no_grad():
+            for buf, val in ((self.in_mean, in_mean), (self.in_std, in_std),
+                             (self.out_mean, out_mean), (self.out_std, out_std)):
+                buf.copy_(torch.as_tensor(np.asarray(val), dtype=buf.dtype))
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        act = ACTIVATIONS[self.activation][0]
+        a = (z - self.in_mean) / self.in_std
+        for k, layer in enumerate(self.layers):
+            a = layer(a)
+            if k < len(self.layers) - 1:
+                a = act(a)
+        return a * self.out_std + self.out_mean
+
+    def casadi(self, z: Expr) -> Expr:
+        """The exact CasADi twin of :meth:`forward`, weights converted to float64 without rounding."""
+        act = ACTIVATIONS[self.activation][1]
+
+        def dm(t: torch.Tensor) -> ca.DM:
+            return ca.DM(t.detach().cpu().double().numpy())
+
+        a = (z - dm(self.in_mean)) / dm(self.in_std)
+        for k, layer in enumerate(self.layers):
+            a = ca.mtimes(dm(layer.weight), a) + dm(layer.bias)
+            if k < len(self.layers) - 1:
+                a = act(a)
+        return a * dm(self.out_std) + dm(self.out_mean)
+
+
+class NeuralResidual(LowerTriangularResidual):
+    """A learned lower-triangular residual ``Δ̂_Θ`` (Section 5): one :class:`BlockMLP` per learned block."""
+
+    def __init__(self, structure: ResidualStructure, m: int, hidden: Sequence[int] = (32,),
+                 activation: str = "gelu"):
+        self.structure = structure
+        self.m = m
+        self.hidden = list(hidden)
+        self.activation = activation
+        self.module = torch.nn.ModuleDict({
+            str(i): BlockMLP(len(deps) * m, m, hidden, activation) for i, deps in structure.blocks.items()
+        })
+
+    def _block_expr(self, i: int, deps: list[Expr]) -> Expr:
+        return self.module[str(i)].casadi(ca.vertcat(*deps))
+
+    def torch_block(self, i: int, z: torch.Tensor) -> torch.Tensor:
+        """``Δ̂_i`` in PyTorch on stacked dependencies ``z`` (batch × len(deps)·m)."""
+        return self.module[str(i)](z)
+
+    def state_dict(self) -> dict:
+        return self.module.state_dict()
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.module.load_state_dict(sd)

@@ -1,0 +1,152 @@
+"""RK4 rollouts and datasets (the paper's Section 5 data collection and Section 6 open-loop evaluation).
+
+Steps are CasADi expressions (``rk4_step``); batches run through
+``Function.map``.  Datasets hold ``t``, ``x``, ``u`` per trajectory.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+
+def rk4_step(f: ca.Function, dt: float) -> ca.Function:
+    """One classical RK4 step of ``ẋ = f(x, u)`` with a zero-order-hold input: ``(x_k, u_k) ↦ x_{k+1}``."""
+    sym = ca.SX if f.is_a("SXFunction") else ca.MX
+    x = sym.sym("x", f.size1_in(0))
+    u = sym.sym("u", f.size1_in(1))
+    k1 = f(x, u)
+    k2 = f(x + dt / 2 * k1, u)
+    k3 = f(x + dt / 2 * k2, u)
+    k4 = f(x + dt * k3, u)
+    return ca.Function("rk4", [x, u], [x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)], ["x", "u"], ["x_next"])
+
+
+def rk4_step_staged(f: ca.Function, dt: float) -> ca.Function:
+    """RK4 step with the input evaluated at the stage times ``t_k, t_k + dt/2, t_k + dt``.
+
+    ``(x_k, u(t_k), u(t_k + dt/2), u(t_k + dt)) ↦ x_{k+1}``: the open-loop protocol of Section 6,
+    where ``u(t) = Ψ̂(y_ref(t) … y_ref^(r)(t))`` is a known function of time.
+    """
+    sym = ca.SX if f.is_a("SXFunction") else ca.MX
+    x = sym.sym("x", f.size1_in(0))
+    u0, um, u1 = (sym.sym(n, f.size1_in(1)) for n in ("u0", "um", "u1"))
+    k1 = f(x, u0)
+    k2 = f(x + dt / 2 * k1, um)
+    k3 = f(x + dt / 2 * k2, um)
+    k4 = f(x + dt * k3, u1)
+    return ca.Function("rk4_staged", [x, u0, um, u1], [x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+
+
+def rollout_zoh(step: ca.Function, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """Batched rollout under zero-order-hold inputs.
+
+    ``x0``: ``(N, n)``; ``U``: ``(N, T, m)``; returns ``X``: ``(N, T+1, n)``.
+    """
+    x0 = np.atleast_2d(np.asarray(x0, float))
+    U = np.asarray(U, float)
+    N, T = U.shape[0], U.shape[1]
+    if x0.shape[0] != N:
+        raise ValueError(f"{x0.shape[0]} initial states for {N} input sequences")
+    stepN = step.map(N)
+    X = np.empty((N, T + 1, x0.shape[1]))
+    X[:, 0] = x0
+    xk = x0.T
+    for k in range(T):
+        xk = np.asarray(stepN(xk, U[:, k].T))
+        X[:, k + 1] = xk.T
+    return X
+
+
+def rollout_staged(f: ca.Function, dt: float, x0: np.ndarray, u_stages: np.ndarray) -> np.ndarray:
+    """Rollout of ``ẋ = f(x, u(t))`` with RK4 and inputs given at the stage times.
+
+    ``u_stages``: ``(K, 3, m)`` — ``u(t_k)``, ``u(t_k + dt/2)``, ``u(t_k + dt)`` for ``k < K``;
+    returns ``(K+1, n)``.
+    """
+    step = rk4_step_staged(f, dt)
+    K = u_stages.shape[0]
+    acc = step.mapaccum("rollout", K)
+    X = acc(np.asarray(x0, float), u_stages[:, 0].T, u_stages[:, 1].T, u_stages[:, 2].T)
+    return np.vstack([np.asarray(x0, float).reshape(1, -1), np.asarray(X).T])
+
+
+@dataclass
+class Dataset:
+    """Trajectories of a plant: ``t`` ``(T+1,)``, ``x`` ``(N, T+1, n_x)``, ``u`` ``(N, T, n_u)``.
+
+    ``u[:, k]`` is held on ``[t_k, t_{k+1})`` (the data ``τ^i`` of Section 5).
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.x.ndim != 3 or self.u.ndim != 3:
+            raise ValueError(f"dataset arrays must be 3-D, got x {self.x.shape}, u {self.u.shape}")
+        if self.x.shape[0] != self.u.shape[0] or self.x.shape[1] != self.u.shape[1] + 1:
+            raise ValueError(f"dataset shapes disagree: x {self.x.shape}, u {self.u.shape}; "
+                             "expected x (N, T+1, n) and u (N, T, m)")
+        if self.t.shape != (self.x.shape[1],):
+            raise ValueError(f"dataset time grid has shape {self.t.shape}, expected ({self.x.shape[1]},)")
+        if not (np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.u))):
+            raise ValueError("dataset contains NaN or infinite values")
+
+    @property
+    def n_transitions(self) -> int:
+        return self.u.shape[0] * self.u.shape[1]
+
+    def save(self, path: str | Path) -> None:
+        """Write to ``path`` (``.npz``) atomically."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
+        os.close(fd)
+        try:
+            np.savez_compressed(tmp, t=self.t, x=self.x, u=self.u, meta=np.array(repr(self.meta)))
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+
+def sample_dataset(
+    plant: ca.Function,
+    *,
+    n_trajectories: int,
+    n_steps: int,
+    dt: float,
+    x0_low: np.ndarray,
+    x0_high: np.ndarray,
+    u_low: np.ndarray,
+    u_high: np.ndarray,
+    seed: int,
+    u_clip: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Dataset:
+    """The sampling protocol of the paper's Appendix: ``x(0) ~ U[x_lb, x_ub]``, a fresh ``u ~ U[u_lb, u_ub]``
+    held over each step, RK4 on the plant ``plant(x, u)``; inputs are clipped to the plant's limits."""
+    if n_trajectories < 1 or n_steps < 1:
+        raise ValueError(f"need at least one trajectory and one step, got {n_trajectories} and {n_steps}")
+    if not dt > 0:
+        raise ValueError(f"time step must be positive, got {dt}")
+    x0_low, x0_high, u_low, u_high = (np.asarray(a, float) for a in (x0_low, x0_high, u_low, u_high))
+    for name, lo, hi, n in (("x0", x0_low, x0_high, plant.size1_in(0)), ("u", u_low, u_high, plant.size1_in(1))):
+        if lo.shape != (n,) or hi.shape != (n,):
+            raise ValueError(f"{name} sampling box has shapes {lo.shape}/{hi.shape}, expected ({n},)")
+        if np.any(lo > hi):
+            raise ValueError(f"{name} sampling box has lower bound above upper bound: {lo} > {hi}")
+    rng = np.random.default_rng(seed)
+    x0 = rng.uniform(x0_low, x0_high, size=(n_trajectories, x0_low.size))
+    U = rng.uniform(u_low, u_high, size=(n_trajectories, n_steps, u_low.size))
+    if u_clip is not None:
+        U = np.clip(U, u_clip[0], u_clip[1])
+    X = rollout_zoh(rk4_step(plant, dt), x0, U)
+    t = dt * np.arange(n_steps + 1)
+    return Dataset(t, X, U, {"seed": seed, "dt": dt})

@@ -1,0 +1,178 @@
+"""Planar quadrotor with drag: the paper's running example (eq. ``2dquad``) and its experiment (Section 6).
+
+Pure-feedback form with the thrust extended twice (m = 2, r = 4):
+``x_1 = p``, ``x_2 = v``, ``x_3 = (F, θ)``, ``x_4 = (Ḟ, ω)``, ``u = (F̈, τ)``.
+Plant view: state ``(p, v, θ, ω)``, input ``(F, τ)``.
+
+True residual on the velocity block (eq. ``2d-quad-disturbance``):
+``Δ_2(v) = Δ^r(v) − C_p ‖v‖ v``, rotor drag ``Δ^r = −C_r v_x e_x`` (configuration
+``paper``, the published implementation) or ``−C_r v`` (``paper-text``).
+``‖v‖`` is written ``sqrt(v·v + ε²)`` with ``ε = 1e-6`` m/s so that its derivative
+exists at ``v = 0`` (CasADi's ``norm_2`` has a NaN derivative there); this
+changes the drag by at most ``C_p ε ‖v‖``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+
+from flatres.config import DataConfig, ExperimentConfig, PaperFigure, ReferenceConfig, TrainConfig
+from flatres.plugins import SystemPlugin, hookimpl
+from flatres.residual import AnalyticResidual, ResidualStructure
+from flatres.system import PlantView, PureFeedbackSystem
+
+NORM_EPS = 1e-6
+
+
+def smooth_norm(v, eps: float = NORM_EPS):
+    """``sqrt(v·v + ε²)``: ``‖v‖`` with a derivative at ``v = 0`` (DESIGN.md §6)."""
+    return ca.sqrt(ca.dot(v, v) + eps**2)
+
+
+G = 9.81
+X0_BOX = [1.0, 1.0, 0.5, 0.5, 0.05, 0.1]  # p_x, p_y, v_x, v_y, θ, ω
+
+
+#: the published implementation run on this machine class (float32 torch), DESIGN.md §5
+PUBLISHED = {
+    "paper": {("circle", "nominal"): 0.3123, ("lemniscate", "nominal"): 0.2382, ("circle", "true"): 6.8e-7,
+              ("lemniscate", "true"): 4.4e-6, ("circle", "learned"): (0.0285, 0.0065),
+              ("lemniscate", "learned"): (0.0462, 0.0014)},
+    "paper-text": {("circle", "nominal"): 0.3203, ("lemniscate", "nominal"): 0.2385, ("circle", "true"): 2.2e-6,
+                   ("lemniscate", "true"): 1.4e-5, ("circle", "learned"): 0.0159, ("lemniscate", "learned"): 0.0599},
+}
+
+
+def _paper_figures(config_name: str) -> list[PaperFigure]:
+    t1 = "paper, Table 1"
+    src = "published implementation, this machine class, seeds 0-2" if config_name == "paper" else \
+        "published implementation, this machine class, seeds 0-1"
+    pub = []
+    for (ref, model), v in PUBLISHED[config_name].items():
+        mean, std = v if isinstance(v, tuple) else (v, None)
+        pub.append(PaperFigure(reference=ref, model=model, mean=mean, std=std, source=src))
+    return pub + [
+        PaperFigure(reference="circle", model="nominal", mean=0.312, source=t1),
+        PaperFigure(reference="circle", model="learned", mean=0.0265, std=0.0058, source=t1),
+        PaperFigure(reference="lemniscate", model="nominal", mean=0.238, source=t1),
+        PaperFigure(reference="lemniscate", model="learned", mean=0.0417, std=0.0066, source=t1),
+        PaperFigure(reference="circle", model="true", mean=1e-5, source="paper, Section 6.1 (upper bound)"),
+        PaperFigure(reference="lemniscate", model="true", mean=1e-5, source="paper, Section 6.1 (upper bound)"),
+    ]
+
+
+def _config(name: str, description: str, n_traj: int, duration: float, F_low: float, F_high: float,
+            rotor_drag: str, targets: str) -> ExperimentConfig:
+    return ExperimentConfig(
+        system="quad2d",
+        name=name,
+        description=description,
+        params={"mass": 1.0, "inertia": 0.1, "g": G, "C_p": 0.1, "C_r": 0.01, "rotor_drag": rotor_drag,
+                "F_max": 25.0, "tau_max": 0.5},
+        residual={2: [2]},
+        data=DataConfig(
+            n_trajectories=n_traj, duration=duration, dt=0.01,
+            x0_low=[-b for b in X0_BOX], x0_high=list(X0_BOX),
+            u_low=[F_low, -0.5], u_high=[F_high, 0.5],
+        ),
+        train=TrainConfig(hidden=[32], activation="gelu", lr=4e-3, weight_decay=3e-6, batch_size=128,
+                          epochs=20, val_fraction=0.2, targets=targets),
+        references=[ReferenceConfig(name="circle", period=14.0),
+                    ReferenceConfig(name="lemniscate", period=14.0, params={"a": 1.0, "b": 0.6})],
+        paper_figures=_paper_figures(name),
+    )
+
+
+class Quad2D(SystemPlugin):
+    """The planar quadrotor of the paper (eq. ``2dquad``), thrust dynamically extended twice."""
+
+    name = "quad2d"
+    description = "planar quadrotor with rotor and parasitic drag (Yang, Welde, Matni, eq. 2dquad)"
+    default_config = "paper"
+
+    def configs(self) -> dict[str, ExperimentConfig]:
+        return {
+            "paper": _config(
+                "paper", "settings of the published implementation, which produced the paper's tables",
+                5000, 0.3, 0.9 * G, 1.1 * G, "x", "rk4"),
+            "paper-text": _config(
+                "paper-text", "settings as the paper's text describes them", 3000, 0.5, 8.98, 10.98,
+                "isotropic", "euler"),
+        }
+
+    def build(self, config: ExperimentConfig) -> PureFeedbackSystem:
+        P = config.params
+        mass, inertia, g = float(P["mass"]), float(P["inertia"]), float(P["g"])
+        if mass <= 0 or inertia <= 0:
+            raise ValueError(f"quad2d: mass and inertia must be positive, got {mass}, {inertia}")
+
+        def f1(xs):  # ṗ = v
+            return xs[1]
+
+        def f2(xs):  # v̇ = (−F sin θ, F cos θ − m g) / m
+            F, th = xs[2][0], xs[2][1]
+            return ca.vertcat(-F * ca.sin(th), F * ca.cos(th) - mass * g) / mass
+
+        def f3(xs):  # (Ḟ, θ̇) = x_4
+            return xs[3]
+
+        def f4(xs):  # (F̈, ω̇) = (u_1, τ / I)
+            return ca.vertcat(xs[4][0], xs[4][1] / inertia)
+
+        def h1(xs, xd):
+            return xd
+
+        def h2(xs, xd):  # (F, θ) from the acceleration, valid for F > 0
+            return ca.vertcat(mass * ca.sqrt(xd[0] ** 2 + (xd[1] + g) ** 2), ca.atan2(-xd[0], xd[1] + g))
+
+        def h3(xs, xd):
+            return xd
+
+        def h4(xs, xd):
+            return ca.vertcat(xd[0], inertia * xd[1])
+
+        plant = PlantView(
+            state_index=(0, 1, 2, 3, 5, 7),
+            input_source=(("x", 4), ("u", 1)),
+            state_names=("px", "py", "vx", "vy", "theta", "omega"),
+            input_names=("F", "tau"),
+            input_lower=(0.0, -float(P["tau_max"])),
+            input_upper=(float(P["F_max"]), float(P["tau_max"])),
+        )
+        return PureFeedbackSystem(
+            name="quad2d", m=2, r=4,
+            f_bar=(f1, f2, f3, f4), h=(h1, h2, h3, h4),
+            substate_names=(("px", "py"), ("vx", "vy"), ("F", "theta"), ("Fdot", "omega")),
+            input_names=("Fddot", "tau"),
+            plant=plant,
+            description=self.description,
+            units={"px": "m", "py": "m", "vx": "m/s", "vy": "m/s", "F": "N", "theta": "rad",
+                   "Fdot": "N/s", "omega": "rad/s", "Fddot": "N/s²", "tau": "N m"},
+        )
+
+    def true_residual(self, config: ExperimentConfig) -> AnalyticResidual:
+        P = config.params
+        C_r, C_p = float(P["C_r"]), float(P["C_p"])
+        mode = P["rotor_drag"]
+        if mode not in ("x", "isotropic"):
+            raise ValueError(f"quad2d: rotor_drag must be 'x' or 'isotropic', got {mode!r}")
+        mask = ca.DM([1.0, 0.0]) if mode == "x" else ca.DM([1.0, 1.0])
+
+        def delta2(v):  # Δ_2(v) = −C_r v (masked) − C_p ‖v‖ v
+            return -C_r * mask * v - C_p * smooth_norm(v) * v
+
+        return AnalyticResidual(ResidualStructure(r=4, blocks={2: (2,)}), 2, {2: delta2}, name="quad2d-drag")
+
+    def check_region(self, config: ExperimentConfig) -> dict[str, tuple[float, float]]:
+        g = float(config.params["g"])
+        return {"px": (-1, 1), "py": (-1, 1), "vx": (-1, 1), "vy": (-1, 1),
+                "F": (0.5 * g, 2.0 * g), "theta": (-math.pi / 2, math.pi / 2),
+                "Fdot": (-5, 5), "omega": (-2, 2), "Fddot": (-10, 10), "tau": (-0.5, 0.5)}
+
+
+@hookimpl
+def flatres_systems():
+    """Register the planar quadrotor."""
+    return [Quad2D()]

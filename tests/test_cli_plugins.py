@@ -1,0 +1,157 @@
+"""Plugins through the entry-point group, and the command line."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from flatres.cli import main
+from flatres.plugins import _collect, plugin_manager
+
+DINT = textwrap.dedent('''
+    """A third-party plugin: the double integrator with a drag residual, m = 1, r = 2."""
+    import casadi as ca
+    from flatres.config import DataConfig, ExperimentConfig, ReferenceConfig
+    from flatres.plugins import SystemPlugin, hookimpl
+    from flatres.residual import AnalyticResidual, ResidualStructure
+    from flatres.system import PureFeedbackSystem
+
+
+    class DoubleIntegrator(SystemPlugin):
+        name = "dint"
+        description = "double integrator (third-party test plugin)"
+        default_config = "default"
+
+        def configs(self):
+            return {"default": ExperimentConfig(
+                system="dint", name="default", residual={2: [2]},
+                data=DataConfig(n_trajectories=50, duration=0.2, x0_low=[-1, -1], x0_high=[1, 1],
+                                u_low=[-1], u_high=[1]),
+                references=[ReferenceConfig(name="sine", period=6.0)])}
+
+        def build(self, config):
+            return PureFeedbackSystem(
+                name="dint", m=1, r=2,
+                f_bar=(lambda xs: xs[1], lambda xs: 2.0 * xs[2]),
+                h=(lambda xs, xd: xd, lambda xs, xd: xd / 2.0),
+                substate_names=(("q",), ("qd",)), input_names=("a",))
+
+        def true_residual(self, config):
+            return AnalyticResidual(ResidualStructure(r=2, blocks={2: (2,)}), 1, {2: lambda v: -0.3 * v})
+
+        def check_region(self, config):
+            return {"q": (-1, 1), "qd": (-1, 1), "a": (-1, 1)}
+
+        def reference(self, rc, config):
+            from flatres.reference import Reference
+            return Reference("sine", 1, rc.period, lambda t: ca.sin(t))
+
+
+    @hookimpl
+    def flatres_systems():
+        return [DoubleIntegrator()]
+''')
+
+
+@pytest.fixture
+def third_party(tmp_path):
+    (tmp_path / "flatres_dint.py").write_text(DINT)
+    dist = tmp_path / "flatres_dint-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: flatres-dint\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[flatres]\ndint = flatres_dint\n")
+    return tmp_path
+
+
+def _run(args, extra_path=None):
+    env = dict(os.environ)
+    if extra_path:
+        env["PYTHONPATH"] = str(extra_path) + os.pathsep + env.get("PYTHONPATH", "")
+    return subprocess.run([sys.executable, "-m", "flatres.cli", *args], capture_output=True, text=True, env=env,
+                          timeout=300)
+
+
+def test_third_party_package_appears_and_runs_through_the_framework(third_party, tmp_path):
+    out = _run(["list"], third_party)
+    assert out.returncode == 0, out.stderr
+    assert "dint" in out.stdout and "quad2d" in out.stdout
+    chk = _run(["check", "dint", "--points", "200"], third_party)
+    assert chk.returncode == 0, chk.stdout + chk.stderr
+    assert "all points regular and consistent" in chk.stdout
+    rep = _run(["reproduce", "dint", "--part", "open-loop", "--seeds", "2", "--epochs", "2", "--jobs", "1",
+                "--out", str(tmp_path / "out")], third_party)
+    assert rep.returncode == 0, rep.stderr
+    res = json.loads((tmp_path / "out" / "open_loop.json").read_text())
+    rows = {(r["reference"], r["model"]): r for r in res["rows"]}
+    assert rows[("sine", "true")]["error_mean"] < 1e-8
+    assert rows[("sine", "learned")]["error_mean"] < rows[("sine", "nominal")]["error_mean"]
+
+
+def test_duplicate_system_names_are_refused():
+    class P:
+        @staticmethod
+        def flatres_systems():
+            from flatres.plugins import get_system
+
+            return [get_system("quad2d")]
+
+    from flatres.plugins import hookimpl
+
+    P.flatres_systems = hookimpl(P.flatres_systems)
+    with pytest.raises(ValueError, match="two plugins register the system name 'quad2d'"):
+        _collect(plugin_manager(extra=(P,)))
+
+
+def test_list_shows_quad2d(capsys):
+    assert main(["list"]) == 0
+    assert "quad2d" in capsys.readouterr().out
+
+
+def test_check_reports_singular_set(capsys):
+    assert main(["check", "quad2d", "--box", "F=-2:15", "--points", "500"]) == 2
+    out = capsys.readouterr().out
+    assert "singular set" in out and "F <= " in out
+    assert main(["check", "quad2d", "--points", "300"]) == 0
+
+
+def test_check_rejects_bad_boxes(capsys):
+    with pytest.raises(SystemExit, match="NAME=LO:HI"):
+        main(["check", "quad2d", "--box", "F=1"])
+    with pytest.raises(SystemExit, match="coordinates of quad2d"):
+        main(["check", "quad2d", "--box", "G=1:2"])
+
+
+def test_unknown_system_and_config(capsys):
+    assert main(["check", "nosuch"]) == 2
+    assert "known systems" in capsys.readouterr().err
+    assert main(["check", "quad2d", "--config", "nope"]) == 2
+    assert "paper-text" in capsys.readouterr().err
+
+
+def test_reproduce_writes_the_contracted_files(tmp_path, capsys):
+    out = tmp_path / "ol"
+    rc = main(["reproduce", "quad2d", "--part", "open-loop", "--seeds", "2", "--n-trajectories", "80",
+               "--epochs", "2", "--jobs", "1", "--out", str(out)])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "| circle | nominal |" in printed
+    res = json.loads((out / "open_loop.json").read_text())
+    assert res["system"] == "quad2d" and res["part"] == "open-loop"
+    assert res["config"]["name"] == "paper" and res["config"]["data"]["n_trajectories"] == 80
+    assert len(res["rows"]) == 6
+    for row in res["rows"]:
+        assert row["reference"] in ("circle", "lemniscate") and row["model"] in ("nominal", "true", "learned")
+        for key in ("error_mean", "error_std", "n_seeds"):
+            assert key in row
+        assert row["n_seeds"] == (2 if row["model"] == "learned" else 1)
+    assert (out / "open_loop.md").read_text().startswith("# Open-loop error")
+    assert (out / "open_loop.png").read_bytes()[:4] == b"\x89PNG"
+    assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+    # a second run reuses the trained models
+    before = sorted(p.stat().st_mtime_ns for p in (out / "models").iterdir())
+    assert main(["reproduce", "quad2d", "--part", "open-loop", "--seeds", "2", "--n-trajectories", "80",
+                 "--epochs", "2", "--jobs", "1", "--out", str(out)]) == 0
+    assert sorted(p.stat().st_mtime_ns for p in (out / "models").iterdir()) == before
