@@ -25,6 +25,8 @@ def _system_and_config(name: str, config: str | None, overrides: argparse.Namesp
         upd_train["epochs"] = overrides.epochs
     if getattr(overrides, "targets", None) is not None:
         upd_train["targets"] = overrides.targets
+    if getattr(overrides, "loss", None) is not None:
+        upd_train["loss"] = overrides.loss
     if upd_data or upd_train:
         cfg = cfg.model_validate({**cfg.model_dump(), "data": {**cfg.data.model_dump(), **upd_data},
                                   "train": {**cfg.train.model_dump(), **upd_train}})
@@ -142,6 +144,8 @@ def _add_overrides(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, default=None, help="override the number of training epochs")
     p.add_argument("--targets", choices=["euler", "rk4"], default=None,
                    help="residual targets: the paper's Euler finite difference or the RK4 one")
+    p.add_argument("--loss", choices=["normalised", "raw"], default=None,
+                   help="training loss scale: per-output normalised (default) or raw, as the published code")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -17,7 +17,7 @@ from .reproduce import OpenLoopResults, write_atomic  # noqa: E402
 def _fmt(x: float) -> str:
     if x == 0:
         return "0"
-    return f"{x:.3g}" if (abs(x) >= 1e-3) else f"{x:.2e}"
+    return f"{x:.4g}" if (abs(x) >= 1e-3) else f"{x:.2e}"
 
 
 def open_loop_markdown(res: OpenLoopResults) -> str:
@@ -76,6 +76,11 @@ def open_loop_markdown(res: OpenLoopResults) -> str:
     return "\n".join(lines)
 
 
+def _label(res: OpenLoopResults, i: int) -> str:
+    unit = res.flat_output_units[i]
+    return f"{res.flat_output[i]} ({unit})" if unit else res.flat_output[i]
+
+
 def open_loop_figure(res: OpenLoopResults, paths: dict, path: Path) -> None:
     """Reference, nominal and learned open-loop paths per reference, like the paper's Figure 2."""
     refs = [r.reference for r in res.rows if r.model == "nominal"]
@@ -103,12 +108,12 @@ def open_loop_figure(res: OpenLoopResults, paths: dict, path: Path) -> None:
         if planar:
             yr = curves[0][1]
             ax.plot(yr[0, 0], yr[0, 1], "ko", ms=4)
-            ax.set_xlabel("y_1")
-            ax.set_ylabel("y_2")
+            ax.set_xlabel(_label(res, 0))
+            ax.set_ylabel(_label(res, 1))
             ax.set_aspect("equal", adjustable="datalim")
         else:
             ax.set_xlabel("t (s)")
-            ax.set_ylabel("y")
+            ax.set_ylabel(", ".join(res.flat_output))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="best")
     fig.suptitle(f"Open-loop rollouts on the true {res.system} ({res.config.name})", fontsize=11)

@@ -52,6 +52,8 @@ class OpenLoopResults(BaseModel):
     part: Literal["open-loop"] = "open-loop"
     config: ExperimentConfig
     seeds: list[int]
+    flat_output: list[str]
+    flat_output_units: list[str]
     rows: list[OpenLoopRow]
     train_time_s: list[float]
     command: str
@@ -171,7 +173,9 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
         med = int(np.argsort(e)[len(e) // 2])
         paths[(ref.name, "learned")] = np.asarray(results[med][3][ref.name])
         paths[(ref.name, "learned-seed")] = np.array([results[med][0]])
-    out_res = OpenLoopResults(system=system_name, config=config, seeds=list(range(seeds)), rows=rows,
+    out_res = OpenLoopResults(system=system_name, config=config, seeds=list(range(seeds)),
+                              flat_output=list(system.substate_names[0]),
+                              flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]], rows=rows,
                               train_time_s=[r[4] for r in results], command=command)
     from .report import open_loop_figure, open_loop_markdown
 
