@@ -126,15 +126,26 @@ def cmd_train(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
+    """``flatres reproduce``: the paper's open-loop (Table 1) and closed-loop (Table 2) experiments."""
     from .experiments.reproduce import run_open_loop
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
-    command = "flatres " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    command = "flatres " + " ".join(shlex.quote(a) for a in (argv_for_record or sys.argv[1:]))
     out = Path(args.out)
-    res = run_open_loop(plugin.name, cfg, args.seeds, out, jobs=args.jobs, command=command)
-    print((out / "open_loop.md").read_text())
-    print(f"wrote {out / 'open_loop.json'}, {out / 'open_loop.md'}, {out / 'open_loop.png'}")
-    bad = [r for r in res.rows if not np.isfinite(r.error_mean)]
+    bad = []
+    if args.part in ("open-loop", "all"):
+        res = run_open_loop(plugin.name, cfg, args.seeds, out, jobs=args.jobs, command=command)
+        print((out / "open_loop.md").read_text())
+        print(f"wrote {out / 'open_loop.json'}, {out / 'open_loop.md'}, {out / 'open_loop.png'}")
+        bad += [r for r in res.rows if not np.isfinite(r.error_mean)]
+    if args.part in ("closed-loop", "all"):
+        from .experiments.closed_loop import run_closed_loop
+
+        nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
+        res = run_closed_loop(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=args.jobs, command=command)
+        print((out / "closed_loop.md").read_text())
+        print(f"wrote {out / 'closed_loop.json'}, {out / 'closed_loop.md'}, {out / 'closed_loop.png'}")
+        bad += [r for r in res.rows if not np.isfinite(r.error_mean)]
     return 1 if bad else 0
 
 
@@ -174,8 +185,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("reproduce", help="reproduce the paper's experiment for a system")
     p.add_argument("system")
-    p.add_argument("--part", choices=["open-loop"], required=True)
+    p.add_argument("--part", choices=["open-loop", "closed-loop", "all"], required=True)
     p.add_argument("--seeds", type=int, default=30)
+    p.add_argument("--nmpc-seeds", type=int, default=None,
+                   help="closed loop: run the NMPC baseline on the first K seeds only (default: all)")
     _add_overrides(p)
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="parallel seeds")
@@ -183,7 +196,13 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+argv_for_record: list[str] | None = None
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``flatres`` command."""
+    global argv_for_record
+    argv_for_record = argv
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args)

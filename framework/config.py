@@ -85,6 +85,59 @@ class OpenLoopConfig(_Strict):
     dt: float = Field(0.01, gt=0)
 
 
+class NMPCConfig(_Strict):
+    """NMPC baseline (Section 6): ``horizon`` steps of ``dt`` s (each ``substeps`` RK4 steps), weights
+    ``track`` on the sub-states ``x_1, x_2, …`` (one weight per tracked sub-state), ``R`` on the raw
+    plant input, ``terminal`` on the flat output at the end of the horizon; IPOPT ``tol``, ``max_iter``
+    and initial barrier parameter ``mu_init`` (small, for warm starts)."""
+
+    horizon: int = Field(20, gt=0)
+    dt: float = Field(0.01, gt=0)
+    substeps: int = Field(1, gt=0)
+    track: list[float] = [1.0]
+    R: float = Field(1e-3, ge=0)
+    terminal: float = Field(0.0, ge=0)
+    max_iter: int = Field(100, gt=0)
+    tol: float = Field(1e-6, gt=0)
+    mu_init: float = Field(1e-6, gt=0)
+
+    @field_validator("track")
+    @classmethod
+    def _track(cls, v: list[float]) -> list[float]:
+        if not v or any(w < 0 for w in v):
+            raise ValueError(f"track needs at least one non-negative weight, got {v}")
+        return v
+
+
+class ClosedLoopConfig(_Strict):
+    """Closed-loop tracking (Section 6.2): the flat controller's gains (exactly one of ``gains``
+    ``k_0 … k_{r-1}``, ``continuous_poles``, ``controller_poles`` — discrete, on the chain discretised
+    exactly at ``dt``), the observer's discrete poles, the flat-state source, noise standard deviations
+    (per plant state and per plant input; empty for none) and the NMPC baseline."""
+
+    dt: float = Field(0.01, gt=0)
+    gains: list[float] | None = None
+    continuous_poles: list[float] | None = None
+    controller_poles: list[float] | None = None
+    observer_poles: list[float] | None = None
+    flat_state: Literal["observer", "forward-map"] = "observer"
+    meas_noise_std: list[float] = []
+    input_noise_std: list[float] = []
+    nmpc: NMPCConfig = NMPCConfig()
+    backend: Literal["c", "buffer"] = "c"
+
+    @model_validator(mode="after")
+    def _one_gain_source(self) -> "ClosedLoopConfig":
+        n = sum(x is not None for x in (self.gains, self.continuous_poles, self.controller_poles))
+        if n != 1:
+            raise ValueError("give exactly one of gains, continuous_poles or controller_poles")
+        if self.flat_state == "observer" and self.observer_poles is None:
+            raise ValueError("flat_state 'observer' needs observer_poles")
+        if any(s < 0 for s in self.meas_noise_std + self.input_noise_std):
+            raise ValueError("noise standard deviations must be non-negative")
+        return self
+
+
 class ReferenceConfig(_Strict):
     """A reference trajectory by name with its parameters (a plugin turns it into a :class:`Reference`)."""
 
@@ -114,5 +167,6 @@ class ExperimentConfig(_Strict):
     data: DataConfig
     train: TrainConfig = TrainConfig()
     open_loop: OpenLoopConfig = OpenLoopConfig()
+    closed_loop: ClosedLoopConfig | None = None
     references: list[ReferenceConfig]
     paper_figures: list[PaperFigure] = []

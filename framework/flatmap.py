@@ -104,3 +104,28 @@ def compose(system: PureFeedbackSystem, residual: LowerTriangularResidual | None
         raise RuntimeError(f"system {name}: y … y^(r-1) depend on u; the system is not in pure-feedback form")
     forward_full = ca.Function(f"{name}_forward_full", [xv, uv], [ca.vertcat(*zs)], ["x", "u"], ["jet"])
     return FlatMap(system, residual, phi, psi, flat, forward, forward_full)
+
+
+def measured_jet(system: PureFeedbackSystem, residual: LowerTriangularResidual | None, q: int) -> ca.Function:
+    """``(x_1 … x_q) ↦ (y, …, y^(q'-1))``, ``q' = min(q, r)``: the part of the forward map that the
+    observable sub-states determine (``z_{k+1} = Σ_j ∂z_k/∂x_j (f̄_j + Δ̂_j)`` needs ``x_1 … x_{k+1}``)."""
+    m, r = system.m, system.r
+    if not 1 <= q <= r + 1:
+        raise ValueError(f"q must be in 1 … r+1 = {r + 1}, got {q}")
+    xs, _ = system.symbols()
+    xv = ca.vertcat(*xs[:r])
+    fhat = ca.vertcat(*system.f_hat_blocks(xs, residual))
+    qq = min(q, r)
+    zs = [xs[0]]
+    for _ in range(1, qq):
+        zs.append(ca.jtimes(zs[-1], xv, fhat))
+    z = ca.vertcat(*zs)
+    known = ca.vertcat(*xs[:q])
+    everything = ca.vertcat(xv, xs[r])
+    cols = set(ca.jacobian_sparsity(z, everything).get_col())
+    if any(c >= q * m for c in cols):
+        raise RuntimeError(f"system {system.name}: y … y^({qq - 1}) read sub-states beyond x_{q}")
+    rest = everything[q * m :] if q <= r else None
+    if rest is not None and rest.numel() > 0:
+        z = ca.Function("z", [known, rest], [z])(known, system.symbolic.zeros(rest.numel()))
+    return ca.Function(f"{system.name}_measured_jet", [known], [z], ["xs"], ["jet"])

@@ -177,19 +177,42 @@ class BlockMLP(torch.nn.Module):
                 a = act(a)
         return a * self.out_std + self.out_mean
 
-    def casadi(self, z: Expr) -> Expr:
-        """The exact CasADi twin of :meth:`forward`, weights converted to float64 without rounding."""
+    def _tensors(self) -> list[torch.Tensor]:
+        """Every number of the block, in the order :meth:`casadi` reads a parameter vector."""
+        out = [self.in_mean, self.in_std]
+        for layer in self.layers:
+            out += [layer.weight, layer.bias]
+        return out + [self.out_std, self.out_mean]
+
+    def parameter_vector(self) -> np.ndarray:
+        """The block's weights, biases and normalisation as one float64 vector (column-major weights)."""
+        return np.concatenate([t.detach().cpu().double().numpy().ravel(order="F") for t in self._tensors()])
+
+    def casadi(self, z: Expr, params: Expr | None = None) -> Expr:
+        """The exact CasADi twin of :meth:`forward`, weights converted to float64 without rounding.
+
+        With ``params`` (a symbolic vector laid out as :meth:`parameter_vector`), the weights are
+        symbols instead of constants: the same formula, so one compiled expression serves every
+        set of trained weights of this architecture.
+        """
         act = ACTIVATIONS[self.activation][1]
-
-        def dm(t: torch.Tensor) -> ca.DM:
-            return ca.DM(t.detach().cpu().double().numpy())
-
-        a = (z - dm(self.in_mean)) / dm(self.in_std)
-        for k, layer in enumerate(self.layers):
-            a = ca.mtimes(dm(layer.weight), a) + dm(layer.bias)
-            if k < len(self.layers) - 1:
+        if params is None:
+            vals = [ca.DM(t.detach().cpu().double().numpy()) for t in self._tensors()]
+        else:
+            vals, k = [], 0
+            for t in self._tensors():
+                shape = tuple(t.shape) if t.dim() == 2 else (t.numel(), 1)
+                n = t.numel()
+                vals.append(ca.reshape(params[k : k + n], shape[0], shape[1]))
+                k += n
+        in_mean, in_std, *wb, out_std, out_mean = vals
+        a = (z - in_mean) / in_std
+        n_layers = len(self.layers)
+        for k in range(n_layers):
+            a = ca.mtimes(wb[2 * k], a) + wb[2 * k + 1]
+            if k < n_layers - 1:
                 a = act(a)
-        return a * dm(self.out_std) + dm(self.out_mean)
+        return a * out_std + out_mean
 
 
 class NeuralResidual(LowerTriangularResidual):
@@ -208,6 +231,14 @@ class NeuralResidual(LowerTriangularResidual):
     def _block_expr(self, i: int, deps: list[Expr]) -> Expr:
         return self.module[str(i)].casadi(ca.vertcat(*deps))
 
+    def parameter_vector(self) -> np.ndarray:
+        """All learned numbers ``Θ`` (Section 5) of every block, in block order, as float64."""
+        return np.concatenate([self.module[str(i)].parameter_vector() for i in sorted(self.structure.blocks)])
+
+    def parametric(self, theta: Expr) -> "LowerTriangularResidual":
+        """The same residual with its weights read from the symbolic vector ``theta`` (see :meth:`parameter_vector`)."""
+        return _ParametricNeural(self, theta)
+
     def torch_block(self, i: int, z: torch.Tensor) -> torch.Tensor:
         """``Δ̂_i`` in PyTorch on stacked dependencies ``z`` (batch × len(deps)·m)."""
         return self.module[str(i)](z)
@@ -217,3 +248,21 @@ class NeuralResidual(LowerTriangularResidual):
 
     def load_state_dict(self, sd: dict) -> None:
         self.module.load_state_dict(sd)
+
+
+class _ParametricNeural(LowerTriangularResidual):
+    """A :class:`NeuralResidual` whose weights are symbols (the same formula as its twin)."""
+
+    def __init__(self, base: NeuralResidual, theta: Expr):
+        self.structure, self.m, self.base, self.theta = base.structure, base.m, base, theta
+        self._offsets, k = {}, 0
+        for i in sorted(base.structure.blocks):
+            n = base.module[str(i)].parameter_vector().size
+            self._offsets[i] = (k, n)
+            k += n
+        if theta.numel() != k:
+            raise ValueError(f"parameter vector has {theta.numel()} entries, the residual has {k}")
+
+    def _block_expr(self, i: int, deps: list[Expr]) -> Expr:
+        k, n = self._offsets[i]
+        return self.base.module[str(i)].casadi(ca.vertcat(*deps), self.theta[k : k + n])

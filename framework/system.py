@@ -161,12 +161,12 @@ class PureFeedbackSystem:
             out.append(fi)
         return out
 
-    def dynamics(self, residual=None) -> ca.Function:
+    def dynamics(self, residual=None, extra_inputs: Sequence[Expr] = ()) -> ca.Function:
         """``f(x, u) = f̄(x, u) + Δ̂(x)`` as a CasADi Function (eq. ``augment-dynamics-model``)."""
         xs, _ = self.symbols()
         x = ca.vertcat(*xs[: self.r])
         xdot = ca.vertcat(*self.f_hat_blocks(xs, residual))
-        return ca.Function(f"{self.name}_f", [x, xs[self.r]], [xdot], ["x", "u"], ["xdot"])
+        return ca.Function(f"{self.name}_f", [x, xs[self.r], *extra_inputs], [xdot])
 
     # ---------------------------------------------------------------- plant
     @cached_property
@@ -199,14 +199,15 @@ class PureFeedbackSystem:
                 entries_u[j] = up[a]
         return ca.vertcat(*entries_x), ca.vertcat(*entries_u)
 
-    def plant_dynamics(self, residual=None) -> ca.Function:
+    def plant_dynamics(self, residual=None, extra_inputs: Sequence[Expr] = ()) -> ca.Function:
         """Plant vector field ``ẋ_p = f_p(x_p, u_p)``: selected entries of ``f̄ + Δ`` (eq. ``joint-dynamics-perturbed``).
 
-        Without a plant view the plant is the pure-feedback model itself.
+        Without a plant view the plant is the pure-feedback model itself.  ``extra_inputs`` are
+        further symbolic inputs of the Function (the weights of a parametric residual).
         Raises if the plant's derivatives depend on a dropped extension coordinate.
         """
         if self.plant is None:
-            return self.dynamics(residual)
+            return self.dynamics(residual, extra_inputs)
         pv = self.plant
         sym = self.symbolic
         xp = sym.sym("xp", pv.n_x)
@@ -231,7 +232,7 @@ class PureFeedbackSystem:
                 "depends on an extension state)"
             )
         xpdot = ca.substitute(xpdot, ca.vertcat(ext_x, ext_u), ca.DM.zeros(self.n + self.m))
-        return ca.Function(f"{self.name}_plant", [xp, up], [xpdot], ["xp", "up"], ["xpdot"])
+        return ca.Function(f"{self.name}_plant", [xp, up, *extra_inputs], [xpdot])
 
     def observe(self) -> ca.Function:
         """Sub-states ``x_1 … x_q`` (``q = observable_depth``) read off a plant state and held input, stacked."""

@@ -33,9 +33,10 @@ def open_loop_markdown(res: OpenLoopResults) -> str:
         "",
     ]
     figs = {}
-    for pf in cfg.paper_figures:
+    models = {r.model for r in res.rows}
+    for pf in [f for f in cfg.paper_figures if f.model in models]:
         figs.setdefault((pf.reference, pf.model), []).append(pf)
-    sources = sorted({pf.source for pf in cfg.paper_figures})
+    sources = sorted({pf.source for pf in cfg.paper_figures if pf.model in models})
     head = "| reference | model | flatres | " + " | ".join(sources) + " |"
     lines += [head, "|" + "---|" * (3 + len(sources))]
     for row in res.rows:
@@ -117,6 +118,125 @@ def open_loop_figure(res: OpenLoopResults, paths: dict, path: Path) -> None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="best")
     fig.suptitle(f"Open-loop rollouts on the true {res.system} ({res.config.name})", fontsize=11)
+    if res.command:
+        fig.text(0.01, 0.01, f"made by: {res.command}", fontsize=7, color="0.4")
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=130)
+    plt.close(fig)
+    write_atomic(Path(path), buf.getvalue())
+
+
+def _us(x: float) -> str:
+    return f"{x * 1e6:.3g} µs" if x < 1e-3 else f"{x * 1e3:.3g} ms"
+
+
+def closed_loop_markdown(res) -> str:
+    """Table 2 of the paper beside flatres' closed-loop figures, with timing and the configuration."""
+    cfg, cl = res.config, res.config.closed_loop
+    figs = {(pf.reference, pf.model): pf for pf in cfg.paper_figures if pf.source == "paper, Table 2"}
+    lines = [
+        f"# Closed-loop tracking error, {res.system}, configuration `{cfg.name}`",
+        "",
+        f"Command: `{res.command}`" if res.command else "",
+        "",
+        f"Error e = mean_k ‖y(kτ) − y_ref(kτ)‖ at {1 / cl.dt:g} Hz (zero-order hold) on the true plant; "
+        f"flat controllers over seeds 0…{res.seeds[-1]}, NMPC over seeds "
+        f"{'0…' + str(res.nmpc_seeds[-1]) if res.nmpc_seeds else 'none'} (the model of seed s, noise seed s).",
+        "",
+        "| reference | controller | flatres error | paper, Table 2 | time per update: median (p95) | "
+        "saturations | solver failures |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for row in res.rows + res.true_model_rows:
+        ours = _fmt(row.error_mean) + (f" ± {_fmt(row.error_std)} (n={row.n_seeds})" if row.n_seeds > 1 else "")
+        pf = figs.get((row.reference, row.controller))
+        paper = (_fmt(pf.mean) + (f" ± {_fmt(pf.std)}" if pf.std is not None else "")) if pf else ""
+        t = row.time_per_update_s
+        fails = "" if row.solver_failures is None else str(row.solver_failures)
+        lines.append(f"| {row.reference} | {row.controller} | {ours} | {paper} | {_us(t.median)} ({_us(t.p95)}) | "
+                     f"{row.saturations} | {fails} |")
+    flat = [r for r in res.rows if r.controller == "flat-learned"]
+    nmpc = [r for r in res.rows if r.controller == "nmpc"]
+    lines += [""]
+    if flat and nmpc:
+        tf = np.median([r.time_per_update_s.median for r in flat])
+        tn = np.median([r.time_per_update_s.median for r in nmpc])
+        lines.append(f"Median time per update: learned flatness controller {_us(tf)}, NMPC {_us(tn)}; "
+                     f"ratio NMPC / flatness = {tn / tf:.0f}.")
+    timing = [pf for pf in cfg.paper_figures if pf.model.startswith("time:")]
+    if timing:
+        lines.append("For comparison: " + "; ".join(
+            f"{pf.model[5:]} {_us(pf.mean)}" + (f" ± {_us(pf.std)}" if pf.std else "") + f" ({pf.source})"
+            for pf in timing) + ".")
+    lines += [
+        f"Flat controller backend: {flat[0].backend if flat else ''}. Rows `flat-true` and `nmpc-true` use the "
+        "true residual in the controller's model.",
+        "",
+        "## Configuration",
+        "",
+        f"* flat controller: flat state from the {cl.flat_state}; "
+        + (f"gains k = {cl.gains}" if cl.gains else f"continuous poles {cl.continuous_poles}" if cl.continuous_poles
+           else f"discrete controller poles {cl.controller_poles}")
+        + (f", observer poles {cl.observer_poles}" if cl.flat_state == "observer" else ""),
+        f"* noise std: measurement {cl.meas_noise_std or 'none'}, input {cl.input_noise_std or 'none'}",
+        f"* NMPC: {cl.nmpc.horizon} steps of {cl.nmpc.dt} s ({cl.nmpc.substeps} RK4 steps each), weights "
+        f"{cl.nmpc.track} on x_1… , R = {cl.nmpc.R}, terminal {cl.nmpc.terminal}, IPOPT tol {cl.nmpc.tol}, "
+        f"mu_init {cl.nmpc.mu_init}",
+        "",
+        "Figure: `closed_loop.png`, made by the command above.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def closed_loop_figure(res, paths: dict, path: Path) -> None:
+    """Tracked paths of seed 0 per reference and the compute time per update (log scale), like Figure 3."""
+    refs = sorted({r.reference for r in res.rows}, key=[r.reference for r in res.rows].index)
+    fig, axes = plt.subplots(1, len(refs) + 1, figsize=(5.0 * (len(refs) + 1), 4.6), squeeze=False)
+    colors = {"flat-nominal": "tab:red", "flat-learned": "tab:blue", "nmpc": "tab:green"}
+    err = {(r.reference, r.controller): r for r in res.rows}
+    dt = res.config.closed_loop.dt
+    for ax, ref in zip(axes[0], refs):
+        yr = paths[(ref, "reference")]
+        curves = [("reference", yr, dict(color="k", ls="--", lw=1.5))]
+        for c in ("flat-nominal", "flat-learned", "nmpc"):
+            if (ref, c) in paths:
+                curves.append((f"{c} (e = {_fmt(err[(ref, c)].errors[0])})", paths[(ref, c)],
+                               dict(color=colors[c], lw=1.2)))
+        planar = yr.shape[1] == 2
+        for label, y, style in curves:
+            if planar:
+                ax.plot(y[:, 0], y[:, 1], label=label, **style)
+            else:
+                t = dt * np.arange(y.shape[0])
+                for c in range(y.shape[1]):
+                    ax.plot(t, y[:, c], label=label if c == 0 else None, **style)
+        ax.set_title(f"{ref} (seed 0)")
+        if planar:
+            ax.set_xlabel(_label(res, 0))
+            ax.set_ylabel(_label(res, 1))
+            ax.set_aspect("equal", adjustable="datalim")
+        else:
+            ax.set_xlabel("t (s)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="best")
+    ax = axes[0][-1]
+    names = [c for c in ("flat-nominal", "flat-learned", "nmpc") if any(r.controller == c for r in res.rows)]
+    med = [np.median([r.time_per_update_s.median for r in res.rows if r.controller == c]) for c in names]
+    p95 = [np.median([r.time_per_update_s.p95 for r in res.rows if r.controller == c]) for c in names]
+    xs = np.arange(len(names))
+    ax.bar(xs, med, color=[colors[c] for c in names], alpha=0.8, label="median")
+    ax.scatter(xs, p95, color="k", marker="_", s=400, label="95th percentile", zorder=3)
+    for x, v, top in zip(xs, med, p95):
+        ax.text(x, max(v, top) * 1.5, _us(v), ha="center", fontsize=8)
+    ax.set_yscale("log")
+    ax.set_xticks(xs, names)
+    ax.set_ylabel("wall time per control update (s)")
+    ax.set_title("compute time per update")
+    ax.grid(alpha=0.3, which="both", axis="y")
+    ax.legend(fontsize=8)
+    fig.suptitle(f"Closed-loop tracking on the true {res.system} ({res.config.name})", fontsize=11)
     if res.command:
         fig.text(0.01, 0.01, f"made by: {res.command}", fontsize=7, color="0.4")
     fig.tight_layout(rect=(0, 0.03, 1, 1))

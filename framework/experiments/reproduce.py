@@ -86,6 +86,11 @@ def sample_data(plugin, config: ExperimentConfig, seed: int):
     )
 
 
+def _training_key(cfg: dict) -> dict:
+    """The parts of a configuration that determine a trained model (not the evaluation settings)."""
+    return {k: cfg.get(k) for k in ("system", "params", "residual", "data", "train")}
+
+
 def trained_model(system_name: str, config: ExperimentConfig, seed: int, models_dir: Path | None,
                   progress: bool = False):
     """Train (or reload, when a checkpoint of the same configuration and seed exists) the residual of ``seed``."""
@@ -94,7 +99,7 @@ def trained_model(system_name: str, config: ExperimentConfig, seed: int, models_
     ckpt = models_dir / f"{config.name}-seed{seed}.pt" if models_dir is not None else None
     if ckpt is not None and ckpt.is_file():
         res, meta = load_checkpoint(ckpt)
-        if meta["config"] == cfg_dump and meta["system"] == system_name:
+        if meta["system"] == system_name and _training_key(meta["config"]) == _training_key(cfg_dump):
             return res, float(meta["report"]["wall_time_s"]), True
     system = plugin.build(config)
     data = sample_data(plugin, config, seed)

@@ -18,7 +18,15 @@ import math
 
 import casadi as ca
 
-from flatres.config import DataConfig, ExperimentConfig, PaperFigure, ReferenceConfig, TrainConfig
+from flatres.config import (
+    ClosedLoopConfig,
+    DataConfig,
+    ExperimentConfig,
+    NMPCConfig,
+    PaperFigure,
+    ReferenceConfig,
+    TrainConfig,
+)
 from flatres.plugins import SystemPlugin, hookimpl
 from flatres.residual import AnalyticResidual, ResidualStructure
 from flatres.system import PlantView, PureFeedbackSystem
@@ -33,6 +41,11 @@ def smooth_norm(v, eps: float = NORM_EPS):
 
 G = 9.81
 X0_BOX = [1.0, 1.0, 0.5, 0.5, 0.05, 0.1]  # p_x, p_y, v_x, v_y, θ, ω
+#: closed loop as the published implementation ran it (DESIGN.md §5): discrete poles per axis of the
+#: 4-state chain discretised exactly at 0.01 s, noise on every state and on (F, τ)
+CONTROLLER_POLES = [0.99, 0.978, 0.98, 0.991]
+OBSERVER_POLES = [0.45, 0.55, 0.4, 0.5]
+NOISE = {"meas_noise_std": [1e-3] * 6, "input_noise_std": [1e-2, 1e-3]}
 
 
 #: the published implementation run on this machine class (float32 torch), DESIGN.md §5
@@ -53,7 +66,24 @@ def _paper_figures(config_name: str) -> list[PaperFigure]:
     for (ref, model), v in PUBLISHED[config_name].items():
         mean, std = v if isinstance(v, tuple) else (v, None)
         pub.append(PaperFigure(reference=ref, model=model, mean=mean, std=std, source=src))
-    return pub + [
+    t2 = "paper, Table 2"
+    table2 = [
+        PaperFigure(reference="circle", model="flat-nominal", mean=0.0478, source=t2),
+        PaperFigure(reference="circle", model="flat-learned", mean=0.0051, std=0.0009, source=t2),
+        PaperFigure(reference="circle", model="nmpc", mean=0.0062, std=0.0001, source=t2),
+        PaperFigure(reference="lemniscate", model="flat-nominal", mean=0.0258, source=t2),
+        PaperFigure(reference="lemniscate", model="flat-learned", mean=0.0061, std=0.0008, source=t2),
+        PaperFigure(reference="lemniscate", model="nmpc", mean=0.0063, std=0.0001, source=t2),
+        # time per control update (s): the paper's text, and the published implementation measured here
+        PaperFigure(reference="*", model="time:flat-learned", mean=3.3e-3, std=0.3e-3, source="paper, Section 6.2"),
+        PaperFigure(reference="*", model="time:nmpc", mean=85.2e-3, std=1.74e-3, source="paper, Section 6.2"),
+    ]
+    if config_name == "paper":
+        table2 += [
+            PaperFigure(reference="*", model="time:flat-learned", mean=3.89e-3, source=src + " (median)"),
+            PaperFigure(reference="*", model="time:nmpc", mean=138e-3, source=src + " (median, 20-step horizon)"),
+        ]
+    return pub + table2 + [
         PaperFigure(reference="circle", model="nominal", mean=0.312, source=t1),
         PaperFigure(reference="circle", model="learned", mean=0.0265, std=0.0058, source=t1),
         PaperFigure(reference="lemniscate", model="nominal", mean=0.238, source=t1),
@@ -64,7 +94,7 @@ def _paper_figures(config_name: str) -> list[PaperFigure]:
 
 
 def _config(name: str, description: str, n_traj: int, duration: float, F_low: float, F_high: float,
-            rotor_drag: str, targets: str) -> ExperimentConfig:
+            rotor_drag: str, targets: str, closed_loop: ClosedLoopConfig) -> ExperimentConfig:
     return ExperimentConfig(
         system="quad2d",
         name=name,
@@ -81,6 +111,7 @@ def _config(name: str, description: str, n_traj: int, duration: float, F_low: fl
                           epochs=20, val_fraction=0.2, targets=targets),
         references=[ReferenceConfig(name="circle", period=14.0),
                     ReferenceConfig(name="lemniscate", period=14.0, params={"a": 1.0, "b": 0.6})],
+        closed_loop=closed_loop,
         paper_figures=_paper_figures(name),
     )
 
@@ -96,10 +127,18 @@ class Quad2D(SystemPlugin):
         return {
             "paper": _config(
                 "paper", "settings of the published implementation, which produced the paper's tables",
-                5000, 0.3, 0.9 * G, 1.1 * G, "x", "rk4"),
+                5000, 0.3, 0.9 * G, 1.1 * G, "x", "rk4",
+                ClosedLoopConfig(
+                    controller_poles=CONTROLLER_POLES, observer_poles=OBSERVER_POLES, **NOISE,
+                    nmpc=NMPCConfig(horizon=20, dt=0.01, substeps=1, track=[1.0, 1.0], R=1e-3),
+                )),
             "paper-text": _config(
                 "paper-text", "settings as the paper's text describes them", 3000, 0.5, 8.98, 10.98,
-                "isotropic", "euler"),
+                "isotropic", "euler",
+                ClosedLoopConfig(
+                    gains=[3.96, 12.08, 13.16, 6.03], observer_poles=OBSERVER_POLES, **NOISE,
+                    nmpc=NMPCConfig(horizon=100, dt=0.01, substeps=1, track=[1.0], R=1e-3, terminal=1.0),
+                )),
         }
 
     def build(self, config: ExperimentConfig) -> PureFeedbackSystem:

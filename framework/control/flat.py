@@ -1,0 +1,178 @@
+"""The flatness-based tracking controller (the paper's Section 6, eq. ``flat-controller-gain``).
+
+Linear feedback on the Brunovsky chain ``y^(r) = ν``,
+``ν = y_ref^(r) − Σ_i k_i (y^(i) − y_ref^(i))``, and ``u = Ψ̂(y … y^(r−1), ν)`` with the
+(nominal or learned) flat map of Theorem 3.  The flat state ``z = (y … y^(r−1))`` comes from
+
+* ``"observer"`` — a Luenberger observer on the chain (the paper's choice) that measures
+  the derivatives the plant determines: ``z_1 … z_q`` of the forward map evaluated on the
+  observable sub-states ``x_1 … x_q`` (for the quadrotor: position, velocity, and the
+  acceleration from the commanded thrust, the measured attitude and the residual);
+* ``"forward-map"`` — the exact forward map of the measured state completed by the
+  controller's own dynamic-extension states (for the quadrotor ``F`` and ``Ḟ``), which it
+  integrates with its model over each period.
+
+The plant input is read off ``(Φ̂(z), Ψ̂(z, ν))`` through the plant view (the quadrotor's
+thrust is ``x_3[0]``) and clipped to the plant's limits; every clipped update is counted.
+One control update is a single CasADi Function, compiled to C and called through the
+buffer API (:mod:`flatres.control.fast`).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+
+from ..flatmap import compose, measured_jet
+from ..residual import LowerTriangularResidual
+from ..simulate import rk4_step
+from ..system import PureFeedbackSystem
+from .fast import fast_function
+from .linear import ChainDesign
+
+FlatSource = Literal["observer", "forward-map"]
+
+
+class FlatnessController:
+    """The controller of Section 6 for any registered system and any (nominal or learned) residual.
+
+    ``design`` holds the gains and, for ``source="observer"``, the observer gain; build it with
+    :meth:`ChainDesign.build` using ``n_measured = self.n_measured`` (see :meth:`for_system`).
+    ``backend``: ``"c"`` (generated C, falls back to interpreted), ``"buffer"`` or ``"function"``
+    (a normal CasADi call, for reference).
+    """
+
+    def __init__(self, system: PureFeedbackSystem, residual: LowerTriangularResidual | None, design: ChainDesign,
+                 source: FlatSource = "observer", backend: str = "c"):
+        if (design.m, design.r) != (system.m, system.r):
+            raise ValueError(f"design is for m={design.m}, r={design.r}; system {system.name} has "
+                             f"m={system.m}, r={system.r}")
+        if source not in ("observer", "forward-map"):
+            raise ValueError(f"unknown flat-state source {source!r}; expected 'observer' or 'forward-map'")
+        if source == "observer":
+            if design.L is None:
+                raise ValueError("the observer needs observer poles (design.L is None)")
+            if design.C.shape[0] != self.measured_depth(system) * system.m:
+                raise ValueError(f"the design measures {design.C.shape[0] // system.m} derivatives; the plant "
+                                 f"of {system.name} determines {self.measured_depth(system)}")
+        self.system, self.residual, self.design, self.source = system, residual, design, source
+        self.flat_map = compose(system, residual)
+        self.step_function = self._build()
+        self.backend = backend
+        if backend == "function":
+            self._call, self.backend_used = None, "interpreted (normal call)"
+        else:
+            self._call, self.backend_used = fast_function(self.step_function, backend)
+        self.state = np.zeros(self.step_function.nnz_in(1))
+        self.saturations = 0
+        self.updates = 0
+
+    # ------------------------------------------------------------------ construction
+    @staticmethod
+    def measured_depth(system: PureFeedbackSystem) -> int:
+        """How many flat-output derivatives ``y … y^(q'-1)`` the plant's measured state and input determine."""
+        return min(system.observable_depth, system.r)
+
+    @property
+    def ext_index(self) -> list[int]:
+        """Pure-feedback state entries that the plant state does not contain (the controller's own states)."""
+        s = self.system
+        if s.plant is None:
+            return []
+        have = set(s.plant.state_index)
+        return [j for j in range(s.n) if j not in have]
+
+    def _build(self) -> ca.Function:
+        s, d, fm = self.system, self.design, self.flat_map
+        m, r = s.m, s.r
+        sym = s.symbolic
+        n_xp = s.plant.n_x if s.plant else s.n
+        meas = sym.sym("meas", n_xp)
+        ref = sym.sym("ref", (r + 1) * m)
+        z_ref, nu_ref = ref[: r * m], ref[r * m :]
+        lo, hi = s.plant_input_bounds
+        to_plant = s.pf_to_plant()
+        if self.source == "observer":
+            st = sym.sym("zhat", r * m)
+            z = st
+            nu = nu_ref - ca.mtimes(ca.DM(d.K), z - z_ref)
+            x_cmd, u_pf = fm.flat(ca.vertcat(z, nu))
+        else:
+            ext = self.ext_index
+            st = sym.sym("ext", len(ext))
+            entries = [None] * s.n
+            if s.plant is not None:
+                for a, j in enumerate(s.plant.state_index):
+                    entries[j] = meas[a]
+            else:
+                entries = [meas[j] for j in range(s.n)]
+            for a, j in enumerate(ext):
+                entries[j] = st[a]
+            x_cmd = ca.vertcat(*entries)
+            z = fm.forward(x_cmd)
+            nu = nu_ref - ca.mtimes(ca.DM(d.K), z - z_ref)
+            u_pf = fm.psi(ca.vertcat(z, nu))
+        _, up = to_plant(x_cmd, u_pf)
+        up_sat = ca.fmin(ca.fmax(up, ca.DM(lo)), ca.DM(hi))
+        n_sat = ca.sum1(ca.if_else(ca.fabs(up - up_sat) > 0, 1, 0))
+        if self.source == "observer":
+            q = self.measured_depth(s)
+            obs = s.observe()(meas, up_sat)
+            z_meas = measured_jet(s, self.residual, s.observable_depth)(obs)[: q * m]
+            st_next = (ca.mtimes(ca.DM(d.A), st) + ca.mtimes(ca.DM(d.B), nu)
+                       + ca.mtimes(ca.DM(d.L), z_meas - ca.mtimes(ca.DM(d.C), st)))
+        else:
+            step = rk4_step(s.dynamics(self.residual), d.dt)
+            x_next = step(x_cmd, u_pf)
+            st_next = ca.vertcat(*[x_next[j] for j in self.ext_index]) if self.ext_index else sym.zeros(0)
+            # extension entries that are plant inputs stay within the plant's limits
+            if s.plant is not None:
+                for a, (kind, j) in enumerate(s.plant.input_source):
+                    if kind == "x" and j in self.ext_index:
+                        e = self.ext_index.index(j)
+                        st_next[e] = ca.fmin(ca.fmax(st_next[e], lo[a]), hi[a])
+        f = ca.Function(f"{s.name}_flat_{self.source.replace('-', '_')}_step", [meas, st, ref],
+                        [up_sat, st_next, n_sat, nu], ["meas", "state", "ref"], ["u", "state_next", "n_sat", "nu"])
+        if sym is ca.MX:
+            try:
+                f = f.expand()
+            except RuntimeError:
+                pass  # external Functions cannot be expanded; keep the MX graph
+        return f
+
+    # ------------------------------------------------------------------ run time
+    def reset(self, ref_jet0: np.ndarray) -> None:
+        """Initialise on the reference at ``t = 0``: ``ẑ = z_ref(0)`` (observer) or the extension
+        states of ``Φ̂(jet_ref(0))`` (forward map)."""
+        ref_jet0 = np.asarray(ref_jet0, float).ravel()
+        r, m = self.system.r, self.system.m
+        if ref_jet0.size != (r + 1) * m:
+            raise ValueError(f"reference jet has {ref_jet0.size} entries, expected (r+1) m = {(r + 1) * m}")
+        if self.source == "observer":
+            self.state = ref_jet0[: r * m].copy()
+        else:
+            x0 = np.asarray(self.flat_map.phi(ref_jet0[: r * m])).ravel()
+            self.state = x0[self.ext_index].copy()
+        self.saturations = 0
+        self.updates = 0
+
+    def __call__(self, meas: np.ndarray, ref_jet: np.ndarray) -> np.ndarray:
+        """One control update: the plant input for the measured plant state and the reference jet at ``t_k``."""
+        if self._call is None:
+            u, st, ns, _ = self.step_function(meas, self.state, ref_jet)
+            self.state = np.asarray(st).ravel()
+            self.saturations += int(ns)
+            self.updates += 1
+            return np.asarray(u).ravel()
+        c = self._call
+        np.copyto(c.args[0], meas)
+        np.copyto(c.args[1], self.state)
+        np.copyto(c.args[2], ref_jet)
+        c.trigger()
+        u, st, ns = c.res[0], c.res[1], c.res[2]
+        self.state[:] = st
+        self.saturations += int(ns[0])
+        self.updates += 1
+        return u.copy()

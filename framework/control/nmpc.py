@@ -1,0 +1,184 @@
+"""The NMPC baseline of the paper's Section 6, on the same (nominal or learned) model.
+
+Given the measured plant state ``ξ``, solve
+
+    min  Σ_{k<N} Σ_j w_j ‖x_{j,k} − x_{j,ref}(t_k)‖² + ‖u_k‖²_R  +  w_T ‖y_N − y_ref(t_N)‖²
+    s.t. x_{k+1} = RK4(f_p, x_k, u_k),  x_0 = ξ,  u_lb ≤ u_k ≤ u_ub
+
+by multiple shooting with IPOPT (exact Hessian of an SX graph, which contains the
+residual's exact CasADi twin), warm-started from the previous solution shifted
+by one step.  ``f_p`` is the plant's vector field with the model's residual
+(``PureFeedbackSystem.plant_dynamics``); the tracked sub-states ``x_j`` are read
+off the plant through its view, their references are ``Φ̂_j(jet_ref)`` of the
+same model's flat map.  Every solve's status is recorded; on a failed solve the
+previous plan is shifted and applied, and the failure is counted.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import casadi as ca
+import numpy as np
+
+from ..config import NMPCConfig
+from ..flatmap import compose
+from ..reference import Reference
+from ..residual import LowerTriangularResidual
+from ..system import PureFeedbackSystem
+
+#: solvers built in this process, by architecture (the weights of a learned residual are parameters)
+_SOLVERS: dict[str, ca.Function] = {}
+
+
+class NMPC:
+    """Multiple-shooting NMPC with IPOPT for any system with a plant view (Section 6 baseline)."""
+
+    def __init__(self, system: PureFeedbackSystem, residual: LowerTriangularResidual | None, config: NMPCConfig,
+                 jit: bool = True):
+        self.system, self.residual, self.cfg, self.jit = system, residual, config, jit
+        n_track = len(config.track)
+        if not 1 <= n_track <= min(system.observable_depth, system.r):
+            raise ValueError(f"NMPC tracks {n_track} sub-states; the plant of {system.name} exposes "
+                             f"x_1 … x_{min(system.observable_depth, system.r)}")
+        self.flat_map = compose(system, residual)
+        self._build()
+        self.failures = 0
+        self.statuses: list[str] = []
+        self.iterations: list[int] = []
+        self._w0 = None
+        self._lam_x = None
+        self._lam_g = None
+
+    def _build(self) -> None:
+        s, c = self.system, self.cfg
+        m, N = s.m, c.horizon
+        sym = s.symbolic
+        res = self.residual
+        theta_val = np.zeros(0)
+        theta = sym.sym("theta", 0)
+        if res is not None and hasattr(res, "parametric"):
+            theta_val = res.parameter_vector()
+            theta = sym.sym("theta", theta_val.size)
+            res = res.parametric(theta)
+        f = s.plant_dynamics(res, extra_inputs=[theta])
+        nx = f.size1_in(0)
+        nu = f.size1_in(1)
+        h = c.dt / c.substeps
+        xk, uk = sym.sym("x", nx), sym.sym("u", nu)
+        n_tr = len(c.track) * m
+        rk = sym.sym("r", n_tr)
+        xn = xk
+        for _ in range(c.substeps):  # RK4 sub-steps with the input held
+            k1 = f(xn, uk, theta)
+            k2 = f(xn + h / 2 * k1, uk, theta)
+            k3 = f(xn + h / 2 * k2, uk, theta)
+            k4 = f(xn + h * k3, uk, theta)
+            xn = xn + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        obs = s.observe()
+        W = ca.DM(np.repeat(np.asarray(c.track, float), m))
+        e = obs(xk, uk)[:n_tr] - rk
+        cost = ca.dot(W * e, e) + c.R * ca.dot(uk, uk)
+        eN = obs(xk, uk)[:m] - rk[:m]
+        jit_opts = {}
+        if sym is ca.SX and self.jit and _has_compiler():
+            jit_opts = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"], "verbose": False}}
+        self.backend = "IPOPT, exact Hessian, " + ("stage Function compiled to C (jit)" if jit_opts else "interpreted")
+        stage = ca.Function("stage", [xk, uk, rk, theta], [xn, cost])
+        term = ca.Function("term", [xk, uk, rk], [c.terminal * ca.dot(eN, eN)])
+        lo, hi = s.plant_input_bounds
+        self.lbw = np.concatenate([np.tile(np.r_[np.full(nx, -np.inf), lo], N), np.full(nx, -np.inf)])
+        self.ubw = np.concatenate([np.tile(np.r_[np.full(nx, np.inf), hi], N), np.full(nx, np.inf)])
+        self.ng = (N + 1) * nx
+        self.nx, self.nu, self.n_tr = nx, nu, n_tr
+        self.stride = nx + nu
+        self.theta_val = theta_val
+        # the solver depends on the architecture, not on the weights (they are parameters): reuse it
+        key = hashlib.sha256((stage.serialize() + term.serialize() + c.model_dump_json()
+                              + repr(jit_opts)).encode()).hexdigest()
+        if key in _SOLVERS:
+            self.solver = _SOLVERS[key]
+            return
+        if jit_opts:
+            stage = ca.Function("stage", [xk, uk, rk, theta], [xn, cost], jit_opts)
+        S = nx + nu
+        w = ca.MX.sym("w", N * S + nx)
+        XU = ca.reshape(w[: N * S], S, N)
+        X = ca.horzcat(XU[:nx, :], w[N * S :])
+        U = XU[nx:, :]
+        x0 = ca.MX.sym("x0", nx)
+        R = ca.MX.sym("ref", n_tr, N + 1)
+        th = ca.MX.sym("theta", theta.numel())
+        Xn, L = stage.map(N)(X[:, :N], U, R[:, :N], ca.repmat(th, 1, N))
+        J = ca.sum2(L) + term(X[:, N], U[:, N - 1], R[:, N])
+        g = ca.vertcat(X[:, 0] - x0, ca.vec(X[:, 1:] - Xn))
+        p = ca.vertcat(x0, ca.vec(R), th)
+        opts = {
+            "print_time": False,
+            "ipopt": {
+                "print_level": 0, "sb": "yes", "max_iter": c.max_iter, "tol": c.tol,
+                # warm start from the shifted plan: a small initial barrier parameter and bound push keep
+                # IPOPT near the previous solution (3 iterations per solve instead of 17 on quad2d)
+                "warm_start_init_point": "yes", "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9,
+                "bound_push": 1e-9, "bound_frac": 1e-9, "mu_init": c.mu_init,
+                "linear_solver": "mumps", "hessian_approximation": "exact",
+            },
+        }
+        self.solver = ca.nlpsol("nmpc", "ipopt", {"x": w, "f": J, "g": g, "p": p}, opts)
+        _SOLVERS[key] = self.solver
+
+    # ------------------------------------------------------------------ references
+    def reference_track(self, reference: Reference, t: np.ndarray) -> np.ndarray:
+        """References of the tracked sub-states, ``Φ̂_j(jet_ref(t))``, shape ``(len(t), n_tracked m)``."""
+        jets = reference.jet(t, self.system.r)
+        x, _ = self.flat_map.state_and_input(jets)
+        return x[:, : self.n_tr]
+
+    def reset(self, x0: np.ndarray, u0: np.ndarray) -> None:
+        """Initial guess: the state ``x0`` and input ``u0`` held over the horizon."""
+        N = self.cfg.horizon
+        self._w0 = np.concatenate([np.concatenate([x0, u0]) for _ in range(N)] + [x0])
+        self._lam_x = np.zeros_like(self._w0)
+        self._lam_g = np.zeros(self.ng)
+        self.failures = 0
+        self.statuses = []
+        self.iterations = []
+
+    # ------------------------------------------------------------------ run time
+    def __call__(self, meas: np.ndarray, ref_window: np.ndarray) -> np.ndarray:
+        """Solve for the measured plant state and the tracked references at ``t_k … t_{k+N}``
+        (``ref_window``: ``(N+1, n_tracked m)``); return the first input of the plan."""
+        if self._w0 is None:
+            raise RuntimeError("call reset(x0, u0) before the first solve")
+        p = np.concatenate([meas, ref_window.ravel(), self.theta_val])
+        sol = self.solver(x0=self._w0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0.0, ubg=0.0,
+                          lam_x0=self._lam_x, lam_g0=self._lam_g)
+        st = self.solver.stats()
+        status = st.get("return_status", "unknown")
+        self.statuses.append(status)
+        self.iterations.append(int(st.get("iter_count", -1)))
+        w = np.asarray(sol["x"]).ravel()
+        ok = bool(st.get("success", False)) and np.all(np.isfinite(w))
+        S, nx = self.stride, self.nx
+        if ok:
+            u0 = w[nx : nx + self.nu].copy()
+            # warm start: the plan shifted by one step, the last input and state repeated
+            self._w0 = np.concatenate([w[S:], w[-S:]])
+            lx = np.asarray(sol["lam_x"]).ravel()
+            self._lam_x = np.concatenate([lx[S:], lx[-S:]])
+            lg = np.asarray(sol["lam_g"]).ravel()
+            self._lam_g = np.concatenate([lg[nx:], lg[-nx:]])
+            return u0
+        # failed solve: apply the previous plan shifted by one step
+        self.failures += 1
+        prev = self._w0
+        u0 = prev[nx : nx + self.nu].copy()
+        self._w0 = np.concatenate([prev[S:], prev[-S:]])
+        return np.clip(u0, *self.system.plant_input_bounds)
+
+
+def _has_compiler() -> bool:
+    from .fast import _compiler
+
+    return _compiler() is not None
+

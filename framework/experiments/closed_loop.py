@@ -1,0 +1,297 @@
+"""Closed-loop tracking on the true plant (the paper's Section 6.2, Table 2, Figure 3).
+
+The plant runs RK4 steps of the control period with a zero-order hold; the
+controller sees the plant state plus measurement noise, its input gets actuation
+noise and is clipped to the plant's limits.  The wall time of every control
+update is measured with ``time.perf_counter_ns`` around the controller call only.
+Error: ``e = (1/K) Σ_{k=1..K} ‖y(kτ) − y_ref(kτ)‖``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel
+from tqdm.auto import tqdm
+
+from .. import __version__
+from ..config import ClosedLoopConfig, ExperimentConfig
+from ..control.flat import FlatnessController
+from ..control.linear import ChainDesign
+from ..control.nmpc import NMPC
+from ..flatmap import compose
+from ..plugins import get_system
+from ..reference import Reference
+from ..residual import LowerTriangularResidual
+from ..simulate import rk4_step
+from ..system import PureFeedbackSystem
+from .reproduce import trained_model, write_atomic
+
+CONTROLLERS = ("flat-nominal", "flat-learned", "nmpc")
+NMPC_BACKEND = "IPOPT, multiple shooting, exact Hessian (SX)"
+
+
+@dataclass
+class ClosedLoopRun:
+    """One closed-loop simulation: error, flat-output path, plant inputs applied, update times (ns)."""
+
+    error: float
+    path: np.ndarray
+    inputs: np.ndarray
+    times_ns: np.ndarray
+    saturations: int
+    solver_failures: int | None = None
+
+
+def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangularResidual | None,
+                         controller: Callable[[np.ndarray, object], np.ndarray], step_args: Sequence,
+                         reference: Reference, dt: float, x0: np.ndarray, *, meas_noise_std=(),
+                         input_noise_std=(), seed: int = 0) -> ClosedLoopRun:
+    """Run ``controller(meas, step_args[k])`` at every ``t_k = k dt`` on the true plant (ZOH, RK4).
+
+    ``step_args[k]`` is what the controller needs besides the measurement at step ``k`` (the
+    reference jet, or the reference window of an NMPC), prepared before the loop.
+    """
+    K = int(round(reference.duration / dt))
+    if len(step_args) < K:
+        raise ValueError(f"{len(step_args)} per-step controller arguments for {K} steps")
+    f = system.plant_dynamics(true_residual)
+    from ..control.fast import BufferCall
+
+    step = BufferCall(rk4_step(f, dt))
+    n_x = f.size1_in(0)
+    lo, hi = system.plant_input_bounds
+    rng = np.random.default_rng(seed)
+    sx = np.asarray(meas_noise_std, float) if len(meas_noise_std) else np.zeros(n_x)
+    su = np.asarray(input_noise_std, float) if len(input_noise_std) else np.zeros(lo.size)
+    if sx.shape != (n_x,) or su.shape != lo.shape:
+        raise ValueError(f"noise std shapes {sx.shape}/{su.shape}, expected ({n_x},)/({lo.size},)")
+    X = np.empty((K + 1, n_x))
+    U = np.empty((K, lo.size))
+    T = np.empty(K, dtype=np.int64)
+    X[0] = x0
+    x = np.asarray(x0, float).copy()
+    clock = time.perf_counter_ns
+    for k in range(K):
+        meas = x + sx * rng.standard_normal(n_x)
+        arg = step_args[k]
+        t0 = clock()
+        u = controller(meas, arg)
+        T[k] = clock() - t0
+        u = np.clip(u + su * rng.standard_normal(lo.size), lo, hi)
+        U[k] = u
+        x = step(x, u)[0].copy()
+        X[k + 1] = x
+    if not np.all(np.isfinite(X)):
+        raise FloatingPointError(f"the closed loop on {reference.name} diverged (non-finite state)")
+    obs = system.observe().map(K + 1)
+    Y = np.asarray(obs(X.T, np.vstack([U, U[-1:]]).T)).T[:, : system.m]
+    Yref = reference.jet(dt * np.arange(K + 1), 0)
+    err = float(np.mean(np.linalg.norm(Y[1:] - Yref[1:], axis=1)))
+    return ClosedLoopRun(err, Y, U, T, 0)
+
+
+def flat_design(system: PureFeedbackSystem, cl: ClosedLoopConfig, dt: float | None = None) -> ChainDesign:
+    """The chain design of a closed-loop configuration (gains or poles; observer measuring what the plant gives)."""
+    return ChainDesign.build(
+        system.m, system.r, dt if dt is not None else cl.dt, gains=cl.gains, continuous_poles=cl.continuous_poles,
+        discrete_poles=cl.controller_poles, n_measured=FlatnessController.measured_depth(system),
+        observer_poles=cl.observer_poles if cl.flat_state == "observer" else None)
+
+
+def run_flat(system, residual, true_residual, reference, cl: ClosedLoopConfig, x0, seed: int,
+             backend: str | None = None) -> tuple[ClosedLoopRun, str]:
+    """The flatness controller of Section 6 with ``residual`` (None: nominal) on the true plant."""
+    ctrl = FlatnessController(system, residual, flat_design(system, cl), cl.flat_state, backend or cl.backend)
+    K = int(round(reference.duration / cl.dt))
+    jets = reference.jet(cl.dt * np.arange(K), system.r)
+    ctrl.reset(jets[0])
+    run = simulate_closed_loop(system, true_residual, ctrl, jets, reference, cl.dt, x0,
+                               meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed)
+    run.saturations = ctrl.saturations
+    return run, ctrl.backend_used
+
+
+def run_nmpc(system, residual, true_residual, reference, cl: ClosedLoopConfig, x0, u0, seed: int) -> ClosedLoopRun:
+    """The NMPC baseline with ``residual`` on the true plant."""
+    ctrl = NMPC(system, residual, cl.nmpc)
+    K = int(round(reference.duration / cl.dt))
+    N = cl.nmpc.horizon
+    # the reference over each horizon, sampled at the NMPC's prediction step
+    track = ctrl.reference_track(reference, np.arange(K)[:, None] * cl.dt + np.arange(N + 1)[None, :] * cl.nmpc.dt)
+    windows = track.reshape(K, N + 1, -1)
+    ctrl.reset(x0, u0)
+    lo, hi = system.plant_input_bounds
+    sat = [0]
+
+    def call(meas, win):  # count updates whose first input sits on a plant limit (an active constraint)
+        u = ctrl(meas, win)
+        if np.any(u <= lo + 1e-9) or np.any(u >= hi - 1e-9):
+            sat[0] += 1
+        return u
+
+    run = simulate_closed_loop(system, true_residual, call, windows, reference, cl.dt, x0,
+                               meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed)
+    run.saturations = sat[0]
+    run.solver_failures = ctrl.failures
+    return run
+
+
+class TimingStats(BaseModel):
+    """Wall time per control update, seconds."""
+
+    median: float
+    p95: float
+    mean: float
+    std: float
+
+    @staticmethod
+    def of(ns: np.ndarray) -> "TimingStats":
+        s = np.asarray(ns, float) * 1e-9
+        return TimingStats(median=float(np.median(s)), p95=float(np.percentile(s, 95)), mean=float(s.mean()),
+                           std=float(s.std()))
+
+
+class ClosedLoopRow(BaseModel):
+    """One (reference, controller) cell of Table 2."""
+
+    reference: str
+    controller: str
+    error_mean: float
+    error_std: float
+    n_seeds: int
+    errors: list[float]
+    time_per_update_s: TimingStats
+    saturations: int
+    solver_failures: int | None = None
+    backend: str = ""
+
+
+class ClosedLoopResults(BaseModel):
+    """Contents of ``closed_loop.json``; ``true_model_rows``: the same controllers with the true residual."""
+
+    system: str
+    part: Literal["closed-loop"] = "closed-loop"
+    config: ExperimentConfig
+    seeds: list[int]
+    nmpc_seeds: list[int]
+    flat_output: list[str]
+    flat_output_units: list[str]
+    rows: list[ClosedLoopRow]
+    true_model_rows: list[ClosedLoopRow]
+    command: str
+    flatres_version: str = __version__
+
+
+def _seed_job(args):
+    system_name, config_json, seed, run_nmpc_too, models_dir, threads = args
+    import torch
+
+    torch.set_num_threads(threads)
+    config = ExperimentConfig.model_validate_json(config_json)
+    plugin = get_system(system_name)
+    system = plugin.build(config)
+    true = plugin.true_residual(config)
+    cl = config.closed_loop
+    res, _, _ = trained_model(system_name, config, seed, Path(models_dir) if models_dir else None)
+    fm = compose(system, res)
+    out = {}
+    for ref in plugin.references(config):
+        xp0, up0 = system.pf_to_plant()(*fm.flat(ref.jet(0.0, system.r)[0]))
+        x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
+        cell = {}
+        cell["flat-learned"], backend = run_flat(system, res, true, ref, cl, x0, seed)
+        cell["flat-nominal"], _ = run_flat(system, None, true, ref, cl, x0, seed)
+        if run_nmpc_too:
+            cell["nmpc"] = run_nmpc(system, res, true, ref, cl, x0, u0, seed)
+            cell["true:nmpc"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed)
+            cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed)
+        out[ref.name] = {k: (v.error, v.path.tolist() if seed == 0 else None, v.times_ns.tolist(), v.saturations,
+                             v.solver_failures) for k, v in cell.items()}
+        out[ref.name]["backend"] = backend
+    return seed, out
+
+
+def _row(ref: str, name: str, cells: list, backend: str) -> ClosedLoopRow:
+    e = np.array([c[0] for c in cells])
+    ns = np.concatenate([np.asarray(c[2]) for c in cells])
+    fails = [c[4] for c in cells]
+    return ClosedLoopRow(reference=ref, controller=name, error_mean=float(e.mean()),
+                         error_std=float(e.std(ddof=1)) if e.size > 1 else 0.0, n_seeds=int(e.size),
+                         errors=e.tolist(), time_per_update_s=TimingStats.of(ns),
+                         saturations=int(sum(c[3] for c in cells)),
+                         solver_failures=None if fails[0] is None else int(sum(fails)), backend=backend)
+
+
+def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc_seeds: int, out: Path,
+                    jobs: int = 1, command: str = "", progress: bool | None = None) -> ClosedLoopResults:
+    """Closed-loop experiment over seeds ``0 … seeds−1`` (NMPC on the first ``nmpc_seeds``); writes
+    ``closed_loop.json``, ``closed_loop.md`` and ``closed_loop.png`` into ``out``."""
+    if config.closed_loop is None:
+        raise ValueError(f"configuration {config.name} of {system_name} has no closed_loop settings")
+    if seeds < 1:
+        raise ValueError(f"--seeds must be at least 1, got {seeds}")
+    if not 0 <= nmpc_seeds <= seeds:
+        raise ValueError(f"--nmpc-seeds must be between 0 and --seeds = {seeds}, got {nmpc_seeds}")
+    if progress is None:
+        progress = sys.stderr.isatty()
+    plugin = get_system(system_name)
+    system = plugin.build(config)
+    refs = plugin.references(config)
+    models_dir = out / "models"
+    jobs = max(1, min(jobs, seeds))
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    args = [(system_name, config.model_dump_json(), s, s < nmpc_seeds, str(models_dir), threads)
+            for s in range(seeds)]
+    results = []
+    bar = tqdm(total=seeds, desc=f"{system_name} {config.name}: closed loop", unit="seed", disable=not progress)
+    if jobs == 1:
+        for a in args:
+            results.append(_seed_job(a))
+            bar.update(1)
+    else:
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as ex:
+            for r in ex.map(_seed_job, args):
+                results.append(r)
+                bar.update(1)
+    bar.close()
+    results.sort(key=lambda r: r[0])
+    rows, true_rows, paths = [], [], {}
+    for ref in refs:
+        backend = results[0][1][ref.name]["backend"]
+        for name in CONTROLLERS:
+            cells = [r[1][ref.name][name] for r in results if name in r[1][ref.name]]
+            if cells:
+                rows.append(_row(ref.name, name, cells, NMPC_BACKEND if name == "nmpc" else backend))
+                if cells[0][1] is not None:
+                    paths[(ref.name, name)] = np.asarray(cells[0][1])
+        for name in ("true:flat", "true:nmpc"):
+            cells = [r[1][ref.name][name] for r in results if name in r[1][ref.name]]
+            if cells:
+                ctrl_name = "flat-true" if name == "true:flat" else "nmpc-true"
+                true_rows.append(_row(ref.name, ctrl_name, cells, NMPC_BACKEND if name == "true:nmpc" else backend))
+        K = int(round(ref.duration / config.closed_loop.dt))
+        paths[(ref.name, "reference")] = ref.jet(config.closed_loop.dt * np.arange(K + 1), 0)
+    res = ClosedLoopResults(
+        system=system_name, config=config, seeds=list(range(seeds)), nmpc_seeds=list(range(nmpc_seeds)),
+        flat_output=list(system.substate_names[0]),
+        flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]],
+        rows=rows, true_model_rows=true_rows, command=command)
+    from .report import closed_loop_figure, closed_loop_markdown
+
+    out.mkdir(parents=True, exist_ok=True)
+    write_atomic(out / "closed_loop.json", json.dumps(res.model_dump(mode="json"), indent=2))
+    write_atomic(out / "closed_loop.md", closed_loop_markdown(res))
+    closed_loop_figure(res, paths, out / "closed_loop.png")
+    return res
