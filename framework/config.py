@@ -100,6 +100,7 @@ class NMPCConfig(_Strict):
     max_iter: int = Field(100, gt=0)
     tol: float = Field(1e-6, gt=0)
     mu_init: float = Field(1e-6, gt=0)
+    state_bounds: dict[str, tuple[float, float]] = {}
 
     @field_validator("track")
     @classmethod
@@ -139,10 +140,12 @@ class ClosedLoopConfig(_Strict):
 
 
 class ReferenceConfig(_Strict):
-    """A reference trajectory by name with its parameters (a plugin turns it into a :class:`Reference`)."""
+    """A reference trajectory by name with its parameters (a plugin turns it into a :class:`Reference`);
+    ``duration`` defaults to one ``period``."""
 
     name: str
     period: float = Field(gt=0)
+    duration: float | None = Field(None, gt=0)
     params: dict[str, float] = {}
 
 

@@ -63,9 +63,9 @@ class SystemPlugin:
     def reference(self, rc: ReferenceConfig, config: ExperimentConfig) -> Reference:
         """Turn a reference configuration into a :class:`Reference`; built in: ``circle``, ``lemniscate``."""
         if rc.name == "circle":
-            return circle(rc.period, **rc.params)
+            return circle(rc.period, duration=rc.duration, **rc.params)
         if rc.name == "lemniscate":
-            return lemniscate(rc.period, **rc.params)
+            return lemniscate(rc.period, duration=rc.duration, **rc.params)
         raise KeyError(f"system {self.name}: unknown reference {rc.name!r}")
 
     def references(self, config: ExperimentConfig) -> list[Reference]:

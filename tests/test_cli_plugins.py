@@ -6,6 +6,7 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
 import pytest
 
 from flatres.cli import main
@@ -155,3 +156,35 @@ def test_reproduce_writes_the_contracted_files(tmp_path, capsys):
     assert main(["reproduce", "quad2d", "--part", "open-loop", "--seeds", "2", "--n-trajectories", "80",
                  "--epochs", "2", "--jobs", "1", "--out", str(out)]) == 0
     assert sorted(p.stat().st_mtime_ns for p in (out / "models").iterdir()) == before
+
+
+def test_reproduce_closed_loop_and_all(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("FLATRES_NMPC_JIT", "0")
+    out = tmp_path / "cl"
+    args = ["reproduce", "quad2d", "--part", "all", "--seeds", "2", "--nmpc-seeds", "1", "--n-trajectories", "80",
+            "--epochs", "2", "--jobs", "1", "--duration", "0.5", "--out", str(out)]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "# Open-loop error" in printed and "# Closed-loop tracking error" in printed
+    res = json.loads((out / "closed_loop.json").read_text())
+    assert res["system"] == "quad2d" and res["part"] == "closed-loop" and res["config"]["name"] == "paper"
+    rows = {(r["reference"], r["controller"]): r for r in res["rows"]}
+    assert set(rows) == {(ref, c) for ref in ("circle", "lemniscate") for c in ("flat-nominal", "flat-learned", "nmpc")}
+    for (_ref, c), row in rows.items():
+        assert row["n_seeds"] == (1 if c == "nmpc" else 2)
+        t = row["time_per_update_s"]
+        assert 0 < t["median"] <= t["p95"] and t["mean"] > 0 and t["std"] >= 0
+        assert row["saturations"] >= 0
+        assert (row["solver_failures"] is not None) == (c == "nmpc")
+        assert np.isfinite(row["error_mean"]) and row["error_std"] >= 0
+    assert {r["controller"] for r in res["true_model_rows"]} == {"flat-true", "nmpc-true"}
+    assert (out / "closed_loop.png").read_bytes()[:4] == b"\x89PNG"
+    assert (out / "closed_loop.md").read_text().startswith("# Closed-loop tracking error")
+    # the models trained for the open loop were reused by the closed loop: one checkpoint per seed
+    assert sorted(p.name for p in (out / "models").iterdir()) == ["paper-seed0.pt", "paper-seed1.pt"]
+
+
+def test_nmpc_seeds_must_not_exceed_seeds(tmp_path, capsys):
+    assert main(["reproduce", "quad2d", "--part", "closed-loop", "--seeds", "1", "--nmpc-seeds", "3",
+                 "--out", str(tmp_path)]) == 2
+    assert "--nmpc-seeds" in capsys.readouterr().err

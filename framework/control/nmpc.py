@@ -17,6 +17,7 @@ previous plan is shifted and applied, and the failure is counted.
 from __future__ import annotations
 
 import hashlib
+import os
 
 import casadi as ca
 import numpy as np
@@ -35,7 +36,9 @@ class NMPC:
     """Multiple-shooting NMPC with IPOPT for any system with a plant view (Section 6 baseline)."""
 
     def __init__(self, system: PureFeedbackSystem, residual: LowerTriangularResidual | None, config: NMPCConfig,
-                 jit: bool = True):
+                 jit: bool | None = None):
+        if jit is None:  # FLATRES_NMPC_JIT=0 skips the C build of the stage Function (quick tests)
+            jit = os.environ.get("FLATRES_NMPC_JIT", "1") != "0"
         self.system, self.residual, self.cfg, self.jit = system, residual, config, jit
         n_track = len(config.track)
         if not 1 <= n_track <= min(system.observable_depth, system.r):
@@ -87,8 +90,16 @@ class NMPC:
         stage = ca.Function("stage", [xk, uk, rk, theta], [xn, cost])
         term = ca.Function("term", [xk, uk, rk], [c.terminal * ca.dot(eN, eN)])
         lo, hi = s.plant_input_bounds
-        self.lbw = np.concatenate([np.tile(np.r_[np.full(nx, -np.inf), lo], N), np.full(nx, -np.inf)])
-        self.ubw = np.concatenate([np.tile(np.r_[np.full(nx, np.inf), hi], N), np.full(nx, np.inf)])
+        xlo, xhi = np.full(nx, -np.inf), np.full(nx, np.inf)
+        names = s.plant_state_names
+        for name, (a, b) in c.state_bounds.items():
+            if name not in names:
+                raise ValueError(f"NMPC state bound on {name!r}: plant states of {s.name} are {names}")
+            if a > b:
+                raise ValueError(f"NMPC state bound on {name!r}: lower {a} above upper {b}")
+            xlo[names.index(name)], xhi[names.index(name)] = a, b
+        self.lbw = np.concatenate([np.tile(np.r_[xlo, lo], N), xlo])
+        self.ubw = np.concatenate([np.tile(np.r_[xhi, hi], N), xhi])
         self.ng = (N + 1) * nx
         self.nx, self.nu, self.n_tr = nx, nu, n_tr
         self.stride = nx + nu
