@@ -30,6 +30,13 @@ def _system_and_config(name: str, config: str | None, overrides: argparse.Namesp
     if upd_data or upd_train:
         cfg = cfg.model_validate({**cfg.model_dump(), "data": {**cfg.data.model_dump(), **upd_data},
                                   "train": {**cfg.train.model_dump(), **upd_train}})
+    if getattr(overrides, "urdf", None) is not None:
+        if "urdf" not in cfg.params:
+            raise ValueError(f"system {name} takes no URDF (--urdf is for systems built from one)")
+        path = Path(overrides.urdf)
+        if not path.is_file():
+            raise FileNotFoundError(f"--urdf {overrides.urdf}: no such file")
+        cfg = cfg.model_validate({**cfg.model_dump(), "params": {**cfg.params, "urdf": str(path.resolve())}})
     if getattr(overrides, "duration", None) is not None:
         refs = [{**rc.model_dump(), "duration": overrides.duration} for rc in cfg.references]
         cfg = cfg.model_validate({**cfg.model_dump(), "references": refs})
@@ -158,6 +165,7 @@ def _add_overrides(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, default=None, help="override the number of training epochs")
     p.add_argument("--targets", choices=["euler", "rk4"], default=None,
                    help="residual targets: the paper's Euler finite difference or the RK4 one")
+    p.add_argument("--urdf", default=None, help="robot description for systems built from a URDF (manipulator)")
     p.add_argument("--duration", type=float, default=None,
                    help="evaluate only the first S seconds of every reference (default: one period)")
     p.add_argument("--loss", choices=["normalised", "raw"], default=None,

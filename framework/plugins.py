@@ -43,6 +43,14 @@ class SystemPlugin:
     def true_residual(self, config: ExperimentConfig) -> LowerTriangularResidual:
         raise NotImplementedError
 
+    def true_plant(self, config: ExperimentConfig):
+        """The real system simulated in experiments: ``ẋ_p = f_p(x_p, u_p)`` as a CasADi Function.
+
+        Default: the plant view of ``f̄ + Δ`` with :meth:`true_residual`.  A plugin whose real system
+        is simulated by another engine (Pinocchio for the arm) returns that Function instead.
+        """
+        return self.build(config).plant_dynamics(self.true_residual(config))
+
     def check_region(self, config: ExperimentConfig) -> dict[str, tuple[float, float]]:
         """Box over the pure-feedback coordinates ``x`` and ``u`` (by name) where Assumptions 2 and 3 should hold."""
         raise NotImplementedError

@@ -47,8 +47,11 @@ def compile_c(f: ca.Function) -> tuple[ca.Function, str]:
         with tempfile.TemporaryDirectory(dir=d) as tmp:
             cname = f"{f.name()}_{key}.c"
             cg = ca.CodeGenerator(cname, {"with_header": False, "casadi_real": "double"})
-            cg.add(f)
-            cg.generate(tmp + os.sep)
+            try:
+                cg.add(f)
+                cg.generate(tmp + os.sep)
+            except RuntimeError as e:  # e.g. a Callback around numeric code has no C form
+                return f, f"interpreted: no C code for this Function ({str(e).splitlines()[-1][:120]})"
             tmp_so = Path(tmp) / "out.so"
             cmd = [cc, "-O2", "-fPIC", "-shared", str(Path(tmp) / cname), "-o", str(tmp_so), "-lm"]
             proc = subprocess.run(cmd, capture_output=True, text=True)

@@ -55,16 +55,17 @@ class ClosedLoopRun:
 def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangularResidual | None,
                          controller: Callable[[np.ndarray, object], np.ndarray], step_args: Sequence,
                          reference: Reference, dt: float, x0: np.ndarray, *, meas_noise_std=(),
-                         input_noise_std=(), seed: int = 0) -> ClosedLoopRun:
+                         input_noise_std=(), seed: int = 0, plant=None) -> ClosedLoopRun:
     """Run ``controller(meas, step_args[k])`` at every ``t_k = k dt`` on the true plant (ZOH, RK4).
 
     ``step_args[k]`` is what the controller needs besides the measurement at step ``k`` (the
-    reference jet, or the reference window of an NMPC), prepared before the loop.
+    reference jet, or the reference window of an NMPC), prepared before the loop.  The true plant
+    is ``plant`` (a CasADi Function) or, without it, the plant view of ``f̄ + true_residual``.
     """
     K = int(round(reference.duration / dt))
     if len(step_args) < K:
         raise ValueError(f"{len(step_args)} per-step controller arguments for {K} steps")
-    f = system.plant_dynamics(true_residual)
+    f = plant if plant is not None else system.plant_dynamics(true_residual)
     from ..control.fast import BufferCall
 
     step = BufferCall(rk4_step(f, dt))
@@ -109,19 +110,21 @@ def flat_design(system: PureFeedbackSystem, cl: ClosedLoopConfig, dt: float | No
 
 
 def run_flat(system, residual, true_residual, reference, cl: ClosedLoopConfig, x0, seed: int,
-             backend: str | None = None) -> tuple[ClosedLoopRun, str]:
+             backend: str | None = None, plant=None) -> tuple[ClosedLoopRun, str]:
     """The flatness controller of Section 6 with ``residual`` (None: nominal) on the true plant."""
     ctrl = FlatnessController(system, residual, flat_design(system, cl), cl.flat_state, backend or cl.backend)
     K = int(round(reference.duration / cl.dt))
     jets = reference.jet(cl.dt * np.arange(K), system.r)
     ctrl.reset(jets[0])
     run = simulate_closed_loop(system, true_residual, ctrl, jets, reference, cl.dt, x0,
-                               meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed)
+                               meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed,
+                               plant=plant)
     run.saturations = ctrl.saturations
     return run, ctrl.backend_used
 
 
-def run_nmpc(system, residual, true_residual, reference, cl: ClosedLoopConfig, x0, u0, seed: int) -> ClosedLoopRun:
+def run_nmpc(system, residual, true_residual, reference, cl: ClosedLoopConfig, x0, u0, seed: int,
+             plant=None) -> ClosedLoopRun:
     """The NMPC baseline with ``residual`` on the true plant."""
     ctrl = NMPC(system, residual, cl.nmpc)
     K = int(round(reference.duration / cl.dt))
@@ -140,7 +143,8 @@ def run_nmpc(system, residual, true_residual, reference, cl: ClosedLoopConfig, x
         return u
 
     run = simulate_closed_loop(system, true_residual, call, windows, reference, cl.dt, x0,
-                               meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed)
+                               meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed,
+                               plant=plant)
     run.saturations = sat[0]
     run.solver_failures = ctrl.failures
     return run
@@ -201,6 +205,7 @@ def _seed_job(args):
     plugin = get_system(system_name)
     system = plugin.build(config)
     true = plugin.true_residual(config)
+    plant = plugin.true_plant(config)
     cl = config.closed_loop
     res, _, _ = trained_model(system_name, config, seed, Path(models_dir) if models_dir else None)
     fm = compose(system, res)
@@ -209,12 +214,12 @@ def _seed_job(args):
         xp0, up0 = system.pf_to_plant()(*fm.flat(ref.jet(0.0, system.r)[0]))
         x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
         cell = {}
-        cell["flat-learned"], backend = run_flat(system, res, true, ref, cl, x0, seed)
-        cell["flat-nominal"], _ = run_flat(system, None, true, ref, cl, x0, seed)
+        cell["flat-learned"], backend = run_flat(system, res, true, ref, cl, x0, seed, plant=plant)
+        cell["flat-nominal"], _ = run_flat(system, None, true, ref, cl, x0, seed, plant=plant)
         if run_nmpc_too:
-            cell["nmpc"] = run_nmpc(system, res, true, ref, cl, x0, u0, seed)
-            cell["true:nmpc"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed)
-            cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed)
+            cell["nmpc"] = run_nmpc(system, res, true, ref, cl, x0, u0, seed, plant=plant)
+            cell["true:nmpc"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed, plant=plant)
+            cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed, plant=plant)
         out[ref.name] = {k: (v.error, v.path.tolist() if seed == 0 else None, v.times_ns.tolist(), v.saturations,
                              v.solver_failures) for k, v in cell.items()}
         out[ref.name]["backend"] = backend

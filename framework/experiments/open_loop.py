@@ -32,8 +32,12 @@ class OpenLoopResult:
 
 
 def evaluate_open_loop(system: PureFeedbackSystem, flat_map: FlatMap, true_residual: LowerTriangularResidual | None,
-                       reference: Reference, dt: float = 0.01) -> OpenLoopResult:
-    """Roll out ``Ψ̂(jet_ref(t))`` on the true plant from ``Φ̂(jet_ref(0))`` (Section 6.1) and measure ``e``."""
+                       reference: Reference, dt: float = 0.01, plant=None) -> OpenLoopResult:
+    """Roll out ``Ψ̂(jet_ref(t))`` on the true plant from ``Φ̂(jet_ref(0))`` (Section 6.1) and measure ``e``.
+
+    The true plant is ``plant`` (a CasADi Function ``(x_p, u_p) ↦ ẋ_p``) or, without it, the plant
+    view of ``f̄ + true_residual``.
+    """
     if reference.m != system.m:
         raise ValueError(f"reference {reference.name} has m={reference.m}, system {system.name} has m={system.m}")
     K = int(round(reference.duration / dt))
@@ -53,7 +57,7 @@ def evaluate_open_loop(system: PureFeedbackSystem, flat_map: FlatMap, true_resid
     lo, hi = system.plant_input_bounds
     clipped = np.clip(up, lo, hi)
     saturations = int(np.count_nonzero(np.any(clipped != up, axis=1)))
-    f = system.plant_dynamics(true_residual)
+    f = plant if plant is not None else system.plant_dynamics(true_residual)
     X = rollout_staged(f, dt, xp[0], clipped.reshape(K, 3, -1))
     obs = system.observe().map(K)
     Y = np.asarray(obs(X[1:].T, clipped[::3].T)).T[:, :m]

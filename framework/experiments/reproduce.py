@@ -78,7 +78,7 @@ def sample_data(plugin, config: ExperimentConfig, seed: int):
     system = plugin.build(config)
     d = config.data
     return sample_dataset(
-        system.plant_dynamics(plugin.true_residual(config)),
+        plugin.true_plant(config),
         n_trajectories=d.n_trajectories, n_steps=d.n_steps, dt=d.dt,
         x0_low=np.array(d.x0_low), x0_high=np.array(d.x0_high),
         u_low=np.array(d.u_low), u_high=np.array(d.u_high), seed=seed,
@@ -121,9 +121,10 @@ def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, li
     res, t_train, _ = trained_model(system_name, config, seed, Path(models_dir) if models_dir else None)
     fm = compose(system, res)
     true = plugin.true_residual(config)
+    plant = plugin.true_plant(config)
     errs, sats, paths = {}, {}, {}
     for ref in plugin.references(config):
-        r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt)
+        r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt, plant=plant)
         errs[ref.name], sats[ref.name], paths[ref.name] = r.error, r.saturations, r.path.tolist()
     return seed, errs, sats, paths, t_train
 
@@ -138,13 +139,14 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
     plugin = get_system(system_name)
     system = plugin.build(config)
     true = plugin.true_residual(config)
+    plant = plugin.true_plant(config)
     refs = plugin.references(config)
     rows: list[OpenLoopRow] = []
     paths: dict[tuple[str, str], np.ndarray] = {}
     for label, res in (("nominal", None), ("true", true)):
         fm = compose(system, res)
         for ref in refs:
-            r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt)
+            r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt, plant=plant)
             rows.append(OpenLoopRow(reference=ref.name, model=label, error_mean=r.error, error_std=0.0, n_seeds=1,
                                     errors=[r.error], saturations=r.saturations))
             paths[(ref.name, label)] = r.path
