@@ -13,6 +13,7 @@ theme:
 nav:
   - Home: index.md
   - The math, mapped to code: math.md
+  - Closed-loop control: control.md
   - Writing a system plugin: plugins.md
   - Command line: cli.md
 

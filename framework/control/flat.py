@@ -13,7 +13,7 @@ Linear feedback on the Brunovsky chain ``y^(r) = ν``,
   integrates with its model over each period.
 
 The plant input is read off ``(Φ̂(z), Ψ̂(z, ν))`` through the plant view (the quadrotor's
-thrust is ``x_3[0]``) and clipped to the plant's limits; every clipped update is counted.
+thrust is ``x_3[0]``) and clipped to the plant's limits; every update with a clipped entry is counted once.
 One control update is a single CasADi Function, compiled to C and called through the
 buffer API (:mod:`flatres.control.fast`).
 """
@@ -116,7 +116,7 @@ class FlatnessController:
             u_pf = fm.psi(ca.vertcat(z, nu))
         _, up = to_plant(x_cmd, u_pf)
         up_sat = ca.fmin(ca.fmax(up, ca.DM(lo)), ca.DM(hi))
-        n_sat = ca.sum1(ca.if_else(ca.fabs(up - up_sat) > 0, 1, 0))
+        n_sat = ca.if_else(ca.sum1(ca.fabs(up - up_sat)) > 0, 1, 0)  # this update was clipped
         if self.source == "observer":
             q = self.measured_depth(s)
             obs = s.observe()(meas, up_sat)

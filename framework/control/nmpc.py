@@ -85,8 +85,15 @@ class NMPC:
         eN = obs(xk, uk)[:m] - rk[:m]
         jit_opts = {}
         if sym is ca.SX and self.jit and _has_compiler():
-            jit_opts = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"], "verbose": False}}
-        self.backend = "IPOPT, exact Hessian, " + ("stage Function compiled to C (jit)" if jit_opts else "interpreted")
+            from .fast import cache_dir
+
+            jit_dir = cache_dir() / "jit"
+            jit_dir.mkdir(parents=True, exist_ok=True)
+            # temporary C sources and objects go to the cache folder and are removed once loaded
+            jit_opts = {"jit": True, "compiler": "shell", "jit_cleanup": True, "jit_name": "nmpc_stage",
+                        "jit_options": {"flags": ["-O1"], "verbose": False, "directory": str(jit_dir) + os.sep}}
+        self.backend = "IPOPT, multiple shooting, exact Hessian, " + (
+            "stage Function compiled to C (jit)" if jit_opts else "interpreted")
         stage = ca.Function("stage", [xk, uk, rk, theta], [xn, cost])
         term = ca.Function("term", [xk, uk, rk], [c.terminal * ca.dot(eN, eN)])
         lo, hi = s.plant_input_bounds
@@ -152,6 +159,7 @@ class NMPC:
         self._lam_x = np.zeros_like(self._w0)
         self._lam_g = np.zeros(self.ng)
         self.failures = 0
+        self.saturations = 0
         self.statuses = []
         self.iterations = []
 
@@ -173,6 +181,9 @@ class NMPC:
         S, nx = self.stride, self.nx
         if ok:
             u0 = w[nx : nx + self.nu].copy()
+            lo, hi = self.lbw[nx : nx + self.nu], self.ubw[nx : nx + self.nu]
+            if np.any(u0 <= lo + 1e-9) or np.any(u0 >= hi - 1e-9):  # an input constraint is active
+                self.saturations += 1
             # warm start: the plan shifted by one step, the last input and state repeated
             self._w0 = np.concatenate([w[S:], w[-S:]])
             lx = np.asarray(sol["lam_x"]).ravel()

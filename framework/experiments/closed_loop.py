@@ -37,7 +37,6 @@ from ..system import PureFeedbackSystem
 from .reproduce import trained_model, write_atomic
 
 CONTROLLERS = ("flat-nominal", "flat-learned", "nmpc")
-NMPC_BACKEND = "IPOPT, multiple shooting, exact Hessian (SX)"
 
 
 @dataclass
@@ -50,6 +49,7 @@ class ClosedLoopRun:
     times_ns: np.ndarray
     saturations: int
     solver_failures: int | None = None
+    backend: str = ""
 
 
 def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangularResidual | None,
@@ -133,20 +133,12 @@ def run_nmpc(system, residual, true_residual, reference, cl: ClosedLoopConfig, x
     track = ctrl.reference_track(reference, np.arange(K)[:, None] * cl.dt + np.arange(N + 1)[None, :] * cl.nmpc.dt)
     windows = track.reshape(K, N + 1, -1)
     ctrl.reset(x0, u0)
-    lo, hi = system.plant_input_bounds
-    sat = [0]
-
-    def call(meas, win):  # count updates whose first input sits on a plant limit (an active constraint)
-        u = ctrl(meas, win)
-        if np.any(u <= lo + 1e-9) or np.any(u >= hi - 1e-9):
-            sat[0] += 1
-        return u
-
-    run = simulate_closed_loop(system, true_residual, call, windows, reference, cl.dt, x0,
+    run = simulate_closed_loop(system, true_residual, ctrl, windows, reference, cl.dt, x0,
                                meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed,
                                plant=plant)
-    run.saturations = sat[0]
+    run.saturations = ctrl.saturations
     run.solver_failures = ctrl.failures
+    run.backend = ctrl.backend
     return run
 
 
@@ -221,7 +213,7 @@ def _seed_job(args):
             cell["true:nmpc"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed, plant=plant)
             cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed, plant=plant)
         out[ref.name] = {k: (v.error, v.path.tolist() if seed == 0 else None, v.times_ns.tolist(), v.saturations,
-                             v.solver_failures) for k, v in cell.items()}
+                             v.solver_failures, v.backend) for k, v in cell.items()}
         out[ref.name]["backend"] = backend
     return seed, out
 
@@ -278,14 +270,14 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
         for name in CONTROLLERS:
             cells = [r[1][ref.name][name] for r in results if name in r[1][ref.name]]
             if cells:
-                rows.append(_row(ref.name, name, cells, NMPC_BACKEND if name == "nmpc" else backend))
+                rows.append(_row(ref.name, name, cells, cells[0][5] if name == "nmpc" else backend))
                 if cells[0][1] is not None:
                     paths[(ref.name, name)] = np.asarray(cells[0][1])
         for name in ("true:flat", "true:nmpc"):
             cells = [r[1][ref.name][name] for r in results if name in r[1][ref.name]]
             if cells:
                 ctrl_name = "flat-true" if name == "true:flat" else "nmpc-true"
-                true_rows.append(_row(ref.name, ctrl_name, cells, NMPC_BACKEND if name == "true:nmpc" else backend))
+                true_rows.append(_row(ref.name, ctrl_name, cells, cells[0][5] if name == "true:nmpc" else backend))
         K = int(round(ref.duration / config.closed_loop.dt))
         paths[(ref.name, "reference")] = ref.jet(config.closed_loop.dt * np.arange(K + 1), 0)
     res = ClosedLoopResults(
