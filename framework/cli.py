@@ -44,6 +44,7 @@ def _system_and_config(name: str, config: str | None, overrides: argparse.Namesp
 
 
 def cmd_list(args) -> int:
+    """``flatres list``: the registered systems (entry-point group ``flatres``) with m, r and configurations."""
     from .plugins import registry
 
     reg = registry()
@@ -73,6 +74,7 @@ def _parse_box(items: list[str]) -> dict[str, tuple[float, float]]:
 
 
 def cmd_check(args) -> int:
+    """``flatres check``: Assumption 2 (regularity) and Assumption 3 (consistency of h_k) over a box."""
     from .regularity import check_model, sample_region
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
@@ -113,6 +115,7 @@ def cmd_check(args) -> int:
 
 
 def cmd_train(args) -> int:
+    """``flatres train``: sample plant data and fit Δ̂_Θ (Section 5, eq. loss-fn); writes a checkpoint."""
     import torch
 
     from .experiments.reproduce import sample_data
@@ -173,6 +176,7 @@ def _add_overrides(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``flatres`` command."""
     ap = argparse.ArgumentParser(prog="flatres", description="learn flatness-preserving residual dynamics")
     sub = ap.add_subparsers(dest="cmd", required=True)
     sub.add_parser("list", help="list registered systems").set_defaults(fn=cmd_list)

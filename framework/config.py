@@ -25,6 +25,7 @@ class DataConfig(_Strict):
 
     @property
     def n_steps(self) -> int:
+        """Number of sampling steps ``duration / dt`` per trajectory (the paper's T − 1)."""
         n = round(self.duration / self.dt)
         if n < 1 or abs(n * self.dt - self.duration) > 1e-9 * max(1.0, self.duration):
             raise ValueError(f"duration {self.duration} s is not a whole number of steps of {self.dt} s")

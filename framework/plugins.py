@@ -35,12 +35,15 @@ class SystemPlugin:
     default_config: str = "default"
 
     def configs(self) -> dict[str, ExperimentConfig]:
+        """The named experiment configurations of this system (DESIGN.md §5)."""
         raise NotImplementedError
 
     def build(self, config: ExperimentConfig) -> PureFeedbackSystem:
+        """The nominal model in pure-feedback form (Assumption 1) with its inverse maps h_k (Assumption 3)."""
         raise NotImplementedError
 
     def true_residual(self, config: ExperimentConfig) -> LowerTriangularResidual:
+        """The residual Δ of the real system (eq. residual-defn), lower-triangular (Definition 1)."""
         raise NotImplementedError
 
     def true_plant(self, config: ExperimentConfig):
@@ -77,6 +80,7 @@ class SystemPlugin:
         raise KeyError(f"system {self.name}: unknown reference {rc.name!r}")
 
     def references(self, config: ExperimentConfig) -> list[Reference]:
+        """The configuration's reference trajectories y_ref(t) (Section 6)."""
         return [self.reference(rc, config) for rc in config.references]
 
 

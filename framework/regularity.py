@@ -56,6 +56,7 @@ class CheckReport(BaseModel):
 
     @property
     def ok(self) -> bool:
+        """True when every point passes Assumptions 2 and 3."""
         return self.n_failed == 0
 
 

@@ -69,6 +69,7 @@ class ResidualStructure(BaseModel):
 
     @property
     def learned_blocks(self) -> list[int]:
+        """The indices i of the blocks Δ_i present, ascending."""
         return sorted(self.blocks)
 
 
@@ -163,12 +164,14 @@ class BlockMLP(torch.nn.Module):
         self.register_buffer("out_std", torch.ones(n_out))
 
     def set_normalisation(self, in_mean, in_std, out_mean, out_std) -> None:
+        """Set μ_in, σ_in, μ_out, σ_out of Δ̂_i(z) = σ_out ⊙ MLP((z − μ_in)/σ_in) + μ_out."""
         with torch.no_grad():
             for buf, val in ((self.in_mean, in_mean), (self.in_std, in_std),
                              (self.out_mean, out_mean), (self.out_std, out_std)):
                 buf.copy_(torch.as_tensor(np.asarray(val), dtype=buf.dtype))
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
+        """Δ̂_i(z; θ_i) in PyTorch (Section 5), z the stacked dependencies of block i."""
         act = ACTIVATIONS[self.activation][0]
         a = (z - self.in_mean) / self.in_std
         for k, layer in enumerate(self.layers):
@@ -244,9 +247,11 @@ class NeuralResidual(LowerTriangularResidual):
         return self.module[str(i)](z)
 
     def state_dict(self) -> dict:
+        """The torch state of all blocks (weights Θ and normalisation)."""
         return self.module.state_dict()
 
     def load_state_dict(self, sd: dict) -> None:
+        """Load weights Θ and normalisation saved by :meth:`state_dict`."""
         self.module.load_state_dict(sd)
 
 

@@ -101,6 +101,7 @@ class Dataset:
 
     @property
     def n_transitions(self) -> int:
+        """Number of (x_k, u_k, x_{k+1}) samples τ^i_k in the dataset (Section 5)."""
         return self.u.shape[0] * self.u.shape[1]
 
     def save(self, path: str | Path) -> None:

@@ -71,10 +71,12 @@ class PlantView:
 
     @property
     def n_x(self) -> int:
+        """Dimension of the plant state."""
         return len(self.state_index)
 
     @property
     def n_u(self) -> int:
+        """Dimension of the plant input."""
         return len(self.input_source)
 
 
@@ -131,6 +133,7 @@ class PureFeedbackSystem:
 
     @property
     def state_names(self) -> list[str]:
+        """Names of the pure-feedback state entries, x_1 first (Assumption 1)."""
         return [name for block in self.substate_names for name in block]
 
     @property
@@ -261,14 +264,17 @@ class PureFeedbackSystem:
 
     @property
     def plant_input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper limits of the plant input (±inf without a plant view)."""
         if self.plant is None:
             return np.full(self.m, -np.inf), np.full(self.m, np.inf)
         return np.asarray(self.plant.input_lower, float), np.asarray(self.plant.input_upper, float)
 
     @property
     def plant_state_names(self) -> list[str]:
+        """Names of the plant state entries."""
         return list(self.plant.state_names) if self.plant else self.state_names
 
     @property
     def plant_input_names(self) -> list[str]:
+        """Names of the plant input entries."""
         return list(self.plant.input_names) if self.plant else list(self.input_names)

@@ -152,6 +152,7 @@ class TimingStats(BaseModel):
 
     @staticmethod
     def of(ns: np.ndarray) -> "TimingStats":
+        """Median, 95th percentile, mean and standard deviation of update times given in nanoseconds."""
         s = np.asarray(ns, float) * 1e-9
         return TimingStats(median=float(np.median(s)), p95=float(np.percentile(s, 95)), mean=float(s.mean()),
                            std=float(s.std()))

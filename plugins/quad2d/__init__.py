@@ -124,6 +124,7 @@ class Quad2D(SystemPlugin):
     default_config = "paper"
 
     def configs(self) -> dict[str, ExperimentConfig]:
+        """``paper`` (the published implementation's settings, which produced the tables) and ``paper-text``."""
         return {
             "paper": _config(
                 "paper", "settings of the published implementation, which produced the paper's tables",
@@ -142,34 +143,43 @@ class Quad2D(SystemPlugin):
         }
 
     def build(self, config: ExperimentConfig) -> PureFeedbackSystem:
+        """The planar quadrotor in pure-feedback form (eq. 2dquad), thrust extended twice, with its plant view."""
         P = config.params
         mass, inertia, g = float(P["mass"]), float(P["inertia"]), float(P["g"])
         if mass <= 0 or inertia <= 0:
             raise ValueError(f"quad2d: mass and inertia must be positive, got {mass}, {inertia}")
 
-        def f1(xs):  # ṗ = v
+        def f1(xs):
+            """f̄_1: ṗ = v (eq. 2dquad)."""
             return xs[1]
 
-        def f2(xs):  # v̇ = (−F sin θ, F cos θ − m g) / m
+        def f2(xs):
+            """f̄_2: v̇ = (−F sin θ, F cos θ − m g) / m (eq. 2dquad)."""
             F, th = xs[2][0], xs[2][1]
             return ca.vertcat(-F * ca.sin(th), F * ca.cos(th) - mass * g) / mass
 
-        def f3(xs):  # (Ḟ, θ̇) = x_4
+        def f3(xs):
+            """f̄_3: (Ḟ, θ̇) = x_4 (eq. 2dquad)."""
             return xs[3]
 
-        def f4(xs):  # (F̈, ω̇) = (u_1, τ / I)
+        def f4(xs):
+            """f̄_4: (F̈, ω̇) = (u_1, τ / I) (eq. 2dquad)."""
             return ca.vertcat(xs[4][0], xs[4][1] / inertia)
 
         def h1(xs, xd):
+            """h_1(x_1, ẋ_1) = ẋ_1 (Section 4 example)."""
             return xd
 
-        def h2(xs, xd):  # (F, θ) from the acceleration, valid for F > 0
+        def h2(xs, xd):
+            """h_2: (F, θ) = (m ‖v̇ + g e_y‖, atan2(−v̇_x, v̇_y + g)), valid for F > 0 (Section 4 example)."""
             return ca.vertcat(mass * ca.sqrt(xd[0] ** 2 + (xd[1] + g) ** 2), ca.atan2(-xd[0], xd[1] + g))
 
         def h3(xs, xd):
+            """h_3(x_1 … x_3, ẋ_3) = ẋ_3 (Section 4 example)."""
             return xd
 
         def h4(xs, xd):
+            """h_4: u = (F̈, I ω̇) from ẋ_4 = (F̈, ω̇) (Section 4 example)."""
             return ca.vertcat(xd[0], inertia * xd[1])
 
         plant = PlantView(
@@ -192,6 +202,7 @@ class Quad2D(SystemPlugin):
         )
 
     def true_residual(self, config: ExperimentConfig) -> AnalyticResidual:
+        """Δ_2(v) = Δ^r(v) − C_p ‖v‖ v (eq. 2d-quad-disturbance) on the velocity block."""
         P = config.params
         C_r, C_p = float(P["C_r"]), float(P["C_p"])
         mode = P["rotor_drag"]
@@ -199,12 +210,14 @@ class Quad2D(SystemPlugin):
             raise ValueError(f"quad2d: rotor_drag must be 'x' or 'isotropic', got {mode!r}")
         mask = ca.DM([1.0, 0.0]) if mode == "x" else ca.DM([1.0, 1.0])
 
-        def delta2(v):  # Δ_2(v) = −C_r v (masked) − C_p ‖v‖ v
+        def delta2(v):
+            """Δ_2(v) = −C_r v (masked to x for ``rotor_drag='x'``) − C_p ‖v‖ v (eq. 2d-quad-disturbance)."""
             return -C_r * mask * v - C_p * smooth_norm(v) * v
 
         return AnalyticResidual(ResidualStructure(r=4, blocks={2: (2,)}), 2, {2: delta2}, name="quad2d-drag")
 
     def check_region(self, config: ExperimentConfig) -> dict[str, tuple[float, float]]:
+        """A box where F > 0 and |θ| < π/2: the region where h_2 inverts f̄_2 (Assumptions 2, 3)."""
         g = float(config.params["g"])
         return {"px": (-1, 1), "py": (-1, 1), "vx": (-1, 1), "vy": (-1, 1),
                 "F": (0.5 * g, 2.0 * g), "theta": (-math.pi / 2, math.pi / 2),
