@@ -9,7 +9,6 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import lru_cache
 from typing import Any
 
 import casadi as ca
@@ -27,6 +26,7 @@ class Reference:
     duration: float
     expr: Callable[[Expr], Expr] = field(compare=False)
     description: str = ""
+    _jets: dict = field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         if not (self.duration > 0 and math.isfinite(self.duration)):
@@ -38,7 +38,9 @@ class Reference:
 
     def jet_function(self, order: int) -> ca.Function:
         """``t ↦ [y_ref; ẏ_ref; …; y_ref^(order)]`` by symbolic differentiation in ``t``."""
-        return _jet_function(self, order)
+        if order not in self._jets:  # cached on this object: equality ignores the expression
+            self._jets[order] = _jet_function(self, order)
+        return self._jets[order]
 
     def jet(self, t: np.ndarray | float, order: int) -> np.ndarray:
         """The jet at times ``t``: shape ``(len(t), (order+1) m)``."""
@@ -47,7 +49,6 @@ class Reference:
         return np.asarray(f.map(t.size)(t.reshape(1, -1))).T
 
 
-@lru_cache(maxsize=64)
 def _jet_function(ref: Reference, order: int) -> ca.Function:
     if order < 0:
         raise ValueError(f"jet order must be non-negative, got {order}")

@@ -37,7 +37,7 @@ def open_loop_markdown(res: OpenLoopResults) -> str:
     for pf in [f for f in cfg.paper_figures if f.model in models]:
         figs.setdefault((pf.reference, pf.model), []).append(pf)
     sources = sorted({pf.source for pf in cfg.paper_figures if pf.model in models})
-    head = "| reference | model | flatres | " + " | ".join(sources) + " |"
+    head = "| reference | model | flatres |" + "".join(f" {s} |" for s in sources)
     lines += [head, "|" + "---|" * (3 + len(sources))]
     for row in res.rows:
         ours = _fmt(row.error_mean)
@@ -51,7 +51,7 @@ def open_loop_markdown(res: OpenLoopResults) -> str:
                 cells.append(_fmt(pf.mean) + (f" ± {_fmt(pf.std)}" if pf.std is not None else ""))
             else:
                 cells.append("")
-        lines.append(f"| {row.reference} | {row.model} | {ours} | " + " | ".join(cells) + " |")
+        lines.append(f"| {row.reference} | {row.model} | {ours} |" + "".join(f" {c} |" for c in cells))
     sat = sum(r.saturations for r in res.rows)
     t = np.array(res.train_time_s)
     lines += [
