@@ -203,3 +203,16 @@ def test_rk4_step_is_fourth_order():
             xk = float(step(xk, 0.0))
         errs.append(abs(xk - np.exp(-1)))
     assert 14 < errs[0] / errs[1] < 18
+
+
+def test_open_loop_path_has_one_row_per_step():
+    from flatres.plugins import get_system
+
+    plugin = get_system("quad2d")
+    cfg = plugin.config()
+    system, true = plugin.build(cfg), plugin.true_residual(cfg)
+    ref = plugin.references(cfg)[0]
+    r = evaluate_open_loop(system, compose(system, true), true, ref)
+    K = int(round(ref.duration / 0.01))
+    assert r.path.shape == (K + 1, 2) and r.reference.shape == (K + 1, 2)
+    assert np.allclose(r.path, r.reference, atol=1e-8)

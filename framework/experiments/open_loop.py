@@ -63,6 +63,6 @@ def evaluate_open_loop(system: PureFeedbackSystem, flat_map: FlatMap, true_resid
     Y = np.asarray(obs(X[1:].T, clipped[::3].T)).T[:, :m]
     Yref = reference.jet(dt * np.arange(1, K + 1), 0)
     err = np.linalg.norm(Y - Yref, axis=1)
-    y0 = np.asarray(obs(X[:1].T, clipped[:1].T)).T[:, :m]
+    y0 = np.asarray(system.observe()(X[0], clipped[0])).ravel()[None, :m]
     return OpenLoopResult(float(np.mean(err)), np.vstack([y0, Y]), np.vstack([reference.jet(0.0, 0), Yref]),
                           saturations, int(ts.size))

@@ -104,13 +104,14 @@ def _params(config: ExperimentConfig | dict) -> dict[str, Any]:
 
 
 def arm_of(config: ExperimentConfig | dict) -> Arm:
-    """The arm a configuration's ``urdf``, ``joints``, ``tool`` and ``gravity`` describe (cached)."""
+    """The arm (nominal model of Assumption 1) that a configuration's ``urdf``, ``joints``, ``tool`` and
+    ``gravity`` describe (cached)."""
     P = _params(config)
     return load_arm(str(P["urdf"]), str(P["joints"]), str(P["tool"]), float(P["gravity"]))
 
 
 def residual_params(config: ExperimentConfig | dict) -> ResidualParams:
-    """The true residual's ``F_v``, ``F_c``, ``ε`` and ``m_p`` (module docstring) from the parameters."""
+    """The true residual's ``F_v``, ``F_c``, ``ε`` and ``m_p`` (Definition 1's ``Δ_2``, module docstring)."""
     P = _params(config)
     return ResidualParams(float(P["friction_viscous"]), float(P["friction_coulomb"]), float(P["coulomb_eps"]),
                           float(P["payload_mass"]))
@@ -204,24 +205,32 @@ class ManipulatorConfig(ExperimentConfig):
 
 
 # --------------------------------------------------------------------------- configurations
-#: flat controller: continuous poles of the r = 2 chain per joint (ν = q̈_ref − k_1 ė − k_0 e),
-#: Luenberger observer on the chain measuring q and q̇ (discrete poles, 100 Hz)
-FLAT_POLES = [-12.0, -14.0]
-OBSERVER_POLES = [0.55, 0.6]
+#: flat controller (Section 6): discrete poles of the r = 2 chain per joint, placed on its exact 100 Hz
+#: discretisation (continuous equivalents −190 and −160 rad/s): stiff feedback on the chain; the
+#: Luenberger observer measuring q and q̇ is slow (discrete poles 0.9, 0.93: time constants 0.1 s and
+#: 0.14 s), so it filters the measurement noise and leans on the (learned) model's prediction.
+#: Chosen by a sweep on seed 0 (faster observers or slower controllers track worse, faster
+#: controllers with fast observers destabilise); the NMPC's weights were swept the same way and the
+#: strongest setting found is the baseline: horizon 0.2 s, track q (weight 1) and q̇ (0.001),
+#: terminal weight 10 on q, R = 1e-6 on the raw torque (small: it would otherwise pull the plan
+#: away from gravity compensation), IPOPT to 1e-8.
+CONTROLLER_POLES = [0.15, 0.2]
+OBSERVER_POLES = [0.9, 0.93]
 
 
 def _closed_loop() -> ClosedLoopConfig:
     return ClosedLoopConfig(
-        dt=0.01, continuous_poles=FLAT_POLES, observer_poles=OBSERVER_POLES, flat_state="observer",
+        dt=0.01, controller_poles=CONTROLLER_POLES, observer_poles=OBSERVER_POLES, flat_state="observer",
         # noise vectors are generated per joint from noise_q / noise_dq / noise_tau
         meas_noise_std=[], input_noise_std=[],
-        nmpc=NMPCConfig(horizon=20, dt=0.01, substeps=1, track=[1.0, 0.01], R=1e-6, terminal=1.0,
+        nmpc=NMPCConfig(horizon=20, dt=0.01, substeps=1, track=[1.0, 0.001], R=1e-6, terminal=10.0,
                         max_iter=100, tol=1e-8, mu_init=1e-6),
     )
 
 
 def make_config(name: str = "default", description: str = "", **params: float | str) -> ManipulatorConfig:
-    """A manipulator experiment (parameters: :data:`DEFAULT_PARAMS`); per-joint lists follow the URDF."""
+    """A manipulator experiment (Sections 5 and 6 protocol; parameters: :data:`DEFAULT_PARAMS`); per-joint lists
+    follow the URDF."""
     P = {**DEFAULT_PARAMS, **params}
     return ManipulatorConfig(
         system="manipulator",
@@ -245,7 +254,8 @@ def make_config(name: str = "default", description: str = "", **params: float | 
 
 
 def erd_urdf(robot: str) -> str:
-    """Path of an example-robot-data robot's URDF (the optional extra ``robots``), without loading it."""
+    """Path of an example-robot-data robot's URDF (the optional extra ``robots``), without loading it; the
+    arm's nominal model (Assumption 1) is then built from it like any URDF."""
     from os.path import join
 
     from example_robot_data.robots_loader import ROBOTS, getModelPath
@@ -272,8 +282,9 @@ def _erd_configs() -> dict[str, ManipulatorConfig]:
 
 @lru_cache(maxsize=1)
 def _configs() -> dict[str, ManipulatorConfig]:
-    return {"default": make_config("default", "the shipped 3-link spatial arm (urdf/arm3.urdf), friction and a "
-                                   "0.3 kg payload at the tool"), **_erd_configs()}
+    return {"default": make_config("default", "the arm of the urdf parameter (by default the shipped 3-link spatial "
+                                   "arm, urdf/arm3.urdf), joint friction and a 0.3 kg payload at the tool"),
+            **_erd_configs()}
 
 
 class Manipulator(SystemPlugin):
@@ -385,10 +396,13 @@ class Manipulator(SystemPlugin):
                 return c + amp * (0.6 * ca.sin(w * t + phi) + 0.4 * ca.sin(2 * w * t + 2 * phi + math.pi / 3))
         else:
             raise KeyError(f"system manipulator: unknown reference {rc.name!r}; choose sines or multisine")
-        return Reference(rc.name, m, duration, expr, f"{rc.name}, amplitude {a} of the data box, period {rc.period} s")
+        arm = arm_of(config)
+        return Reference(rc.name, m, duration, expr,
+                         f"{rc.name} of {Path(arm.urdf.path).name} ({', '.join(arm.joints)}), amplitude {a} of the "
+                         f"data box, period {rc.period} s")
 
 
 @hookimpl
 def flatres_systems():
-    """Register the manipulator."""
+    """Register the manipulator (a pure-feedback system of Assumption 1 with r = 2)."""
     return [Manipulator()]

@@ -49,7 +49,9 @@ class PreparedURDF:
 
 
 def prepare_urdf(path: str | os.PathLike, joints: str | list[str] | tuple[str, ...] = "") -> PreparedURDF:
-    """Read a URDF and keep movable only the selected joints (all non-mimic 1-DoF joints by default).
+    """Read a URDF and keep movable only the selected joints: the coordinates ``x_1 = q`` of Assumption 1.
+
+    All non-mimic 1-DoF joints by default.
 
     ``joints``: joint names, a list or one comma-separated string; empty selects every
     ``revolute``, ``continuous`` or ``prismatic`` joint without ``<mimic>``.  Unselected movable
@@ -142,30 +144,36 @@ class Arm:
 
     @property
     def joints(self) -> tuple[str, ...]:
+        """URDF names of the actuated joints, in the order of ``q`` (Assumption 1's ``x_1``)."""
         return self.urdf.joints
 
     @property
     def lower(self) -> np.ndarray:
+        """Lower position limits of ``q`` from the URDF."""
         return np.asarray(self.model.lowerPositionLimit, float).copy()
 
     @property
     def upper(self) -> np.ndarray:
+        """Upper position limits of ``q`` from the URDF."""
         return np.asarray(self.model.upperPositionLimit, float).copy()
 
     @property
     def velocity_limit(self) -> np.ndarray:
+        """Velocity limits of ``q̇`` (``x_2``) from the URDF (0 where it gives none)."""
         return np.asarray(self.model.velocityLimit, float).copy()
 
     @property
     def effort_limit(self) -> np.ndarray:
+        """Torque limits of ``τ`` (``u``) from the URDF (0 where it gives none)."""
         return np.asarray(self.model.effortLimit, float).copy()
 
     def tool_frame_id(self) -> int:
+        """Pinocchio's id of the tool frame, where the true residual's payload sits."""
         return self.model.getFrameId(self.tool)
 
 
 def pinocchio_model(prepared: PreparedURDF, gravity: float = G_STANDARD) -> pin.Model:
-    """Pinocchio's fixed-base ``Model`` of a prepared URDF, gravity ``(0, 0, −g)``."""
+    """Pinocchio's fixed-base ``Model`` of a prepared URDF (the numeric truth of ``f̄``), gravity ``(0, 0, −g)``."""
     model = pin.buildModelFromXML(prepared.xml)
     if model.nq != model.nv or model.nv != len(prepared.joints):
         raise ValueError(f"manipulator: Pinocchio built nq={model.nq}, nv={model.nv} for "
@@ -175,7 +183,8 @@ def pinocchio_model(prepared: PreparedURDF, gravity: float = G_STANDARD) -> pin.
 
 
 def auto_tool(model: pin.Model) -> str:
-    """The tool frame when none is named: of the link frames fixed to the last joint, the one farthest from it."""
+    """The tool frame of the true residual's payload (Definition 1's ``Δ_2``) when none is named: of the
+    link frames fixed to the last joint, the one farthest from it."""
     last = model.njoints - 1
     best, dist = None, -1.0
     for f in model.frames:
@@ -226,7 +235,10 @@ def _load(path: str, mtime: float, joints: str, tool: str, gravity: float) -> Ar
 
 
 def load_arm(urdf: str | os.PathLike, joints: str = "", tool: str = "", gravity: float = G_STANDARD) -> Arm:
-    """The arm of a URDF (cached by path, modification time, joints, tool and gravity)."""
+    """The arm of a URDF: the nominal model's ``M``, ``h`` of ``f̄_2``/``h_2`` (Assumptions 1 and 3) in both engines.
+
+    Cached by path, modification time, joints, tool and gravity.
+    """
     p = Path(urdf).resolve()
     if not p.is_file():
         raise FileNotFoundError(f"manipulator: no URDF at {p}")
@@ -256,7 +268,10 @@ class ResidualParams:
 
 
 def residual_torque_expr(arm: Arm, q, dq, p: ResidualParams):
-    """``τ_Δ(q, q̇) = −F_v q̇ − F_c tanh(q̇/ε) + J(q)ᵀ m_p (g − J̇ q̇)`` as a CasADi expression (adam's ``J``)."""
+    """``τ_Δ(q, q̇) = −F_v q̇ − F_c tanh(q̇/ε) + J(q)ᵀ m_p (g − J̇ q̇)`` as a CasADi expression (adam's ``J``).
+
+    The true residual is ``Δ_2 = M(q)⁻¹ τ_Δ`` (Definition 1: it reads ``x_1 = q`` and ``x_2 = q̇`` only).
+    """
     tau = -p.viscous * dq - p.coulomb * ca.tanh(dq / p.eps)
     if p.payload > 0:
         gvec = ca.DM([0.0, 0.0, -arm.gravity])
@@ -265,7 +280,8 @@ def residual_torque_expr(arm: Arm, q, dq, p: ResidualParams):
 
 
 def residual_torque_pin(arm: Arm, data: pin.Data, q: np.ndarray, dq: np.ndarray, p: ResidualParams) -> np.ndarray:
-    """``τ_Δ(q, q̇)`` of :func:`residual_torque_expr`, numerically with Pinocchio's frame Jacobian and acceleration."""
+    """``τ_Δ(q, q̇)`` of :func:`residual_torque_expr` (Definition 1's ``Δ_2 = M⁻¹ τ_Δ``), numerically with
+    Pinocchio's frame Jacobian and classical acceleration."""
     tau = -p.viscous * dq - p.coulomb * np.tanh(dq / p.eps)
     if p.payload > 0:
         fid = arm.tool_frame_id()
@@ -316,6 +332,7 @@ class PinocchioPlant(ca.Callback):
         return True
 
     def eval_buffer(self, arg, res):
+        """``ẋ_p = (q̇, ABA(q, q̇, τ + τ_Δ))`` into the output buffer (eq. ``joint-dynamics-perturbed``)."""
         n = self.n
         x = np.frombuffer(arg[0], dtype=np.float64)
         tau = np.frombuffer(arg[1], dtype=np.float64)
@@ -331,7 +348,8 @@ _PLANTS: dict = {}
 
 
 def true_plant(arm: Arm, params: ResidualParams) -> PinocchioPlant:
-    """The :class:`PinocchioPlant` of an arm and residual parameters, cached (Callbacks must stay alive)."""
+    """The :class:`PinocchioPlant` (eq. ``joint-dynamics-perturbed``) of an arm and residual parameters, cached
+    (Callbacks must stay alive)."""
     key = (arm.urdf.path, arm.urdf.xml, arm.tool, arm.gravity, params)
     if key not in _PLANTS:
         _PLANTS[key] = PinocchioPlant(f"pinocchio_plant_{len(_PLANTS)}", arm, params)
