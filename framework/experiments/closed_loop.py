@@ -14,14 +14,12 @@ import os
 import sys
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel
-from tqdm.auto import tqdm
 
 from .. import __version__
 from ..config import ClosedLoopConfig, ExperimentConfig
@@ -34,7 +32,7 @@ from ..reference import Reference
 from ..residual import LowerTriangularResidual
 from ..simulate import rk4_step
 from ..system import PureFeedbackSystem
-from .reproduce import trained_model, write_atomic
+from .reproduce import run_seed_jobs, trained_model, write_atomic
 
 CONTROLLERS = ("flat-nominal", "flat-learned", "nmpc")
 
@@ -250,21 +248,7 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
     threads = max(1, (os.cpu_count() or 1) // jobs)
     args = [(system_name, config.model_dump_json(), s, s < nmpc_seeds, str(models_dir), threads)
             for s in range(seeds)]
-    results = []
-    bar = tqdm(total=seeds, desc=f"{system_name} {config.name}: closed loop", unit="seed", disable=not progress)
-    if jobs == 1:
-        for a in args:
-            results.append(_seed_job(a))
-            bar.update(1)
-    else:
-        import multiprocessing as mp
-
-        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as ex:
-            for r in ex.map(_seed_job, args):
-                results.append(r)
-                bar.update(1)
-    bar.close()
-    results.sort(key=lambda r: r[0])
+    results = run_seed_jobs(_seed_job, args, jobs, f"{system_name} {config.name}: closed loop", progress)
     rows, true_rows, paths = [], [], {}
     for ref in refs:
         backend = results[0][1][ref.name]["backend"]

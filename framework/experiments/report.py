@@ -77,6 +77,17 @@ def open_loop_markdown(res: OpenLoopResults) -> str:
     return "\n".join(lines)
 
 
+def _save(fig, path: Path, command: str) -> None:
+    """Write a figure as PNG atomically, with the command that made it in its footer."""
+    if command:
+        fig.text(0.01, 0.01, f"made by: {command}", fontsize=7, color="0.4")
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=130)
+    plt.close(fig)
+    write_atomic(Path(path), buf.getvalue())
+
+
 def _label(res: OpenLoopResults, i: int) -> str:
     unit = res.flat_output_units[i]
     return f"{res.flat_output[i]} ({unit})" if unit else res.flat_output[i]
@@ -118,13 +129,7 @@ def open_loop_figure(res: OpenLoopResults, paths: dict, path: Path) -> None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="best")
     fig.suptitle(f"Open-loop rollouts on the true {res.system} ({res.config.name})", fontsize=11)
-    if res.command:
-        fig.text(0.01, 0.01, f"made by: {res.command}", fontsize=7, color="0.4")
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=130)
-    plt.close(fig)
-    write_atomic(Path(path), buf.getvalue())
+    _save(fig, path, res.command)
 
 
 def _us(x: float) -> str:
@@ -237,10 +242,4 @@ def closed_loop_figure(res, paths: dict, path: Path) -> None:
     ax.grid(alpha=0.3, which="both", axis="y")
     ax.legend(fontsize=8)
     fig.suptitle(f"Closed-loop tracking on the true {res.system} ({res.config.name})", fontsize=11)
-    if res.command:
-        fig.text(0.01, 0.01, f"made by: {res.command}", fontsize=7, color="0.4")
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=130)
-    plt.close(fig)
-    write_atomic(Path(path), buf.getvalue())
+    _save(fig, path, res.command)

@@ -129,6 +129,26 @@ def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, li
     return seed, errs, sats, paths, t_train
 
 
+def run_seed_jobs(job, args: list, jobs: int, desc: str, progress: bool) -> list:
+    """Run ``job(a)`` for every per-seed argument tuple, in ``jobs`` spawned processes, with a progress bar;
+    results sorted by seed (the first element each job returns)."""
+    results = []
+    bar = tqdm(total=len(args), desc=desc, unit="seed", disable=not progress)
+    if jobs == 1:
+        for a in args:
+            results.append(job(a))
+            bar.update(1)
+    else:
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as ex:
+            for r in ex.map(job, args):
+                results.append(r)
+                bar.update(1)
+    bar.close()
+    return sorted(results, key=lambda r: r[0])
+
+
 def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: Path, jobs: int = 1,
                   command: str = "", progress: bool | None = None) -> OpenLoopResults:
     """Run the open-loop experiment over seeds ``0 … seeds−1`` and write the results into ``out``."""
@@ -155,22 +175,7 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
     jobs = max(1, min(jobs, seeds))
     threads = max(1, (os.cpu_count() or 1) // jobs)
     args = [(system_name, config.model_dump_json(), s, str(models_dir), threads) for s in range(seeds)]
-    results = []
-    bar = tqdm(total=seeds, desc=f"{system_name} {config.name}: train + open loop", unit="seed",
-               disable=not progress)
-    if jobs == 1:
-        for a in args:
-            results.append(_seed_job(a))
-            bar.update(1)
-    else:
-        import multiprocessing as mp
-
-        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as ex:
-            for r in ex.map(_seed_job, args):
-                results.append(r)
-                bar.update(1)
-    bar.close()
-    results.sort(key=lambda r: r[0])
+    results = run_seed_jobs(_seed_job, args, jobs, f"{system_name} {config.name}: train + open loop", progress)
     for ref in refs:
         e = np.array([r[1][ref.name] for r in results])
         rows.append(OpenLoopRow(reference=ref.name, model="learned", error_mean=float(e.mean()),
