@@ -15,6 +15,7 @@ nav:
   - The math, mapped to code: math.md
   - Closed-loop control: control.md
   - Writing a system plugin: plugins.md
+  - Built-in systems: systems.md
   - Command line: cli.md
 
 plugins:
