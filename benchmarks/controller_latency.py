@@ -96,7 +96,7 @@ def main(argv=None) -> int:
     nmpc = NMPC(system, res, cl.nmpc)
     N = cl.nmpc.horizon
     t = np.arange(K)[:, None] * cl.dt + np.arange(N + 1)[None, :] * cl.nmpc.dt
-    windows = nmpc.reference_track(ref, t).reshape(K, N + 1, -1)
+    windows = nmpc.reference_windows(ref, t, start=x0)
     nmpc.reset(x0, u0)
     results[f"nmpc [{nmpc.backend}]"] = replay(nmpc, windows)
 

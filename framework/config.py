@@ -71,6 +71,8 @@ class TrainConfig(_Strict):
     dtype: Literal["float32", "float64"] = "float32"
     normalise: bool = True
     loss: Literal["normalised", "raw"] = "normalised"
+    #: angle inputs (``PureFeedbackSystem.periodic``) enter learned blocks as (cos, sin) features
+    periodic_features: bool = True
 
     @field_validator("hidden")
     @classmethod
@@ -81,9 +83,12 @@ class TrainConfig(_Strict):
 
 
 class OpenLoopConfig(_Strict):
-    """Open-loop evaluation (Section 6.1): RK4 step ``dt`` of the rollout on the true dynamics."""
+    """Open-loop evaluation (Section 6.1): RK4 step ``dt`` of the rollout on the true dynamics;
+    ``true_tolerance``: largest error (flat-output units) accepted for the true residual's map,
+    whose open loop is exact up to the integration error (Theorem 3); above it the run fails."""
 
     dt: float = Field(0.01, gt=0)
+    true_tolerance: float = Field(1e-6, gt=0)
 
 
 class NMPCConfig(_Strict):
@@ -127,6 +132,8 @@ class ClosedLoopConfig(_Strict):
     input_noise_std: list[float] = []
     nmpc: NMPCConfig = NMPCConfig()
     backend: Literal["c", "buffer"] = "c"
+    #: a non-finite measurement, reference or input: stop the run ("raise") or hold the last finite input
+    on_nonfinite: Literal["raise", "hold"] = "raise"
 
     @model_validator(mode="after")
     def _one_gain_source(self) -> "ClosedLoopConfig":

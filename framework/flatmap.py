@@ -15,6 +15,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from .angles import unwrap
+from .errors import NonFiniteError
 from .residual import LowerTriangularResidual
 from .system import PureFeedbackSystem
 
@@ -46,14 +48,63 @@ class FlatMap:
     forward: ca.Function
     forward_full: ca.Function
 
+    # ------------------------------------------------------------------ numeric entry points
+    def jet_names(self, order: int | None = None) -> list[str]:
+        """Names of the jet entries ``y, ẏ, …, y^(order)`` (default ``order = r``), e.g. ``py^(2)``."""
+        order = self.system.r if order is None else order
+        ys = self.system.substate_names[0]
+        return [n if k == 0 else f"{n}^({k})" for k in range(order + 1) for n in ys]
+
+    def _checked(self, a: np.ndarray, width: int, what: str, names: list[str]) -> np.ndarray:
+        a = np.atleast_2d(np.asarray(a, float))
+        if a.ndim != 2 or a.shape[1] != width:
+            raise ValueError(f"{what} have {a.shape[-1]} entries per point, expected {width} ({', '.join(names)})")
+        bad = ~np.isfinite(a)
+        if bad.any():
+            i, j = np.argwhere(bad)[0]
+            raise NonFiniteError(f"{what}: entry {names[j]} of point {i} is {a[i, j]}; the flat map needs finite "
+                                 f"values ({int(bad.sum())} non-finite entries in all)")
+        return a
+
     def state_and_input(self, jets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Evaluate ``(Φ̂, Ψ̂)`` on a batch of jets, shape ``(N, (r+1) m)``; returns ``(N, n)`` and ``(N, m)``."""
-        jets = np.atleast_2d(np.asarray(jets, float))
+        """Evaluate ``(Φ̂, Ψ̂)`` (Theorem 3) on a batch of jets, shape ``(N, (r+1) m)``; returns ``(N, n)`` and
+        ``(N, m)``.  Non-finite jet entries are refused with :class:`~flatres.errors.NonFiniteError` naming them."""
         want = (self.system.r + 1) * self.system.m
-        if jets.shape[1] != want:
-            raise ValueError(f"jets have {jets.shape[1]} entries per point, expected (r+1) m = {want}")
+        jets = self._checked(jets, want, "jets", self.jet_names())
         x, u = self.flat.map(jets.shape[0])(jets.T)
         return np.asarray(x).T, np.asarray(u).T
+
+    def jet_of_state(self, x: np.ndarray) -> np.ndarray:
+        """The forward map ``x ↦ (y, …, y^(r-1))`` under ``f̄ + Δ̂`` on a batch of states ``(N, n)``;
+        non-finite states are refused, naming the entry."""
+        x = self._checked(x, self.system.n, "states", self.system.state_names)
+        return np.asarray(self.forward.map(x.shape[0])(x.T)).T
+
+    def along(self, reference, t: np.ndarray, start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(Φ̂, Ψ̂)(jet_ref(t))`` at the times ``t`` with the angle coordinates (``PureFeedbackSystem.periodic``)
+        unwrapped along ``t`` and, given ``start`` (a pure-feedback state on the plant's branch), shifted onto
+        its branch: the state and input trajectories that the plant follows."""
+        s = self.system
+        x, u = self.state_and_input(reference.jet(np.asarray(t, float), s.r))
+        px, pu = s.periods(s.state_names), s.periods(list(s.input_names))
+        if px.any():
+            x = unwrap(x, px, start)
+        if pu.any():
+            u = unwrap(u, pu)
+        return x, u
+
+
+def flat_rate(flat_map: FlatMap) -> ca.Function:
+    """``jet_{r+1} ↦ ([Φ̂; Ψ̂], d/dt [Φ̂; Ψ̂])``: the flat map of Theorem 3 and its time derivative along the
+    jet (``DΦ̂ · [ẏ; …; y^(r+1)]`` by ``casadi.jtimes``), used to tell a smooth change between two samples
+    from a jump to another branch."""
+    s = flat_map.system
+    m, r, sym = s.m, s.r, s.symbolic
+    J = sym.sym("jet", (r + 2) * m)
+    x, u = flat_map.flat(J[: (r + 1) * m])
+    xu = ca.vertcat(x, u)
+    rate = ca.jtimes(xu, J[: (r + 1) * m], J[m:])
+    return ca.Function(f"{s.name}_flat_rate", [J], [xu, rate], ["jet"], ["xu", "rate"])
 
 
 def compose(system: PureFeedbackSystem, residual: LowerTriangularResidual | None = None) -> FlatMap:

@@ -145,23 +145,65 @@ ACTIVATIONS: dict[str, tuple[Callable, Callable]] = {
 class BlockMLP(torch.nn.Module):
     """One residual block ``Δ̂_i(x_1 … x_i; θ_i)`` (Section 5): a smooth MLP with input/output normalisation.
 
-    ``Δ̂_i(z) = σ_out ⊙ MLP((z − μ_in) / σ_in) + μ_out`` with ``z`` the stacked dependencies.
+    ``Δ̂_i(z) = σ_out ⊙ MLP((φ(z) − μ_in) / σ_in) + μ_out`` with ``z`` the stacked dependencies and
+    ``φ`` the feature map: ``φ(z)_j = z_j``, except that an input ``j`` listed in ``periodic``
+    (position → period ``P``, an angle of the system) enters as ``(cos 2πz_j/P, sin 2πz_j/P)``, so
+    that the block is periodic in it by construction.
     """
 
-    def __init__(self, n_in: int, n_out: int, hidden: Sequence[int], activation: str = "gelu"):
+    def __init__(self, n_in: int, n_out: int, hidden: Sequence[int], activation: str = "gelu",
+                 periodic: dict[int, float] | None = None):
         super().__init__()
         if activation not in ACTIVATIONS:
             raise ValueError(f"activation {activation!r} is not smooth or not known; choose one of "
                              f"{sorted(ACTIVATIONS)}")
         if any(h < 1 for h in hidden):
             raise ValueError(f"hidden layer sizes must be positive, got {list(hidden)}")
+        periodic = {int(j): float(p) for j, p in (periodic or {}).items()}
+        for j, p in periodic.items():
+            if not 0 <= j < n_in:
+                raise ValueError(f"periodic input position {j} is outside the block's {n_in} inputs")
+            if not (math.isfinite(p) and p > 0):
+                raise ValueError(f"period of input {j} must be positive and finite, got {p}")
         self.n_in, self.n_out, self.hidden, self.activation = n_in, n_out, list(hidden), activation
-        dims = [n_in, *hidden, n_out]
+        self.periodic = dict(sorted(periodic.items()))
+        dims = [self.n_features, *hidden, n_out]
         self.layers = torch.nn.ModuleList(torch.nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
-        self.register_buffer("in_mean", torch.zeros(n_in))
-        self.register_buffer("in_std", torch.ones(n_in))
+        self.register_buffer("in_mean", torch.zeros(self.n_features))
+        self.register_buffer("in_std", torch.ones(self.n_features))
         self.register_buffer("out_mean", torch.zeros(n_out))
         self.register_buffer("out_std", torch.ones(n_out))
+
+    @property
+    def n_features(self) -> int:
+        """Size of ``φ(z)``: the inputs, each periodic one counted twice (cos, sin)."""
+        return self.n_in + len(self.periodic)
+
+    def features(self, z: torch.Tensor) -> torch.Tensor:
+        """The feature map ``φ(z)`` in PyTorch (batch × n_in → batch × n_features)."""
+        if not self.periodic:
+            return z
+        cols = []
+        for j in range(self.n_in):
+            if j in self.periodic:
+                k = 2 * math.pi / self.periodic[j]
+                cols += [torch.cos(k * z[..., j]), torch.sin(k * z[..., j])]
+            else:
+                cols.append(z[..., j])
+        return torch.stack(cols, dim=-1)
+
+    def casadi_features(self, z: Expr) -> Expr:
+        """The feature map ``φ(z)`` as a CasADi expression (the twin of :meth:`features`)."""
+        if not self.periodic:
+            return z
+        cols = []
+        for j in range(self.n_in):
+            if j in self.periodic:
+                k = 2 * math.pi / self.periodic[j]
+                cols += [ca.cos(k * z[j]), ca.sin(k * z[j])]
+            else:
+                cols.append(z[j])
+        return ca.vertcat(*cols)
 
     def set_normalisation(self, in_mean, in_std, out_mean, out_std) -> None:
         """Set μ_in, σ_in, μ_out, σ_out of Δ̂_i(z) = σ_out ⊙ MLP((z − μ_in)/σ_in) + μ_out."""
@@ -173,7 +215,7 @@ class BlockMLP(torch.nn.Module):
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         """Δ̂_i(z; θ_i) in PyTorch (Section 5), z the stacked dependencies of block i."""
         act = ACTIVATIONS[self.activation][0]
-        a = (z - self.in_mean) / self.in_std
+        a = (self.features(z) - self.in_mean) / self.in_std
         for k, layer in enumerate(self.layers):
             a = layer(a)
             if k < len(self.layers) - 1:
@@ -209,7 +251,7 @@ class BlockMLP(torch.nn.Module):
                 vals.append(ca.reshape(params[k : k + n], shape[0], shape[1]))
                 k += n
         in_mean, in_std, *wb, out_std, out_mean = vals
-        a = (z - in_mean) / in_std
+        a = (self.casadi_features(z) - in_mean) / in_std
         n_layers = len(self.layers)
         for k in range(n_layers):
             a = ca.mtimes(wb[2 * k], a) + wb[2 * k + 1]
@@ -219,16 +261,27 @@ class BlockMLP(torch.nn.Module):
 
 
 class NeuralResidual(LowerTriangularResidual):
-    """A learned lower-triangular residual ``Δ̂_Θ`` (Section 5): one :class:`BlockMLP` per learned block."""
+    """A learned lower-triangular residual ``Δ̂_Θ`` (Section 5): one :class:`BlockMLP` per learned block.
+
+    ``periodic`` maps a block ``i`` to ``{position in z_i: period}`` for the angle inputs that enter
+    through ``(cos, sin)`` features (:func:`periodic_inputs` derives it from a system's declared
+    angles); it is part of the architecture.
+    """
 
     def __init__(self, structure: ResidualStructure, m: int, hidden: Sequence[int] = (32,),
-                 activation: str = "gelu"):
+                 activation: str = "gelu", periodic: dict[int, dict[int, float]] | None = None):
         self.structure = structure
         self.m = m
         self.hidden = list(hidden)
         self.activation = activation
+        periodic = {int(i): {int(j): float(p) for j, p in d.items()} for i, d in (periodic or {}).items() if d}
+        unknown = sorted(set(periodic) - set(structure.blocks))
+        if unknown:
+            raise ValueError(f"periodic features given for blocks {unknown} that the structure does not have")
+        self.periodic = periodic
         self.module = torch.nn.ModuleDict({
-            str(i): BlockMLP(len(deps) * m, m, hidden, activation) for i, deps in structure.blocks.items()
+            str(i): BlockMLP(len(deps) * m, m, hidden, activation, periodic.get(i))
+            for i, deps in structure.blocks.items()
         })
 
     def _block_expr(self, i: int, deps: list[Expr]) -> Expr:
@@ -253,6 +306,25 @@ class NeuralResidual(LowerTriangularResidual):
     def load_state_dict(self, sd: dict) -> None:
         """Load weights Θ and normalisation saved by :meth:`state_dict`."""
         self.module.load_state_dict(sd)
+
+
+def periodic_inputs(system, structure: ResidualStructure) -> dict[int, dict[int, float]]:
+    """For each block ``i`` of ``structure``, the positions in its input ``z_i = (x_j)_{j ∈ deps(i)}``
+    (Definition 1) that are declared periodic by ``system`` (``PureFeedbackSystem.periodic``), with
+    their periods; blocks without an angle input are left out."""
+    names = system.state_names
+    m = system.m
+    out: dict[int, dict[int, float]] = {}
+    for i, deps in structure.blocks.items():
+        d = {}
+        for a, j in enumerate(deps):
+            for c in range(m):
+                name = names[(j - 1) * m + c]
+                if name in system.periodic:
+                    d[a * m + c] = float(system.periodic[name])
+        if d:
+            out[i] = d
+    return out
 
 
 class _ParametricNeural(LowerTriangularResidual):

@@ -14,6 +14,7 @@ own extension states.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -25,6 +26,39 @@ import numpy as np
 Expr = Any  # a CasADi SX or MX column vector
 FBarBlock = Callable[[Sequence[Expr]], Expr]
 InverseMap = Callable[[Sequence[Expr], Expr], Expr]
+
+
+@dataclass(frozen=True)
+class SingularSet:
+    """A declared part of the singular set of Assumption 2: the points where every named coordinate
+    (pure-feedback state or input) takes its value, for example ``SingularSet({"F": 0.0})`` for the
+    quadrotor (``det D_{x_3} f̄_2 = F / m²``).
+
+    ``margin`` (in the coordinates' units): references whose flat map comes closer than this
+    (largest distance over the named coordinates) are refused; ``reason`` says why the set is
+    singular, in the words of the model.
+    """
+
+    where: dict[str, float]
+    margin: float = 0.0
+    reason: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.where:
+            raise ValueError("a singular set needs at least one coordinate")
+        if not (math.isfinite(self.margin) and self.margin >= 0):
+            raise ValueError(f"singular set {self.describe()}: margin must be finite and >= 0, got {self.margin}")
+
+    def describe(self) -> str:
+        """``name = value`` for every coordinate, joined by ``and``."""
+        return " and ".join(f"{k} = {v:g}" for k, v in self.where.items())
+
+    def distance(self, names: Sequence[str], points: np.ndarray) -> np.ndarray:
+        """Distance of each point (rows over ``names``) to the set: ``max_c |x_c − value_c|``."""
+        P = np.atleast_2d(points)
+        cols = [names.index(c) for c in self.where]
+        vals = np.array(list(self.where.values()), float)
+        return np.max(np.abs(P[:, cols] - vals), axis=1)
 
 
 def split_substates(x: Expr, m: int, r: int) -> list[Expr]:
@@ -89,6 +123,13 @@ class PureFeedbackSystem:
     Assumption 3 (eq. ``defn-of-g``), ``h_k(x_1 … x_k, f̄_k(x_1 … x_{k+1})) = x_{k+1}``.
     ``symbolic`` is ``casadi.SX`` for expression graphs or ``casadi.MX`` when a
     block calls external CasADi Functions (a Callback around numeric code).
+
+    ``periodic`` declares the angle coordinates (by name, pure-feedback state, input or plant
+    names) and their periods, for example ``{"theta": 2π}``: the framework unwraps them along
+    references, wraps their errors and costs, and lets learned blocks read them through
+    ``(cos, sin)`` features.  ``singular_sets`` declares where Assumption 2 fails (for example
+    the quadrotor's ``F = 0``), so that references are refused near it and the property suite can
+    place points on it.
     """
 
     name: str
@@ -102,6 +143,8 @@ class PureFeedbackSystem:
     symbolic: type = ca.SX
     description: str = ""
     units: dict[str, str] = field(default_factory=dict)
+    periodic: dict[str, float] = field(default_factory=dict)
+    singular_sets: tuple[SingularSet, ...] = ()
 
     def __post_init__(self) -> None:
         if self.m < 1 or self.r < 1:
@@ -124,6 +167,20 @@ class PureFeedbackSystem:
             bad += [j for k, j in self.plant.input_source if not 0 <= j < (self.n if k == "x" else self.m)]
             if bad:
                 raise ValueError(f"system {self.name}: plant view indexes {bad} are out of range")
+        known = set(self.coordinate_names) | set(self.plant_state_names) | set(self.plant_input_names)
+        for name, period in self.periodic.items():
+            if name not in known:
+                raise ValueError(f"system {self.name}: periodic coordinate {name!r} is not a coordinate; "
+                                 f"known: {sorted(known)}")
+            if not (isinstance(period, (int, float)) and math.isfinite(period) and period > 0):
+                raise ValueError(f"system {self.name}: period of {name!r} must be positive and finite, got {period!r}")
+        for s in self.singular_sets:
+            if not isinstance(s, SingularSet):
+                raise TypeError(f"system {self.name}: singular_sets must hold SingularSet objects, got {s!r}")
+            unknown = [c for c in s.where if c not in self.coordinate_names]
+            if unknown:
+                raise ValueError(f"system {self.name}: singular set {s.describe()} names unknown coordinates "
+                                 f"{unknown}; coordinates are {self.coordinate_names}")
 
     # ---------------------------------------------------------------- sizes
     @property
@@ -268,6 +325,10 @@ class PureFeedbackSystem:
         if self.plant is None:
             return np.full(self.m, -np.inf), np.full(self.m, np.inf)
         return np.asarray(self.plant.input_lower, float), np.asarray(self.plant.input_upper, float)
+
+    def periods(self, names: Sequence[str]) -> np.ndarray:
+        """The declared period of each named coordinate, 0 where it is not periodic."""
+        return np.array([float(self.periodic.get(n, 0.0)) for n in names])
 
     @property
     def plant_state_names(self) -> list[str]:

@@ -22,7 +22,7 @@ from pydantic import BaseModel
 from tqdm.auto import tqdm
 
 from .config import TrainConfig
-from .residual import NeuralResidual, ResidualStructure
+from .residual import NeuralResidual, ResidualStructure, periodic_inputs
 from .simulate import Dataset, rk4_step
 from .system import PureFeedbackSystem
 
@@ -110,7 +110,8 @@ def train_residual(system: PureFeedbackSystem, data: Dataset, structure: Residua
     targets = residual_targets(system, data, structure, config.targets)
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
-    res = NeuralResidual(structure, system.m, config.hidden, config.activation)
+    periodic = periodic_inputs(system, structure) if config.periodic_features else None
+    res = NeuralResidual(structure, system.m, config.hidden, config.activation, periodic)
     res.module.to(dtype)
     M = next(iter(targets.values()))[0].shape[0]
     perm = torch.randperm(M, generator=gen)
@@ -120,8 +121,8 @@ def train_residual(system: PureFeedbackSystem, data: Dataset, structure: Residua
     for i, (z, y) in targets.items():
         zt = torch.as_tensor(z, dtype=dtype)
         yt = torch.as_tensor(y, dtype=dtype)
-        if config.normalise:
-            ztr, ytr = zt[tr_idx], yt[tr_idx]
+        if config.normalise:  # statistics of the block's features φ(z) and of its targets
+            ztr, ytr = res.module[str(i)].features(zt[tr_idx]), yt[tr_idx]
             res.module[str(i)].set_normalisation(ztr.mean(0), ztr.std(0).clamp_min(1e-8),
                                                  ytr.mean(0), ytr.std(0).clamp_min(1e-8))
         tensors[i] = (zt, yt)

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from flatres.plugins import registry
-from flatres.residual import NeuralResidual, ResidualStructure
+from flatres.residual import NeuralResidual, ResidualStructure, periodic_inputs
 
 SYSTEMS = sorted(registry())
 
@@ -20,14 +20,15 @@ def plugin(request):
 
 def random_residual(system, seed: int = 0, scale: float = 0.05, activation: str = "tanh",
                     hidden=(8,)) -> NeuralResidual:
-    """A random, full lower-triangular residual: block i reads x_1 … x_i (Definition 1), outputs of size ``scale``."""
+    """A random, full lower-triangular residual: block i reads x_1 … x_i (Definition 1), outputs of size ``scale``;
+    the system's angles enter through (cos, sin) features, as the trainer does."""
     structure = ResidualStructure(r=system.r, blocks={i: tuple(range(1, i + 1)) for i in range(1, system.r + 1)})
     torch.manual_seed(seed)
-    res = NeuralResidual(structure, system.m, list(hidden), activation)
+    res = NeuralResidual(structure, system.m, list(hidden), activation, periodic_inputs(system, structure))
     res.module.double()
     rng = np.random.default_rng(seed)
     for blk in res.module.values():
-        n_in = blk.n_in
+        n_in = blk.n_features
         blk.set_normalisation(rng.normal(0, 0.1, n_in), rng.uniform(0.5, 2.0, n_in),
                               rng.normal(0, scale, system.m), np.full(system.m, scale))
     return res

@@ -1,11 +1,14 @@
 """The unicycle plugin: its true residual (Definition 1, physics), the v = 0 singularity (Assumption 2),
 its references and sampling ranges, and the open loop with the true residual (Section 6.1)."""
 
+import dataclasses
+
 import casadi as ca
 import numpy as np
 import pytest
-from flatres_unicycle import check_reference, drift_curvature, line, rolling_resistance
+from flatres_unicycle import drift_curvature, line, rolling_resistance
 
+from flatres.admission import check_reference
 from flatres.config import ReferenceConfig
 from flatres.experiments.closed_loop import run_flat
 from flatres.experiments.open_loop import evaluate_open_loop
@@ -13,6 +16,7 @@ from flatres.experiments.reproduce import sample_data
 from flatres.flatmap import compose
 from flatres.plugins import get_system
 from flatres.regularity import check_model, sample_region
+from flatres.residual import NeuralResidual, periodic_inputs
 from flatres.simulate import rollout_staged
 from flatres.train import residual_targets
 
@@ -109,42 +113,49 @@ def test_singular_set_is_v_nonpositive(uni):
 
 
 @pytest.mark.parametrize("period, heading", [(4.0, 0.0), (4.0013, 0.7)])
-def test_reference_through_v0_is_rejected(uni, period, heading):
-    """A straight line decelerating through v = 0 at t = 2 s is refused, naming the time; the grid
-    hits the stop exactly (4.0 s) or not (4.0013 s)."""
+def test_reference_through_v0_is_refused_by_the_framework(uni, period, heading):
+    """A straight line decelerating through v = 0 at t = 2 s is refused by the framework's reference
+    admission (the unicycle declares v = 0 with the margin v_min = 0.1), naming the first time: v = 0.1
+    at t = 1.8 s; the grid hits the stop exactly (4.0 s) or not (4.0013 s)."""
     plugin, cfg, system = uni
-    rc = ReferenceConfig(name="line", period=period, params={"v0": 1.0, "accel": -0.5, "heading": heading})
-    with pytest.raises(ValueError, match=r"reference line passes through v = 0 at t = 2\.000\d s.*Assumption 2"):
-        plugin.reference(rc, cfg)
-    with pytest.raises(ValueError, match=r"passes through v = 0 at t = 2\.000"):
-        check_reference(system, line(period, v0=1.0, accel=-0.5, heading=heading))
+    ref = plugin.reference(ReferenceConfig(name="line", period=period,
+                                           params={"v0": 1.0, "accel": -0.5, "heading": heading}), cfg)
+    rep = check_reference(compose(system, plugin.true_residual(cfg)), ref, model="true")
+    assert not rep.ok
+    assert rep.first.condition == "singular-set" and abs(rep.first.t - 1.8) < 0.006
+    assert "v = 0" in rep.message() and "t = 1.80" in rep.message()
+    # without the margin, the stop itself is found: the heading turns by π where v passes through 0
+    bare = dataclasses.replace(system, singular_sets=())
+    rep0 = check_reference(compose(bare), ref)
+    assert {f.condition for f in rep0.failures} & {"branch-jump", "non-finite", "regularity"}
+    assert abs(rep0.first.t - 2.0) < 0.006
 
 
-def test_reference_slowing_below_v_min_is_rejected_and_a_moving_one_is_not(uni):
+def test_reference_slowing_below_v_min_is_refused_and_a_moving_one_is_not(uni):
     plugin, cfg, system = uni
-    with pytest.raises(ValueError, match=r"slows to v = 0\.05 m/s at t = 2\.0000 s"):
-        check_reference(system, line(2.0, v0=1.0, accel=-0.475), v_min=0.1)
+    fm = compose(system)
+    rep = check_reference(fm, line(2.0, v0=1.0, accel=-0.475))
+    assert rep.first.condition == "singular-set" and abs(rep.first.t - 0.9 / 0.475) < 0.006
     ok = plugin.reference(ReferenceConfig(name="line", period=3.0, params={"v0": 1.0, "accel": 0.3}), cfg)
-    assert ok.name == "line"
+    assert check_reference(fm, ok).ok
 
 
 def test_default_references_stay_regular_and_inside_the_data(uni):
-    """Every default reference keeps v well above 0 and stays in the sampled position, speed and heading
-    ranges (atan2 branch of Φ̂ and the heading the plant integrates), with inputs inside the limits."""
+    """Every default reference is admitted (v stays above v_min, no branch jump once the heading is
+    unwrapped, inputs inside the limits) and stays in the sampled position and speed ranges."""
     plugin, cfg, system = uni
     lo, hi = np.array(cfg.data.x0_low), np.array(cfg.data.x0_high)
     ulo, uhi = system.plant_input_bounds
     fm = compose(system, plugin.true_residual(cfg))
     for ref in plugin.references(cfg):
-        rep = check_reference(system, ref, v_min=cfg.params["v_min"])
-        assert rep.min_speed > lo[2] + 0.1
+        rep = check_reference(fm, ref, model="true")
+        assert rep.ok, rep.message()
+        assert rep.singular_distance["v = 0"] > lo[2] + 0.1
         t = np.linspace(0, ref.duration, 701)
-        x, u = fm.state_and_input(ref.jet(t, system.r))
+        x, u = fm.along(ref, t)
         assert np.all(x[:, :2] > lo[:2]) and np.all(x[:, :2] < hi[:2])
         assert np.all(x[:, 2] < hi[2])
-        unwrapped = np.unwrap(x[:, 3])
-        for th in (x[:, 3], unwrapped):
-            assert th.min() > lo[3] and th.max() < hi[3]
+        assert np.all(np.abs(np.diff(x[:, 3])) < 0.1)  # unwrapped: continuous
         assert np.all(np.abs(u) < 0.5 * np.maximum(np.abs(ulo), uhi))  # limits generous, never binding
 
 
@@ -190,26 +201,49 @@ def test_rk4_targets_recover_the_true_residual(uni):
     assert np.sqrt(np.mean(at_start**2)) > 0.05  # and the residual is not negligible
 
 
-def test_circle_leaves_the_heading_branch_and_the_true_model_still_round_trips(uni):
-    """On the circle Φ̂_2's heading wraps from π to −π (h_1's atan2 branch) while the plant's turns on;
-    f̄ and the true Δ_2 are 2π-periodic in θ, so Ψ̂ of f̄ + Δ reproduces the whole circle."""
+def test_circle_crosses_pi_and_round_trips_with_a_periodic_learned_residual(uni):
+    """The unrotated circle starts at heading π/2 and crosses π at T/4: Φ̂'s atan2 heading jumps by 2π
+    there, the framework's unwrapped heading does not, and a learned Δ̂_2 that reads θ through
+    (cos θ, sin θ) (periodic by construction) round-trips the whole circle within 1e-6 m."""
     plugin, cfg, system = uni
     ref = next(r for r in plugin.references(cfg) if r.name == "circle")
-    true = plugin.true_residual(cfg)
-    fm = compose(system, true)
+    structure = plugin.residual_structure(cfg)
+    res = NeuralResidual(structure, 2, [8], "tanh", periodic_inputs(system, structure))
+    res.module.double()
+    assert res.periodic == {2: {3: 2 * np.pi}}
+    fm = compose(system, res)
     dt = 0.01
     K = int(round(ref.duration / dt))
     ts = (dt * np.arange(K)[:, None] + np.array([0, dt / 2, dt])[None, :]).ravel()
-    x, u = fm.state_and_input(ref.jet(ts, system.r))
-    jumps = np.flatnonzero(np.abs(np.diff(x[:, 3])) > np.pi)
-    assert jumps.size == 1 and np.isclose(ts[jumps[0]], 0.75 * ref.duration, atol=dt)
-    X = rollout_staged(system.dynamics(true), dt, x[0], u.reshape(K, 3, -1))
-    assert np.max(np.linalg.norm(X[1:, :2] - ref.jet(dt * np.arange(1, K + 1), 0), axis=1)) < 1e-8
-    assert X[-1, 3] - X[0, 3] > 2 * np.pi - 0.05  # the plant's heading is not wrapped
-    # the first default reference never leaves the branch (the generic round-trip tests use it)
-    first = plugin.references(cfg)[0]
-    xf, _ = fm.state_and_input(first.jet(np.linspace(0, first.duration, 801), system.r))
-    assert np.all(np.abs(xf[:, 3]) < np.pi - 0.5)
+    x_raw, _ = fm.state_and_input(ref.jet(ts, system.r))
+    assert abs(x_raw[0, 3] - np.pi / 2) < 1e-9
+    jumps = np.flatnonzero(np.abs(np.diff(x_raw[:, 3])) > np.pi)
+    assert jumps.size == 1 and np.isclose(ts[jumps[0]], 0.25 * ref.duration, atol=dt)
+    x, u = fm.along(ref, ts)
+    assert np.max(np.abs(np.diff(x[:, 3]))) < 0.05 and x[-1, 3] - x[0, 3] > 2 * np.pi - 0.05
+    X = rollout_staged(system.dynamics(res), dt, x[0], u.reshape(K, 3, -1))
+    assert np.max(np.linalg.norm(X[1:, :2] - ref.jet(dt * np.arange(1, K + 1), 0), axis=1)) < 1e-6
+    # a learned block that reads θ itself (no periodic features) does not round-trip: the check can fail
+    raw = NeuralResidual(structure, 2, [8], "tanh")
+    raw.module.double()
+    raw.load_state_dict({k: v for k, v in res.state_dict().items()} | _resize(raw, res))
+    fr = compose(system, raw)
+    xr, ur = fr.along(ref, ts)
+    Xr = rollout_staged(system.dynamics(raw), dt, xr[0], ur.reshape(K, 3, -1))
+    assert np.max(np.linalg.norm(Xr[1:, :2] - ref.jet(dt * np.arange(1, K + 1), 0), axis=1)) > 1e-4
+
+
+def _resize(raw, res):
+    """The first layer and input normalisation of ``raw`` (inputs (x_1, x_2)) from ``res`` (inputs with
+    (cos θ, sin θ)), reading θ where ``res`` reads sin θ: the same network but not periodic."""
+    import torch
+
+    sd = res.state_dict()
+    W = sd["2.layers.0.weight"]
+    keep = [0, 1, 2, 4]  # px, py, v, sin θ -> px, py, v, θ
+    out = {"2.layers.0.weight": W[:, keep].clone(), "2.in_mean": torch.zeros(4, dtype=W.dtype),
+           "2.in_std": torch.ones(4, dtype=W.dtype)}
+    return out
 
 
 def test_flat_controller_of_the_configuration_tracks_without_noise(uni):

@@ -16,6 +16,15 @@ The plant input is read off ``(Φ̂(z), Ψ̂(z, ν))`` through the plant view (t
 thrust is ``x_3[0]``) and clipped to the plant's limits; every update with a clipped entry is counted once.
 One control update is a single CasADi Function, compiled to C and called through the
 buffer API (:mod:`flatres.control.fast`).
+
+Non-finite values are never clipped (CasADi's ``fmin``/``fmax`` would turn a NaN into an actuator
+limit): the update also returns a status, the sum of ``1`` (a measurement entry is not finite),
+``2`` (a reference entry), ``4`` (the computed input or the next controller state).  With
+``on_nonfinite="raise"`` (the default) a non-zero status raises
+:class:`~flatres.errors.NonFiniteError` naming the entries; with ``"hold"`` the last finite input is
+applied again, the controller state is kept, and the event is counted in ``nonfinite_events``.
+Angle coordinates of the flat output (``PureFeedbackSystem.periodic``) enter the feedback and the
+observer's innovation modulo their period.
 """
 
 from __future__ import annotations
@@ -25,6 +34,8 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
+from ..angles import ca_wrap
+from ..errors import NonFiniteError
 from ..flatmap import compose, measured_jet
 from ..residual import LowerTriangularResidual
 from ..simulate import rk4_step
@@ -45,12 +56,14 @@ class FlatnessController:
     """
 
     def __init__(self, system: PureFeedbackSystem, residual: LowerTriangularResidual | None, design: ChainDesign,
-                 source: FlatSource = "observer", backend: str = "c"):
+                 source: FlatSource = "observer", backend: str = "c", on_nonfinite: str = "raise"):
         if (design.m, design.r) != (system.m, system.r):
             raise ValueError(f"design is for m={design.m}, r={design.r}; system {system.name} has "
                              f"m={system.m}, r={system.r}")
         if source not in ("observer", "forward-map"):
             raise ValueError(f"unknown flat-state source {source!r}; expected 'observer' or 'forward-map'")
+        if on_nonfinite not in ("raise", "hold"):
+            raise ValueError(f"unknown non-finite policy {on_nonfinite!r}; expected 'raise' or 'hold'")
         if source == "observer":
             if design.L is None:
                 raise ValueError("the observer needs observer poles (design.L is None)")
@@ -58,6 +71,7 @@ class FlatnessController:
                 raise ValueError(f"the design measures {design.C.shape[0] // system.m} derivatives; the plant "
                                  f"of {system.name} determines {self.measured_depth(system)}")
         self.system, self.residual, self.design, self.source = system, residual, design, source
+        self.on_nonfinite = on_nonfinite
         self.flat_map = compose(system, residual)
         self.step_function = self._build()
         self.backend = backend
@@ -68,6 +82,9 @@ class FlatnessController:
         self.state = np.zeros(self.step_function.nnz_in(1))
         self.saturations = 0
         self.updates = 0
+        self.nonfinite_events = 0
+        self.last_clipped = False
+        self._u_last = np.zeros(self.step_function.nnz_out(0))
 
     # ------------------------------------------------------------------ construction
     @staticmethod
@@ -94,10 +111,18 @@ class FlatnessController:
         z_ref, nu_ref = ref[: r * m], ref[r * m :]
         lo, hi = s.plant_input_bounds
         to_plant = s.pf_to_plant()
+        y_periods = s.periods(list(s.substate_names[0]))
+
+        def wrap_y(e):  # the flat output's angle entries modulo their period
+            if not y_periods.any():
+                return e
+            parts = [ca_wrap(e[c], y_periods[c]) if y_periods[c] > 0 else e[c] for c in range(m)]
+            return ca.vertcat(*parts, e[m:])
+
         if self.source == "observer":
             st = sym.sym("zhat", r * m)
             z = st
-            nu = nu_ref - ca.mtimes(ca.DM(d.K), z - z_ref)
+            nu = nu_ref - ca.mtimes(ca.DM(d.K), wrap_y(z - z_ref))
             x_cmd, u_pf = fm.flat(ca.vertcat(z, nu))
         else:
             ext = self.ext_index
@@ -112,17 +137,18 @@ class FlatnessController:
                 entries[j] = st[a]
             x_cmd = ca.vertcat(*entries)
             z = fm.forward(x_cmd)
-            nu = nu_ref - ca.mtimes(ca.DM(d.K), z - z_ref)
+            nu = nu_ref - ca.mtimes(ca.DM(d.K), wrap_y(z - z_ref))
             u_pf = fm.psi(ca.vertcat(z, nu))
         _, up = to_plant(x_cmd, u_pf)
         up_sat = ca.fmin(ca.fmax(up, ca.DM(lo)), ca.DM(hi))
-        n_sat = ca.if_else(ca.sum1(ca.fabs(up - up_sat)) > 0, 1, 0)  # this update was clipped
+        # this update was clipped (a NaN compares false and is reported by the status instead)
+        n_sat = ca.if_else(ca.sum1(up < ca.DM(lo)) + ca.sum1(up > ca.DM(hi)) > 0, 1, 0)
         if self.source == "observer":
             q = self.measured_depth(s)
             obs = s.observe()(meas, up_sat)
             z_meas = measured_jet(s, self.residual, s.observable_depth)(obs)[: q * m]
             st_next = (ca.mtimes(ca.DM(d.A), st) + ca.mtimes(ca.DM(d.B), nu)
-                       + ca.mtimes(ca.DM(d.L), z_meas - ca.mtimes(ca.DM(d.C), st)))
+                       + ca.mtimes(ca.DM(d.L), wrap_y(z_meas - ca.mtimes(ca.DM(d.C), st))))
         else:
             step = rk4_step(s.dynamics(self.residual), d.dt)
             x_next = step(x_cmd, u_pf)
@@ -133,8 +159,14 @@ class FlatnessController:
                     if kind == "x" and j in self.ext_index:
                         e = self.ext_index.index(j)
                         st_next[e] = ca.fmin(ca.fmax(st_next[e], lo[a]), hi[a])
+        def not_all_finite(v):
+            return ca.if_else(ca.sum1(ca.fabs(v) < ca.inf) < v.numel(), 1, 0)
+
+        status = (not_all_finite(meas) + 2 * not_all_finite(ref)
+                  + 4 * not_all_finite(ca.vertcat(up, st_next)))
         f = ca.Function(f"{s.name}_flat_{self.source.replace('-', '_')}_step", [meas, st, ref],
-                        [up_sat, st_next, n_sat, nu], ["meas", "state", "ref"], ["u", "state_next", "n_sat", "nu"])
+                        [up_sat, st_next, n_sat, nu, status], ["meas", "state", "ref"],
+                        ["u", "state_next", "n_sat", "nu", "status"])
         if sym is ca.MX:
             try:
                 f = f.expand()
@@ -145,34 +177,69 @@ class FlatnessController:
     # ------------------------------------------------------------------ run time
     def reset(self, ref_jet0: np.ndarray) -> None:
         """Initialise on the reference at ``t = 0``: ``ẑ = z_ref(0)`` (observer) or the extension
-        states of ``Φ̂(jet_ref(0))`` (forward map)."""
+        states of ``Φ̂(jet_ref(0))`` (forward map); the held input for ``"hold"`` is the feed-forward
+        ``Ψ̂(jet_ref(0))`` read through the plant view."""
         ref_jet0 = np.asarray(ref_jet0, float).ravel()
         r, m = self.system.r, self.system.m
         if ref_jet0.size != (r + 1) * m:
             raise ValueError(f"reference jet has {ref_jet0.size} entries, expected (r+1) m = {(r + 1) * m}")
+        x0, u0 = self.flat_map.state_and_input(ref_jet0)
         if self.source == "observer":
             self.state = ref_jet0[: r * m].copy()
         else:
-            x0 = np.asarray(self.flat_map.phi(ref_jet0[: r * m])).ravel()
-            self.state = x0[self.ext_index].copy()
+            self.state = x0[0][self.ext_index].copy()
+        _, up0 = self.system.pf_to_plant()(x0[0], u0[0])
+        lo, hi = self.system.plant_input_bounds
+        self._u_last = np.clip(np.asarray(up0, float).ravel(), lo, hi)
         self.saturations = 0
         self.updates = 0
+        self.nonfinite_events = 0
+        self.last_clipped = False
+
+    def _nonfinite(self, status: int, meas: np.ndarray, ref_jet: np.ndarray, u: np.ndarray) -> np.ndarray:
+        what = []
+        if status & 1:
+            names = self.system.plant_state_names
+            bad = np.flatnonzero(~np.isfinite(meas))
+            what.append("measurement " + ", ".join(f"{names[j]} = {meas[j]}" for j in bad))
+        if status & 2:
+            names = self.flat_map.jet_names()
+            what.append("reference " + ", ".join(f"{names[j]} = {ref_jet[j]}"
+                                                  for j in np.flatnonzero(~np.isfinite(ref_jet))))
+        if status & 4:
+            what.append("computed input " + ", ".join(f"{n} = {v}" for n, v in zip(self.system.plant_input_names, u)))
+        msg = f"update {self.updates}: non-finite " + "; ".join(what)
+        if self.on_nonfinite == "raise":
+            raise NonFiniteError(msg + " (never clipped to a limit; on_nonfinite='hold' keeps the last finite input)")
+        self.nonfinite_events += 1
+        self.updates += 1
+        self.last_clipped = False
+        return self._u_last.copy()
 
     def __call__(self, meas: np.ndarray, ref_jet: np.ndarray) -> np.ndarray:
         """One control update: the plant input for the measured plant state and the reference jet at ``t_k``."""
         if self._call is None:
-            u, st, ns, _ = self.step_function(meas, self.state, ref_jet)
+            u, st, ns, _, status = self.step_function(meas, self.state, ref_jet)
+            if int(status):
+                return self._nonfinite(int(status), np.asarray(meas, float), np.asarray(ref_jet, float),
+                                       np.asarray(u).ravel())
             self.state = np.asarray(st).ravel()
+            self.last_clipped = bool(int(ns))
             self.saturations += int(ns)
             self.updates += 1
-            return np.asarray(u).ravel()
+            self._u_last = np.asarray(u).ravel()
+            return self._u_last.copy()
         c = self._call
         np.copyto(c.args[0], meas)
         np.copyto(c.args[1], self.state)
         np.copyto(c.args[2], ref_jet)
         c.trigger()
-        u, st, ns = c.res[0], c.res[1], c.res[2]
+        u, st, ns, status = c.res[0], c.res[1], c.res[2], c.res[4]
+        if status[0]:
+            return self._nonfinite(int(status[0]), c.args[0], c.args[2], u)
         self.state[:] = st
+        self.last_clipped = bool(ns[0])
         self.saturations += int(ns[0])
         self.updates += 1
-        return u.copy()
+        self._u_last = u.copy()
+        return self._u_last.copy()

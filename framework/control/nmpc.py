@@ -12,6 +12,13 @@ by one step.  ``f_p`` is the plant's vector field with the model's residual
 off the plant through its view, their references are ``Φ̂_j(jet_ref)`` of the
 same model's flat map.  Every solve's status is recorded; on a failed solve the
 previous plan is shifted and applied, and the failure is counted.
+
+Angle coordinates (``PureFeedbackSystem.periodic``) among the tracked sub-states enter the cost
+through the smooth periodic square ``(P²/2π²)(1 − cos(2π e/P))`` instead of ``e²``, and their
+references are unwrapped along time onto the plant's branch, so that neither a ``2π`` step of
+``atan2`` nor a wound-up heading costs anything.  A non-finite measurement raises
+:class:`~flatres.errors.NonFiniteError` (``on_nonfinite="raise"``) or applies the previous plan
+shifted by one step and counts the event (``"hold"``).
 """
 
 from __future__ import annotations
@@ -22,7 +29,9 @@ import os
 import casadi as ca
 import numpy as np
 
+from ..angles import periodic_square
 from ..config import NMPCConfig
+from ..errors import NonFiniteError
 from ..flatmap import compose
 from ..reference import Reference
 from ..residual import LowerTriangularResidual
@@ -36,10 +45,15 @@ class NMPC:
     """Multiple-shooting NMPC with IPOPT for any system with a plant view (Section 6 baseline)."""
 
     def __init__(self, system: PureFeedbackSystem, residual: LowerTriangularResidual | None, config: NMPCConfig,
-                 jit: bool | None = None):
+                 jit: bool | None = None, on_nonfinite: str = "raise"):
         if jit is None:  # FLATRES_NMPC_JIT=0 skips the C build of the stage Function (quick tests)
             jit = os.environ.get("FLATRES_NMPC_JIT", "1") != "0"
+        if on_nonfinite not in ("raise", "hold"):
+            raise ValueError(f"unknown non-finite policy {on_nonfinite!r}; expected 'raise' or 'hold'")
         self.system, self.residual, self.cfg, self.jit = system, residual, config, jit
+        self.on_nonfinite = on_nonfinite
+        self.nonfinite_events = 0
+        self.last_clipped = False
         n_track = len(config.track)
         if not 1 <= n_track <= min(system.observable_depth, system.r):
             raise ValueError(f"NMPC tracks {n_track} sub-states; the plant of {system.name} exposes "
@@ -79,10 +93,16 @@ class NMPC:
             k4 = f(xn + h * k3, uk, theta)
             xn = xn + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         obs = s.observe()
-        W = ca.DM(np.repeat(np.asarray(c.track, float), m))
+        W = np.repeat(np.asarray(c.track, float), m)
+        periods = s.periods(s.state_names[:n_tr])
         e = obs(xk, uk)[:n_tr] - rk
-        cost = ca.dot(W * e, e) + c.R * ca.dot(uk, uk)
+
+        def sq(err, j):  # e² or, for an angle, its smooth periodic square
+            return periodic_square(err, periods[j]) if periods[j] > 0 else err**2
+
+        cost = sum(W[j] * sq(e[j], j) for j in range(n_tr) if W[j] != 0) + c.R * ca.dot(uk, uk)
         eN = obs(xk, uk)[:m] - rk[:m]
+        term_cost = sum(sq(eN[j], j) for j in range(m))
         jit_opts = {}
         if sym is ca.SX and self.jit and _has_compiler():
             from .fast import cache_dir
@@ -95,7 +115,7 @@ class NMPC:
         self.backend = "IPOPT, multiple shooting, exact Hessian, " + (
             "stage Function compiled to C (jit)" if jit_opts else "interpreted")
         stage = ca.Function("stage", [xk, uk, rk, theta], [xn, cost])
-        term = ca.Function("term", [xk, uk, rk], [c.terminal * ca.dot(eN, eN)])
+        term = ca.Function("term", [xk, uk, rk], [c.terminal * term_cost])
         lo, hi = s.plant_input_bounds
         xlo, xhi = np.full(nx, -np.inf), np.full(nx, np.inf)
         names = s.plant_state_names
@@ -146,11 +166,38 @@ class NMPC:
         _SOLVERS[key] = self.solver
 
     # ------------------------------------------------------------------ references
-    def reference_track(self, reference: Reference, t: np.ndarray) -> np.ndarray:
-        """References of the tracked sub-states, ``Φ̂_j(jet_ref(t))``, shape ``(len(t), n_tracked m)``."""
-        jets = reference.jet(t, self.system.r)
-        x, _ = self.flat_map.state_and_input(jets)
+    def reference_track(self, reference: Reference, t: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
+        """References of the tracked sub-states, ``Φ̂_j(jet_ref(t))`` along the times ``t`` (ascending), shape
+        ``(len(t), n_tracked m)``, angles unwrapped and on the branch of the plant state ``start``."""
+        x, _ = self.flat_map.along(reference, np.asarray(t, float).ravel(), start=self._pf_start(start))
         return x[:, : self.n_tr]
+
+    def reference_windows(self, reference: Reference, t: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
+        """The tracked references over each horizon: ``t`` is ``(K, N+1)`` (row ``k``: ``t_k + j dt_NMPC``);
+        returns ``(K, N+1, n_tracked m)``.  Angles follow the unwrapped track at the window starts ``t[:, 0]``
+        (on the plant's branch of ``start``), so a window never jumps by a period."""
+        t = np.asarray(t, float)
+        base = self.reference_track(reference, t[:, 0], start)
+        x, _ = self.flat_map.state_and_input(reference.jet(t.ravel(), self.system.r))
+        W = x[:, : self.n_tr].reshape(t.shape[0], t.shape[1], -1)
+        periods = self.system.periods(self.system.state_names[: self.n_tr])
+        for c in np.flatnonzero(periods > 0):
+            P = periods[c]
+            W[:, 0, c] = base[:, c]
+            W[:, 1:, c] = np.unwrap(np.concatenate([base[:, c : c + 1], W[:, 1:, c]], axis=1), period=P, axis=1)[:, 1:]
+        return W
+
+    def _pf_start(self, start: np.ndarray | None) -> np.ndarray | None:
+        """A plant state as a pure-feedback state (extension coordinates 0) for choosing angle branches."""
+        if start is None:
+            return None
+        s = self.system
+        xp = np.asarray(start, float).ravel()
+        if s.plant is None:
+            return xp
+        x = np.zeros(s.n)
+        x[list(s.plant.state_index)] = xp
+        return x
 
     def reset(self, x0: np.ndarray, u0: np.ndarray) -> None:
         """Initial guess: the state ``x0`` and input ``u0`` held over the horizon."""
@@ -160,6 +207,8 @@ class NMPC:
         self._lam_g = np.zeros(self.ng)
         self.failures = 0
         self.saturations = 0
+        self.nonfinite_events = 0
+        self.last_clipped = False
         self.statuses = []
         self.iterations = []
 
@@ -169,6 +218,18 @@ class NMPC:
         (``ref_window``: ``(N+1, n_tracked m)``); return the first input of the plan."""
         if self._w0 is None:
             raise RuntimeError("call reset(x0, u0) before the first solve")
+        if not (np.all(np.isfinite(meas)) and np.all(np.isfinite(ref_window))):
+            names = self.system.plant_state_names
+            bad = ", ".join(f"{names[j]} = {meas[j]}" for j in np.flatnonzero(~np.isfinite(meas))) or "the reference"
+            if self.on_nonfinite == "raise":
+                raise NonFiniteError(f"NMPC: non-finite measurement {bad} (on_nonfinite='hold' applies the previous "
+                                     "plan)")
+            self.nonfinite_events += 1
+            self.last_clipped = False
+            S, nx = self.stride, self.nx
+            prev = self._w0
+            self._w0 = np.concatenate([prev[S:], prev[-S:]])
+            return np.clip(prev[nx : nx + self.nu].copy(), *self.system.plant_input_bounds)
         p = np.concatenate([meas, ref_window.ravel(), self.theta_val])
         sol = self.solver(x0=self._w0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0.0, ubg=0.0,
                           lam_x0=self._lam_x, lam_g0=self._lam_g)
@@ -182,8 +243,8 @@ class NMPC:
         if ok:
             u0 = w[nx : nx + self.nu].copy()
             lo, hi = self.lbw[nx : nx + self.nu], self.ubw[nx : nx + self.nu]
-            if np.any(u0 <= lo + 1e-9) or np.any(u0 >= hi - 1e-9):  # an input constraint is active
-                self.saturations += 1
+            self.last_clipped = bool(np.any(u0 <= lo + 1e-9) or np.any(u0 >= hi - 1e-9))  # a bound is active
+            self.saturations += self.last_clipped
             # warm start: the plan shifted by one step, the last input and state repeated
             self._w0 = np.concatenate([w[S:], w[-S:]])
             lx = np.asarray(sol["lam_x"]).ravel()
@@ -193,6 +254,7 @@ class NMPC:
             return u0
         # failed solve: apply the previous plan shifted by one step
         self.failures += 1
+        self.last_clipped = False
         prev = self._w0
         u0 = prev[nx : nx + self.nu].copy()
         self._w0 = np.concatenate([prev[S:], prev[-S:]])

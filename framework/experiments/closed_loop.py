@@ -4,7 +4,10 @@ The plant runs RK4 steps of the control period with a zero-order hold; the
 controller sees the plant state plus measurement noise, its input gets actuation
 noise and is clipped to the plant's limits.  The wall time of every control
 update is measured with ``time.perf_counter_ns`` around the controller call only.
-Error: ``e = (1/K) Σ_{k=1..K} ‖y(kτ) − y_ref(kτ)‖``.
+Error: ``e = (1/K) Σ_{k=1..K} ‖y(kτ) − y_ref(kτ)‖`` (angle entries of ``y`` modulo their period).
+An update counts as saturated when the controller clipped its command or the plant clipped
+the noisy input; a non-finite measurement, reference or input stops the run with
+:class:`~flatres.errors.NonFiniteError` naming the step and time, unless the controller holds.
 """
 
 from __future__ import annotations
@@ -22,10 +25,13 @@ import numpy as np
 from pydantic import BaseModel
 
 from .. import __version__
+from ..admission import admit_experiment
+from ..angles import wrap
 from ..config import ClosedLoopConfig, ExperimentConfig
 from ..control.flat import FlatnessController
 from ..control.linear import ChainDesign
 from ..control.nmpc import NMPC
+from ..errors import NonFiniteError
 from ..flatmap import compose
 from ..plugins import get_system
 from ..reference import Reference
@@ -48,17 +54,22 @@ class ClosedLoopRun:
     saturations: int
     solver_failures: int | None = None
     backend: str = ""
+    nonfinite_events: int = 0
 
 
 def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangularResidual | None,
                          controller: Callable[[np.ndarray, object], np.ndarray], step_args: Sequence,
                          reference: Reference, dt: float, x0: np.ndarray, *, meas_noise_std=(),
-                         input_noise_std=(), seed: int = 0, plant=None) -> ClosedLoopRun:
-    """Run ``controller(meas, step_args[k])`` at every ``t_k = k dt`` on the true plant (ZOH, RK4).
+                         input_noise_std=(), seed: int = 0, plant=None,
+                         sensor: Callable[[int, np.ndarray], np.ndarray] | None = None) -> ClosedLoopRun:
+    """Run ``controller(meas, step_args[k])`` at every ``t_k = k dt`` on the true plant (ZOH, RK4; Section 6.2).
 
     ``step_args[k]`` is what the controller needs besides the measurement at step ``k`` (the
     reference jet, or the reference window of an NMPC), prepared before the loop.  The true plant
     is ``plant`` (a CasADi Function) or, without it, the plant view of ``f̄ + true_residual``.
+    ``sensor(k, meas)`` may replace the noisy measurement of step ``k`` (fault injection: dropouts,
+    NaN samples).  The controller's ``last_clipped`` and ``nonfinite_events`` attributes, when it
+    has them, enter the saturation count and the run's ``nonfinite_events``.
     """
     K = int(round(reference.duration / dt))
     if len(step_args) < K:
@@ -80,23 +91,36 @@ def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangu
     X[0] = x0
     x = np.asarray(x0, float).copy()
     clock = time.perf_counter_ns
+    sats = 0
     for k in range(K):
         meas = x + sx * rng.standard_normal(n_x)
+        if sensor is not None:
+            meas = np.asarray(sensor(k, meas), float)
         arg = step_args[k]
         t0 = clock()
-        u = controller(meas, arg)
+        try:
+            u = controller(meas, arg)
+        except NonFiniteError as e:
+            raise NonFiniteError(f"closed loop on {reference.name}, step {k} (t = {k * dt:.4f} s): {e}") from None
         T[k] = clock() - t0
-        u = np.clip(u + su * rng.standard_normal(lo.size), lo, hi)
+        if not np.all(np.isfinite(u)):
+            raise NonFiniteError(f"closed loop on {reference.name}, step {k} (t = {k * dt:.4f} s): the controller "
+                                 f"returned a non-finite input {u}; it is never clipped to a limit")
+        u_noisy = u + su * rng.standard_normal(lo.size)
+        u = np.clip(u_noisy, lo, hi)
+        sats += bool(getattr(controller, "last_clipped", False) or np.any(u != u_noisy))
         U[k] = u
         x = step(x, u)[0].copy()
         X[k + 1] = x
-    if not np.all(np.isfinite(X)):
-        raise FloatingPointError(f"the closed loop on {reference.name} diverged (non-finite state)")
+        if not np.all(np.isfinite(x)):
+            raise NonFiniteError(f"closed loop on {reference.name} diverged at step {k} (t = {(k + 1) * dt:.4f} s): "
+                                 "non-finite plant state")
     obs = system.observe().map(K + 1)
     Y = np.asarray(obs(X.T, np.vstack([U, U[-1:]]).T)).T[:, : system.m]
     Yref = reference.jet(dt * np.arange(K + 1), 0)
-    err = float(np.mean(np.linalg.norm(Y[1:] - Yref[1:], axis=1)))
-    return ClosedLoopRun(err, Y, U, T, 0)
+    periods = system.periods(list(system.substate_names[0]))
+    err = float(np.mean(np.linalg.norm(wrap(Y[1:] - Yref[1:], periods), axis=1)))
+    return ClosedLoopRun(err, Y, U, T, sats, nonfinite_events=int(getattr(controller, "nonfinite_events", 0)))
 
 
 def flat_design(system: PureFeedbackSystem, cl: ClosedLoopConfig, dt: float | None = None) -> ChainDesign:
@@ -108,33 +132,32 @@ def flat_design(system: PureFeedbackSystem, cl: ClosedLoopConfig, dt: float | No
 
 
 def run_flat(system, residual, true_residual, reference, cl: ClosedLoopConfig, x0, seed: int,
-             backend: str | None = None, plant=None) -> tuple[ClosedLoopRun, str]:
+             backend: str | None = None, plant=None, sensor=None) -> tuple[ClosedLoopRun, str]:
     """The flatness controller of Section 6 with ``residual`` (None: nominal) on the true plant."""
-    ctrl = FlatnessController(system, residual, flat_design(system, cl), cl.flat_state, backend or cl.backend)
+    ctrl = FlatnessController(system, residual, flat_design(system, cl), cl.flat_state, backend or cl.backend,
+                              on_nonfinite=cl.on_nonfinite)
     K = int(round(reference.duration / cl.dt))
     jets = reference.jet(cl.dt * np.arange(K), system.r)
     ctrl.reset(jets[0])
     run = simulate_closed_loop(system, true_residual, ctrl, jets, reference, cl.dt, x0,
                                meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed,
-                               plant=plant)
-    run.saturations = ctrl.saturations
+                               plant=plant, sensor=sensor)
     return run, ctrl.backend_used
 
 
 def run_nmpc(system, residual, true_residual, reference, cl: ClosedLoopConfig, x0, u0, seed: int,
-             plant=None) -> ClosedLoopRun:
+             plant=None, sensor=None) -> ClosedLoopRun:
     """The NMPC baseline with ``residual`` on the true plant."""
-    ctrl = NMPC(system, residual, cl.nmpc)
+    ctrl = NMPC(system, residual, cl.nmpc, on_nonfinite=cl.on_nonfinite)
     K = int(round(reference.duration / cl.dt))
     N = cl.nmpc.horizon
-    # the reference over each horizon, sampled at the NMPC's prediction step
-    track = ctrl.reference_track(reference, np.arange(K)[:, None] * cl.dt + np.arange(N + 1)[None, :] * cl.nmpc.dt)
-    windows = track.reshape(K, N + 1, -1)
+    # the reference over each horizon, sampled at the NMPC's prediction step, on the plant's angle branch
+    t = np.arange(K)[:, None] * cl.dt + np.arange(N + 1)[None, :] * cl.nmpc.dt
+    windows = ctrl.reference_windows(reference, t, start=x0)
     ctrl.reset(x0, u0)
     run = simulate_closed_loop(system, true_residual, ctrl, windows, reference, cl.dt, x0,
                                meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed,
-                               plant=plant)
-    run.saturations = ctrl.saturations
+                               plant=plant, sensor=sensor)
     run.solver_failures = ctrl.failures
     run.backend = ctrl.backend
     return run
@@ -169,6 +192,7 @@ class ClosedLoopRow(BaseModel):
     saturations: int
     solver_failures: int | None = None
     backend: str = ""
+    nonfinite_events: int = 0
 
 
 class ClosedLoopResults(BaseModel):
@@ -212,7 +236,7 @@ def _seed_job(args):
             cell["true:nmpc"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed, plant=plant)
             cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed, plant=plant)
         out[ref.name] = {k: (v.error, v.path.tolist() if seed == 0 else None, v.times_ns.tolist(), v.saturations,
-                             v.solver_failures, v.backend) for k, v in cell.items()}
+                             v.solver_failures, v.backend, v.nonfinite_events) for k, v in cell.items()}
         out[ref.name]["backend"] = backend
     return seed, out
 
@@ -225,13 +249,16 @@ def _row(ref: str, name: str, cells: list, backend: str) -> ClosedLoopRow:
                          error_std=float(e.std(ddof=1)) if e.size > 1 else 0.0, n_seeds=int(e.size),
                          errors=e.tolist(), time_per_update_s=TimingStats.of(ns),
                          saturations=int(sum(c[3] for c in cells)),
-                         solver_failures=None if fails[0] is None else int(sum(fails)), backend=backend)
+                         solver_failures=None if fails[0] is None else int(sum(fails)), backend=backend,
+                         nonfinite_events=int(sum(c[6] for c in cells)))
 
 
 def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc_seeds: int, out: Path,
-                    jobs: int = 1, command: str = "", progress: bool | None = None) -> ClosedLoopResults:
+                    jobs: int = 1, command: str = "", progress: bool | None = None, allow_infeasible: bool = False,
+                    admitted: bool = False) -> ClosedLoopResults:
     """Closed-loop experiment over seeds ``0 … seeds−1`` (NMPC on the first ``nmpc_seeds``); writes
-    ``closed_loop.json``, ``closed_loop.md`` and ``closed_loop.png`` into ``out``."""
+    ``closed_loop.json``, ``closed_loop.md`` and ``closed_loop.png`` into ``out``.  The model and the
+    references are admitted first (:func:`flatres.admission.admit_experiment`) unless ``admitted``."""
     if config.closed_loop is None:
         raise ValueError(f"configuration {config.name} of {system_name} has no closed_loop settings")
     if seeds < 1:
@@ -241,6 +268,9 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
     if progress is None:
         progress = sys.stderr.isatty()
     plugin = get_system(system_name)
+    if not admitted:
+        admit_experiment(plugin, config, allow_infeasible=allow_infeasible,
+                         warn=lambda msg: print(msg, file=sys.stderr))
     system = plugin.build(config)
     refs = plugin.references(config)
     models_dir = out / "models"

@@ -4,7 +4,7 @@ For a reference ``y_ref`` and a flat map ``(Φ̂, Ψ̂)`` under test: start the 
 ``Φ̂(jet(0))``, apply ``Ψ̂(y_ref … y_ref^(r))`` evaluated at the RK4 stage times
 (mapped to the plant's inputs by its plant view, clipped to its limits), roll
 out the true dynamics with step ``τ`` and report
-``e = (1/K) Σ_{k=1..K} ‖y(kτ) − y_ref(kτ)‖``, ``K = T/τ``.
+``e = (1/K) Σ_{k=1..K} ‖y(kτ) − y_ref(kτ)‖``, ``K = T/τ`` (angle entries of ``y`` modulo their period).
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..angles import wrap
 from ..flatmap import FlatMap
 from ..reference import Reference
 from ..residual import LowerTriangularResidual
@@ -43,9 +44,9 @@ def evaluate_open_loop(system: PureFeedbackSystem, flat_map: FlatMap, true_resid
     K = int(round(reference.duration / dt))
     if K < 1 or abs(K * dt - reference.duration) > 1e-9 * reference.duration:
         raise ValueError(f"reference duration {reference.duration} s is not a whole number of steps of {dt} s")
-    r, m = system.r, system.m
+    _r, m = system.r, system.m
     ts = (dt * np.arange(K)[:, None] + np.array([0.0, dt / 2, dt])[None, :]).ravel()
-    x, u = flat_map.state_and_input(reference.jet(ts, r))
+    x, u = flat_map.along(reference, ts)  # angles unwrapped: the plant integrates a continuous one
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
         bad = ts[~(np.isfinite(x).all(1) & np.isfinite(u).all(1))]
         raise FloatingPointError(
@@ -62,7 +63,7 @@ def evaluate_open_loop(system: PureFeedbackSystem, flat_map: FlatMap, true_resid
     obs = system.observe().map(K)
     Y = np.asarray(obs(X[1:].T, clipped[::3].T)).T[:, :m]
     Yref = reference.jet(dt * np.arange(1, K + 1), 0)
-    err = np.linalg.norm(Y - Yref, axis=1)
+    err = np.linalg.norm(wrap(Y - Yref, system.periods(list(system.substate_names[0]))), axis=1)
     y0 = np.asarray(system.observe()(X[0], clipped[0])).ravel()[None, :m]
     return OpenLoopResult(float(np.mean(err)), np.vstack([y0, Y]), np.vstack([reference.jet(0.0, 0), Yref]),
                           saturations, int(ts.size))

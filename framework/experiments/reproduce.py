@@ -23,6 +23,7 @@ from pydantic import BaseModel
 from tqdm.auto import tqdm
 
 from .. import __version__
+from ..admission import admit_experiment
 from ..config import ExperimentConfig
 from ..flatmap import compose
 from ..plugins import get_system
@@ -58,6 +59,7 @@ class OpenLoopResults(BaseModel):
     train_time_s: list[float]
     command: str
     flatres_version: str = __version__
+    failures: list[str] = []
 
 
 def write_atomic(path: Path, data: bytes | str) -> None:
@@ -150,13 +152,22 @@ def run_seed_jobs(job, args: list, jobs: int, desc: str, progress: bool) -> list
 
 
 def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: Path, jobs: int = 1,
-                  command: str = "", progress: bool | None = None) -> OpenLoopResults:
-    """Run the open-loop experiment over seeds ``0 … seeds−1`` and write the results into ``out``."""
+                  command: str = "", progress: bool | None = None, allow_infeasible: bool = False,
+                  admitted: bool = False) -> OpenLoopResults:
+    """Run the open-loop experiment over seeds ``0 … seeds−1`` and write the results into ``out``.
+
+    Before any training, the model and every reference are admitted
+    (:func:`flatres.admission.admit_experiment`; ``admitted=True`` when the caller already did).
+    A ``true`` row above ``config.open_loop.true_tolerance`` is listed in the results' ``failures``.
+    """
     if seeds < 1:
         raise ValueError(f"--seeds must be at least 1, got {seeds}")
     if progress is None:
         progress = sys.stderr.isatty()
     plugin = get_system(system_name)
+    if not admitted:
+        admit_experiment(plugin, config, allow_infeasible=allow_infeasible,
+                         warn=lambda msg: print(msg, file=sys.stderr))
     system = plugin.build(config)
     true = plugin.true_residual(config)
     plant = plugin.true_plant(config)
@@ -185,10 +196,14 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
         med = int(np.argsort(e)[len(e) // 2])
         paths[(ref.name, "learned")] = np.asarray(results[med][3][ref.name])
         paths[(ref.name, "learned-seed")] = np.array([results[med][0]])
+    tol = config.open_loop.true_tolerance
+    failures = [f"the true residual's open-loop error on {r.reference} is {r.error_mean:.3g}, above "
+                f"open_loop.true_tolerance = {tol:g}: the plugin's model, its true plant or the integration step "
+                "disagree" for r in rows if r.model == "true" and not r.error_mean <= tol]
     out_res = OpenLoopResults(system=system_name, config=config, seeds=list(range(seeds)),
                               flat_output=list(system.substate_names[0]),
                               flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]], rows=rows,
-                              train_time_s=[r[4] for r in results], command=command)
+                              train_time_s=[r[4] for r in results], command=command, failures=failures)
     from .report import open_loop_figure, open_loop_markdown
 
     out.mkdir(parents=True, exist_ok=True)

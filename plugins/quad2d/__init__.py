@@ -29,7 +29,7 @@ from flatres.config import (
 )
 from flatres.plugins import SystemPlugin, hookimpl
 from flatres.residual import AnalyticResidual, ResidualStructure
-from flatres.system import PlantView, PureFeedbackSystem
+from flatres.system import PlantView, PureFeedbackSystem, SingularSet
 
 NORM_EPS = 1e-6
 
@@ -199,6 +199,8 @@ class Quad2D(SystemPlugin):
             description=self.description,
             units={"px": "m", "py": "m", "vx": "m/s", "vy": "m/s", "F": "N", "theta": "rad",
                    "Fdot": "N/s", "omega": "rad/s", "Fddot": "N/s²", "tau": "N m"},
+            periodic={"theta": 2 * math.pi},
+            singular_sets=(SingularSet({"F": 0.0}, reason="det D_(F,θ) f̄_2 = F / m²: no attitude without thrust"),),
         )
 
     def true_residual(self, config: ExperimentConfig) -> AnalyticResidual:

@@ -36,24 +36,18 @@ Default values (configuration ``default``): ``g = 9.81`` m/s², ``μ_rr = 0.015`
 ``p_c = (0.5, 0.3)`` m, ``σ = 0.5`` m.  At the references' ``v ≈ 0.9`` m/s the resistance is about
 0.22 m/s² and the yaw drift 0.03–0.21 rad/s.
 
-References (configuration ``default``): the built-in lemniscate (``a = b = 1.2`` m, ``T = 8`` s)
-rotated by ``−π/2`` and the built-in unit circle (``T = 7`` s) rotated by ``π`` (a ``rotation``
-parameter, :func:`rotated`); their speeds stay in ``[0.66, 0.95]`` m/s, inside the data's
-``[0.4, 1.5]`` m/s.  ``line`` (a straight line with a constant acceleration, :func:`line`) is
-there to show the regularity check.  Every reference is checked when it is built
-(:func:`check_reference`): one whose speed falls to ``v_min`` or below (in particular one that
-passes through ``v = 0``) is rejected with a ``ValueError`` naming the time where it happens.
+References (configuration ``default``): the built-in lemniscate (``a = b = 1.2`` m, ``T = 8`` s) and the
+built-in unit circle (``T = 7`` s), whose heading starts at ``π/2`` and turns through ``2π``.
+``line`` (a straight line with a constant acceleration, :func:`line`) is there to show the
+framework's reference admission: one whose speed comes within ``v_min`` of ``v = 0`` is refused,
+naming the time where it happens.
 
-Heading branch.  ``h_1`` returns ``θ`` on the branch ``(−π, π]`` of ``atan2`` (Assumption 3 holds
-there), while the plant integrates an unwrapped ``θ``.  The rotated lemniscate keeps its heading
-inside ``[−2.36, 2.36]``, so ``Φ̂`` and the plant agree on it for any residual.  The circle's
-heading turns through ``2π`` (plant: ``−π/2 … 3π/2``) and leaves the branch at ``t = 3T/4``; from
-there ``Φ̂_2`` and the plant's ``θ`` differ by ``2π``.  This is harmless for the true residual
-(it does not depend on ``θ``) and for ``f̄`` (periodic in ``θ``); a learned ``Δ̂_2`` is not periodic
-by construction, so the data's heading range covers both representatives, ``(−π, π]`` (read by
-``Φ̂``/``Ψ̂``, hence the flatness controller and the open loop) and ``−π/2 … 3π/2`` (read by the
-NMPC's prediction model), with a margin.  For the same reason the NMPC tracks ``x_1`` only: a
-reference for ``x_2 = (v, θ)`` taken from ``Φ̂_2`` jumps by ``2π`` where the plant's heading does not.
+Heading.  ``h_1`` returns ``θ`` on the branch ``(−π, π]`` of ``atan2``, while the plant integrates
+a continuous ``θ``.  The system declares ``θ`` periodic (period ``2π``, ``PureFeedbackSystem.periodic``):
+the framework unwraps ``Φ̂``'s heading along a reference onto the plant's branch, wraps heading
+errors and costs, and learned blocks read ``θ`` through ``(cos θ, sin θ)``, so a learned ``Δ̂_2`` is
+periodic in ``θ`` like ``f̄`` and the true ``Δ_2``.  The singular set ``v = 0`` is declared with the
+margin ``v_min``.
 """
 
 from __future__ import annotations
@@ -62,8 +56,6 @@ import math
 
 import casadi as ca
 import numpy as np
-from pydantic import BaseModel
-from scipy.optimize import minimize_scalar
 
 from flatres.config import (
     ClosedLoopConfig,
@@ -73,12 +65,10 @@ from flatres.config import (
     ReferenceConfig,
     TrainConfig,
 )
-from flatres.flatmap import compose
 from flatres.plugins import SystemPlugin, hookimpl
 from flatres.reference import Reference
-from flatres.regularity import check_model
-from flatres.residual import AnalyticResidual, LowerTriangularResidual, ResidualStructure
-from flatres.system import PlantView, PureFeedbackSystem
+from flatres.residual import AnalyticResidual, ResidualStructure
+from flatres.system import PlantView, PureFeedbackSystem, SingularSet
 
 #: ε of the smooth norm and the smooth absolute value, m/s (DESIGN.md §6)
 NORM_EPS = 1e-6
@@ -147,90 +137,11 @@ def line(period: float, v0: float = 1.0, accel: float = 0.0, heading: float = 0.
                      f"acceleration {accel} m/s²")
 
 
-def rotated(reference: Reference, angle: float) -> Reference:
-    """The reference rotated about the origin by ``angle`` rad: ``R(angle) y_ref(t)`` (Section 6); its heading
-    ``atan2(ẏ_y, ẏ_x)`` is shifted by ``angle``."""
-    if angle == 0.0:
-        return reference
-    R = ca.DM([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
-    base = reference.expr
-    # the description names the rotation: references are compared (and their jets cached) by it
-    return Reference(reference.name, reference.m, reference.duration, lambda t: ca.mtimes(R, base(t)),
-                     f"{reference.description}, rotated by {angle:.6g} rad")
-
-
-class ReferenceCheck(BaseModel):
-    """Result of :func:`check_reference`: the smallest speed ``v = Φ̂_2[0]`` along the reference and when."""
-
-    reference: str
-    n_points: int
-    min_speed: float
-    t_min_speed: float
-    v_min: float
-
-
-def check_reference(system: PureFeedbackSystem, reference: Reference, residual: LowerTriangularResidual | None = None,
-                    v_min: float = PARAMS["v_min"], dt: float = 0.005) -> ReferenceCheck:
-    """Regularity of the unicycle along a reference (Assumption 2 on the states of Theorem 3's ``Φ̂``).
-
-    Evaluates ``(x, u) = (Φ̂(jet), Ψ̂(jet))`` on a grid of step ``dt`` over the reference and raises
-    ``ValueError`` naming the time where
-
-    * the speed ``v = Φ̂_2[0]`` falls to ``v_min`` or below (``det D_{(v,θ)} f̄_1 = v``: near ``v = 0``
-      the system is not flat and ``Ψ̂`` grows like ``1/v²``); the time of the smallest speed is
-      refined by a bounded scalar minimisation of ``Φ̂_2[0](t)``; a point where the flat map is not
-      finite (``ṗ_ref = 0`` exactly, where ``ω = (ṗ_x p̈_y − ṗ_y p̈_x)/v²`` is 0/0) counts as ``v = 0``,
-    * or :func:`flatres.regularity.check_model` (Assumptions 2 and 3) fails at a point.
-
-    Returns the smallest speed and its time otherwise.
-    """
-    if reference.m != system.m:
-        raise ValueError(f"reference {reference.name} has m={reference.m}, system {system.name} has m={system.m}")
-    T = reference.duration
-    n = max(2, int(math.ceil(T / dt)) + 1)
-    t = np.linspace(0.0, T, n)
-    fm = compose(system, residual)
-    x, u = fm.state_and_input(reference.jet(t, system.r))
-    finite = np.isfinite(x).all(1) & np.isfinite(u).all(1)
-    # where the reference stops exactly, ω = (ṗ_x p̈_y − ṗ_y p̈_x)/v² is 0/0: count that point as v = 0
-    speed = np.where(finite, x[:, 2], 0.0)
-    k = int(np.argmin(speed))
-    if speed[k] <= v_min:
-        t_first = t[np.flatnonzero(speed <= v_min)[0]]
-        jet_fn = reference.jet_function(system.r - 1)
-
-        def sp(tt):  # v = Φ̂_2[0] at time tt
-            return float(np.asarray(fm.phi(jet_fn(tt)))[2, 0])
-
-        lo, hi = t[max(k - 1, 0)], t[min(k + 1, n - 1)]
-        opt = minimize_scalar(sp, bounds=(lo, hi), method="bounded", options={"xatol": 1e-10})
-        t_star, v_star = (float(opt.x), float(opt.fun)) if opt.fun < speed[k] else (float(t[k]), float(speed[k]))
-        where = (f"passes through v = 0 at t = {t_star:.4f} s (speed {v_star:.1e} m/s there)" if v_star < 10 * NORM_EPS
-                 else f"slows to v = {v_star:.4g} m/s at t = {t_star:.4f} s")
-        nonfinite = "" if finite.all() else \
-            f" (the flat map is not finite at t = {t[np.flatnonzero(~finite)[0]]:.4f} s)"
-        raise ValueError(
-            f"reference {reference.name} {where}{nonfinite}; its speed is at or below v_min = {v_min} m/s from "
-            f"t = {t_first:.4f} s. The unicycle is not flat where v = 0 (Assumption 2: det D_(v,θ) f̄_1 = v) "
-            f"and h_1 = (‖ṗ‖, atan2(ṗ_y, ṗ_x)) needs v > 0: choose a reference whose speed stays above "
-            f"v_min = {v_min} m/s")
-    rep = check_model(system, np.hstack([x, u]))
-    if not rep.ok:
-        ex = np.asarray(rep.failing_examples[0])
-        hit = np.flatnonzero(np.all(np.hstack([x, u]) == ex, axis=1))
-        tb = t[hit[0]] if hit.size else float("nan")
-        raise ValueError(f"reference {reference.name}: Assumption 2 or 3 fails along it, first at t = {tb:.4f} s "
-                         f"({rep.n_failed} of {rep.n_points} points; singular set: {'; '.join(rep.singular_set)})")
-    return ReferenceCheck(reference=reference.name, n_points=n, min_speed=float(speed[k]),
-                          t_min_speed=float(t[k]), v_min=v_min)
-
-
 # --------------------------------------------------------------------------- configurations
-#: data: initial plant state box (p_x, p_y, v, θ) and the input box (a, ω) sampled at every step.
-#: θ covers both the atan2 branch (−π, π] of Φ̂ (open loop, flatness controller) and the unwrapped
-#: heading the plant integrates on the circle, −π/2 … 3π/2 (NMPC), with a margin (module docstring).
-X0_LOW = [-1.6, -1.6, 0.4, -3.7]
-X0_HIGH = [1.6, 1.6, 1.5, 5.3]
+#: data: initial plant state box (p_x, p_y, v, θ) and the input box (a, ω) sampled at every step;
+#: θ over one period (learned blocks read it through (cos θ, sin θ), module docstring)
+X0_LOW = [-1.6, -1.6, 0.4, -math.pi]
+X0_HIGH = [1.6, 1.6, 1.5, math.pi]
 U_LOW = [-1.0, -2.5]
 U_HIGH = [1.0, 2.5]
 
@@ -251,17 +162,15 @@ def _default_config() -> ExperimentConfig:
         description=(
             "unicycle dynamically extended once (x_1 = p, x_2 = (v, θ), u = (a, ω)); true residual: rolling "
             "resistance −R(v) on v̇ and a heading drift v κ(p) on θ̇ (see the plugin's docstring); learned: "
-            "Δ̂_2(p, (v, θ)); references with speed in [0.66, 0.95] m/s"),
+            "Δ̂_2(p, (cos θ, sin θ, v)); references: lemniscate and circle"),
         params=dict(PARAMS),
         residual={2: [1, 2]},
         data=DataConfig(n_trajectories=3000, duration=0.5, dt=0.01, x0_low=X0_LOW, x0_high=X0_HIGH,
                         u_low=U_LOW, u_high=U_HIGH),
         train=TrainConfig(hidden=[32], activation="gelu", lr=4e-3, weight_decay=3e-6, batch_size=128,
                           epochs=20, val_fraction=0.2, targets="rk4"),
-        # the lemniscate's heading stays inside the atan2 branch (−π, π]; the circle's leaves it (module docstring)
-        references=[ReferenceConfig(name="lemniscate", period=8.0,
-                                    params={"a": 1.2, "b": 1.2, "rotation": -math.pi / 2}),
-                    ReferenceConfig(name="circle", period=7.0, params={"rotation": math.pi})],
+        references=[ReferenceConfig(name="lemniscate", period=8.0, params={"a": 1.2, "b": 1.2}),
+                    ReferenceConfig(name="circle", period=7.0)],
         closed_loop=ClosedLoopConfig(
             dt=0.01,
             continuous_poles=list(CONTROLLER_POLES),
@@ -317,6 +226,9 @@ class Unicycle(SystemPlugin):
             substate_names=(("px", "py"), ("v", "theta")), input_names=("a", "omega"),
             plant=plant, description=self.description,
             units={"px": "m", "py": "m", "v": "m/s", "theta": "rad", "a": "m/s²", "omega": "rad/s"},
+            periodic={"theta": 2 * math.pi},
+            singular_sets=(SingularSet({"v": 0.0}, margin=float(P["v_min"]),
+                                       reason="det D_(v,θ) f̄_1 = v: not flat at rest"),),
         )
 
     def true_residual(self, config: ExperimentConfig) -> AnalyticResidual:
@@ -331,22 +243,15 @@ class Unicycle(SystemPlugin):
                                 name="unicycle-rolling-resistance-heading-drift")
 
     def check_region(self, config: ExperimentConfig) -> dict[str, tuple[float, float]]:
-        """Box over ``(p_x, p_y, v, θ, a, ω)`` where Assumptions 2 and 3 hold: ``v > 0``, ``θ`` inside ``(−π, π)``."""
-        return {"px": (-2.0, 2.0), "py": (-2.0, 2.0), "v": (0.2, 2.5), "theta": (-3.1, 3.1),
+        """Box over ``(p_x, p_y, v, θ, a, ω)`` where Assumptions 2 and 3 hold: ``v > 0``, ``θ`` over a period."""
+        return {"px": (-2.0, 2.0), "py": (-2.0, 2.0), "v": (0.2, 2.5), "theta": (-math.pi, math.pi),
                 "a": (-3.0, 3.0), "omega": (-5.0, 5.0)}
 
     def reference(self, rc: ReferenceConfig, config: ExperimentConfig) -> Reference:
-        """Built-in ``circle``/``lemniscate`` or :func:`line`, optionally turned by a ``rotation`` parameter (rad,
-        :func:`rotated`), and checked by :func:`check_reference` (Assumption 2: ``v`` stays above ``v_min``)."""
-        params = dict(rc.params)
-        angle = float(params.pop("rotation", 0.0))
+        """Built-in ``circle``/``lemniscate``, or :func:`line` (Section 6 flat-output references)."""
         if rc.name == "line":
-            ref = line(rc.period, duration=rc.duration, **params)
-        else:
-            ref = super().reference(rc.model_copy(update={"params": params}), config)
-        ref = rotated(ref, angle)
-        check_reference(self.build(config), ref, v_min=float(config.params["v_min"]))
-        return ref
+            return line(rc.period, duration=rc.duration, **rc.params)
+        return super().reference(rc, config)
 
 
 @hookimpl
