@@ -1,4 +1,10 @@
-"""Command line: ``flatres list | check | train | reproduce``."""
+"""Command line: ``flatres list | check | train | reproduce``.
+
+Every argument is validated before any work starts (counts, the output folder, the size of
+what a run would allocate); errors are one line, ``flatres: error: …``, with the exit codes of
+:mod:`flatres.errors`: 0 ok, 1 runtime failure, 2 usage, 3 model or reference check failed,
+4 non-finite results.  ``--debug`` shows the traceback.
+"""
 
 from __future__ import annotations
 
@@ -8,16 +14,70 @@ import math
 import os
 import shlex
 import sys
+import traceback
+import warnings
 from pathlib import Path
 
 import numpy as np
 
+from .config import _parse_value, with_overrides
+from .errors import (
+    EXIT_CHECK,
+    EXIT_NONFINITE,
+    EXIT_OK,
+    EXIT_RUNTIME,
+    EXIT_USAGE,
+    AdmissionError,
+    FlatresError,
+    NonFiniteError,
+    UsageError,
+)
 
+#: default memory budget of one command, GiB (``--memory-budget``)
+MEMORY_BUDGET_GB = 8.0
+
+
+# --------------------------------------------------------------------------- argument types
+def _count(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {minimum}, got {text!r}") from None
+        if not math.isfinite(v) or v != int(v) or v < minimum:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {minimum}, got {text!r}")
+        return int(v)
+
+    parse.__name__ = f"count>={minimum}"
+    return parse
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
+    return v
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors and exit code 2."""
+
+    def error(self, message: str):  # noqa: D401 - argparse API
+        raise UsageError(f"{self.prog}: {message}")
+
+
+# --------------------------------------------------------------------------- configuration
 def _system_and_config(name: str, config: str | None, overrides: argparse.Namespace):
     from .plugins import get_system
 
-    plugin = get_system(name)
-    cfg = plugin.config(config)
+    try:
+        plugin = get_system(name)
+        cfg = plugin.config(config)
+    except KeyError as e:
+        raise UsageError(e.args[0] if e.args else str(e)) from None
     upd_data, upd_train = {}, {}
     if getattr(overrides, "n_trajectories", None) is not None:
         upd_data["n_trajectories"] = overrides.n_trajectories
@@ -32,17 +92,70 @@ def _system_and_config(name: str, config: str | None, overrides: argparse.Namesp
                                   "train": {**cfg.train.model_dump(), **upd_train}})
     if getattr(overrides, "urdf", None) is not None:
         if "urdf" not in cfg.params:
-            raise ValueError(f"system {name} takes no URDF (--urdf is for systems built from one)")
+            raise UsageError(f"system {name} takes no URDF (--urdf is for systems built from one)")
         path = Path(overrides.urdf)
         if not path.is_file():
-            raise FileNotFoundError(f"--urdf {overrides.urdf}: no such file")
+            raise UsageError(f"--urdf {overrides.urdf}: no such file")
         cfg = cfg.model_validate({**cfg.model_dump(), "params": {**cfg.params, "urdf": str(path.resolve())}})
     if getattr(overrides, "duration", None) is not None:
         refs = [{**rc.model_dump(), "duration": overrides.duration} for rc in cfg.references]
         cfg = cfg.model_validate({**cfg.model_dump(), "references": refs})
+    sets = {}
+    for item in getattr(overrides, "set", None) or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UsageError(f"--set expects KEY=VALUE with a dotted KEY (for example train.lr=1e-3), got {item!r}")
+        if key in sets:
+            raise UsageError(f"--set gives {key} twice")
+        sets[key] = _parse_value(value)
+    if sets:
+        try:
+            cfg = with_overrides(cfg, sets)
+        except ValueError as e:
+            if type(e) is ValueError:
+                raise UsageError(str(e)) from None
+            raise
     return plugin, cfg
 
 
+# --------------------------------------------------------------------------- memory estimates
+def _gib(nbytes: float) -> str:
+    return f"{nbytes / 2**30:.3g} GiB"
+
+
+def _require_budget(what: str, nbytes: float, args, how: str) -> None:
+    budget = getattr(args, "memory_budget", None) or MEMORY_BUDGET_GB
+    if nbytes > budget * 2**30:
+        raise UsageError(f"{what} needs about {_gib(nbytes)} of memory, above the budget of {budget:g} GiB; "
+                         f"{how}, or raise --memory-budget")
+
+
+def _estimate_data(system, cfg) -> float:
+    """Bytes of a training run: the trajectories, the observed sub-states and targets, torch copies."""
+    d = cfg.data
+    nx = system.plant.n_x if system.plant else system.n
+    nu = system.plant.n_u if system.plant else system.m
+    per_step = (nx + nu) + 4 * (system.r + 1) * system.m
+    return 8.0 * d.n_trajectories * (d.n_steps + 1) * per_step * 3
+
+
+def _estimate_references(system, cfg) -> float:
+    """Bytes of the evaluations: jets, states and inputs at the RK4 stage times, NMPC reference windows."""
+    worst = 0.0
+    dt = cfg.open_loop.dt
+    for rc in cfg.references:
+        T = rc.duration if rc.duration is not None else rc.period
+        K = T / dt
+        per = (system.r + 3) * system.m + system.n + system.m
+        b = 8.0 * 3 * K * per * 4
+        if cfg.closed_loop is not None:
+            Kc = T / cfg.closed_loop.dt
+            b += 8.0 * Kc * (cfg.closed_loop.nmpc.horizon + 1) * (system.n + system.m) * 2
+        worst = max(worst, b)
+    return worst
+
+
+# --------------------------------------------------------------------------- commands
 def cmd_list(args) -> int:
     """``flatres list``: the registered systems (entry-point group ``flatres``) with m, r and configurations."""
     from .plugins import registry
@@ -50,13 +163,13 @@ def cmd_list(args) -> int:
     reg = registry()
     if not reg:
         print("no systems registered (entry-point group 'flatres')")
-        return 1
+        return EXIT_RUNTIME
     for name, sp in sorted(reg.items()):
         cfgs = sp.configs()
         s = sp.build(sp.config())
-        print(f"{name:12s} m={s.m} r={s.r}  configs: {', '.join(sorted(cfgs))} (default {sp.default_config})")
+        print(f"{name:12s} m={s.m} r={s.r}  configs: {', '.join(sorted(cfgs))} (default: {sp.default_config})")
         print(f"{'':12s} {sp.description}")
-    return 0
+    return EXIT_OK
 
 
 def _parse_box(items: list[str]) -> dict[str, tuple[float, float]]:
@@ -66,15 +179,19 @@ def _parse_box(items: list[str]) -> dict[str, tuple[float, float]]:
             name, rng = it.split("=", 1)
             lo, hi = (float(v) for v in rng.split(":"))
         except ValueError:
-            raise SystemExit(f"flatres: --box expects NAME=LO:HI (for example F=-2:15), got {it!r}") from None
+            raise UsageError(f"--box expects NAME=LO:HI (for example F=-2:15), got {it!r}") from None
         if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
-            raise SystemExit(f"flatres: --box {it!r}: need finite LO <= HI")
+            raise UsageError(f"--box {it!r}: need finite LO <= HI")
+        if name in out:
+            raise UsageError(f"--box gives {name!r} twice ({name}={out[name][0]:g}:{out[name][1]:g} and {it}); "
+                             "give each coordinate once")
         out[name] = (lo, hi)
     return out
 
 
 def cmd_check(args) -> int:
-    """``flatres check``: Assumption 2 (regularity) and Assumption 3 (consistency of h_k) over a box."""
+    """``flatres check``: Assumption 2 (regularity) and Assumption 3 (consistency of h_k) over a box, and with
+    ``--references`` the admission of every reference (regularity, consistency, branch jumps, input bounds)."""
     from .regularity import check_model, sample_region
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
@@ -83,46 +200,96 @@ def cmd_check(args) -> int:
     extra = _parse_box(args.box)
     unknown = [k for k in extra if k not in system.coordinate_names]
     if unknown:
-        raise SystemExit(f"flatres: --box names {unknown}; coordinates of {system.name} are "
-                         f"{system.coordinate_names}")
+        raise UsageError(f"--box names {unknown}; coordinates of {system.name} are {system.coordinate_names}")
+    n_special = 4 * (2 * len(system.coordinate_names) + len(system.singular_sets) + 1)
+    _require_budget(f"--points {args.points}", 8.0 * (args.points + n_special) * (system.n + system.m)
+                    * (4 + 2 * system.r * system.m), args, "use fewer --points")
     box.update(extra)
+    if args.references:
+        return _check_references(plugin, cfg, system, args)
     pts = sample_region(system, box, args.points, seed=args.seed)
     rep = check_model(system, pts)
     if args.json:
         print(rep.model_dump_json(indent=2))
-        return 0 if rep.ok else 2
-    print(f"system {system.name} (m={system.m}, r={system.r}), {rep.n_points} points in the box:")
+        return EXIT_OK if rep.ok else EXIT_CHECK
+    print(f"system {system.name} (m={system.m}, r={system.r}), {rep.n_points} points in the box "
+          "(uniform, on every face, at 0 inside a range, on declared singular sets):")
     for c in system.coordinate_names:
         print(f"  {c:8s} [{box[c][0]:g}, {box[c][1]:g}]")
     print("\nregularity (Assumption 2): D_{x_{i+1}} f̄_i")
     print(f"  {'block':>5s} {'wrt':>5s} {'min |det|':>12s} {'max cond':>12s} {'singular':>9s}")
     for b in rep.regularity:
         print(f"  {b.block:5d} {b.wrt:>5s} {b.min_abs_det:12.4g} {b.max_cond:12.4g} {b.n_singular:9d}")
+        for cond in b.singular_set:
+            print(f"  {'':5s} singular where {cond}")
     print("\nconsistency (Assumption 3): max ‖h_k(x_1..x_k, f̄_k(..)) − x_{k+1}‖")
     print(f"  {'k':>5s} {'max error':>12s} {'failed':>9s}")
     for c in rep.consistency:
         print(f"  {c.k:5d} {c.max_error:12.3g} {c.n_failed:9d}")
+        for cond in c.failed_where:
+            print(f"  {'':5s} inconsistent where {cond}")
     if rep.ok:
         print("\nall points regular and consistent")
-        return 0
+        return EXIT_OK
     print(f"\n{rep.n_failed} of {rep.n_points} points fail; singular set:")
     for s in rep.singular_set:
         print(f"  {s}")
     print("examples:")
     for p in rep.failing_examples[:3]:
         print("  " + ", ".join(f"{n}={v:.4g}" for n, v in zip(rep.coordinates, p)))
-    return 2
+    return EXIT_CHECK
+
+
+def _check_references(plugin, cfg, system, args) -> int:
+    from .admission import _true_residual_or_none, check_reference
+    from .flatmap import compose
+
+    maps = {"nominal": compose(system, None)}
+    true = _true_residual_or_none(plugin, cfg)
+    if true is not None:
+        maps["true"] = compose(system, true)
+    reports = [check_reference(fm, ref, model=label) for ref in plugin.references(cfg) for label, fm in maps.items()]
+    if args.json:
+        print(json.dumps([r.model_dump(mode="json") for r in reports], indent=2))
+    else:
+        print(f"system {system.name}: reference admission along (Φ̂, Ψ̂)(jet_ref(t)) — regularity, declared "
+              "singular sets, consistency, branch jumps, plant input bounds")
+        for r in reports:
+            print(f"  {r.reference:12s} {r.model:8s} {r.n_points:6d} points  "
+                  + ("admitted" if r.ok else f"FAILS at t = {r.first.t:.4f} s"))
+            for f in r.failures:
+                print(f"      {f.condition} from t = {f.t:.4f} s: {f.detail}")
+            for ir in r.inputs:
+                print(f"      {ir.name:8s} in [{ir.min:.4g}, {ir.max:.4g}]  bounds [{ir.lower:g}, {ir.upper:g}]")
+    return EXIT_OK if all(r.ok for r in reports) else EXIT_CHECK
+
+
+def _prepare_out(path: str, what: str = "--out") -> Path:
+    from .files import check_writable_dir
+
+    try:
+        return check_writable_dir(Path(path))
+    except UsageError as e:
+        raise UsageError(str(e).replace("--out", what, 1)) from None
 
 
 def cmd_train(args) -> int:
     """``flatres train``: sample plant data and fit Δ̂_Θ (Section 5, eq. loss-fn); writes a checkpoint."""
     import torch
 
+    from .admission import admit_model
     from .experiments.reproduce import sample_data
     from .train import save_checkpoint, train_residual
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
     system = plugin.build(cfg)
+    out = Path(args.out) if args.out else Path("results") / f"{system.name}-{cfg.name}-seed{args.seed}.pt"
+    if out.is_dir():
+        raise UsageError(f"--out {out} is a folder; give the checkpoint's file name")
+    _prepare_out(str(out.parent), "--out (its folder)")
+    _require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
+                    "steps)", _estimate_data(system, cfg), args, "use fewer --n-trajectories")
+    admit_model(plugin, cfg)
     if args.threads:
         torch.set_num_threads(args.threads)
     data = sample_data(plugin, cfg, args.seed)
@@ -130,85 +297,136 @@ def cmd_train(args) -> int:
           f"seed {args.seed}", file=sys.stderr)
     res, rep = train_residual(system, data, plugin.residual_structure(cfg), cfg.train, args.seed,
                               progress=None if not args.quiet else False)
-    out = Path(args.out) if args.out else Path("results") / f"{system.name}-{cfg.name}-seed{args.seed}.pt"
     save_checkpoint(out, res, system=system.name, config=cfg.model_dump(mode="json"), report=rep)
     print(json.dumps({"checkpoint": str(out), "wall_time_s": round(rep.wall_time_s, 2),
                       "train_loss": rep.train_loss[-1], "val_loss": rep.val_loss[-1],
                       "n_train": rep.n_train, "n_val": rep.n_val}, indent=2))
-    return 0
+    return EXIT_OK
+
+
+#: result families a part writes (``NAME.json``, ``NAME.md``, ``NAME.png``)
+PART_FILES = {"open-loop": ["open_loop"], "closed-loop": ["closed_loop"], "all": ["open_loop", "closed_loop"]}
 
 
 def cmd_reproduce(args) -> int:
     """``flatres reproduce``: the paper's open-loop (Table 1) and closed-loop (Table 2) experiments."""
+    from .admission import admit_experiment
     from .experiments.reproduce import run_open_loop
+    from .files import RunLock, retire_stale
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
+    if args.nmpc_seeds is not None and args.nmpc_seeds > args.seeds:
+        raise UsageError(f"--nmpc-seeds must be between 0 and --seeds = {args.seeds}, got {args.nmpc_seeds}")
+    if args.part in ("closed-loop", "all") and cfg.closed_loop is None:
+        raise UsageError(f"configuration {cfg.name} of {plugin.name} has no closed_loop settings; "
+                         "use --part open-loop")
+    system = plugin.build(cfg)
+    _require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
+                    "steps)", _estimate_data(system, cfg) * min(args.jobs, args.seeds), args,
+                    "use fewer --n-trajectories or --jobs")
+    _require_budget("the reference evaluations", _estimate_references(system, cfg) * min(args.jobs, args.seeds), args,
+                    "use a shorter --duration")
+    out = _prepare_out(args.out)
     command = "flatres " + " ".join(shlex.quote(a) for a in (argv_for_record or sys.argv[1:]))
-    out = Path(args.out)
-    bad = []
-    if args.part in ("open-loop", "all"):
-        res = run_open_loop(plugin.name, cfg, args.seeds, out, jobs=args.jobs, command=command)
-        print((out / "open_loop.md").read_text())
-        print(f"wrote {out / 'open_loop.json'}, {out / 'open_loop.md'}, {out / 'open_loop.png'}")
-        bad += [r for r in res.rows if not np.isfinite(r.error_mean)]
-    if args.part in ("closed-loop", "all"):
-        from .experiments.closed_loop import run_closed_loop
+    admit_experiment(plugin, cfg, allow_infeasible=args.allow_infeasible,
+                     warn=lambda msg: print(f"flatres: {msg}", file=sys.stderr))
+    bad, failures = [], []
+    with RunLock(out, command):
+        moved = retire_stale(out, PART_FILES[args.part], cfg.model_dump_json())
+        if moved:
+            print(f"flatres: moved {len(moved)} earlier result file(s) into {moved[0].parent} "
+                  "(another run's, or about to be rewritten)", file=sys.stderr)
+        if args.part in ("open-loop", "all"):
+            res = run_open_loop(plugin.name, cfg, args.seeds, out, jobs=args.jobs, command=command, admitted=True)
+            print((out / "open_loop.md").read_text())
+            print(f"wrote {out / 'open_loop.json'}, {out / 'open_loop.md'}, {out / 'open_loop.png'}")
+            bad += [f"open loop {r.reference}/{r.model}" for r in res.rows if not np.isfinite(r.error_mean)]
+            failures += res.failures
+        if args.part in ("closed-loop", "all"):
+            from .experiments.closed_loop import run_closed_loop
 
-        nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
-        res = run_closed_loop(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=args.jobs, command=command)
-        print((out / "closed_loop.md").read_text())
-        print(f"wrote {out / 'closed_loop.json'}, {out / 'closed_loop.md'}, {out / 'closed_loop.png'}")
-        bad += [r for r in res.rows if not np.isfinite(r.error_mean)]
-    return 1 if bad else 0
+            nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
+            res = run_closed_loop(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=args.jobs, command=command,
+                                  admitted=True)
+            print((out / "closed_loop.md").read_text())
+            print(f"wrote {out / 'closed_loop.json'}, {out / 'closed_loop.md'}, {out / 'closed_loop.png'}")
+            bad += [f"closed loop {r.reference}/{r.controller}" for r in res.rows if not np.isfinite(r.error_mean)]
+    if failures:
+        raise AdmissionError("; ".join(failures))
+    if bad:
+        raise NonFiniteError(f"non-finite results in {', '.join(bad)}")
+    return EXIT_OK
 
 
+# --------------------------------------------------------------------------- parser
 def _add_overrides(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="named configuration (default: the system's default)")
-    p.add_argument("--n-trajectories", type=int, default=None, help="override the number of data trajectories")
-    p.add_argument("--epochs", type=int, default=None, help="override the number of training epochs")
+    p.add_argument("--n-trajectories", type=_count(1), default=None,
+                   help="override the number of data trajectories (default: the configuration's)")
+    p.add_argument("--epochs", type=_count(1), default=None,
+                   help="override the number of training epochs (default: the configuration's)")
     p.add_argument("--targets", choices=["euler", "rk4"], default=None,
-                   help="residual targets: the paper's Euler finite difference or the RK4 one")
+                   help="residual targets: the paper's Euler finite difference or the RK4 one (default: the "
+                        "configuration's)")
     p.add_argument("--urdf", default=None, help="robot description for systems built from a URDF (manipulator)")
-    p.add_argument("--duration", type=float, default=None,
+    p.add_argument("--duration", type=_positive_float, default=None,
                    help="evaluate only the first S seconds of every reference (default: one period)")
     p.add_argument("--loss", choices=["normalised", "raw"], default=None,
-                   help="training loss scale: per-output normalised (default) or raw, as the published code")
+                   help="training loss scale: per-output normalised or raw, as the published code (default: the "
+                        "configuration's)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="replace one setting by its dotted key, e.g. --set train.lr=1e-3 --set references.0.period=10 "
+                        "(repeatable; VALUE is JSON or a string)")
+    p.add_argument("--memory-budget", type=_positive_float, default=MEMORY_BUDGET_GB, metavar="GB",
+                   help="refuse a run whose data or evaluations would need more memory than this "
+                        "(default: %(default)s GiB)")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``flatres`` command."""
-    ap = argparse.ArgumentParser(prog="flatres", description="learn flatness-preserving residual dynamics")
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    sub.add_parser("list", help="list registered systems").set_defaults(fn=cmd_list)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", help="show the traceback of an error")
+    ap = _Parser(prog="flatres", description="learn flatness-preserving residual dynamics", parents=[common])
+    sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+    sub.add_parser("list", help="list registered systems", parents=[common]).set_defaults(fn=cmd_list)
 
-    p = sub.add_parser("check", help="regularity (Assumption 2) and consistency (Assumption 3) of a system")
+    p = sub.add_parser("check", help="regularity (Assumption 2) and consistency (Assumption 3) of a system, "
+                                     "or the admission of its references", parents=[common])
     p.add_argument("system")
     _add_overrides(p)
     p.add_argument("--box", action="append", metavar="NAME=LO:HI",
-                   help="override the range of one coordinate, e.g. --box F=-2:15 (repeatable)")
-    p.add_argument("--points", type=int, default=2000)
-    p.add_argument("--seed", type=int, default=0)
+                   help="override the range of one coordinate, e.g. --box F=-2:15 (repeatable, each name once)")
+    p.add_argument("--points", type=_count(1), default=2000,
+                   help="random points in the box, besides those on its faces (default: %(default)s)")
+    p.add_argument("--seed", type=_count(0), default=0, help="seed of the random points (default: %(default)s)")
+    p.add_argument("--references", action="store_true",
+                   help="check every reference of the configuration instead: regularity, singular sets, "
+                        "consistency, branch jumps and input bounds along (Φ̂, Ψ̂)(jet_ref(t))")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(fn=cmd_check)
 
-    p = sub.add_parser("train", help="sample data and train one residual model")
+    p = sub.add_parser("train", help="sample data and train one residual model", parents=[common])
     p.add_argument("system")
     _add_overrides(p)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_count(0), default=0, help="seed of the data and the training (default: %(default)s)")
     p.add_argument("--out", default=None, help="checkpoint path (default results/SYSTEM-CONFIG-seedS.pt)")
-    p.add_argument("--threads", type=int, default=None, help="torch threads")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--threads", type=_count(1), default=None, help="torch threads (default: torch's)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(fn=cmd_train)
 
-    p = sub.add_parser("reproduce", help="reproduce the paper's experiment for a system")
+    p = sub.add_parser("reproduce", help="reproduce the paper's experiment for a system", parents=[common])
     p.add_argument("system")
-    p.add_argument("--part", choices=["open-loop", "closed-loop", "all"], required=True)
-    p.add_argument("--seeds", type=int, default=30)
-    p.add_argument("--nmpc-seeds", type=int, default=None,
+    p.add_argument("--part", choices=["open-loop", "closed-loop", "all"], required=True,
+                   help="open-loop (Table 1), closed-loop (Table 2) or both on one set of trained models")
+    p.add_argument("--seeds", type=_count(1), default=30, help="train and evaluate seeds 0 … N-1 (default: %(default)s)")
+    p.add_argument("--nmpc-seeds", type=_count(0), default=None,
                    help="closed loop: run the NMPC baseline on the first K seeds only (default: all)")
     _add_overrides(p)
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="parallel seeds")
+    p.add_argument("--out", required=True, help="output folder (created; locked while the run lasts)")
+    p.add_argument("--jobs", type=_count(1), default=min(2, os.cpu_count() or 1),
+                   help="seeds run in parallel processes (default: %(default)s)")
+    p.add_argument("--allow-infeasible", action="store_true",
+                   help="run references that fail their admission (singular, branch jump, input bounds) anyway")
     p.set_defaults(fn=cmd_reproduce)
     return ap
 
@@ -216,17 +434,54 @@ def build_parser() -> argparse.ArgumentParser:
 argv_for_record: list[str] | None = None
 
 
+def _warning_line(message, category, filename, lineno, file=None, line=None):
+    print(f"flatres: warning: {message}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``flatres`` command."""
+    """Entry point of the ``flatres`` command; returns the exit code (module docstring)."""
     global argv_for_record
     argv_for_record = argv
-    args = build_parser().parse_args(argv)
+    raw = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in raw
+    old_show = warnings.showwarning
+    warnings.showwarning = _warning_line
     try:
+        try:
+            args = build_parser().parse_args(raw)
+        except SystemExit as e:  # --help, or argparse's own exit
+            return int(e.code or 0)
         return args.fn(args)
-    except (KeyError, ValueError, FileNotFoundError, FloatingPointError) as e:
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
+    except KeyboardInterrupt:
+        print("flatres: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 - every error becomes one line and an exit code
+        if debug:
+            traceback.print_exc()
+        code, msg = _classify(e)
         print(f"flatres: error: {msg}", file=sys.stderr)
-        return 2
+        return code
+    finally:
+        warnings.showwarning = old_show
+
+
+def _classify(e: BaseException) -> tuple[int, str]:
+    from pydantic import ValidationError
+
+    if isinstance(e, FlatresError):
+        return e.exit_code, str(e)
+    if isinstance(e, ValidationError):
+        first = e.errors()[0]
+        loc = ".".join(str(x) for x in first["loc"])
+        return EXIT_USAGE, f"invalid configuration: {loc}: {first['msg']}" + (
+            f" (and {e.error_count() - 1} more)" if e.error_count() > 1 else "")
+    if isinstance(e, FloatingPointError):
+        return EXIT_NONFINITE, str(e)
+    if isinstance(e, KeyError):
+        return EXIT_USAGE, e.args[0] if e.args else str(e)
+    if isinstance(e, (ValueError, FileNotFoundError)):
+        return EXIT_USAGE, str(e)
+    return EXIT_RUNTIME, f"unexpected {type(e).__name__}: {e} (run with --debug for the traceback)"
 
 
 if __name__ == "__main__":

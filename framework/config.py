@@ -116,6 +116,15 @@ class NMPCConfig(_Strict):
         return v
 
 
+class SensorFault(_Strict):
+    """A fault injected into the closed loop's measurement (robustness tests): at control step ``step`` the
+    plant state entry ``state`` (by name) reads ``value`` ("nan", "inf" or "-inf")."""
+
+    step: int = Field(ge=0)
+    state: str
+    value: Literal["nan", "inf", "-inf"] = "nan"
+
+
 class ClosedLoopConfig(_Strict):
     """Closed-loop tracking (Section 6.2): the flat controller's gains (exactly one of ``gains``
     ``k_0 … k_{r-1}``, ``continuous_poles``, ``controller_poles`` — discrete, on the chain discretised
@@ -134,6 +143,7 @@ class ClosedLoopConfig(_Strict):
     backend: Literal["c", "buffer"] = "c"
     #: a non-finite measurement, reference or input: stop the run ("raise") or hold the last finite input
     on_nonfinite: Literal["raise", "hold"] = "raise"
+    sensor_faults: list[SensorFault] = []
 
     @model_validator(mode="after")
     def _one_gain_source(self) -> "ClosedLoopConfig":
@@ -181,3 +191,86 @@ class ExperimentConfig(_Strict):
     closed_loop: ClosedLoopConfig | None = None
     references: list[ReferenceConfig]
     paper_figures: list[PaperFigure] = []
+
+
+# --------------------------------------------------------------------------- dotted overrides
+def _parse_value(text: str):
+    """A ``--set`` value: JSON when it parses (numbers, true/false, null, lists, objects), else the string."""
+    import json
+
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+def _free_keys(model_cls, path: list[str]) -> bool:
+    """Whether the dict at ``path`` inside ``model_cls`` takes keys of the user's choosing (a ``dict`` field)."""
+    import types
+    import typing
+
+    cls = model_cls
+    for i, key in enumerate(path):
+        if cls is None or not (isinstance(cls, type) and issubclass(cls, BaseModel)):
+            return False
+        f = cls.model_fields.get(key)
+        if f is None:
+            return False
+        ann = f.annotation
+        is_union = typing.get_origin(ann) in (typing.Union, types.UnionType)
+        args = [a for a in typing.get_args(ann) if a is not type(None)] if is_union else [ann]
+        nxt = None
+        for a in args:
+            origin = typing.get_origin(a) or a
+            if origin is dict:
+                if i == len(path) - 1:
+                    return True
+                return False
+            if origin is list:
+                inner = typing.get_args(a)
+                nxt = inner[0] if inner else None  # list indices are not in the walked path
+            elif isinstance(a, type) and issubclass(a, BaseModel):
+                nxt = a
+        cls = nxt
+    return False
+
+
+def with_overrides(config: BaseModel, overrides: dict[str, object]) -> BaseModel:
+    """The configuration with each dotted key replaced (``{"train.lr": 1e-3, "references.1.period": 5}``),
+    validated again by its pydantic model; an unknown key is refused with its dotted path."""
+    data = config.model_dump(mode="json")
+    cls = type(config)
+    for key, value in overrides.items():
+        parts = key.split(".")
+        if not all(parts):
+            raise ValueError(f"--set {key}: empty part in the dotted key")
+        node = data
+        walked: list[str] = []
+        for depth, part in enumerate(parts):
+            last = depth == len(parts) - 1
+            where = ".".join(parts[:depth]) or "the configuration"
+            if isinstance(node, list):
+                try:
+                    idx = int(part)
+                except ValueError:
+                    raise ValueError(f"--set {key}: {where} is a list; expected an index, got {part!r}") from None
+                if not -len(node) <= idx < len(node):
+                    raise ValueError(f"--set {key}: {where} has {len(node)} entries, no index {idx}")
+                if last:
+                    node[idx] = value
+                else:
+                    node = node[idx]
+                continue
+            if not isinstance(node, dict):
+                raise ValueError(f"--set {key}: {where} is a value, not a section")
+            if part not in node and not _free_keys(cls, walked):
+                known = ", ".join(sorted(node)) or "none"
+                raise ValueError(f"--set {key}: unknown key {'.'.join(parts[: depth + 1])!r}; keys of {where}: {known}")
+            walked.append(part)
+            if last:
+                node[part] = value
+            else:
+                if node.get(part) is None:
+                    raise ValueError(f"--set {key}: {'.'.join(parts[: depth + 1])} is not set in this configuration")
+                node = node[part]
+    return cls.model_validate(data)

@@ -12,7 +12,7 @@ from functools import lru_cache
 import pluggy
 
 from .config import ExperimentConfig, ReferenceConfig
-from .reference import Reference, circle, lemniscate
+from .reference import Reference, circle, lemniscate, polynomial
 from .residual import LowerTriangularResidual, ResidualStructure
 from .system import PureFeedbackSystem
 
@@ -72,12 +72,17 @@ class SystemPlugin:
         return ResidualStructure(r=self.build(config).r, blocks={i: tuple(d) for i, d in config.residual.items()})
 
     def reference(self, rc: ReferenceConfig, config: ExperimentConfig) -> Reference:
-        """Turn a reference configuration into a :class:`Reference`; built in: ``circle``, ``lemniscate``."""
+        """Turn a reference configuration into a :class:`Reference` (Section 6's ``y_ref``); built in: ``circle``,
+        ``lemniscate`` (planar flat outputs) and ``polynomial`` (any ``m``; coefficients ``c{axis}_{power}``,
+        duration ``rc.duration`` or ``rc.period``)."""
         if rc.name == "circle":
             return circle(rc.period, duration=rc.duration, **rc.params)
         if rc.name == "lemniscate":
             return lemniscate(rc.period, duration=rc.duration, **rc.params)
-        raise KeyError(f"system {self.name}: unknown reference {rc.name!r}")
+        if rc.name == "polynomial":
+            m = self.build(config).m
+            return polynomial(m, rc.duration if rc.duration is not None else rc.period, dict(rc.params))
+        raise KeyError(f"system {self.name}: unknown reference {rc.name!r}; built in: circle, lemniscate, polynomial")
 
     def references(self, config: ExperimentConfig) -> list[Reference]:
         """The configuration's reference trajectories y_ref(t) (Section 6)."""

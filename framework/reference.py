@@ -79,3 +79,27 @@ def lemniscate(period: float = 14.0, a: float = 1.0, b: float = 0.6, duration: f
 
     return Reference("lemniscate", 2, duration if duration is not None else period, expr,
                      f"lemniscate a={a} m, b={b} m, period {period} s")
+
+
+def polynomial(m: int, duration: float, coefficients: dict[str, float], name: str = "polynomial") -> Reference:
+    """``y_j(t) = Σ_k c_{j,k} t^k`` for ``j = 1 … m``: a flat-output reference given by its coefficients,
+    named ``"c{j}_{k}"`` (axis ``j`` from 1, power ``k`` from 0), e.g. ``{"c2_4": -1.5}`` for ``y_2 = −1.5 t⁴``.
+
+    Useful to state a manoeuvre exactly (and to probe the reference admission: a drop that needs the
+    quadrotor's thrust to pass through zero)."""
+    terms: dict[int, dict[int, float]] = {}
+    for key, c in coefficients.items():
+        try:
+            axis, power = (int(v) for v in key.removeprefix("c").split("_"))
+        except ValueError:
+            raise ValueError(f"polynomial reference: coefficient name {key!r} is not c<axis>_<power> "
+                             "(for example c2_4)") from None
+        if not 1 <= axis <= m or power < 0:
+            raise ValueError(f"polynomial reference: {key!r} needs axis 1 … {m} and power >= 0")
+        terms.setdefault(axis, {})[power] = float(c)
+
+    def expr(t):
+        return ca.vertcat(*[sum((c * t**k for k, c in terms.get(j, {}).items()), 0 * t) for j in range(1, m + 1)])
+
+    desc = " + ".join(f"{c:g} t^{k} e_{j}" for j, d in sorted(terms.items()) for k, c in sorted(d.items())) or "0"
+    return Reference(name, m, duration, expr, f"polynomial {desc}")

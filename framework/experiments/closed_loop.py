@@ -45,7 +45,7 @@ CONTROLLERS = ("flat-nominal", "flat-learned", "nmpc")
 
 @dataclass
 class ClosedLoopRun:
-    """One closed-loop simulation: error, flat-output path, plant inputs applied, update times (ns)."""
+    """One closed-loop simulation: error, flat-output path, plant inputs applied, update times (ns), plant states."""
 
     error: float
     path: np.ndarray
@@ -55,6 +55,7 @@ class ClosedLoopRun:
     solver_failures: int | None = None
     backend: str = ""
     nonfinite_events: int = 0
+    states: np.ndarray | None = None
 
 
 def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangularResidual | None,
@@ -120,7 +121,27 @@ def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangu
     Yref = reference.jet(dt * np.arange(K + 1), 0)
     periods = system.periods(list(system.substate_names[0]))
     err = float(np.mean(np.linalg.norm(wrap(Y[1:] - Yref[1:], periods), axis=1)))
-    return ClosedLoopRun(err, Y, U, T, sats, nonfinite_events=int(getattr(controller, "nonfinite_events", 0)))
+    return ClosedLoopRun(err, Y, U, T, sats, nonfinite_events=int(getattr(controller, "nonfinite_events", 0)),
+                         states=X)
+
+
+def fault_sensor(system: PureFeedbackSystem, cl: ClosedLoopConfig):
+    """The ``sensor(k, meas)`` hook of :func:`simulate_closed_loop` that injects ``cl.sensor_faults`` (or ``None``)."""
+    if not cl.sensor_faults:
+        return None
+    names = system.plant_state_names
+    faults: dict[int, list[tuple[int, float]]] = {}
+    for f in cl.sensor_faults:
+        if f.state not in names:
+            raise ValueError(f"sensor fault on {f.state!r}: plant states of {system.name} are {names}")
+        faults.setdefault(f.step, []).append((names.index(f.state), float(f.value)))
+
+    def sensor(k, meas):
+        for j, v in faults.get(k, ()):
+            meas[j] = v
+        return meas
+
+    return sensor
 
 
 def flat_design(system: PureFeedbackSystem, cl: ClosedLoopConfig, dt: float | None = None) -> ChainDesign:
@@ -141,7 +162,7 @@ def run_flat(system, residual, true_residual, reference, cl: ClosedLoopConfig, x
     ctrl.reset(jets[0])
     run = simulate_closed_loop(system, true_residual, ctrl, jets, reference, cl.dt, x0,
                                meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed,
-                               plant=plant, sensor=sensor)
+                               plant=plant, sensor=sensor or fault_sensor(system, cl))
     return run, ctrl.backend_used
 
 
@@ -157,7 +178,7 @@ def run_nmpc(system, residual, true_residual, reference, cl: ClosedLoopConfig, x
     ctrl.reset(x0, u0)
     run = simulate_closed_loop(system, true_residual, ctrl, windows, reference, cl.dt, x0,
                                meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed,
-                               plant=plant, sensor=sensor)
+                               plant=plant, sensor=sensor or fault_sensor(system, cl))
     run.solver_failures = ctrl.failures
     run.backend = ctrl.backend
     return run

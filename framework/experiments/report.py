@@ -150,8 +150,8 @@ def closed_loop_markdown(res) -> str:
         f"{'0…' + str(res.nmpc_seeds[-1]) if res.nmpc_seeds else 'none'} (the model of seed s, noise seed s).",
         "",
         "| reference | controller | flatres error | paper, Table 2 | time per update: median (p95) | "
-        "saturations | solver failures |",
-        "|---|---|---|---|---|---|---|",
+        "saturations | solver failures | non-finite events |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for row in res.rows + res.true_model_rows:
         ours = _fmt(row.error_mean) + (f" ± {_fmt(row.error_std)} (n={row.n_seeds})" if row.n_seeds > 1 else "")
@@ -160,7 +160,7 @@ def closed_loop_markdown(res) -> str:
         t = row.time_per_update_s
         fails = "" if row.solver_failures is None else str(row.solver_failures)
         lines.append(f"| {row.reference} | {row.controller} | {ours} | {paper} | {_us(t.median)} ({_us(t.p95)}) | "
-                     f"{row.saturations} | {fails} |")
+                     f"{row.saturations} | {fails} | {row.nonfinite_events} |")
     flat = [r for r in res.rows if r.controller == "flat-learned"]
     nmpc = [r for r in res.rows if r.controller == "nmpc"]
     lines += [""]

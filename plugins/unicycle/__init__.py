@@ -177,11 +177,11 @@ def _default_config() -> ExperimentConfig:
             observer_poles=list(OBSERVER_POLES),
             flat_state="observer",
             **NOISE,
-            # NMPC baseline on the same learned model: 1 s horizon (20 RK4 steps of 0.05 s), position tracked
-            # (x_2's heading reference jumps by 2π on the circle, module docstring), R on (a, ω) small enough
-            # not to pull ω below the turn rate the references need, terminal weight 1.  Horizons 0.4–1.5 s,
-            # steps 0.01–0.1 s, R 1e-6 … 1e-3 and terminal weights 0 … 10 were tried: none tracked better.
-            nmpc=NMPCConfig(horizon=20, dt=0.05, substeps=1, track=[1.0], R=1e-5, terminal=1.0),
+            # NMPC baseline on the same learned model: 1 s horizon (20 RK4 steps of 0.05 s), position tracked and
+            # the heading with weight 0.1 (a periodic cost: the heading winds up along the circle), R on (a, ω)
+            # small enough not to pull ω below the turn rate the references need, terminal weight 1.  Horizons
+            # 0.4–1.5 s, steps 0.01–0.1 s, R 1e-6 … 1e-3 and terminal weights 0 … 10 were tried: none tracked better.
+            nmpc=NMPCConfig(horizon=20, dt=0.05, substeps=1, track=[1.0, 0.1], R=1e-5, terminal=1.0),
         ),
     )
 

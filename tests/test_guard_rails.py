@@ -1,0 +1,163 @@
+"""Guard rails: non-finite values, saturations, singular references, angles (the findings of the guard-rails work)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from flatres.admission import check_reference
+from flatres.angles import wrap
+from flatres.cli import main
+from flatres.config import ReferenceConfig, SensorFault
+from flatres.errors import NonFiniteError
+from flatres.experiments.closed_loop import run_closed_loop, run_flat, run_nmpc
+from flatres.flatmap import compose
+from flatres.plugins import get_system
+
+DROP = '[{"name": "polynomial", "period": 2.0, "params": {"c2_4": -1.5}}]'
+
+
+@pytest.fixture(scope="module")
+def quad():
+    plugin = get_system("quad2d")
+    cfg = plugin.config("paper")
+    return plugin, cfg, plugin.build(cfg)
+
+
+def _start(system, fm, ref):
+    xp0, up0 = system.pf_to_plant()(*fm.flat(ref.jet(0.0, system.r)[0]))
+    return np.asarray(xp0).ravel(), np.asarray(up0).ravel()
+
+
+def test_one_nan_sample_raises_naming_the_step_and_is_never_clipped(quad):
+    """One NaN measurement at step 100 of the quad2d closed loop raises FloatingPointError naming step 100
+    (before: clipped by fmin/fmax to thrust 0, torque −0.5 for the rest of the run, 0 saturations)."""
+    plugin, cfg, system = quad
+    true = plugin.true_residual(cfg)
+    ref = plugin.reference(ReferenceConfig(name="circle", period=14.0, duration=2.0), cfg)
+    fm = compose(system, true)
+    x0, _ = _start(system, fm, ref)
+    theta = system.plant_state_names.index("theta")
+
+    def nan_at_100(k, meas):
+        if k == 100:
+            meas[theta] = np.nan
+        return meas
+
+    for backend in ("c", "buffer"):
+        with pytest.raises(FloatingPointError, match=r"step 100 \(t = 1\.0000 s\).*measurement theta = nan"):
+            run_flat(system, true, true, ref, cfg.closed_loop, x0, 0, backend=backend, plant=plugin.true_plant(cfg),
+                     sensor=nan_at_100)
+    hold = cfg.closed_loop.model_copy(update={"on_nonfinite": "hold"})
+    run, _ = run_flat(system, true, true, ref, hold, x0, 0, plant=plugin.true_plant(cfg), sensor=nan_at_100)
+    assert run.nonfinite_events == 1 and run.error < 5e-3 and run.saturations == 0
+    assert np.all(np.isfinite(run.inputs))
+    # the NMPC refuses the same sample, or holds its plan
+    with pytest.raises(NonFiniteError, match="step 100.*NMPC: non-finite measurement theta = nan"):
+        run_nmpc(system, true, true, ref, cfg.closed_loop, x0, _start(system, fm, ref)[1], 0,
+                 plant=plugin.true_plant(cfg), sensor=nan_at_100)
+
+
+def test_hold_is_recorded_as_nonfinite_events_in_the_closed_loop_json(quad, tmp_path):
+    plugin, cfg, system = quad
+    cl = cfg.closed_loop.model_copy(update={"on_nonfinite": "hold",
+                                            "sensor_faults": [SensorFault(step=100, state="theta")]})
+    small = cfg.model_copy(update={
+        "data": cfg.data.model_copy(update={"n_trajectories": 40}),
+        "train": cfg.train.model_copy(update={"epochs": 1}),
+        "references": [r.model_copy(update={"duration": 1.5}) for r in cfg.references],
+        "closed_loop": cl})
+    run_closed_loop("quad2d", small, 1, 0, tmp_path, jobs=1)
+    res = json.loads((tmp_path / "closed_loop.json").read_text())
+    events = {(r["reference"], r["controller"]): r["nonfinite_events"] for r in res["rows"]}
+    assert events == {("circle", "flat-learned"): 1, ("circle", "flat-nominal"): 1,
+                      ("lemniscate", "flat-learned"): 1, ("lemniscate", "flat-nominal"): 1}
+    assert "non-finite events" in (tmp_path / "closed_loop.md").read_text()
+
+
+def test_saturation_counts_every_kind_of_clipping(quad):
+    """Commands beyond the limits and noise pushed past them both count; a NaN is a status, not a saturation."""
+    from flatres.control.flat import FlatnessController
+    from flatres.experiments.closed_loop import flat_design
+
+    plugin, cfg, system = quad
+    cl = cfg.closed_loop.model_copy(update={"flat_state": "forward-map"})
+    ctrl = FlatnessController(system, None, flat_design(system, cl), "forward-map", "buffer")
+    ref = plugin.references(cfg)[0]
+    jet = ref.jet(0.0, system.r)[0]
+    ctrl.reset(jet)
+    meas = np.zeros(6)
+    meas[0] = -50.0  # 50 m beside the reference: the torque command exceeds 0.5 N m
+    u = ctrl(meas, jet)
+    assert ctrl.last_clipped and ctrl.saturations == 1 and abs(u[1]) == 0.5
+    with pytest.raises(NonFiniteError, match="measurement px = nan"):
+        ctrl(np.r_[np.nan, np.zeros(5)], jet)
+    assert ctrl.saturations == 1
+
+
+def test_flat_maps_refuse_nonfinite_inputs_naming_the_entry(quad):
+    plugin, cfg, system = quad
+    fm = compose(system, plugin.true_residual(cfg))
+    jet = plugin.references(cfg)[0].jet(0.5, system.r)
+    jet[0, 5] = np.inf
+    with pytest.raises(NonFiniteError, match=r"entry py\^\(2\) of point 0 is inf"):
+        fm.state_and_input(jet)
+    with pytest.raises(NonFiniteError, match="entry theta of point 0 is nan"):
+        fm.jet_of_state(np.r_[np.zeros(5), np.nan, 0, 0])
+
+
+@pytest.mark.parametrize("sets, condition, t_first", [
+    (["--set", f"references={DROP}"], "branch-jump", 0.719),
+    (["--set", "references.1.period=5"], "input-bounds", 0.0),
+])
+def test_quad2d_singular_and_infeasible_references_are_refused(sets, condition, t_first, capsys):
+    """A drop accelerating downward faster than g (the thrust passes through 0 and θ jumps by π) and the
+    lemniscate at a period of 5 s (torque beyond ±0.5 N m) are refused with exit code 3, naming the time."""
+    code = main(["check", "quad2d", "--references", *sets])
+    out = capsys.readouterr().out
+    assert code == 3
+    assert f"{condition} from t = {t_first:.3f}" in out
+    if condition == "branch-jump":
+        assert "theta jumps by 3.142" in out and "nearest declared singular set: F = 0" in out
+
+
+def test_unicycle_line_through_rest_is_refused_by_the_framework(capsys):
+    line = '[{"name": "line", "period": 4.0, "params": {"v0": 1.0, "accel": -0.5}}]'
+    code = main(["check", "unicycle", "--references", "--set", f"references={line}"])
+    out = capsys.readouterr().out
+    assert code == 3 and "singular-set from t = 1.80" in out and "v = 0" in out
+
+
+def test_default_references_are_admitted(capsys):
+    for name in ("quad2d", "unicycle", "manipulator"):
+        assert main(["check", name, "--references"]) == 0, capsys.readouterr().out
+
+
+def test_unicycle_nmpc_tracks_the_heading_across_pi_without_a_2pi_spike():
+    """The unrotated circle: the plant's heading winds from π/2 through π; the NMPC's heading reference is
+    unwrapped onto the plant's branch and its cost is periodic, so the heading error stays small throughout."""
+    plugin = get_system("unicycle")
+    cfg = plugin.config()
+    system = plugin.build(cfg)
+    true = plugin.true_residual(cfg)
+    ref = plugin.reference(ReferenceConfig(name="circle", period=7.0, duration=3.0), cfg)
+    fm = compose(system, true)
+    x0, u0 = _start(system, fm, ref)
+    assert abs(x0[3] - np.pi / 2) < 1e-9
+    cl = cfg.closed_loop.model_copy(update={"meas_noise_std": [], "input_noise_std": []})
+    run = run_nmpc(system, true, true, ref, cl, x0, u0, 0, plant=plugin.true_plant(cfg))
+    t = cl.dt * np.arange(run.states.shape[0])
+    th_ref = fm.along(ref, t, start=np.r_[x0])[0][:, 3]
+    assert run.states[:, 3].max() > np.pi + 0.5  # it did cross π
+    assert np.max(np.abs(run.states[:, 3] - th_ref)) < 0.05  # no 2π offset, no spike
+    assert run.error < 2e-3 and run.solver_failures == 0
+
+
+def test_wrap_and_unwrap():
+    from flatres.angles import unwrap
+
+    P = np.array([2 * np.pi, 0.0])
+    assert np.allclose(wrap(np.array([[3 * np.pi, 3 * np.pi]]), P), [[-np.pi, 3 * np.pi]])
+    X = np.c_[np.angle(np.exp(1j * np.linspace(0, 10, 200))), np.linspace(0, 10, 200)]
+    U = unwrap(X, P, start=np.array([2 * np.pi, 0.0]))
+    assert np.allclose(U[:, 0], np.linspace(0, 10, 200) + 2 * np.pi) and np.allclose(U[:, 1], X[:, 1])
