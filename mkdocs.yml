@@ -17,9 +17,55 @@ nav:
   - Writing a system plugin: plugins.md
   - Built-in systems: systems.md
   - Command line: cli.md
+  - API reference:
+      - api/index.md
+      - flatres.system: api/system.md
+      - flatres.residual: api/residual.md
+      - flatres.flatmap: api/flatmap.md
+      - flatres.regularity: api/regularity.md
+      - flatres.reference: api/reference.md
+      - flatres.simulate: api/simulate.md
+      - flatres.train: api/train.md
+      - flatres.plugins: api/plugins.md
+      - flatres.config: api/config.md
+      - flatres.errors: api/errors.md
+      - flatres.control.flat: api/control.flat.md
+      - flatres.control.nmpc: api/control.nmpc.md
+      - flatres.control.linear: api/control.linear.md
+      - flatres.experiments.open_loop: api/experiments.open_loop.md
+      - flatres.experiments.closed_loop: api/experiments.closed_loop.md
 
 plugins:
   - search             # built into mkdocs, runs offline
+  - mkdocstrings:      # the API reference, from the docstrings
+      default_handler: python
+      handlers:
+        python:
+          # the package flatres is the folder framework/ (pyproject's package-dir); griffe finds
+          # packages by folder name, so docs/.api-src/flatres is a symlink to ../../framework
+          # (a dot-folder: mkdocs does not copy it into the site)
+          paths: [docs/.api-src]
+          options:
+            extensions:                 # reST roles and simple tables of the docstrings, as Markdown
+              - docs/.hooks/rst_docstrings.py:RstDocstrings
+            docstring_style: sphinx     # the docstrings are reStructuredText (``code``, :param:-free prose)
+            show_source: false
+            show_root_heading: true
+            show_root_full_path: true
+            show_signature_annotations: true
+            separate_signature: true
+            members_order: source
+            filters: ["!^_"]
+            heading_level: 2
+
+# Math: pymdownx.arithmatex (generic) leaves \( … \) and \[ … \] in the page and KaTeX
+# typesets them in the browser.  KaTeX is shipped in docs/assets/katex (no CDN).
+extra_css:
+  - assets/katex/katex.min.css
+extra_javascript:
+  - assets/katex/katex.min.js
+  - assets/katex/contrib/auto-render.min.js
+  - javascripts/katex-init.js
 
 markdown_extensions:
   - admonition
@@ -29,6 +75,8 @@ markdown_extensions:
   - pymdownx.highlight
   - pymdownx.inlinehilite
   - pymdownx.superfences
+  - pymdownx.arithmatex:
+      generic: true
 
 validation:
   nav:

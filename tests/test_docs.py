@@ -1,17 +1,184 @@
-"""The documentation site builds without warnings (``mkdocs build --strict``)."""
+"""The documentation site: ``mkdocs build --strict`` is clean, math is typeset by a KaTeX shipped with
+the site (nothing is fetched from a CDN), and the API reference pages are generated."""
 
+import json
+import re
+import shutil
 import subprocess
 import sys
+from html.parser import HTMLParser
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import pytest
 
+ROOT = Path(__file__).resolve().parents[1]
 
-def test_docs_build_strict(tmp_path):
+#: module -> page of the API reference (docs/api/<page>.md)
+API_PAGES = {
+    "flatres.system": "system",
+    "flatres.residual": "residual",
+    "flatres.flatmap": "flatmap",
+    "flatres.regularity": "regularity",
+    "flatres.reference": "reference",
+    "flatres.simulate": "simulate",
+    "flatres.train": "train",
+    "flatres.plugins": "plugins",
+    "flatres.config": "config",
+    "flatres.errors": "errors",
+    "flatres.control.flat": "control.flat",
+    "flatres.control.nmpc": "control.nmpc",
+    "flatres.control.linear": "control.linear",
+    "flatres.experiments.open_loop": "experiments.open_loop",
+    "flatres.experiments.closed_loop": "experiments.closed_loop",
+}
+
+#: the KaTeX files the site must reference from the pages (paths inside the built site)
+KATEX_ASSETS = ("assets/katex/katex.min.css", "assets/katex/katex.min.js",
+                "assets/katex/contrib/auto-render.min.js", "javascripts/katex-init.js")
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory):
+    """Build the site once for this module, strictly (any warning fails the build)."""
     pytest.importorskip("material")
-    root = Path(__file__).resolve().parents[1]
+    pytest.importorskip("mkdocstrings_handlers.python")
+    out = tmp_path_factory.mktemp("site")
     mkdocs = Path(sys.executable).parent / "mkdocs"
-    proc = subprocess.run([str(mkdocs), "build", "--strict", "--site-dir", str(tmp_path)], cwd=root,
+    proc = subprocess.run([str(mkdocs), "build", "--strict", "--site-dir", str(out)], cwd=ROOT,
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert (tmp_path / "index.html").is_file()
+    return out
+
+
+class _Refs(HTMLParser):
+    """Collects the ``src`` of every script and the ``href`` of every link tag of a page, and the
+    TeX of every arithmatex element (inline ``\\( … \\)``, display ``\\[ … \\]``)."""
+
+    def __init__(self):
+        super().__init__()
+        self.urls: list[tuple[str, str]] = []
+        self.math: list[str] = []
+        self._depth = 0            # > 0 while inside an arithmatex element
+        self._buf: list[str] = []
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "script" and a.get("src"):
+            self.urls.append((tag, a["src"]))
+        if tag == "link" and a.get("href"):
+            self.urls.append((tag, a["href"]))
+        if self._depth:
+            self._depth += 1
+        elif tag in ("span", "div") and "arithmatex" in (a.get("class") or "").split():
+            self._depth, self._buf = 1, []
+
+    def handle_endtag(self, tag):
+        if self._depth:
+            self._depth -= 1
+            if not self._depth:
+                self.math.append("".join(self._buf))
+
+    def handle_data(self, data):
+        if self._depth:
+            self._buf.append(data)
+
+
+def _parse(page: Path) -> _Refs:
+    p = _Refs()
+    p.feed(page.read_text(encoding="utf-8"))
+    return p
+
+
+def test_docs_build_strict(site):
+    assert (site / "index.html").is_file()
+    assert not (site / ".api-src").exists() and not (site / ".hooks").exists()   # build helpers stay out
+
+
+def test_math_page_has_arithmatex_and_no_pseudo_latex(site):
+    html = (site / "math" / "index.html").read_text(encoding="utf-8")
+    refs = _parse(site / "math" / "index.html")
+    inline = [m for m in refs.math if m.startswith("\\(")]
+    display = [m for m in refs.math if m.startswith("\\[")]
+    assert len(inline) > 50 and len(display) > 10, (len(inline), len(display))
+    assert all(m.endswith("\\)") for m in inline) and all(m.endswith("\\]") for m in display)
+    assert any("\\hat\\Phi" in m for m in display)            # Theorem 3's recursion is real LaTeX
+    # no combining accents (the old monospace pseudo-math, e.g. a combining circumflex after Φ) left
+    # anywhere in the page sources
+    for md in (ROOT / "docs").glob("*.md"):
+        bad = re.findall(r".[\u0300-\u036f]", md.read_text(encoding="utf-8"))
+        assert not bad, f"{md.name}: combining accents {sorted(set(bad))}"
+    assert "DESIGN.md" not in html
+
+
+def test_katex_assets_are_local_and_shipped(site):
+    pages = sorted(site.rglob("*.html"))
+    assert len(pages) > len(API_PAGES)
+    for page in pages:
+        refs = _parse(page)
+        for tag, url in refs.urls:
+            parts = urlsplit(url)
+            assert not parts.scheme and not parts.netloc, f"{page.relative_to(site)}: <{tag}> loads {url}"
+        if page.name == "404.html":   # served from any depth, so its links are absolute to the site root
+            continue
+        resolved = {(page.parent / u).resolve() for _, u in refs.urls}
+        for asset in KATEX_ASSETS:
+            target = (site / asset).resolve()
+            assert target.is_file(), asset
+            assert target in resolved, f"{page.relative_to(site)} does not load {asset}"
+    # every font the stylesheet names is in the site, and there is no URL in it but the fonts
+    css = (site / "assets/katex/katex.min.css").read_text(encoding="utf-8")
+    fonts = re.findall(r"url\(([^)]+)\)", css)
+    assert len(fonts) >= 10
+    for font in fonts:
+        assert not urlsplit(font).scheme, font
+        assert (site / "assets/katex" / font).is_file(), font
+
+
+def test_every_formula_is_valid_katex(site):
+    """Typeset every formula of every page with KaTeX's node API, erroring on anything KaTeX cannot
+    parse (the browser would show it in red).  Needs node; skipped without it."""
+    node = shutil.which("node")
+    if node is None:
+        pytest.skip("node is not installed")
+    formulas = []
+    for page in sorted(site.rglob("*.html")):
+        for m in _parse(page).math:
+            formulas.append({"page": str(page.relative_to(site)), "display": m.startswith("\\["),
+                             "tex": m[2:-2]})
+    assert formulas
+    script = r"""
+const katex = require(process.argv[1]);
+const items = JSON.parse(require("fs").readFileSync(0, "utf8"));
+const bad = [];
+for (const f of items) {
+  try {
+    const out = katex.renderToString(f.tex, {displayMode: f.display, throwOnError: true, strict: "error"});
+    if (!out.includes('class="katex"')) bad.push([f.page, f.tex, "no katex output"]);
+  } catch (e) { bad.push([f.page, f.tex, String(e.message)]); }
+}
+process.stdout.write(JSON.stringify({n: items.length, bad: bad}));
+"""
+    proc = subprocess.run([node, "-e", script, str(site / "assets/katex/katex.min.js")],
+                          input=json.dumps(formulas), capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert result["n"] == len(formulas)
+    assert result["bad"] == []
+
+
+def test_api_reference_pages(site):
+    index = (site / "api" / "index.html").read_text(encoding="utf-8")
+    for module, page in API_PAGES.items():
+        path = site / "api" / page / "index.html"
+        assert path.is_file(), module
+        html = path.read_text(encoding="utf-8")
+        assert f'id="{module}"' in html, module                 # mkdocstrings rendered the module
+        assert 'class="doc doc-object doc-' in html, module
+        assert f'href="{page}/"' in index, module               # listed on the API index page
+        assert ":meth:" not in html and ":class:" not in html   # reST roles are shown as code
+        assert "=====" not in html                               # reST simple tables became tables
+    flatmap = (site / "api" / "flatmap" / "index.html").read_text(encoding="utf-8")
+    assert 'id="flatres.flatmap.compose"' in flatmap            # a function with its own entry
+    errors = (site / "api" / "errors" / "index.html").read_text(encoding="utf-8")
+    assert "<table>" in errors and "<code>AdmissionError</code></td>" in errors   # the module's exit-code table
