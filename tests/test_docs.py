@@ -1,5 +1,6 @@
 """The documentation site: ``mkdocs build --strict`` is clean, math is typeset by a KaTeX shipped with
-the site (nothing is fetched from a CDN), and the API reference pages are generated."""
+the site (nothing is fetched from a CDN), and the API reference pages are generated.  Also: LICENSE,
+CITATION.cff and CHANGELOG.md agree with pyproject.toml."""
 
 import json
 import re
@@ -182,3 +183,23 @@ def test_api_reference_pages(site):
     assert 'id="flatres.flatmap.compose"' in flatmap            # a function with its own entry
     errors = (site / "api" / "errors" / "index.html").read_text(encoding="utf-8")
     assert "<table>" in errors and "<code>AdmissionError</code></td>" in errors   # the module's exit-code table
+
+
+def test_license_and_citation_match_the_package():
+    """LICENSE is the MIT licence that pyproject declares; CITATION.cff cites this version of flatres
+    and, as its preferred citation, the paper."""
+    import tomllib
+
+    yaml = pytest.importorskip("yaml")
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]
+    assert project["license"] == {"text": "MIT"}
+    license_text = (ROOT / "LICENSE").read_text(encoding="utf-8")
+    assert license_text.startswith("MIT License") and "Copyright (c) 2026 the flatres developers" in license_text
+    cff = yaml.safe_load((ROOT / "CITATION.cff").read_text(encoding="utf-8"))
+    assert cff["cff-version"] == "1.2.0"
+    assert str(cff["version"]) == project["version"] and cff["license"] == "MIT"
+    paper = cff["preferred-citation"]
+    assert paper["title"] == "Learning Flatness-Preserving Residuals for Pure-Feedback Systems"
+    assert [a["family-names"] for a in paper["authors"]] == ["Yang", "Welde", "Matni"]
+    changelog = (ROOT / "CHANGELOG.md").read_text(encoding="utf-8")
+    assert "## Unreleased" in changelog and f"## {project['version']}" in changelog
