@@ -112,6 +112,17 @@ def test_math_page_has_arithmatex_and_no_pseudo_latex(site):
     assert "DESIGN.md" not in html
 
 
+def test_pages_cite_the_paper_not_a_design_note(site):
+    """The hand-written pages (all but the generated API reference) never point to DESIGN.md, a file
+    that is not in the repository, nor to anything outside it."""
+    for md in (ROOT / "docs").glob("*.md"):
+        text = md.read_text(encoding="utf-8")
+        assert "DESIGN.md" not in text and "shared/" not in text, md.name
+    for page in site.rglob("index.html"):
+        if "api" not in page.relative_to(site).parts:
+            assert "DESIGN.md" not in page.read_text(encoding="utf-8"), page.relative_to(site)
+
+
 def test_katex_assets_are_local_and_shipped(site):
     pages = sorted(site.rglob("*.html"))
     assert len(pages) > len(API_PAGES)
