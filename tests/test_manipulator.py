@@ -1,4 +1,4 @@
-"""The manipulator plugin: adam-robotics' CasADi model = Pinocchio's (DESIGN.md §2), the URDF drives the model,
+"""The manipulator plugin: adam-robotics' CasADi model = Pinocchio's (nominal f̄_2, h_2), the URDF drives the model,
 and the true residual is physical and lower-triangular (Definition 1)."""
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ def _close(a, b, tol=1e-10):
 
 @pytest.mark.parametrize("robot", ["shipped arm3", "test 2-link", "ur5", "panda"])
 def test_adam_model_equals_pinocchio(plugin, two_link, robot):
-    """M = CRBA, bias = nonLinearEffects, f̄_2 = ABA, h_2 = RNEA to 1e-10 on random states (DESIGN.md §2)."""
+    """M = CRBA, bias = nonLinearEffects, f̄_2 = ABA, h_2 = RNEA to 1e-10 on random states (both engines)."""
     robots = dict(_robots(plugin, two_link))
     if robot not in robots:
         pytest.skip(f"{robot}: example-robot-data (flatres[robots]) is not installed")
@@ -216,7 +216,7 @@ def test_true_residual_is_physical(plugin):
 
 
 def test_true_residual_is_lower_triangular_and_smooth(plugin):
-    """Δ_1 = 0 and Δ_2 reads (q, q̇) only (Definition 1); its derivatives exist at rest (DESIGN.md §6)."""
+    """Δ_1 = 0 and Δ_2 reads (q, q̇) only (Definition 1); its derivatives exist at rest (the composer needs C^r)."""
     cfg = plugin.config()
     true = plugin.true_residual(cfg)
     assert true.structure.blocks == {2: (1, 2)}
@@ -230,14 +230,17 @@ def test_true_residual_is_lower_triangular_and_smooth(plugin):
 
 
 def test_urdf_preparation(tmp_path):
-    from flatres_manipulator.model import CONTINUOUS_LIMIT, load_arm, prepare_urdf
+    from flatres_manipulator.model import CONTINUOUS_LIMIT, CONTINUOUS_RANGE, load_arm, prepare_urdf
 
     p = tmp_path / "a.urdf"
     p.write_text(TWO_LINK)
     prep = prepare_urdf(p)
     assert prep.joints == ("shoulder", "elbow") and prep.kinds == ("revolute", "revolute")
     arm = load_arm(p)
-    assert arm.upper[1] == CONTINUOUS_LIMIT and arm.tool == "hand"  # the link farthest from the last joint
+    assert prep.continuous == (False, True)
+    # the continuous elbow: never bound in Pinocchio, one turn for the boxes
+    assert arm.model.upperPositionLimit[1] == CONTINUOUS_LIMIT and (arm.lower[1], arm.upper[1]) == CONTINUOUS_RANGE
+    assert arm.tool == "hand"  # the link farthest from the last joint
     one = load_arm(p, joints="shoulder")  # the elbow fixed at zero
     assert one.m == 1
     with pytest.raises(ValueError, match="not in"):

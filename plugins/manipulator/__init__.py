@@ -20,7 +20,8 @@ Pinocchio (:class:`.model.PinocchioPlant`, ``SystemPlugin.true_plant``).
 
 * ``F_v`` (``friction_viscous``, N m s/rad) viscous joint friction, ``F_c`` (``friction_coulomb``,
   N m) Coulomb friction smoothed with ``ε`` (``coulomb_eps``, rad/s) so that ``Δ`` is smooth
-  (C^∞, as the composer needs ``C^r``); the same coefficients on every joint;
+  (C^∞, as the composer needs ``C^r``); the same coefficients on every joint (in N s/m, N and m/s on
+  a prismatic joint, whose ``q`` is in m and ``τ`` a force in N);
 * an unmodelled payload of mass ``m_p`` (``payload_mass``, kg) at the origin of the tool frame
   (``tool``; empty: the link frame farthest from the last joint), ``J`` the 3 × m Jacobian of
   that point's velocity in world axes, ``g⃗ = (0, 0, −g)``: the payload's weight and the
@@ -58,6 +59,7 @@ from flatres.config import (
     ReferenceConfig,
     TrainConfig,
 )
+from flatres.errors import UsageError
 from flatres.plugins import SystemPlugin, hookimpl
 from flatres.reference import Reference
 from flatres.residual import AnalyticResidual, ResidualStructure
@@ -79,14 +81,16 @@ DEFAULT_PARAMS: dict[str, float | str] = {
     "joints": "",  # comma-separated actuated joints; empty: every non-mimic 1-DoF joint
     "tool": "",  # link carrying the payload; empty: the link frame farthest from the last joint
     "gravity": G_STANDARD,  # m/s², in Pinocchio and adam alike
-    "friction_viscous": 0.3,  # F_v, N m s/rad
-    "friction_coulomb": 0.5,  # F_c, N m
-    "coulomb_eps": 0.2,  # ε of tanh(q̇/ε), rad/s (RK4 at 10 ms resolves velocity reversals)
+    # per-joint numbers are in the joint's unit: rad (N m) for a revolute joint, m (N) for a prismatic one
+    "friction_viscous": 0.3,  # F_v, N m s/rad (N s/m)
+    "friction_coulomb": 0.5,  # F_c, N m (N)
+    "coulomb_eps": 0.2,  # ε of tanh(q̇/ε), rad/s (m/s) (RK4 at 10 ms resolves velocity reversals)
     "payload_mass": 0.3,  # m_p, kg
     "effort_default": 1000.0,  # torque limit (N m) of a joint whose URDF gives none (effort 0)
     # data and check boxes, per joint: q ∈ c ± w, q̇ ∈ ±dq_max, τ around gravity compensation
-    "q_halfwidth": 0.6,  # w, rad (at most 90 % of half the joint's range; c = 0 moved inside the limits)
-    "dq_max": 0.7,  # rad/s (at most 90 % of the URDF's velocity limit)
+    "q_halfwidth": 0.6,  # w, rad (m) (at most 90 % of half the joint's range, [-π, π] for a continuous joint;
+    #                      c = 0 moved inside the limits)
+    "dq_max": 0.7,  # rad/s (m/s) (at most 90 % of the URDF's velocity limit)
     "tau_acc_margin": 2.0,  # rad/s²: torque box = gravity range ± (this × max M_jj + friction)
     # closed-loop noise (standard deviations): measured q, measured q̇, applied τ
     "noise_q": 1e-3,  # rad
@@ -99,7 +103,7 @@ def _params(config: ExperimentConfig | dict) -> dict[str, Any]:
     P = config.params if isinstance(config, ExperimentConfig) else config
     unknown = sorted(set(P) - set(DEFAULT_PARAMS))
     if unknown:
-        raise ValueError(f"manipulator: unknown parameters {unknown}; known: {sorted(DEFAULT_PARAMS)}")
+        raise UsageError(f"manipulator: unknown parameters {unknown}; known: {sorted(DEFAULT_PARAMS)}")
     return {**DEFAULT_PARAMS, **P}
 
 
@@ -134,11 +138,12 @@ def joint_ranges(config: ExperimentConfig | dict) -> JointRanges:
     """The sampling boxes of the data (the paper's Appendix protocol), generated per joint.
 
     Positions ``c ± w`` (``w = min(q_halfwidth, 0.9 (q_max − q_min)/2)``, ``c = 0`` moved inside the
-    limits), velocities ``±min(dq_max, 0.9 v_max)``, and torques around gravity compensation: the
-    range over the position box of both the nominal holding torque ``g(q)`` and the true one
+    limits; ``[q_min, q_max]`` is the URDF's range, one turn ``[−π, π]`` for a ``continuous`` joint, which has
+    none: :attr:`.model.Arm.lower`), velocities ``±min(dq_max, 0.9 v_max)``, and torques around gravity
+    compensation: the range over the position box of both the nominal holding torque ``g(q)`` and the true one
     ``g(q) − τ_Δ(q, 0)`` (with the payload), widened by ``tau_acc_margin · max M_jj + F_c + F_v dq``
     so that the data's torques cover those that accelerate the arm along the references; clipped
-    to the torque limits.
+    to the torque limits.  Every number is in its joint's unit (rad or m, N m or N).
     """
     P = _params(config)
     path = Path(str(P["urdf"]))
@@ -379,10 +384,10 @@ class Manipulator(SystemPlugin):
         m = R.center.size
         a = float(rc.params.get("amplitude", 0.8))
         if not 0 < a < 1:
-            raise ValueError(f"manipulator: reference amplitude must be in (0, 1) of the data box, got {a}")
+            raise UsageError(f"manipulator: reference amplitude must be in (0, 1) of the data box, got {a}")
         unknown = set(rc.params) - {"amplitude"}
         if unknown:
-            raise ValueError(f"manipulator: unknown reference parameters {sorted(unknown)}")
+            raise UsageError(f"manipulator: unknown reference parameters {sorted(unknown)}")
         w = 2 * math.pi / rc.period
         phi = ca.DM([2 * math.pi * j / m for j in range(m)])
         c = ca.DM(R.center)

@@ -1,4 +1,4 @@
-"""The arm's rigid-body model from one URDF, in two engines (DESIGN.md §2).
+"""The arm's rigid-body model from one URDF (the nominal ``f̄_2``, ``h_2`` of Assumptions 1 and 3), in two engines.
 
 * **Pinocchio** loads the URDF into a ``Model`` (fixed base) and is the numeric truth:
   CRBA ``M(q)``, ``nonLinearEffects`` ``h(q, q̇) = C(q, q̇) q̇ + g(q)``, ABA, RNEA, the tool's
@@ -11,15 +11,21 @@
 
 Both engines read one *prepared* URDF text (:func:`prepare_urdf`): the selected joints
 stay movable (``continuous`` joints become ``revolute`` with wide limits, so that
-Pinocchio uses one coordinate per joint as adam does), every other movable joint is
-made ``fixed`` at its zero position.  Gravity is ``(0, 0, −g)`` with ``g = 9.80665`` m/s²
-in both (Pinocchio's default 9.81 is overridden).  The base is fixed: adam's floating
-base transform is the identity, its base velocity zero, and only the joint blocks of
-its matrices are used.
+Pinocchio uses one coordinate per joint as adam does; their position range for the boxes
+is one turn, ``[−π, π]``), every other movable joint is made ``fixed`` at its zero
+position, ``fixed`` joints stay, and the URDF's defaults (origin, axis) are written out.
+Revolute, continuous and prismatic joints are actuated; adam-robotics 0.5 gets prismatic
+joints wrong, and :mod:`._adam` corrects it.  After loading, :func:`cross_check` holds the
+two engines equal on a few states; any URDF the plugin cannot read faithfully is refused
+with a :class:`~flatres.errors.UsageError` naming the joint, its type and the file.
+Gravity is ``(0, 0, −g)`` with ``g = 9.80665`` m/s² in both (Pinocchio's default 9.81 is
+overridden).  The base is fixed: adam's floating base transform is the identity, its base
+velocity zero, and only the joint blocks of its matrices are used.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
@@ -30,22 +36,125 @@ import casadi as ca
 import numpy as np
 import pinocchio as pin
 
+from flatres.errors import UsageError
+
 G_STANDARD = 9.80665
 #: joint types with one coordinate that the plugin can actuate
 MOVABLE = ("revolute", "continuous", "prismatic")
-#: position limit given to ``continuous`` joints (they have none): wide, it never binds
+#: every joint type of the URDF format; ``fixed`` joints are kept, ``floating`` and ``planar`` ones refused
+URDF_JOINT_TYPES = (*MOVABLE, "fixed", "floating", "planar")
+#: what the plugin reads, for the messages of its errors
+SUPPORTED = ("a fixed-base arm whose joints are revolute, continuous or prismatic (actuated, or fixed at zero "
+             "when not selected) or fixed")
+#: position limit given to ``continuous`` joints (they have none) in the prepared URDF: wide, it never binds
 CONTINUOUS_LIMIT = 1.0e4
+#: the position range of a ``continuous`` joint for the data and check boxes (:attr:`Arm.lower`): one turn around 0
+CONTINUOUS_RANGE = (-math.pi, math.pi)
 SHIPPED_URDF = Path(__file__).resolve().parent / "urdf" / "arm3.urdf"
 
 
 @dataclass(frozen=True)
 class PreparedURDF:
-    """A URDF text whose movable joints are exactly the selected ones (:func:`prepare_urdf`)."""
+    """A URDF text whose movable joints are exactly the selected ones (:func:`prepare_urdf`).
+
+    ``kinds[j]`` is ``"revolute"`` or ``"prismatic"`` (the unit of ``q_j``: rad or m), ``continuous[j]``
+    whether joint ``j`` was ``continuous`` in the file (a revolute joint without limits).
+    """
 
     path: str
     xml: str
     joints: tuple[str, ...]
     kinds: tuple[str, ...]
+    continuous: tuple[bool, ...]
+
+
+def _numbers(e: ET.Element, attr: str, n: int, default: str, where: str) -> list[float]:
+    """The ``n`` finite numbers of attribute ``attr`` of ``e`` (``default`` when it is absent), or a UsageError."""
+    text = e.get(attr, default)
+    try:
+        values = [float(t) for t in text.split()]
+    except ValueError:
+        values = []
+    if len(values) != n or not all(math.isfinite(v) for v in values):
+        raise UsageError(f"manipulator: {where}: <{e.tag} {attr}={text!r}> is not {n} finite number"
+                         f"{'s' if n > 1 else ''}")
+    return values
+
+
+def _complete_origin(parent: ET.Element, where: str) -> None:
+    """Write the URDF's default pose (``xyz = rpy = 0``) where ``<origin>`` or its attributes are left out: adam
+    0.5 fails on a missing ``<origin>``, Pinocchio takes the identity."""
+    o = parent.find("origin")
+    if o is None:
+        o = ET.SubElement(parent, "origin")
+    for attr in ("xyz", "rpy"):
+        _numbers(o, attr, 3, "0 0 0", where)
+        o.set(attr, o.get(attr, "0 0 0"))
+
+
+def _check_inertial(link: ET.Element, where: str) -> None:
+    """A link's ``<inertial>`` has a mass and the six inertia moments (Pinocchio would otherwise make the link
+    massless, with a message on stderr only, and adam refuse the file); its ``<origin>`` is completed."""
+    inertial = link.find("inertial")
+    if inertial is None:
+        return
+    mass = inertial.find("mass")
+    if mass is None:
+        raise UsageError(f"manipulator: {where}: <inertial> has no <mass value=…>")
+    if _numbers(mass, "value", 1, "", where)[0] < 0:
+        raise UsageError(f"manipulator: {where}: negative mass {mass.get('value')}")
+    inertia = inertial.find("inertia")
+    if inertia is None:
+        raise UsageError(f"manipulator: {where}: <inertial> has no <inertia ixx=… ixy=… ixz=… iyy=… iyz=… izz=…>")
+    for attr in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz"):
+        if inertia.get(attr) is None:
+            raise UsageError(f"manipulator: {where}: <inertia> has no {attr}")
+        _numbers(inertia, attr, 1, "", where)
+    _complete_origin(inertial, where)
+
+
+def _prepare_movable(j: ET.Element, kind: str, where: str) -> None:
+    """Check a selected joint's ``<axis>`` and ``<limit>`` and make both engines read them alike.
+
+    The axis defaults to the URDF's ``(1, 0, 0)`` and is written normalised (the URDF format asks for a unit
+    axis; Pinocchio normalises it, adam 0.5 uses the numbers as given, and their models then differ).  A
+    ``revolute`` or ``prismatic`` joint needs ``<limit>`` with ``lower < upper``, ``effort`` and ``velocity`` (the
+    URDF format requires it; Pinocchio's parser refuses the file otherwise); a ``continuous`` joint becomes
+    ``revolute`` with the limits ``±CONTINUOUS_LIMIT``, which never bind (Pinocchio then uses one coordinate
+    for it, as adam does).
+    """
+    axis = j.find("axis")
+    if axis is None:
+        axis = ET.SubElement(j, "axis")
+    a = np.array(_numbers(axis, "xyz", 3, "1 0 0", where))
+    norm = float(np.linalg.norm(a))
+    if norm < 1e-9:
+        raise UsageError(f"manipulator: {where}: its axis {axis.get('xyz')!r} is zero; a {kind} joint needs a "
+                         "direction")
+    if axis.get("xyz") is None or abs(norm - 1.0) > 1e-12:
+        axis.set("xyz", " ".join(repr(float(v)) for v in a / norm))
+    lim = j.find("limit")
+    if kind == "continuous":
+        j.set("type", "revolute")
+        if lim is None:
+            lim = ET.SubElement(j, "limit")
+        lim.set("lower", str(-CONTINUOUS_LIMIT))
+        lim.set("upper", str(CONTINUOUS_LIMIT))
+        for attr in ("effort", "velocity"):
+            lim.set(attr, lim.get(attr, "0"))
+            _numbers(lim, attr, 1, "", where)
+        return
+    if lim is None:
+        raise UsageError(f"manipulator: {where} has no <limit>: the URDF format requires lower, upper, effort and "
+                         f"velocity for a {kind} joint (a revolute joint without limits is 'continuous')")
+    for attr in ("effort", "velocity"):
+        if lim.get(attr) is None:
+            raise UsageError(f"manipulator: {where}: <limit> has no {attr} (the URDF format requires it)")
+        _numbers(lim, attr, 1, "", where)
+    lower, upper = (_numbers(lim, attr, 1, "0", where)[0] for attr in ("lower", "upper"))
+    if not lower < upper:
+        raise UsageError(f"manipulator: {where}: its position limits [{lower}, {upper}] leave it no motion "
+                         "(need lower < upper)")
 
 
 def prepare_urdf(path: str | os.PathLike, joints: str | list[str] | tuple[str, ...] = "") -> PreparedURDF:
@@ -55,8 +164,12 @@ def prepare_urdf(path: str | os.PathLike, joints: str | list[str] | tuple[str, .
 
     ``joints``: joint names, a list or one comma-separated string; empty selects every
     ``revolute``, ``continuous`` or ``prismatic`` joint without ``<mimic>``.  Unselected movable
-    joints become ``fixed`` at zero (Pinocchio's and adam's zero configuration agree there).
-    Floating and planar joints are refused: the plugin is for fixed-base arms.
+    joints become ``fixed`` at zero (Pinocchio's and adam's zero configuration agree there);
+    ``fixed`` joints anywhere in the tree (between two actuated ones, too) are kept.
+    Floating and planar joints, and types the URDF format does not know, are refused with a
+    :class:`~flatres.errors.UsageError` naming the joint, its type and the file.  The text is made
+    explicit where the URDF format has defaults that the two engines read differently
+    (:func:`_prepare_movable`, :func:`_complete_origin`, :func:`_check_inertial`).
     """
     p = Path(path)
     if not p.is_file():
@@ -64,37 +177,49 @@ def prepare_urdf(path: str | os.PathLike, joints: str | list[str] | tuple[str, .
     try:
         root = ET.parse(p).getroot()
     except ET.ParseError as e:
-        raise ValueError(f"manipulator: {p} is not valid XML: {e}") from None
+        raise UsageError(f"manipulator: {p} is not valid XML: {e}") from None
     if root.tag != "robot":
-        raise ValueError(f"manipulator: {p} is not a URDF (root element <{root.tag}>)")
+        raise UsageError(f"manipulator: {p} is not a URDF (root element <{root.tag}>)")
     if isinstance(joints, str):
         wanted = [j.strip() for j in joints.split(",") if j.strip()]
     else:
         wanted = list(joints)
-    all_joints = {j.get("name"): j for j in root.findall("joint")}
+    all_joints: dict[str, ET.Element] = {}
+    for j in root.findall("joint"):
+        name = j.get("name")
+        if not name or name in all_joints:
+            what = "a joint without a name" if not name else f"two joints named {name!r}"
+            raise UsageError(f"manipulator: {p.name} has {what}")
+        all_joints[name] = j
     unknown = [j for j in wanted if j not in all_joints]
     if unknown:
-        raise ValueError(f"manipulator: joints {unknown} are not in {p.name}; its joints are {sorted(all_joints)}")
+        raise UsageError(f"manipulator: joints {unknown} are not in {p.name}; its joints are {sorted(all_joints)}")
     for name, j in all_joints.items():
-        if j.get("type") in ("floating", "planar"):
-            raise ValueError(f"manipulator: joint {name} of {p.name} is {j.get('type')}; the plugin needs a "
-                             "fixed-base arm with 1-DoF joints")
+        kind = j.get("type")
+        if kind not in URDF_JOINT_TYPES:
+            raise UsageError(f"manipulator: joint {name!r} of {p} has type {kind!r}, which is not a URDF joint type "
+                             f"({', '.join(URDF_JOINT_TYPES)}); the plugin reads {SUPPORTED}")
+        if kind in ("floating", "planar"):
+            raise UsageError(f"manipulator: joint {name!r} of {p} is {kind}; the plugin reads {SUPPORTED}")
     if not wanted:
         wanted = [n for n, j in all_joints.items() if j.get("type") in MOVABLE and j.find("mimic") is None]
     for name in wanted:
         j = all_joints[name]
         if j.get("type") not in MOVABLE:
-            raise ValueError(f"manipulator: joint {name} is {j.get('type')}, not one of {MOVABLE}")
+            raise UsageError(f"manipulator: joint {name!r} of {p.name} is {j.get('type')} and cannot be actuated; "
+                             f"choose among its {', '.join(MOVABLE)} joints")
         if j.find("mimic") is not None:
-            raise ValueError(f"manipulator: joint {name} mimics another joint and cannot be actuated on its own")
+            raise UsageError(f"manipulator: joint {name} mimics another joint and cannot be actuated on its own")
     if not wanted:
-        raise ValueError(f"manipulator: {p.name} has no movable joint")
-    kinds = {}
-    for j in all_joints.values():  # damping/friction (and vendors' extra attributes) are used by neither engine
-        for e in j.findall("dynamics"):
-            j.remove(e)
+        raise UsageError(f"manipulator: {p.name} has no movable joint; the plugin reads {SUPPORTED}")
+    for link in root.findall("link"):
+        _check_inertial(link, f"link {link.get('name')!r} of {p.name}")
+    kinds, continuous = {}, {}
     for name, j in all_joints.items():
         kind = j.get("type")
+        for e in j.findall("dynamics"):  # damping/friction (and vendors' extra attributes) are used by neither engine
+            j.remove(e)
+        _complete_origin(j, f"joint {name!r} ({kind}) of {p.name}")
         if kind not in MOVABLE:
             continue
         if name not in wanted:
@@ -103,20 +228,23 @@ def prepare_urdf(path: str | os.PathLike, joints: str | list[str] | tuple[str, .
                 for e in j.findall(tag):
                     j.remove(e)
             continue
-        if kind == "continuous":
-            j.set("type", "revolute")
-            lim = j.find("limit")
-            if lim is None:
-                lim = ET.SubElement(j, "limit")
-            lim.set("lower", str(-CONTINUOUS_LIMIT))
-            lim.set("upper", str(CONTINUOUS_LIMIT))
-            lim.set("effort", lim.get("effort", "0"))
-            lim.set("velocity", lim.get("velocity", "0"))
+        _prepare_movable(j, kind, f"joint {name!r} ({kind}) of {p.name}")
         kinds[name] = "prismatic" if kind == "prismatic" else "revolute"
+        continuous[name] = kind == "continuous"
     xml = ET.tostring(root, encoding="unicode")
     # Pinocchio's joint order (depth-first over the tree) is the coordinate order of both engines
-    order = [n for n in pin.buildModelFromXML(xml).names[1:]]
-    return PreparedURDF(str(p.resolve()), xml, tuple(order), tuple(kinds[n] for n in order))
+    order = [n for n in _pinocchio_from_xml(xml, p).names[1:]]
+    return PreparedURDF(str(p.resolve()), xml, tuple(order), tuple(kinds[n] for n in order),
+                        tuple(continuous[n] for n in order))
+
+
+def _pinocchio_from_xml(xml: str, path: Path) -> pin.Model:
+    """Pinocchio's model of a prepared URDF text; its parser's refusal becomes a UsageError naming the file."""
+    try:
+        return pin.buildModelFromXML(xml)
+    except (ValueError, RuntimeError) as e:
+        raise UsageError(f"manipulator: Pinocchio cannot read {path} as a URDF ({e}; its parser printed the reason "
+                         f"on stderr); the plugin reads {SUPPORTED}") from None
 
 
 @dataclass(frozen=True)
@@ -149,13 +277,24 @@ class Arm:
 
     @property
     def lower(self) -> np.ndarray:
-        """Lower position limits of ``q`` from the URDF."""
-        return np.asarray(self.model.lowerPositionLimit, float).copy()
+        """Lower end of the position range of ``q`` (the data and check boxes are drawn inside it): the URDF's
+        limit, and ``−π`` for a ``continuous`` joint (:data:`CONTINUOUS_RANGE`: one turn around zero covers every
+        configuration of a joint without limits; the wide ``±CONTINUOUS_LIMIT`` of the prepared URDF is only
+        there to keep Pinocchio from binding it)."""
+        return self._range()[0]
 
     @property
     def upper(self) -> np.ndarray:
-        """Upper position limits of ``q`` from the URDF."""
-        return np.asarray(self.model.upperPositionLimit, float).copy()
+        """Upper end of the position range of ``q``: the URDF's limit, ``+π`` for a ``continuous`` joint
+        (:attr:`lower`)."""
+        return self._range()[1]
+
+    def _range(self) -> tuple[np.ndarray, np.ndarray]:
+        lo = np.asarray(self.model.lowerPositionLimit, float).copy()
+        hi = np.asarray(self.model.upperPositionLimit, float).copy()
+        wraps = np.asarray(self.urdf.continuous, bool)
+        lo[wraps], hi[wraps] = CONTINUOUS_RANGE
+        return lo, hi
 
     @property
     def velocity_limit(self) -> np.ndarray:
@@ -174,9 +313,9 @@ class Arm:
 
 def pinocchio_model(prepared: PreparedURDF, gravity: float = G_STANDARD) -> pin.Model:
     """Pinocchio's fixed-base ``Model`` of a prepared URDF (the numeric truth of ``f̄``), gravity ``(0, 0, −g)``."""
-    model = pin.buildModelFromXML(prepared.xml)
+    model = _pinocchio_from_xml(prepared.xml, Path(prepared.path))
     if model.nq != model.nv or model.nv != len(prepared.joints):
-        raise ValueError(f"manipulator: Pinocchio built nq={model.nq}, nv={model.nv} for "
+        raise UsageError(f"manipulator: Pinocchio built nq={model.nq}, nv={model.nv} for "
                          f"{len(prepared.joints)} selected joints of {prepared.path}")
     model.gravity.linear = np.array([0.0, 0.0, -gravity])
     return model
@@ -193,15 +332,34 @@ def auto_tool(model: pin.Model) -> str:
             if d > dist + 1e-12:
                 best, dist = f.name, d
     if best is None:  # pragma: no cover - every joint has a child link
-        raise ValueError("manipulator: no link frame after the last joint; name a tool frame")
+        raise UsageError("manipulator: no link frame after the last joint; name a tool frame")
     return best
 
 
-def _adam_functions(prepared: PreparedURDF, tool: str, gravity: float):
-    from adam.casadi import KinDynComputations
+def _joint_list(prepared: PreparedURDF) -> str:
+    return ", ".join(f"{n} ({'continuous' if c else k})"
+                     for n, k, c in zip(prepared.joints, prepared.kinds, prepared.continuous))
 
-    kd = KinDynComputations(prepared.xml, list(prepared.joints),
-                            gravity=np.array([0.0, 0.0, -gravity, 0.0, 0.0, 0.0]))
+
+def _adam_functions(prepared: PreparedURDF, tool: str, gravity: float):
+    """adam's CasADi ``M(q)``, ``h(q, q̇)`` (of ``f̄_2``, ``h_2``) and the tool's ``J(q)``, ``J̇ q̇`` (of ``Δ_2``).
+
+    A failure inside adam or CasADi (a URDF feature adam does not read) becomes a UsageError naming the file
+    and its joints.
+    """
+    try:
+        return _adam_functions_raw(prepared, tool, gravity)
+    except (RuntimeError, TypeError, AttributeError, KeyError, IndexError, ValueError) as e:
+        first = (str(e).strip().splitlines() or [""])[0]
+        raise UsageError(f"manipulator: adam-robotics cannot build the CasADi model of {prepared.path} (actuated: "
+                         f"{_joint_list(prepared)}; tool {tool!r}): {type(e).__name__}: {first}; the plugin reads "
+                         f"{SUPPORTED}") from e
+
+
+def _adam_functions_raw(prepared: PreparedURDF, tool: str, gravity: float):
+    from ._adam import kindyn  # adam with its prismatic joints corrected (see that module)
+
+    kd = kindyn(prepared.xml, list(prepared.joints), gravity)
     n = len(prepared.joints)
     q = ca.SX.sym("q", n)
     dq = ca.SX.sym("dq", n)
@@ -227,11 +385,51 @@ def _load(path: str, mtime: float, joints: str, tool: str, gravity: float) -> Ar
     model = pinocchio_model(prepared, gravity)
     tool_name = tool or auto_tool(model)
     if not model.existFrame(tool_name):
-        raise ValueError(f"manipulator: no frame {tool_name!r} in {Path(path).name}")
+        raise UsageError(f"manipulator: no frame {tool_name!r} in {Path(path).name}")
     if model.frames[model.getFrameId(tool_name)].type != pin.FrameType.BODY:
-        raise ValueError(f"manipulator: tool frame {tool_name!r} is not a link of {Path(path).name}")
+        raise UsageError(f"manipulator: tool frame {tool_name!r} is not a link of {Path(path).name}")
     Mf, hf, Jf, af = _adam_functions(prepared, tool_name, gravity)
-    return Arm(prepared, tool_name, gravity, model, Mf, hf, Jf, af)
+    arm = Arm(prepared, tool_name, gravity, model, Mf, hf, Jf, af)
+    cross_check(arm)
+    return arm
+
+
+#: relative tolerance of :func:`cross_check` (the engines agree to about 1e-14 on every arm tested)
+CROSS_CHECK_TOL = 1e-8
+
+
+def cross_check(arm: Arm, n_states: int = 3, tol: float = CROSS_CHECK_TOL) -> float:
+    """Hold adam's ``M``, ``h``, tool ``J`` and ``J̇ q̇`` against Pinocchio's CRBA, nonLinearEffects, frame Jacobian
+    and classical acceleration on a few states in the position range (the nominal ``f̄_2``, ``h_2`` and the true
+    ``Δ_2`` in both engines); a difference above ``tol`` (relative, ``|a − b| / (1 + |b|)``) is a UsageError
+    naming the quantity and the joints: the URDF uses something the two engines read differently.
+
+    Returns the largest relative difference found.
+    """
+    model, data, m = arm.model, arm.model.createData(), arm.m
+    fid = arm.tool_frame_id()
+    rng = np.random.default_rng(0)
+    lo, hi = np.maximum(arm.lower, -math.pi), np.minimum(arm.upper, math.pi)
+    worst = 0.0
+    for _ in range(n_states):
+        q, v = rng.uniform(lo, hi), rng.uniform(-1.0, 1.0, m)
+        Mp = pin.crba(model, data, q)
+        Mp = np.triu(Mp) + np.triu(Mp, 1).T
+        hp = pin.nonLinearEffects(model, data, q, v)
+        Jp = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)[:3].reshape(3, m)
+        pin.forwardKinematics(model, data, q, v, np.zeros(m))
+        ap = pin.getFrameClassicalAcceleration(model, data, fid, pin.LOCAL_WORLD_ALIGNED).linear
+        for what, a, b in (("M(q) (CRBA)", arm.M(q), Mp), ("h(q, q̇) (nonLinearEffects)", arm.bias(q, v), hp),
+                           (f"the Jacobian of tool {arm.tool}", arm.tool_jacobian(q), Jp),
+                           (f"J̇ q̇ of tool {arm.tool}", arm.tool_bias_acc(q, v), ap)):
+            a = np.asarray(a, float).reshape(np.shape(b))
+            err = float(np.max(np.abs(a - b) / (1.0 + np.abs(b)), initial=0.0))
+            if not err <= tol:
+                raise UsageError(f"manipulator: adam-robotics and Pinocchio disagree on {what} of {arm.urdf.path} "
+                                 f"by {err:.3g} (relative, tolerance {tol:g}) at q = {np.round(q, 4).tolist()}; "
+                                 f"actuated: {_joint_list(arm.urdf)}; the plugin reads {SUPPORTED}")
+            worst = max(worst, err)
+    return worst
 
 
 def load_arm(urdf: str | os.PathLike, joints: str = "", tool: str = "", gravity: float = G_STANDARD) -> Arm:
@@ -262,9 +460,9 @@ class ResidualParams:
 
     def __post_init__(self) -> None:
         if min(self.viscous, self.coulomb, self.payload) < 0:
-            raise ValueError(f"manipulator: friction coefficients and payload mass must be >= 0, got {self}")
+            raise UsageError(f"manipulator: friction coefficients and payload mass must be >= 0, got {self}")
         if not self.eps > 0:
-            raise ValueError(f"manipulator: the Coulomb smoothing ε must be positive, got {self.eps}")
+            raise UsageError(f"manipulator: the Coulomb smoothing ε must be positive, got {self.eps}")
 
 
 def residual_torque_expr(arm: Arm, q, dq, p: ResidualParams):
