@@ -418,7 +418,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("system")
     p.add_argument("--part", choices=["open-loop", "closed-loop", "all"], required=True,
                    help="open-loop (Table 1), closed-loop (Table 2) or both on one set of trained models")
-    p.add_argument("--seeds", type=_count(1), default=30, help="train and evaluate seeds 0 … N-1 (default: %(default)s)")
+    p.add_argument("--seeds", type=_count(1), default=30,
+                   help="train and evaluate seeds 0 … N-1 (default: %(default)s)")
     p.add_argument("--nmpc-seeds", type=_count(0), default=None,
                    help="closed loop: run the NMPC baseline on the first K seeds only (default: all)")
     _add_overrides(p)

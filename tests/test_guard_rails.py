@@ -5,7 +5,6 @@ import json
 import numpy as np
 import pytest
 
-from flatres.admission import check_reference
 from flatres.angles import wrap
 from flatres.cli import main
 from flatres.config import ReferenceConfig, SensorFault
