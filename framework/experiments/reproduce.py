@@ -11,9 +11,9 @@ atomically.
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
-import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Literal
@@ -24,13 +24,16 @@ from tqdm.auto import tqdm
 
 from .. import __version__
 from ..config import ExperimentConfig
+from ..errors import CheckpointError
+from ..files import write_atomic
 from ..flatmap import compose
 from ..plugins import get_system
 from ..simulate import sample_dataset
-from ..train import load_checkpoint, save_checkpoint, train_residual
+from ..train import architecture_difference, load_checkpoint, residual_skeleton, save_checkpoint, train_residual
 from .open_loop import evaluate_open_loop
 
 MODELS = ("nominal", "true", "learned")
+__all__ = ["write_atomic", "trained_model", "sample_data", "run_seed_jobs", "run_open_loop"]  # write_atomic: re-export
 
 
 class OpenLoopRow(BaseModel):
@@ -60,19 +63,6 @@ class OpenLoopResults(BaseModel):
     flatres_version: str = __version__
 
 
-def write_atomic(path: Path, data: bytes | str) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data.encode() if isinstance(data, str) else data)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def sample_data(plugin, config: ExperimentConfig, seed: int):
     """Plant data of the configuration's sampling protocol with ``seed`` (true residual in the plant)."""
     system = plugin.build(config)
@@ -91,19 +81,70 @@ def _training_key(cfg: dict) -> dict:
     return {k: cfg.get(k) for k in ("system", "params", "residual", "data", "train")}
 
 
+def _first_difference(a, b, where: str = "") -> str | None:
+    """The first place (``data.n_trajectories``) where two JSON values differ, with both values."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b), key=str):
+            sub = f"{where}.{k}" if where else str(k)
+            if k not in a or k not in b:
+                return f"{sub} only in the {'configuration' if k in b else 'checkpoint'}"
+            d = _first_difference(a[k], b[k], sub)
+            if d is not None:
+                return d
+        return None
+    if a != b:
+        return f"{where or 'value'}: {json.dumps(a)} in the checkpoint, {json.dumps(b)} in the configuration"
+    return None
+
+
+def _reuse_difference(res, meta: dict, system_name: str, cfg_dump: dict, expected) -> str | None:
+    """Why the checkpoint ``(res, meta)`` may not stand for the model this configuration trains, or ``None``."""
+    if meta.get("system") != system_name:
+        return f"system {meta.get('system')!r} in the checkpoint, {system_name!r} in the configuration"
+    d = architecture_difference(res, expected)
+    if d is not None:
+        return d
+    if not isinstance(meta.get("config"), dict):
+        return "it records no configuration"
+    d = _first_difference(_training_key(meta["config"]), _training_key(cfg_dump))
+    if d is not None:
+        return f"training setting {d}"
+    wall = (meta.get("report") or {}).get("wall_time_s")
+    if not isinstance(wall, (int, float)) or not math.isfinite(wall):
+        return "it records no training time"
+    return None
+
+
 def trained_model(system_name: str, config: ExperimentConfig, seed: int, models_dir: Path | None,
                   progress: bool = False):
-    """Train (or reload, when a checkpoint of the same configuration and seed exists) the residual of ``seed``."""
+    """Train the residual ``Δ̂_Θ`` of ``seed`` (Section 5), or reload ``models_dir/NAME-seedS.pt``.
+
+    A checkpoint is reused only when its system, training settings (system, params, residual, data,
+    train) and architecture (residual structure of Definition 1, hidden sizes, activation, periodic
+    inputs, normalisation layout) all match the configuration.  Otherwise, or when it cannot be read,
+    one line goes to stderr (``checkpoint PATH unreadable (WHY); retraining`` or ``checkpoint PATH differs
+    from the configuration (WHAT); retraining``) and the model is retrained and the checkpoint
+    overwritten.  Returns ``(residual, training wall time in s, reused?)``.
+    """
     plugin = get_system(system_name)
     cfg_dump = config.model_dump(mode="json")
-    ckpt = models_dir / f"{config.name}-seed{seed}.pt" if models_dir is not None else None
-    if ckpt is not None and ckpt.is_file():
-        res, meta = load_checkpoint(ckpt)
-        if meta["system"] == system_name and _training_key(meta["config"]) == _training_key(cfg_dump):
-            return res, float(meta["report"]["wall_time_s"]), True
     system = plugin.build(config)
+    structure = plugin.residual_structure(config)
+    ckpt = models_dir / f"{config.name}-seed{seed}.pt" if models_dir is not None else None
+    if ckpt is not None and (ckpt.exists() or ckpt.is_symlink()):
+        try:
+            res, meta = load_checkpoint(ckpt)
+        except CheckpointError as e:
+            why = getattr(e, "reason", str(e))
+            print(f"checkpoint {ckpt} unreadable ({why}); retraining", file=sys.stderr)
+        else:
+            diff = _reuse_difference(res, meta, system_name, cfg_dump, residual_skeleton(system, structure,
+                                                                                           config.train))
+            if diff is None:
+                return res, float(meta["report"]["wall_time_s"]), True
+            print(f"checkpoint {ckpt} differs from the configuration ({diff}); retraining", file=sys.stderr)
     data = sample_data(plugin, config, seed)
-    res, report = train_residual(system, data, plugin.residual_structure(config), config.train, seed,
+    res, report = train_residual(system, data, structure, config.train, seed,
                                  progress=progress, desc=f"seed {seed}")
     if ckpt is not None:
         save_checkpoint(ckpt, res, system=system_name, config=cfg_dump, report=report)
