@@ -7,6 +7,8 @@ systems register exactly like a third-party one.
 
 from __future__ import annotations
 
+import importlib.metadata
+import warnings
 from functools import lru_cache
 
 import pluggy
@@ -92,40 +94,162 @@ class FlatresSpec:
         """Return the system plugins this package provides."""
 
 
+class FlatresPluginWarning(UserWarning):
+    """A plugin of the entry-point group ``flatres`` was skipped (failed to import, to list its systems,
+    or registered a system name that an earlier plugin already uses)."""
+
+
+class _PluginManager(pluggy.PluginManager):
+    """A pluggy manager that remembers where each plugin came from and what went wrong while loading."""
+
+    def __init__(self, project: str):
+        super().__init__(project)
+        self.sources: dict[str, str] = {}  # plugin name -> "entry point 'a = b' (distribution d 1.0)"
+        self.from_entry_point: set[str] = set()
+        self.problems: list[str] = []
+
+    def problem(self, message: str) -> None:
+        """Record a one-line loading problem and emit it as a :class:`FlatresPluginWarning`."""
+        self.problems.append(message)
+        warnings.warn(message, FlatresPluginWarning, stacklevel=3)
+
+
+def _one_line(e: BaseException) -> str:
+    text = " ".join(str(e).split())
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
+
+
+def _entry_point_text(ep) -> str:
+    dist = getattr(ep, "dist", None)
+    dist_text = f"{dist.name} {dist.version}" if dist is not None else "an unknown distribution"
+    return f"entry point '{ep.name} = {ep.value}' (distribution {dist_text})"
+
+
+def _load_entry_points(pm: _PluginManager) -> None:
+    """Import the modules of group ``flatres`` one at a time; one that fails is recorded and skipped."""
+    seen: set[tuple[str, str]] = set()
+    for ep in importlib.metadata.entry_points(group=PROJECT):
+        if (ep.name, ep.value) in seen:  # the same distribution found twice on the path
+            continue
+        seen.add((ep.name, ep.value))
+        where = _entry_point_text(ep)
+        try:
+            obj = ep.load()
+        except (Exception, SystemExit) as e:  # noqa: BLE001 - a broken plugin must not break flatres
+            pm.problem(f"flatres plugin {where} failed to import ({_one_line(e)}); its systems are skipped")
+            continue
+        if pm.is_registered(obj):
+            continue
+        name, k = ep.name, 1
+        while pm.has_plugin(name):
+            k += 1
+            name = f"{ep.name}#{k}"
+        try:
+            pm.register(obj, name=name)
+        except Exception as e:  # noqa: BLE001 - e.g. pluggy's validation of a wrong hook signature
+            pm.problem(f"flatres plugin {where} cannot be registered ({_one_line(e)}); its systems are skipped")
+            continue
+        pm.sources[name] = where
+        pm.from_entry_point.add(name)
+
+
 def plugin_manager(extra: tuple = ()) -> pluggy.PluginManager:
-    """A plugin manager with the ``flatres`` hooks, entry-point plugins loaded, and ``extra`` registered."""
-    pm = pluggy.PluginManager(PROJECT)
+    """A plugin manager with the ``flatres`` hooks, entry-point plugins loaded, and ``extra`` registered.
+
+    Entry points of the group ``flatres`` are imported one at a time: one that raises is reported (a
+    :class:`FlatresPluginWarning`, and a line in :func:`registry_problems` once the registry is built)
+    and skipped, so the other systems still work.
+    """
+    pm = _PluginManager(PROJECT)
     pm.add_hookspecs(FlatresSpec)
-    pm.load_setuptools_entrypoints(PROJECT)
+    _load_entry_points(pm)
     for p in extra:
-        pm.register(p)
+        name = pm.register(p)
+        if name is not None:
+            pm.sources[name] = f"plugin {getattr(p, '__name__', type(p).__name__)} (registered directly)"
     return pm
 
 
 def _collect(pm: pluggy.PluginManager) -> dict[str, SystemPlugin]:
+    """The systems of every plugin, in registration order (entry points first, then ``extra``).
+
+    A plugin from an entry point whose ``flatres_systems()`` raises or returns something other than
+    named :class:`SystemPlugin` instances is reported and skipped; a system name already taken is
+    reported and the first registration kept.  For plugins registered directly (``extra``) these
+    are errors.
+    """
+    sources = getattr(pm, "sources", {})
+    from_ep = getattr(pm, "from_entry_point", set())
+
+    def complain(plugin_name: str, message: str, exc: type[Exception] = ValueError) -> None:
+        if plugin_name in from_ep and isinstance(pm, _PluginManager):
+            pm.problem(message)
+        else:
+            raise exc(message)
+
     out: dict[str, SystemPlugin] = {}
-    for group in pm.hook.flatres_systems():
-        for sp in group:
-            if not isinstance(sp, SystemPlugin):
-                raise TypeError(f"a flatres_systems hook returned {sp!r}, expected SystemPlugin instances")
+    owner: dict[str, str] = {}
+    for impl in pm.hook.flatres_systems.get_hookimpls():
+        if impl.hookwrapper or impl.wrapper:
+            continue
+        pname = impl.plugin_name
+        where = sources.get(pname, f"plugin {pname!r}")
+        try:
+            group = impl.function()
+        except Exception as e:  # noqa: BLE001
+            if pname in from_ep:
+                complain(pname, f"flatres plugin {where}: flatres_systems() failed ({_one_line(e)}); "
+                                "its systems are skipped")
+                continue
+            raise
+        try:
+            items = list(group)
+        except TypeError:
+            complain(pname, f"flatres plugin {where}: flatres_systems() returned {group!r}, expected a list of "
+                            "SystemPlugin instances; its systems are skipped", TypeError)
+            continue
+        bad = [sp for sp in items if not isinstance(sp, SystemPlugin)]
+        if bad:
+            complain(pname, f"flatres plugin {where}: a flatres_systems hook returned {bad[0]!r}, expected "
+                            "SystemPlugin instances; its systems are skipped", TypeError)
+            continue
+        for sp in items:
             if not sp.name:
-                raise ValueError(f"system plugin {type(sp).__name__} has no name")
+                complain(pname, f"flatres plugin {where}: system plugin {type(sp).__name__} has no name; skipped")
+                continue
             if sp.name in out:
-                raise ValueError(f"two plugins register the system name {sp.name!r}")
+                both = f"two plugins register the system name {sp.name!r}: {owner[sp.name]} and {where}"
+                complain(pname, both + ("; the first is kept" if pname in from_ep else ""))
+                continue
             out[sp.name] = sp
+            owner[sp.name] = where
     return out
+
+
+_PROBLEMS: list[str] = []
 
 
 @lru_cache(maxsize=1)
 def registry() -> dict[str, SystemPlugin]:
-    """All registered systems by name (entry-point group ``flatres``)."""
-    return _collect(plugin_manager())
+    """All registered systems by name (entry-point group ``flatres``); a broken plugin is skipped with a
+    :class:`FlatresPluginWarning` and a line in :func:`registry_problems`."""
+    pm = plugin_manager()
+    systems = _collect(pm)
+    _PROBLEMS[:] = list(pm.problems)
+    return systems
+
+
+def registry_problems() -> list[str]:
+    """One line per plugin problem met while building :func:`registry` (entry point, distribution, exception)."""
+    registry()
+    return list(_PROBLEMS)
 
 
 def get_system(name: str) -> SystemPlugin:
-    """The registered system plugin ``name``; a clear error lists the known ones."""
+    """The registered system plugin ``name``; a clear error lists the known ones (and any skipped plugins)."""
     reg = registry()
     if name not in reg:
+        skipped = f"; skipped plugins: {' | '.join(_PROBLEMS)}" if _PROBLEMS else ""
         raise KeyError(f"no system {name!r} is registered; known systems: {sorted(reg) or 'none'} "
-                       "(plugins register under the entry-point group 'flatres')")
+                       f"(plugins register under the entry-point group 'flatres'){skipped}")
     return reg[name]
