@@ -12,7 +12,7 @@ import torch
 
 from flatres import __version__
 from flatres.errors import CheckpointError
-from flatres.experiments.reproduce import trained_model
+from flatres.experiments.reproduce import sample_data, trained_model
 from flatres.plugins import get_system
 from flatres.residual import NeuralResidual, ResidualStructure
 from flatres.train import (
@@ -20,7 +20,9 @@ from flatres.train import (
     TrainReport,
     architecture_difference,
     load_checkpoint,
+    residual_skeleton,
     save_checkpoint,
+    train_residual,
 )
 
 
@@ -289,3 +291,16 @@ def test_reproduce_retrains_over_a_crafted_pickle_without_running_it(tmp_path, t
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"checkpoint {ckpt} unreadable (not a plain-data checkpoint")
     load_checkpoint(ckpt)  # replaced by a good one
+
+
+def test_the_skeleton_is_what_the_trainer_builds(plugin):
+    """``trained_model`` compares a checkpoint with ``residual_skeleton``; for every registered system it must be
+    the architecture ``train_residual`` builds (periodic inputs included), or every reuse would retrain."""
+    cfg = plugin.config()
+    d = cfg.model_dump()
+    d["data"].update(n_trajectories=3, duration=2 * cfg.data.dt)
+    d["train"].update(epochs=1)
+    cfg = cfg.model_validate(d)
+    system, structure = plugin.build(cfg), plugin.residual_structure(cfg)
+    res, _ = train_residual(system, sample_data(plugin, cfg, 0), structure, cfg.train, 0, progress=False)
+    assert architecture_difference(res, residual_skeleton(system, structure, cfg.train)) is None
