@@ -112,17 +112,17 @@ def test_list_shows_quad2d(capsys):
 
 
 def test_check_reports_singular_set(capsys):
-    assert main(["check", "quad2d", "--box", "F=-2:15", "--points", "500"]) == 2
+    assert main(["check", "quad2d", "--box", "F=-2:15", "--points", "500"]) == 3
     out = capsys.readouterr().out
     assert "singular set" in out and "F <= " in out
     assert main(["check", "quad2d", "--points", "300"]) == 0
 
 
 def test_check_rejects_bad_boxes(capsys):
-    with pytest.raises(SystemExit, match="NAME=LO:HI"):
-        main(["check", "quad2d", "--box", "F=1"])
-    with pytest.raises(SystemExit, match="coordinates of quad2d"):
-        main(["check", "quad2d", "--box", "G=1:2"])
+    assert main(["check", "quad2d", "--box", "F=1"]) == 2
+    assert "NAME=LO:HI" in capsys.readouterr().err
+    assert main(["check", "quad2d", "--box", "G=1:2"]) == 2
+    assert "coordinates of quad2d" in capsys.readouterr().err
 
 
 def test_unknown_system_and_config(capsys):
