@@ -17,6 +17,7 @@ nav:
   - Writing a system plugin: plugins.md
   - Built-in systems: systems.md
   - Command line: cli.md
+  - What flatres refuses, and how: refusals.md
   - API reference:
       - api/index.md
       - flatres.system: api/system.md
@@ -29,6 +30,9 @@ nav:
       - flatres.plugins: api/plugins.md
       - flatres.config: api/config.md
       - flatres.errors: api/errors.md
+      - flatres.admission: api/admission.md
+      - flatres.angles: api/angles.md
+      - flatres.files: api/files.md
       - flatres.control.flat: api/control.flat.md
       - flatres.control.nmpc: api/control.nmpc.md
       - flatres.control.linear: api/control.linear.md

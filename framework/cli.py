@@ -320,6 +320,15 @@ def cmd_reproduce(args) -> int:
     if args.part in ("closed-loop", "all") and cfg.closed_loop is None:
         raise UsageError(f"configuration {cfg.name} of {plugin.name} has no closed_loop settings; "
                          "use --part open-loop")
+    steps = {"open_loop.dt": cfg.open_loop.dt}
+    if args.part in ("closed-loop", "all"):
+        steps["closed_loop.dt"] = cfg.closed_loop.dt
+    for rc in cfg.references:
+        T = rc.duration if rc.duration is not None else rc.period
+        for key, dt in steps.items():
+            if abs(round(T / dt) * dt - T) > 1e-9 * max(1.0, T) or round(T / dt) < 1:
+                raise UsageError(f"reference {rc.name}: duration {T:g} s is not a whole number of steps of "
+                                 f"{key} = {dt:g} s; choose a --duration that is")
     system = plugin.build(cfg)
     _require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
                     "steps)", _estimate_data(system, cfg) * min(args.jobs, args.seeds), args,

@@ -232,16 +232,44 @@ def _collect(pm: pluggy.PluginManager) -> dict[str, SystemPlugin]:
 
 
 _PROBLEMS: list[str] = []
+#: systems registered in this process with :func:`register` (not packaged)
+_REGISTERED: dict[str, SystemPlugin] = {}
 
 
 @lru_cache(maxsize=1)
-def registry() -> dict[str, SystemPlugin]:
-    """All registered systems by name (entry-point group ``flatres``); a broken plugin is skipped with a
-    :class:`FlatresPluginWarning` and a line in :func:`registry_problems`."""
+def _entry_point_systems() -> dict[str, SystemPlugin]:
     pm = plugin_manager()
     systems = _collect(pm)
     _PROBLEMS[:] = list(pm.problems)
     return systems
+
+
+def registry() -> dict[str, SystemPlugin]:
+    """All registered systems by name: the entry-point group ``flatres`` and :func:`register`; a broken plugin
+    is skipped with a :class:`FlatresPluginWarning` and a line in :func:`registry_problems`."""
+    return {**_entry_point_systems(), **_REGISTERED}
+
+
+registry.cache_clear = _entry_point_systems.cache_clear  # the entry points are read once per process
+
+
+def register(system: SystemPlugin, replace: bool = False) -> SystemPlugin:
+    """Register a system in this process without packaging it (a notebook, a test): it appears in
+    :func:`registry` and every command run in this process (not in spawned workers: use ``jobs=1`` or
+    an entry point).  A name already taken is refused unless ``replace``."""
+    if not isinstance(system, SystemPlugin) or not system.name:
+        raise TypeError(f"register() takes a named SystemPlugin instance, got {system!r}")
+    if not replace and (system.name in _entry_point_systems() or system.name in _REGISTERED):
+        raise ValueError(f"a system named {system.name!r} is already registered; pass replace=True to replace it")
+    _REGISTERED[system.name] = system
+    return system
+
+
+def unregister(name: str) -> None:
+    """Remove a system registered with :func:`register`."""
+    if name not in _REGISTERED:
+        raise KeyError(f"no system {name!r} was registered with register(); registered: {sorted(_REGISTERED)}")
+    del _REGISTERED[name]
 
 
 def registry_problems() -> list[str]:

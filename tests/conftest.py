@@ -6,9 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from flatres.plugins import registry
+from flatres.plugins import register, registry
 from flatres.residual import NeuralResidual, ResidualStructure, periodic_inputs
 
+from .systems.testbike import TestBike
+
+register(TestBike(), replace=True)  # a system of the tests only: every registry-wide test runs on it too
 SYSTEMS = sorted(registry())
 
 

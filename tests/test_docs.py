@@ -105,9 +105,10 @@ def test_math_page_has_arithmatex_and_no_pseudo_latex(site):
     assert all(m.endswith("\\)") for m in inline) and all(m.endswith("\\]") for m in display)
     assert any("\\hat\\Phi" in m for m in display)            # Theorem 3's recursion is real LaTeX
     # no combining accents (the old monospace pseudo-math, e.g. a combining circumflex after Φ) left
-    # anywhere in the page sources
+    # anywhere in the page sources, outside code (which quotes what the program prints)
     for md in (ROOT / "docs").glob("*.md"):
-        bad = re.findall(r".[\u0300-\u036f]", md.read_text(encoding="utf-8"))
+        prose = re.sub(r"`[^`\n]*`", "", md.read_text(encoding="utf-8"))
+        bad = re.findall(r".[\u0300-\u036f]", prose)
         assert not bad, f"{md.name}: combining accents {sorted(set(bad))}"
     assert "DESIGN.md" not in html
 

@@ -160,3 +160,25 @@ def test_wrap_and_unwrap():
     X = np.c_[np.angle(np.exp(1j * np.linspace(0, 10, 200))), np.linspace(0, 10, 200)]
     U = unwrap(X, P, start=np.array([2 * np.pi, 0.0]))
     assert np.allclose(U[:, 0], np.linspace(0, 10, 200) + 2 * np.pi) and np.allclose(U[:, 1], X[:, 1])
+
+
+@pytest.mark.parametrize("name", ["unicycle", "testbike"])
+@pytest.mark.parametrize("source", ["observer", "forward-map"])
+def test_closed_loop_tracks_a_heading_through_pi_with_a_learned_block_reading_it(name, source):
+    """Plant f̄ + Δ̂ and controller model f̄ + Δ̂, with Δ̂ a random network reading the heading through (cos, sin):
+    the flatness controller tracks the circle through θ = π (no noise) to 1e-4 m, from both flat-state sources."""
+    from .conftest import random_residual
+
+    plugin = get_system(name)
+    cfg = plugin.config()
+    system = plugin.build(cfg)
+    res = random_residual(system, seed=3, scale=0.05)
+    assert res.periodic  # the heading enters through features
+    ref = next(r for r in plugin.references(cfg) if r.name == "circle")
+    cl = cfg.closed_loop.model_copy(update={"meas_noise_std": [], "input_noise_std": [], "flat_state": source})
+    fm = compose(system, res)
+    x0, _ = _start(system, fm, ref)
+    run, _ = run_flat(system, res, res, ref, cl, x0, 0, backend="buffer")
+    th = system.plant_state_names.index("theta")
+    assert run.states[:, th].max() - run.states[:, th].min() > 2 * np.pi - 0.1  # a full turn, through π
+    assert run.error < 1e-4 and run.saturations == 0

@@ -172,6 +172,15 @@ def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, li
     return seed, errs, sats, paths, t_train
 
 
+def _quiet_worker() -> None:
+    """Worker processes do not repeat the parent's plugin-loading warnings."""
+    import warnings
+
+    from ..plugins import FlatresPluginWarning
+
+    warnings.simplefilter("ignore", FlatresPluginWarning)
+
+
 def run_seed_jobs(job, args: list, jobs: int, desc: str, progress: bool) -> list:
     """Run ``job(a)`` for every per-seed argument tuple, in ``jobs`` spawned processes, with a progress bar;
     results sorted by seed (the first element each job returns)."""
@@ -184,7 +193,7 @@ def run_seed_jobs(job, args: list, jobs: int, desc: str, progress: bool) -> list
     else:
         import multiprocessing as mp
 
-        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as ex:
+        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"), initializer=_quiet_worker) as ex:
             for r in ex.map(job, args):
                 results.append(r)
                 bar.update(1)

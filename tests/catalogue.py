@@ -1,0 +1,464 @@
+"""The catalogue of bad inputs: what flatres refuses, and how.
+
+Each case is a command line (run in-process through ``flatres.cli.main``) or a Python call, the exit
+code or exception class it must give, and a fragment of the message.  ``tests/test_refusals.py`` runs
+every case; ``docs/refusals.md`` is generated from this table::
+
+    python -m tests.catalogue > docs/refusals.md
+
+and a test checks that the page and the table agree.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pickle
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+
+@dataclass
+class Case:
+    """One refusal: ``what`` the user did, ``run`` it, and what must come out (``code`` or ``error``, ``fragment``)."""
+
+    id: str
+    topic: str
+    what: str
+    fragment: str
+    argv: list[str] | None = None
+    call: Callable[[Path], object] | None = None
+    code: int | None = None
+    error: type | str | None = None
+    note: str = ""
+    tags: list[str] = field(default_factory=list)
+
+
+DROP = '[{"name": "polynomial", "period": 2.0, "params": {"c2_4": -1.5}}]'
+UNI_STOP = '[{"name": "line", "period": 4.0, "params": {"v0": 1.0, "accel": -0.5}}]'
+BIKE_REVERSE = '[{"name": "line", "period": 8.0, "params": {"v0": 1.0, "accel": -0.5}}]'
+
+
+def _quad():
+    from flatres.plugins import get_system
+
+    p = get_system("quad2d")
+    c = p.config()
+    return p, c, p.build(c)
+
+
+# ------------------------------------------------------------------ API calls
+def _nan_jet(tmp):
+    from flatres.flatmap import compose
+
+    p, c, s = _quad()
+    jet = p.references(c)[0].jet(1.0, s.r)
+    jet[0, 3] = np.nan
+    compose(s).state_and_input(jet)
+
+
+def _nan_state(tmp):
+    from flatres.flatmap import compose
+
+    _, _, s = _quad()
+    compose(s).jet_of_state(np.r_[np.zeros(7), np.inf])
+
+
+def _nan_step_100(tmp):
+    from flatres.experiments.closed_loop import run_flat
+    from flatres.flatmap import compose
+
+    p, c, s = _quad()
+    true = p.true_residual(c)
+    ref = p.references(c)[0]
+    ref = type(ref)(ref.name, ref.m, 1.5, ref.expr, ref.description)
+    xp0, _ = s.pf_to_plant()(*compose(s, true).flat(ref.jet(0.0, s.r)[0]))
+
+    def sensor(k, meas):
+        if k == 100:
+            meas[0] = np.nan
+        return meas
+
+    run_flat(s, true, true, ref, c.closed_loop, np.asarray(xp0).ravel(), 0, plant=p.true_plant(c), sensor=sensor)
+
+
+def _nmpc_nan(tmp):
+    from flatres.control.nmpc import NMPC
+
+    _, c, s = _quad()
+    n = NMPC(s, None, c.closed_loop.nmpc, jit=False)
+    n.reset(np.zeros(6), np.array([9.81, 0.0]))
+    n(np.r_[np.nan, np.zeros(5)], np.zeros((c.closed_loop.nmpc.horizon + 1, 4)))
+
+
+def _crafted_pickle(tmp):
+    import torch
+
+    from flatres.train import load_checkpoint
+
+    marker = tmp / "payload-ran"
+
+    class Payload:
+        def __reduce__(self):
+            import os
+
+            return (os.mkdir, (str(marker),))
+
+    path = tmp / "evil.pt"
+    torch.save({"format": 2, "meta": Payload()}, path)
+    try:
+        load_checkpoint(path)
+    finally:
+        assert not marker.exists(), "the checkpoint's payload ran"
+
+
+def _garbage_checkpoint(tmp):
+    from flatres.train import load_checkpoint
+
+    path = tmp / "garbage.pt"
+    path.write_bytes(b"not a checkpoint" * 10)
+    load_checkpoint(path)
+
+
+def _old_pickle_checkpoint(tmp):
+    from flatres.train import load_checkpoint
+
+    path = tmp / "old.pt"
+    path.write_bytes(pickle.dumps({"format": 1}))
+    load_checkpoint(path)
+
+
+def _later_substate(tmp):
+    from flatres.residual import ResidualStructure
+
+    ResidualStructure(r=4, blocks={2: (2, 3)})
+
+
+def _periodic_unknown(tmp):
+    import dataclasses
+
+    _, _, s = _quad()
+    dataclasses.replace(s, periodic={"heading": 2 * math.pi})
+
+
+def _periodic_period(tmp):
+    import dataclasses
+
+    _, _, s = _quad()
+    dataclasses.replace(s, periodic={"theta": -1.0})
+
+
+def _singular_unknown(tmp):
+    import dataclasses
+
+    from flatres.system import SingularSet
+
+    _, _, s = _quad()
+    dataclasses.replace(s, singular_sets=(SingularSet({"thrust": 0.0}),))
+
+
+def _periodic_position(tmp):
+    from flatres.residual import BlockMLP
+
+    BlockMLP(2, 2, [4], "tanh", periodic={5: 2 * math.pi})
+
+
+def _rough_activation(tmp):
+    from flatres.residual import BlockMLP
+
+    BlockMLP(2, 2, [4], "relu")
+
+
+def _override_unknown(tmp):
+    from flatres.config import with_overrides
+
+    with_overrides(_quad()[1], {"train.learning_rate": 1e-3})
+
+
+def _poly_name(tmp):
+    from flatres.reference import polynomial
+
+    polynomial(2, 1.0, {"y2_4": 1.0})
+
+
+def _ref_duration(tmp):
+    import casadi as ca
+
+    from flatres.reference import Reference
+
+    Reference("bad", 1, -1.0, lambda t: ca.sin(t))
+
+
+def _ref_m(tmp):
+    from flatres.admission import check_reference
+    from flatres.flatmap import compose
+    from flatres.reference import polynomial
+
+    _, _, s = _quad()
+    check_reference(compose(s), polynomial(1, 1.0, {"c1_1": 1.0}))
+
+
+def _region_unknown(tmp):
+    from flatres.regularity import sample_region
+
+    p, c, s = _quad()
+    sample_region(s, {**p.check_region(c), "thrust": (0, 1)}, 10)
+
+
+def _policy(tmp):
+    from flatres.control.flat import FlatnessController
+    from flatres.experiments.closed_loop import flat_design
+
+    _, c, s = _quad()
+    FlatnessController(s, None, flat_design(s, c.closed_loop), "observer", "buffer", on_nonfinite="maybe")
+
+
+def _dataset_nan(tmp):
+    from flatres.simulate import Dataset
+
+    x = np.zeros((1, 3, 2))
+    x[0, 1, 0] = np.nan
+    Dataset(np.arange(3.0), x, np.zeros((1, 2, 1)))
+
+
+def _fault_state(tmp):
+    from flatres.config import SensorFault
+    from flatres.experiments.closed_loop import fault_sensor
+
+    _, c, s = _quad()
+    fault_sensor(s, c.closed_loop.model_copy(update={"sensor_faults": [SensorFault(step=1, state="yaw")]}))
+
+
+def _register_twice(tmp):
+    from flatres.plugins import get_system, register
+
+    register(get_system("quad2d"))
+
+
+def _plant_view_bounds(tmp):
+    from flatres.system import PlantView
+
+    PlantView((0,), (("u", 0),), ("x",), ("u",), (1.0,), (-1.0,))
+
+
+def _check_fails_on_wrong_h(tmp):
+    from flatres.admission import admit_model
+
+    from .test_refusals import wrong_h_plugin
+
+    p = wrong_h_plugin()
+    admit_model(p, p.config())
+
+
+def _chain_poles(tmp):
+    from flatres.control.linear import ChainDesign
+
+    ChainDesign.build(2, 4, 0.01, continuous_poles=[1.0, -1.0, -2.0, -3.0])
+
+
+def _bad_config_json(tmp):
+    from flatres.config import ExperimentConfig
+
+    ExperimentConfig.model_validate_json(json.dumps({"system": "x", "name": "y", "residual": {}, "data": {}}))
+
+
+CASES: list[Case] = [
+    # ---------------------------------------------------------------- the command line: usage, exit code 2
+    Case("unknown-system", "command line", "an unknown system", "no system 'nosuch' is registered",
+         argv=["check", "nosuch"], code=2),
+    Case("unknown-config", "command line", "an unknown configuration", "has no configuration 'nope'",
+         argv=["check", "quad2d", "--config", "nope"], code=2),
+    Case("points-zero", "command line", "`--points 0`", "expected a whole number >= 1",
+         argv=["check", "quad2d", "--points", "0"], code=2),
+    Case("points-text", "command line", "`--points` that is not a number", "expected a whole number >= 1",
+         argv=["check", "quad2d", "--points", "many"], code=2),
+    Case("points-huge", "command line", "`--points 3e8` (more memory than the budget)", "above the budget of 8 GiB",
+         argv=["check", "quad2d", "--points", "3e8"], code=2),
+    Case("box-form", "command line", "a `--box` without a range", "--box expects NAME=LO:HI",
+         argv=["check", "quad2d", "--box", "F"], code=2),
+    Case("box-order", "command line", "a `--box` with LO > HI", "need finite LO <= HI",
+         argv=["check", "quad2d", "--box", "F=2:1"], code=2),
+    Case("box-twice", "command line", "a `--box` name given twice", "--box gives 'F' twice",
+         argv=["check", "quad2d", "--box", "F=1:20", "--box", "F=0:30"], code=2),
+    Case("box-unknown", "command line", "a `--box` name that is not a coordinate", "coordinates of quad2d are",
+         argv=["check", "quad2d", "--box", "thrust=0:1"], code=2),
+    Case("seeds-zero", "command line", "`--seeds 0`", "expected a whole number >= 1",
+         argv=["reproduce", "quad2d", "--part", "open-loop", "--seeds", "0", "--out", "{tmp}/o"], code=2),
+    Case("jobs-zero", "command line", "`--jobs 0`", "expected a whole number >= 1",
+         argv=["reproduce", "quad2d", "--part", "open-loop", "--jobs", "0", "--out", "{tmp}/o"], code=2),
+    Case("threads-zero", "command line", "`--threads 0`", "expected a whole number >= 1",
+         argv=["train", "quad2d", "--threads", "0"], code=2),
+    Case("nmpc-seeds", "command line", "`--nmpc-seeds` above `--seeds`", "--nmpc-seeds must be between 0 and",
+         argv=["reproduce", "quad2d", "--part", "closed-loop", "--seeds", "1", "--nmpc-seeds", "3",
+               "--out", "{tmp}/o"], code=2),
+    Case("part-unknown", "command line", "an unknown `--part`", "invalid choice: 'everything'",
+         argv=["reproduce", "quad2d", "--part", "everything", "--out", "{tmp}/o"], code=2),
+    Case("duration-huge", "command line", "`--duration 1e7` (more memory than the budget)",
+         "the reference evaluations needs about",
+         argv=["reproduce", "quad2d", "--part", "open-loop", "--duration", "1e7", "--out", "{tmp}/o"], code=2),
+    Case("duration-steps", "command line", "a `--duration` that is not a whole number of steps",
+         "is not a whole number of steps of open_loop.dt = 0.01 s",
+         argv=["reproduce", "quad2d", "--part", "open-loop", "--duration", "1.005", "--out", "{tmp}/o"], code=2),
+    Case("duration-negative", "command line", "a negative `--duration`", "expected a positive finite number",
+         argv=["reproduce", "quad2d", "--part", "open-loop", "--duration", "-1", "--out", "{tmp}/o"], code=2),
+    Case("data-huge", "command line", "`--n-trajectories 3e8` (more memory than the budget)",
+         "the data of quad2d (300000000 trajectories",
+         argv=["train", "quad2d", "--n-trajectories", "3e8", "--out", "{tmp}/m.pt"], code=2),
+    Case("out-file", "command line", "an `--out` that is a file", "--out {tmp}/afile: cannot create or write",
+         argv=["reproduce", "quad2d", "--part", "open-loop", "--out", "{tmp}/afile"], code=2,
+         note="checked before any training, so no trained model is lost"),
+    Case("train-out-dir", "command line", "`train --out` naming a folder",
+         "is a folder; give the checkpoint's file name",
+         argv=["train", "quad2d", "--out", "{tmp}"], code=2),
+    Case("set-unknown", "command line", "`--set` with an unknown key", "unknown key 'train.lrr'",
+         argv=["check", "quad2d", "--set", "train.lrr=1e-3"], code=2),
+    Case("set-type", "command line", "`--set` with a value of the wrong type", "invalid configuration: train.lr",
+         argv=["check", "quad2d", "--set", "train.lr=fast"], code=2),
+    Case("set-index", "command line", "`--set` with a list index out of range", "references has 2 entries, no index 7",
+         argv=["check", "quad2d", "--set", "references.7.period=1"], code=2),
+    Case("set-form", "command line", "`--set` without `=`", "--set expects KEY=VALUE",
+         argv=["check", "quad2d", "--set", "train.lr"], code=2),
+    Case("urdf-not-arm", "command line", "`--urdf` for a system not built from one", "takes no URDF",
+         argv=["check", "quad2d", "--urdf", "{tmp}/afile"], code=2),
+    Case("urdf-missing", "command line", "`--urdf` naming no file", "no such file",
+         argv=["check", "manipulator", "--urdf", "{tmp}/nothing.urdf"], code=2),
+    Case("no-closed-loop", "command line", "`--part closed-loop` for a configuration without closed-loop settings",
+         "has no closed_loop settings", argv=["reproduce", "quad2d", "--part", "closed-loop",
+                                             "--set", "closed_loop=null", "--out", "{tmp}/o"], code=2),
+    # ---------------------------------------------------------------- checks: exit code 3
+    Case("singular-box", "model and reference checks", "`check` on a box through the quadrotor's F = 0",
+         "F <= ", argv=["check", "quad2d", "--box", "F=-2:15", "--points", "300"], code=3),
+    Case("singular-two-sided", "model and reference checks", "`check` on a box with v = 0 inside (two-sided)",
+         "v = 0", argv=["check", "unicycle", "--box", "v=-1:1", "--points", "300"], code=3,
+         note="the zero of a range is sampled, so a singular set inside the box is found"),
+    Case("reference-thrust-zero", "model and reference checks",
+         "a quadrotor reference accelerating downward faster than g (F passes through 0)",
+         "branch-jump from t = 0.719", argv=["check", "quad2d", "--references", "--set", f"references={DROP}"],
+         code=3),
+    Case("reference-input-bounds", "model and reference checks", "the quadrotor lemniscate at a period of 5 s",
+         "input-bounds from t = 0.0000 s: plant input tau",
+         argv=["check", "quad2d", "--references", "--set", "references.1.period=5"], code=3),
+    Case("reference-unicycle-stop", "model and reference checks", "a unicycle line through v = 0",
+         "singular-set from t = 1.80", argv=["check", "unicycle", "--references", "--set", f"references={UNI_STOP}"],
+         code=3),
+    Case("reference-bike-reverse", "model and reference checks", "a bicycle line that stops and reverses",
+         "singular-set from t = 1.90", argv=["check", "testbike", "--references", "--set",
+                                             f"references={BIKE_REVERSE}"], code=3),
+    Case("reproduce-refuses-reference", "model and reference checks",
+         "`reproduce` with a reference that fails its admission", "give --allow-infeasible to run it anyway",
+         argv=["reproduce", "quad2d", "--part", "open-loop", "--set", "references.1.period=5",
+               "--out", "{tmp}/o"], code=3, note="refused before any training"),
+    Case("reproduce-wrong-h", "model and reference checks", "`reproduce` of a plugin with a wrong h_k",
+         "block 2: h_2 does not invert f̄_2", argv=["reproduce", "dintbad", "--part", "open-loop", "--seeds", "1",
+                                                  "--out", "{tmp}/o"], code=3, note="refused before any training",
+         tags=["wrong-h"]),
+    Case("true-tolerance", "model and reference checks", "a true-residual open-loop error above its tolerance",
+         "above open_loop.true_tolerance", argv=["reproduce", "dint", "--part", "open-loop", "--seeds", "1",
+                                                 "--epochs", "1", "--set", "open_loop.true_tolerance=1e-30",
+                                                 "--out", "{tmp}/o"], code=3, tags=["dint"]),
+    Case("admit-model-api", "model and reference checks", "`admit_model` on a plugin with a wrong h_k",
+         "h_2 does not invert f̄_2 (Assumption 3)", call=_check_fails_on_wrong_h, error="AdmissionError"),
+    # ---------------------------------------------------------------- non-finite values: exit code 4 / NonFiniteError
+    Case("flatmap-nan", "non-finite values", "a NaN in a jet given to the flat map", "entry py^(1) of point 0 is nan",
+         call=_nan_jet, error="NonFiniteError"),
+    Case("forward-nan", "non-finite values", "an infinite state given to the forward map",
+         "entry omega of point 0 is inf",
+         call=_nan_state, error="NonFiniteError"),
+    Case("closed-loop-nan", "non-finite values", "one NaN measurement at step 100 of the closed loop",
+         "step 100 (t = 1.0000 s)", call=_nan_step_100, error="NonFiniteError",
+         note="never clipped to an actuator limit; on_nonfinite='hold' keeps the last finite input"),
+    Case("nmpc-nan", "non-finite values", "a NaN measurement given to the NMPC",
+         "NMPC: non-finite measurement px = nan",
+         call=_nmpc_nan, error="NonFiniteError"),
+    Case("dataset-nan", "non-finite values", "a dataset with a NaN", "NaN", call=_dataset_nan, error=ValueError),
+    # ---------------------------------------------------------------- files
+    Case("checkpoint-pickle", "files", "a checkpoint whose pickle would run code", "checkpoint",
+         call=_crafted_pickle, error="CheckpointError", note="the payload never runs"),
+    Case("checkpoint-garbage", "files", "a checkpoint that is not a torch file", "garbage.pt",
+         call=_garbage_checkpoint, error="CheckpointError"),
+    Case("checkpoint-old", "files", "a checkpoint of the old pickle format", "old.pt",
+         call=_old_pickle_checkpoint, error="CheckpointError"),
+    Case("out-locked", "files", "a second run on an output folder in use", "is in use by another flatres run (PID",
+         argv=["reproduce", "quad2d", "--part", "open-loop", "--seeds", "1", "--out", "{tmp}/locked"], code=1,
+         tags=["locked"]),
+    # ---------------------------------------------------------------- the Python API
+    Case("structure-upper", "Python API", "a residual block reading a later sub-state", "cannot depend on x_3",
+         call=_later_substate, error=ValueError),
+    Case("periodic-name", "Python API", "a periodic coordinate that does not exist", "periodic coordinate 'heading'",
+         call=_periodic_unknown, error=ValueError),
+    Case("periodic-period", "Python API", "a non-positive period", "must be positive and finite",
+         call=_periodic_period, error=ValueError),
+    Case("singular-name", "Python API", "a singular set on an unknown coordinate", "names unknown coordinates",
+         call=_singular_unknown, error=ValueError),
+    Case("feature-position", "Python API", "a periodic feature outside a block's inputs",
+         "periodic input position 5 is outside", call=_periodic_position, error=ValueError),
+    Case("activation-rough", "Python API", "a non-smooth activation", "is not smooth or not known",
+         call=_rough_activation, error=ValueError),
+    Case("override-unknown", "Python API", "`with_overrides` with an unknown key", "unknown key 'train.learning_rate'",
+         call=_override_unknown, error=ValueError),
+    Case("polynomial-name", "Python API", "a polynomial coefficient named wrongly", "is not c<axis>_<power>",
+         call=_poly_name, error=ValueError),
+    Case("reference-duration", "Python API", "a reference with a negative duration", "duration must be positive",
+         call=_ref_duration, error=ValueError),
+    Case("reference-m", "Python API", "a reference of the wrong dimension", "has m=1, system quad2d has m=2",
+         call=_ref_m, error=ValueError),
+    Case("region-unknown", "Python API", "a region with an unknown coordinate", "unknown coordinates ['thrust']",
+         call=_region_unknown, error=KeyError),
+    Case("policy-unknown", "Python API", "an unknown non-finite policy", "unknown non-finite policy 'maybe'",
+         call=_policy, error=ValueError),
+    Case("fault-state", "Python API", "a sensor fault on an unknown state", "sensor fault on 'yaw'",
+         call=_fault_state, error=ValueError),
+    Case("register-twice", "Python API", "registering a system name twice", "already registered",
+         call=_register_twice, error=ValueError),
+    Case("plant-bounds", "Python API", "a plant input with lower bound above upper bound",
+         "lower bound 1.0 above upper bound -1.0", call=_plant_view_bounds, error=ValueError),
+    Case("chain-poles", "Python API", "unstable continuous controller poles", "must have negative real parts",
+         call=_chain_poles, error=ValueError),
+    Case("config-json", "Python API", "a configuration file with missing sections", "validation error",
+         call=_bad_config_json, error="ValidationError"),
+]
+
+
+def render() -> str:
+    """The docs page: one table per topic, generated from :data:`CASES`."""
+    lines = [
+        "# What flatres refuses, and how",
+        "",
+        "<!-- generated by `python -m tests.catalogue > docs/refusals.md`; a test keeps it equal to the catalogue -->",
+        "",
+        "flatres checks its inputs before it starts work and refuses what would give a silently wrong",
+        "result. Every row below is a case of the test suite (`tests/catalogue.py`): the test runs it and",
+        "checks the exit code (or the exception) and a fragment of the message.",
+        "",
+        "Exit codes of the `flatres` command: **0** ok, **1** runtime failure (a solver, a file system, a lock",
+        "held), **2** usage (an argument, option, configuration key or input file is bad), **3** the model",
+        "(Assumptions 2 and 3) or a reference failed its check, **4** a NaN or an infinity reached a result.",
+        "Errors are one line, `flatres: error: …`; `--debug` shows the traceback.",
+        "",
+    ]
+    topics: list[str] = []
+    for c in CASES:
+        if c.topic not in topics:
+            topics.append(c.topic)
+    for topic in topics:
+        lines += [f"## {topic[0].upper() + topic[1:]}", "", "| what | how it is refused | the message says |",
+                  "|---|---|---|"]
+        for c in (c for c in CASES if c.topic == topic):
+            if c.argv is not None:
+                how = f"exit code {c.code}"
+            else:
+                err = c.error if isinstance(c.error, str) else c.error.__name__
+                how = f"`{err}`"
+            frag = c.fragment.replace("{tmp}", "DIR").replace("|", "\\|")
+            note = f" ({c.note})" if c.note else ""
+            lines.append(f"| {c.what}{note} | {how} | `{frag}` |")
+        lines.append("")
+    lines.append(f"{len(CASES)} cases in all.")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    print(render(), end="")

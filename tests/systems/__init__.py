@@ -1,0 +1,1 @@
+"""Test-local systems: plugins that live only in the test suite and register with ``flatres.plugins.register``."""
