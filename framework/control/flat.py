@@ -234,12 +234,13 @@ class FlatnessController:
         np.copyto(c.args[1], self.state)
         np.copyto(c.args[2], ref_jet)
         c.trigger()
-        u, st, ns, status = c.res[0], c.res[1], c.res[2], c.res[4]
-        if status[0]:
-            return self._nonfinite(int(status[0]), c.args[0], c.args[2], u)
-        self.state[:] = st
-        self.last_clipped = bool(ns[0])
-        self.saturations += int(ns[0])
+        u, res = c.res[0], c.res
+        if res[4][0]:
+            return self._nonfinite(int(res[4][0]), c.args[0], c.args[2], u)
+        self.state[:] = res[1]
+        n = res[2][0]
+        self.last_clipped = n != 0
+        self.saturations += int(n)
         self.updates += 1
-        self._u_last = u.copy()
-        return self._u_last.copy()
+        self._u_last[:] = u
+        return u.copy()
