@@ -358,6 +358,49 @@ def cmd_reproduce(args) -> int:
     return EXIT_OK
 
 
+def cmd_export(args) -> int:
+    """``flatres export``: the flatness controller of Section 6 (eq. ``flat-controller-gain``) with a trained
+    ``Δ̂_Θ`` (Theorem 3) as one standalone C file and header, a harness ``main.c``, a Makefile and README.txt."""
+    from .control.export import c_prefix, checkpoint_provenance, export_controller
+    from .control.flat import FlatnessController
+    from .experiments.closed_loop import flat_design
+    from .train import load_checkpoint
+
+    plugin, cfg = _system_and_config(args.system, args.config, args)
+    try:
+        prefix = c_prefix(args.prefix, plugin.name)
+    except UsageError as e:
+        raise UsageError(f"--prefix: {e}") from None
+    cl = cfg.closed_loop
+    if cl is None:
+        raise UsageError(f"configuration {cfg.name} of {plugin.name} has no closed_loop settings (gains, "
+                         "observer, limits); the flatness controller cannot be built from it")
+    res, meta = load_checkpoint(args.checkpoint)
+    if meta.get("system") != plugin.name:
+        raise UsageError(f"--checkpoint {args.checkpoint} is a model of system {meta.get('system')!r}, "
+                         f"not {plugin.name!r}")
+    trained = (meta.get("config") or {}).get("params")
+    if trained is not None and trained != cfg.params:
+        diff = sorted(k for k in set(trained) | set(cfg.params) if trained.get(k) != cfg.params.get(k))
+        raise UsageError(f"--checkpoint {args.checkpoint} was trained on the nominal model with "
+                         + ", ".join(f"{k}={trained.get(k)!r}" for k in diff) + f"; configuration {cfg.name} has "
+                         + ", ".join(f"{k}={cfg.params.get(k)!r}" for k in diff)
+                         + " (choose its --config, or --set params.KEY=VALUE)")
+    out = _prepare_out(args.out)
+    system = plugin.build(cfg)
+    ctrl = FlatnessController(system, res, flat_design(system, cl), cl.flat_state, "function",
+                              on_nonfinite=cl.on_nonfinite)
+    exported = export_controller(ctrl, out, prefix=prefix,
+                                 provenance={"configuration": cfg.name,
+                                             **checkpoint_provenance(args.checkpoint, meta),
+                                             "flat state": cl.flat_state, "on_nonfinite": cl.on_nonfinite})
+    print(json.dumps({"out": str(out), "files": [p.name for p in exported.files],
+                      "compile": " ".join(exported.compile_command()), "prefix": exported.prefix,
+                      "n_meas": exported.n_meas, "n_ref": exported.n_ref, "n_u": exported.n_u,
+                      "n_state": exported.n_state, "on_nonfinite": exported.on_nonfinite}, indent=2))
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------- parser
 def _add_overrides(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="named configuration (default: the system's default)")
@@ -429,6 +472,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-infeasible", action="store_true",
                    help="run references that fail their admission (singular, branch jump, input bounds) anyway")
     p.set_defaults(fn=cmd_reproduce)
+
+    p = sub.add_parser("export", help="the flatness controller with a trained model as standalone C (one .c file, "
+                                      "a header, a harness and a Makefile)", parents=[common])
+    p.add_argument("system")
+    p.add_argument("--checkpoint", required=True, help="the trained residual (flatres train ...)")
+    p.add_argument("--config", default=None, help="named configuration (default: the system's default)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="replace one setting by its dotted key, e.g. --set closed_loop.on_nonfinite=hold "
+                        "(repeatable; VALUE is JSON or a string)")
+    p.add_argument("--prefix", default=None,
+                   help="name of the files and of every C symbol (default: flatres_SYSTEM)")
+    p.add_argument("--out", required=True, help="output folder (created)")
+    p.set_defaults(fn=cmd_export)
     return ap
 
 
