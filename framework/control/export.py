@@ -240,9 +240,9 @@ class ExportedController:
         """``PREFIX.h``: the interface."""
         return self.out_dir / f"{self.prefix}.h"
 
-    def compile_command(self, cc: str = "cc", exe: str = "harness") -> list[str]:
+    def compile_command(self, cc: str = "cc", exe: str = "harness", cflags: tuple[str, ...] = CFLAGS) -> list[str]:
         """The harness's build command, as the Makefile runs it (relative to :attr:`out_dir`)."""
-        return [cc, *CFLAGS, "-o", exe, "main.c", f"{self.prefix}.c", "-lm"]
+        return [cc, *cflags, "-o", exe, "main.c", f"{self.prefix}.c", "-lm"]
 
     @classmethod
     def load(cls, out_dir: str | Path) -> "ExportedController":
@@ -257,8 +257,9 @@ class ExportedController:
         keys = ("prefix", "system", "source", "on_nonfinite", "dt", "n_meas", "n_ref", "n_u", "n_state")
         return cls(out_dir, **{k: meta[k] for k in keys}, files=[out_dir / f for f in meta["files"]])
 
-    def build(self, cc: str | None = None) -> Path:
-        """Compile the harness with the machine's C compiler (``$CC`` or ``cc``); returns its path.
+    def build(self, cc: str | None = None, cflags: tuple[str, ...] = CFLAGS) -> Path:
+        """Compile the harness with the machine's C compiler (``$CC`` or ``cc``) and ``cflags`` (default the
+        Makefile's :data:`CFLAGS`); returns its path.
 
         Raises :class:`~flatres.errors.FlatresError` with the compiler's message if there is no compiler
         or the build fails; the executable appears only when it is complete."""
@@ -267,7 +268,8 @@ class ExportedController:
             raise FlatresError(f"no C compiler {cc!r} found (set CC)")
         exe = self.out_dir / "harness"
         tmp = f".harness.{os.getpid()}.tmp"
-        proc = subprocess.run(self.compile_command(cc, tmp), cwd=self.out_dir, capture_output=True, text=True)
+        proc = subprocess.run(self.compile_command(cc, tmp, tuple(cflags)), cwd=self.out_dir, capture_output=True,
+                              text=True)
         if proc.returncode != 0:
             (self.out_dir / tmp).unlink(missing_ok=True)
             raise FlatresError(f"building the harness in {self.out_dir} failed: {proc.stderr.strip()[:2000]}")
