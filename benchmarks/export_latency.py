@@ -139,7 +139,7 @@ def main(argv=None) -> int:
             return ts
 
         rounds = []
-        for r in range(args.rounds):
+        for _ in range(args.rounds):
             c = ex.bench(jets[0], meas, jets, args.passes)
             p = TimingStats.of(replay_python(args.py_passes))
             rounds.append({"c_median_ns": c["median_ns"], "c_p95_ns": c["p95_ns"],
