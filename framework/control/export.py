@@ -349,12 +349,12 @@ def export_controller(controller, out_dir: str | Path, prefix: str | None = None
     n_meas, n_state, n_ref, n_u = (step.nnz_in(0), step.nnz_in(1), step.nnz_in(2), step.nnz_out(0))
     jet = controller.flat_map.jet_names()
     if controller.source == "observer":
-        source_text = "a Luenberger observer on the chain (measuring what the plant determines)"
+        source_text = "a Luenberger observer on the chain (it measures what the plant state determines)"
         state_names = jet[: r * m]
         state_text = "the observer's estimate z_hat = (y, ..., y^(r-1)): " + ", ".join(state_names)
         init_text = "z_hat = z_ref(0)"
     else:
-        source_text = "the forward map of the measured state, completed by the controller's own extension states"
+        source_text = "the forward map of the measured state (with the controller's own extension states)"
         state_names = [s.state_names[j] for j in controller.ext_index]
         state_text = ("the dynamic-extension states the plant does not measure: " + ", ".join(state_names)
                       if state_names else "none (the measured state is the whole state)")
