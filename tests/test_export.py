@@ -265,6 +265,9 @@ def test_the_c_interface(tmp_path):
     cl = cfg.closed_loop
     ctrl = FlatnessController(system, random_residual(system), flat_design(system, cl), cl.flat_state, "function")
     ex = export_controller(ctrl, tmp_path, prefix="uni")
+    ex.build()
+    export_controller(ctrl, tmp_path, prefix="uni")  # again: the harness built from the first is stale
+    assert not (tmp_path / "harness").exists()
     (tmp_path / "driver.c").write_text(DRIVER.replace("PU_", "UNI_").replace("P_", "uni_").replace("P.h", "uni.h"))
     subprocess.run([CC, "-std=c99", "-O1", "-o", "driver", "driver.c", "uni.c", "-lm"], cwd=tmp_path, check=True)
     lines = subprocess.run([str(tmp_path / "driver")], capture_output=True, text=True, check=True).stdout.split("\n")

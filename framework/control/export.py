@@ -330,7 +330,8 @@ def export_controller(controller, out_dir: str | Path, prefix: str | None = None
     ``prefix`` names the files and every C symbol (default ``flatres_SYSTEM``); ``provenance`` (text
     pairs, e.g. :func:`checkpoint_provenance` and the configuration) goes into the header's comment,
     the README and ``export.json``.  The controller's policy ``on_nonfinite`` is the C default.  Every
-    file is written atomically, ``export.json`` last.  Raises :class:`~flatres.errors.UsageError` for a
+    file is written atomically, ``export.json`` last; a harness built from an earlier export in
+    ``out_dir`` is removed.  Raises :class:`~flatres.errors.UsageError` for a
     prefix that is not a C identifier and :class:`~flatres.errors.FlatresError` if CasADi cannot
     generate C for the controller (a model behind a numeric callback).
     """
@@ -394,6 +395,7 @@ def export_controller(controller, out_dir: str | Path, prefix: str | None = None
             "names": {"meas": s.plant_state_names, "ref": jet, "u": s.plant_input_names, "state": state_names},
             "compile": compile_line, "files": sorted(texts), "provenance": provenance,
             "flatres_version": __version__, "casadi_version": ca.__version__}
+    (out_dir / "harness").unlink(missing_ok=True)  # built from an earlier export's sources
     for name, text in texts.items():
         exported.files.append(write_atomic(out_dir / name, text))
     exported.files.append(write_atomic(out_dir / "export.json", json.dumps(meta, indent=2) + "\n"))
