@@ -59,26 +59,40 @@ def _jet_function(ref: Reference, order: int) -> ca.Function:
     return ca.Function(f"{ref.name}_jet{order}", [t], [ca.vertcat(*ders)], ["t"], ["jet"])
 
 
-def circle(period: float = 14.0, radius: float = 1.0, duration: float | None = None) -> Reference:
-    """Circle ``p_circ(t) = R (cos ωt, sin ωt)``, ``ω = 2π/T`` (the paper's Section 6)."""
+def _turned(expr, rotation: float):
+    """``R(rotation) y(t)``: a planar reference turned about the origin (its heading shifts by ``rotation``)."""
+    if rotation == 0.0:
+        return expr
+    c, s = math.cos(rotation), math.sin(rotation)
+    R = ca.DM([[c, -s], [s, c]])
+    return lambda t: ca.mtimes(R, expr(t))
+
+
+def circle(period: float = 14.0, radius: float = 1.0, duration: float | None = None,
+           rotation: float = 0.0) -> Reference:
+    """Circle ``p_circ(t) = R (cos ωt, sin ωt)``, ``ω = 2π/T`` (the paper's Section 6), turned by ``rotation`` rad."""
     w = 2 * math.pi / period
+    turn = f", turned by {rotation:.6g} rad" if rotation else ""
     return Reference(
         "circle", 2, duration if duration is not None else period,
-        lambda t: radius * ca.vertcat(ca.cos(w * t), ca.sin(w * t)),
-        f"circle of radius {radius} m, period {period} s",
+        _turned(lambda t: radius * ca.vertcat(ca.cos(w * t), ca.sin(w * t)), rotation),
+        f"circle of radius {radius} m, period {period} s{turn}",
     )
 
 
-def lemniscate(period: float = 14.0, a: float = 1.0, b: float = 0.6, duration: float | None = None) -> Reference:
-    """Lemniscate ``(a cos ωt / (1 + sin² ωt), b sin ωt cos ωt / (1 + sin² ωt))``, ``ω = 2π/T`` (Section 6)."""
+def lemniscate(period: float = 14.0, a: float = 1.0, b: float = 0.6, duration: float | None = None,
+               rotation: float = 0.0) -> Reference:
+    """Lemniscate ``(a cos ωt / (1 + sin² ωt), b sin ωt cos ωt / (1 + sin² ωt))``, ``ω = 2π/T`` (Section 6), turned
+    by ``rotation`` rad."""
     w = 2 * math.pi / period
 
     def expr(t):
         s, c = ca.sin(w * t), ca.cos(w * t)
         return ca.vertcat(a * c / (1 + s**2), b * s * c / (1 + s**2))
 
-    return Reference("lemniscate", 2, duration if duration is not None else period, expr,
-                     f"lemniscate a={a} m, b={b} m, period {period} s")
+    turn = f", turned by {rotation:.6g} rad" if rotation else ""
+    return Reference("lemniscate", 2, duration if duration is not None else period, _turned(expr, rotation),
+                     f"lemniscate a={a} m, b={b} m, period {period} s{turn}")
 
 
 def polynomial(m: int, duration: float, coefficients: dict[str, float], name: str = "polynomial") -> Reference:
