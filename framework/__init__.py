@@ -1,9 +1,68 @@
 """flatres: learning flatness-preserving residual dynamics for pure-feedback systems.
 
-Implements Yang, Welde, Matni, "Learning Flatness-Preserving Residuals for
-Pure-Feedback Systems": lower-triangular residuals (Definition 1), the augmented
-flat map (Theorem 3), the learning procedure (Section 5) and the experiments
-(Section 6).
+Implements Yang, Welde, Matni, "Learning Flatness-Preserving Residuals for Pure-Feedback Systems":
+lower-triangular residuals (Definition 1), the augmented flat map (Theorem 3), the learning
+procedure (Section 5) and the experiments (Section 6).
+
+The public API is importable from here (loaded on first use, so ``import flatres`` stays fast)::
+
+    import flatres
+    quad = flatres.system("quad2d", config="paper", overrides={"train.epochs": 5})
+    residual, report = quad.fit(quad.simulate(seed=0))
+    [result] = quad.open_loop(residual, reference="circle")
+
+See :mod:`flatres.api` for the workflow and the docs' API reference for every object.
 """
 
+from __future__ import annotations
+
+import importlib
+
 __version__ = "0.1.0"
+
+#: public name -> module that defines it
+_EXPORTS = {
+    # the workflow
+    "system": "api", "systems": "api", "Experiment": "api", "resolve_config": "api",
+    # Assumption 1, the plant view, angles and singular sets
+    "PureFeedbackSystem": "system", "PlantView": "system", "SingularSet": "system",
+    # Definition 1
+    "ResidualStructure": "residual", "AnalyticResidual": "residual", "NeuralResidual": "residual",
+    "LowerTriangularResidual": "residual", "periodic_inputs": "residual",
+    # Theorem 3
+    "compose": "flatmap", "FlatMap": "flatmap",
+    # Assumptions 2 and 3, admission
+    "check_model": "regularity", "sample_region": "regularity",
+    "check_reference": "admission", "admit_model": "admission", "admit_experiment": "admission",
+    # references
+    "Reference": "reference", "circle": "reference", "lemniscate": "reference", "polynomial": "reference",
+    # data and learning (Section 5)
+    "Dataset": "simulate", "sample_dataset": "simulate",
+    "train_residual": "train", "load_checkpoint": "train", "save_checkpoint": "train",
+    # control (Section 6)
+    "FlatnessController": "control.flat", "NMPC": "control.nmpc", "ChainDesign": "control.linear",
+    "evaluate_open_loop": "experiments.open_loop", "simulate_closed_loop": "experiments.closed_loop",
+    "run_open_loop": "experiments.reproduce", "run_closed_loop": "experiments.closed_loop",
+    # plugins and configuration
+    "SystemPlugin": "plugins", "hookimpl": "plugins", "register": "plugins", "unregister": "plugins",
+    "get_system": "plugins", "registry": "plugins",
+    "ExperimentConfig": "config", "with_overrides": "config", "config_to_toml": "config",
+    # errors
+    "FlatresError": "errors", "UsageError": "errors", "AdmissionError": "errors", "NonFiniteError": "errors",
+    "CheckpointError": "errors",
+}
+
+__all__ = sorted(_EXPORTS) + ["__version__"]
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'flatres' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__

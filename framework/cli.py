@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import _parse_value, with_overrides
+from .config import _parse_value
 from .errors import (
     EXIT_CHECK,
     EXIT_NONFINITE,
@@ -71,51 +71,48 @@ class _Parser(argparse.ArgumentParser):
 
 # --------------------------------------------------------------------------- configuration
 def _system_and_config(name: str, config: str | None, overrides: argparse.Namespace):
+    """The plugin and the resolved configuration of a command: ``--config`` or ``--config-file``, then the
+    shorthand options (aliases of dotted keys), then every ``--set KEY=VALUE``, validated together."""
+    from .api import resolve_config
     from .plugins import get_system
 
     try:
         plugin = get_system(name)
-        cfg = plugin.config(config)
     except KeyError as e:
         raise UsageError(e.args[0] if e.args else str(e)) from None
-    upd_data, upd_train = {}, {}
-    if getattr(overrides, "n_trajectories", None) is not None:
-        upd_data["n_trajectories"] = overrides.n_trajectories
-    if getattr(overrides, "epochs", None) is not None:
-        upd_train["epochs"] = overrides.epochs
-    if getattr(overrides, "targets", None) is not None:
-        upd_train["targets"] = overrides.targets
-    if getattr(overrides, "loss", None) is not None:
-        upd_train["loss"] = overrides.loss
-    if upd_data or upd_train:
-        cfg = cfg.model_validate({**cfg.model_dump(), "data": {**cfg.data.model_dump(), **upd_data},
-                                  "train": {**cfg.train.model_dump(), **upd_train}})
+    sets: dict = {}
+    for opt, key in (("n_trajectories", "data.n_trajectories"), ("epochs", "train.epochs"),
+                     ("targets", "train.targets"), ("loss", "train.loss")):
+        if getattr(overrides, opt, None) is not None:
+            sets[key] = getattr(overrides, opt)
     if getattr(overrides, "urdf", None) is not None:
-        if "urdf" not in cfg.params:
-            raise UsageError(f"system {name} takes no URDF (--urdf is for systems built from one)")
         path = Path(overrides.urdf)
         if not path.is_file():
             raise UsageError(f"--urdf {overrides.urdf}: no such file")
-        cfg = cfg.model_validate({**cfg.model_dump(), "params": {**cfg.params, "urdf": str(path.resolve())}})
-    if getattr(overrides, "duration", None) is not None:
-        refs = [{**rc.model_dump(), "duration": overrides.duration} for rc in cfg.references]
-        cfg = cfg.model_validate({**cfg.model_dump(), "references": refs})
-    sets = {}
+        sets["params.urdf"] = str(path.resolve())
     for item in getattr(overrides, "set", None) or []:
         key, sep, value = item.partition("=")
         if not sep or not key:
             raise UsageError(f"--set expects KEY=VALUE with a dotted KEY (for example train.lr=1e-3), got {item!r}")
-        if key in sets:
+        if key in sets and key not in _ALIASED:
             raise UsageError(f"--set gives {key} twice")
         sets[key] = _parse_value(value)
+    base = resolve_config(plugin, config, config_file=getattr(overrides, "config_file", None))
+    if "params.urdf" in sets and "urdf" not in base.params:
+        raise UsageError(f"system {name} takes no URDF (--urdf is for systems built from one)")
+    if getattr(overrides, "duration", None) is not None:
+        for i in range(len(base.references)):
+            sets.setdefault(f"references.{i}.duration", overrides.duration)
+    cfg = base
     if sets:
-        try:
-            cfg = with_overrides(cfg, sets)
-        except ValueError as e:
-            if type(e) is ValueError:
-                raise UsageError(str(e)) from None
-            raise
+        from .api import _apply, validate_params
+
+        cfg = validate_params(plugin, _apply(base, sets))
     return plugin, cfg
+
+
+#: keys that a shorthand option sets and a --set may replace
+_ALIASED = {"data.n_trajectories", "train.epochs", "train.targets", "train.loss", "params.urdf"}
 
 
 # --------------------------------------------------------------------------- memory estimates
@@ -410,9 +407,21 @@ def cmd_export(args) -> int:
     return EXIT_OK
 
 
+def cmd_config(args) -> int:
+    """``flatres config show``: the resolved configuration (named or from a file, with overrides) as TOML."""
+    from .config import config_to_toml
+
+    _, cfg = _system_and_config(args.system, args.config, args)
+    print(config_to_toml(cfg), end="")
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------- parser
 def _add_overrides(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="named configuration (default: the system's default)")
+    p.add_argument("--config-file", default=None, metavar="FILE",
+                   help="a whole configuration from a TOML (or JSON) file, e.g. the output of `flatres config show` "
+                        "(default: none; not together with --config)")
     p.add_argument("--n-trajectories", type=_count(1), default=None,
                    help="override the number of data trajectories (default: the configuration's)")
     p.add_argument("--epochs", type=_count(1), default=None,
@@ -441,6 +450,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="flatres", description="learn flatness-preserving residual dynamics", parents=[common])
     sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     sub.add_parser("list", help="list registered systems", parents=[common]).set_defaults(fn=cmd_list)
+
+    p = sub.add_parser("config", help="show a resolved configuration", parents=[common])
+    csub = p.add_subparsers(dest="config_cmd", required=True, parser_class=_Parser)
+    q = csub.add_parser("show", help="print the resolved configuration as TOML (reusable with --config-file)",
+                        parents=[common])
+    q.add_argument("system")
+    _add_overrides(q)
+    q.set_defaults(fn=cmd_config)
 
     p = sub.add_parser("check", help="regularity (Assumption 2) and consistency (Assumption 3) of a system, "
                                      "or the admission of its references", parents=[common])

@@ -274,3 +274,36 @@ def with_overrides(config: BaseModel, overrides: dict[str, object]) -> BaseModel
                     raise ValueError(f"--set {key}: {'.'.join(parts[: depth + 1])} is not set in this configuration")
                 node = node[part]
     return cls.model_validate(data)
+
+
+# --------------------------------------------------------------------------- configuration files
+def _strip_none(obj):
+    """TOML has no null: drop ``None`` entries (every such field defaults to ``None``)."""
+    if isinstance(obj, dict):
+        return {k: _strip_none(v) for k, v in obj.items() if v is not None}
+    if isinstance(obj, list):
+        return [_strip_none(v) for v in obj]
+    return obj
+
+
+def config_to_toml(config: BaseModel) -> str:
+    """The resolved configuration as TOML (``flatres config show``); reading it back gives the same configuration."""
+    import tomli_w
+
+    data = _strip_none(config.model_dump(mode="json"))
+    head = (f"# flatres configuration of system {data.get('system')!r}, named {data.get('name')!r}\n"
+            "# use it with: flatres … --config-file FILE.toml (unknown keys are refused)\n")
+    return head + tomli_w.dumps(data)
+
+
+def config_from_text(text: str, model_cls: type[BaseModel], source: str = "<text>") -> BaseModel:
+    """Parse a TOML (or JSON, when it starts with ``{``) configuration and validate it with ``model_cls``."""
+    import json
+    import tomllib
+
+    stripped = text.lstrip()
+    try:
+        data = json.loads(text) if stripped.startswith("{") else tomllib.loads(text)
+    except (ValueError, tomllib.TOMLDecodeError) as e:
+        raise ValueError(f"{source}: not valid TOML or JSON ({e})") from None
+    return model_cls.model_validate(data)

@@ -35,6 +35,8 @@ class SystemPlugin:
     name: str = ""
     description: str = ""
     default_config: str = "default"
+    #: a pydantic model of the configuration's ``params`` (typed, with defaults); ``None``: free-form
+    params_model: type | None = None
 
     def configs(self) -> dict[str, ExperimentConfig]:
         """The named experiment configurations of this system (DESIGN.md §5)."""

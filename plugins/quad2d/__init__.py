@@ -15,8 +15,10 @@ changes the drag by at most ``C_p ε ‖v‖``.
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import casadi as ca
+from pydantic import BaseModel, ConfigDict, NonNegativeFloat, PositiveFloat
 
 from flatres.config import (
     ClosedLoopConfig,
@@ -116,10 +118,26 @@ def _config(name: str, description: str, n_traj: int, duration: float, F_low: fl
     )
 
 
+class Quad2DParams(BaseModel):
+    """Parameters of the planar quadrotor (eq. ``2dquad``) and its true residual (eq. ``2d-quad-disturbance``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    mass: PositiveFloat = 1.0  #: m, kg
+    inertia: PositiveFloat = 0.1  #: I, kg m²
+    g: PositiveFloat = G  #: m/s²
+    C_p: NonNegativeFloat = 0.1  #: parasitic drag coefficient, 1/m
+    C_r: NonNegativeFloat = 0.01  #: rotor drag coefficient, 1/s
+    rotor_drag: Literal["x", "isotropic"] = "x"  #: Δ^r on v_x only (published code) or on v
+    F_max: PositiveFloat = 25.0  #: thrust limit of the plant, N
+    tau_max: PositiveFloat = 0.5  #: torque limit of the plant, N m
+
+
 class Quad2D(SystemPlugin):
     """The planar quadrotor of the paper (eq. ``2dquad``), thrust dynamically extended twice."""
 
     name = "quad2d"
+    params_model = Quad2DParams
     description = "planar quadrotor with rotor and parasitic drag (Yang, Welde, Matni, eq. 2dquad)"
     default_config = "paper"
 

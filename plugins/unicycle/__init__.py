@@ -56,6 +56,7 @@ import math
 
 import casadi as ca
 import numpy as np
+from pydantic import BaseModel, ConfigDict, NonNegativeFloat, PositiveFloat
 
 from flatres.config import (
     ClosedLoopConfig,
@@ -186,10 +187,31 @@ def _default_config() -> ExperimentConfig:
     )
 
 
+class UnicycleParams(BaseModel):
+    """Parameters of the unicycle's true residual, input limits and regularity margin (module docstring)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    g: PositiveFloat = PARAMS["g"]  #: m/s²
+    mu_rr: NonNegativeFloat = PARAMS["mu_rr"]  #: Coulomb rolling resistance coefficient
+    v_s: PositiveFloat = PARAMS["v_s"]  #: smoothing speed of the Coulomb term, m/s
+    c_v: NonNegativeFloat = PARAMS["c_v"]  #: viscous resistance, 1/s
+    c_d: NonNegativeFloat = PARAMS["c_d"]  #: quadratic (air) drag, 1/m
+    kappa_0: float = PARAMS["kappa_0"]  #: constant heading drift, 1/m
+    kappa_1: float = PARAMS["kappa_1"]  #: heading drift of the floor patch, 1/m
+    patch_x: float = PARAMS["patch_x"]  #: patch centre, m
+    patch_y: float = PARAMS["patch_y"]  #: patch centre, m
+    patch_sigma: PositiveFloat = PARAMS["patch_sigma"]  #: patch width, m
+    a_max: PositiveFloat = PARAMS["a_max"]  #: acceleration limit, m/s²
+    omega_max: PositiveFloat = PARAMS["omega_max"]  #: turn-rate limit, rad/s
+    v_min: NonNegativeFloat = PARAMS["v_min"]  #: margin of the singular set v = 0, m/s
+
+
 class Unicycle(SystemPlugin):
     """The unicycle with the speed extended once (m = 2, r = 2), flat output ``p`` (Assumption 1)."""
 
     name = "unicycle"
+    params_model = UnicycleParams
     description = "unicycle, speed extended once, with rolling resistance and a position-dependent heading drift"
     default_config = "default"
 
