@@ -44,6 +44,29 @@ class DataConfig(_Strict):
         return self
 
 
+class SmoothingConfig(_Strict):
+    """Smoothing of recorded data before the finite difference of the residual targets (Section 5).
+
+    ``method``: ``"none"`` (the paper's finite difference), ``"savgol"`` (Savitzky–Golay: a local
+    least-squares polynomial of degree ``order`` over ``window`` samples, on the actual times) or
+    ``"spline"`` (a cubic smoothing spline, penalty ``lam``, chosen by generalised cross-validation
+    when ``None``).  What is smoothed is in :func:`flatres.train.residual_targets`.
+    """
+
+    method: Literal["none", "savgol", "spline"] = "none"
+    window: int = Field(15, ge=3)
+    order: int = Field(2, ge=1)
+    lam: float | None = Field(None, gt=0)
+
+    @model_validator(mode="after")
+    def _window(self) -> "SmoothingConfig":
+        if self.window % 2 != 1:
+            raise ValueError(f"smoothing window must be odd (a centred window of samples), got {self.window}")
+        if not self.order < self.window:
+            raise ValueError(f"smoothing order {self.order} must be below the window {self.window}")
+        return self
+
+
 class TrainConfig(_Strict):
     """The shared trainer (Section 5, eq. ``loss-fn``): Adam on the squared residual error.
 
@@ -58,6 +81,7 @@ class TrainConfig(_Strict):
     relative error of about 1e-2 (measured on the quadrotor: raw-scale MSE 7.7e-6 vs
     3e-8 with the normalised loss, clean targets, same 20 epochs).  ``loss="raw"`` keeps the
     raw scale, as the published implementation does, to reproduce its figures.
+    ``smoothing`` (:class:`SmoothingConfig`) smooths recorded data before the finite difference.
     """
 
     hidden: list[int] = [32]
@@ -73,6 +97,13 @@ class TrainConfig(_Strict):
     loss: Literal["normalised", "raw"] = "normalised"
     #: angle inputs (``PureFeedbackSystem.periodic``) enter learned blocks as (cos, sin) features
     periodic_features: bool = True
+    #: smoothing before differentiating (recorded, noisy data); ``"savgol"`` alone stands for ``{method: savgol}``
+    smoothing: SmoothingConfig = SmoothingConfig()
+
+    @field_validator("smoothing", mode="before")
+    @classmethod
+    def _smoothing_name(cls, v):
+        return {"method": v} if isinstance(v, str) else v
 
     @field_validator("hidden")
     @classmethod

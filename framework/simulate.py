@@ -1,18 +1,28 @@
-"""RK4 rollouts and datasets (the paper's Section 5 data collection and Section 6 open-loop evaluation).
+"""RK4 rollouts and simulated datasets (the paper's Section 5 data collection and Section 6 open-loop evaluation).
 
 Steps are CasADi expressions (``rk4_step``); batches run through
-``Function.map``.  Datasets hold ``t``, ``x``, ``u`` per trajectory.
+``Function.map``.  :class:`Dataset` (re-exported from :mod:`flatres.data`, where recorded data
+are loaded and validated) holds ``t``, ``x``, ``u`` per trajectory.
 """
 
 from __future__ import annotations
 
-import os
-import tempfile
-from dataclasses import dataclass, field
-from pathlib import Path
-
 import casadi as ca
 import numpy as np
+
+from .data import Dataset
+
+__all__ = ["Dataset", "rk4_step", "rk4_step_dt", "rk4_step_staged", "rollout_zoh", "rollout_staged",
+           "sample_dataset"]
+
+
+def _rk4(f: ca.Function, x, u, dt):
+    """``x + dt/6 (k_1 + 2 k_2 + 2 k_3 + k_4)``: one classical RK4 step, input held; ``dt`` a number or a symbol."""
+    k1 = f(x, u)
+    k2 = f(x + dt / 2 * k1, u)
+    k3 = f(x + dt / 2 * k2, u)
+    k4 = f(x + dt * k3, u)
+    return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 def rk4_step(f: ca.Function, dt: float) -> ca.Function:
@@ -20,11 +30,16 @@ def rk4_step(f: ca.Function, dt: float) -> ca.Function:
     sym = ca.SX if f.is_a("SXFunction") else ca.MX
     x = sym.sym("x", f.size1_in(0))
     u = sym.sym("u", f.size1_in(1))
-    k1 = f(x, u)
-    k2 = f(x + dt / 2 * k1, u)
-    k3 = f(x + dt / 2 * k2, u)
-    k4 = f(x + dt * k3, u)
-    return ca.Function("rk4", [x, u], [x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)], ["x", "u"], ["x_next"])
+    return ca.Function("rk4", [x, u], [_rk4(f, x, u, dt)], ["x", "u"], ["x_next"])
+
+
+def rk4_step_dt(f: ca.Function) -> ca.Function:
+    """:func:`rk4_step` with the step as an argument: ``(x_k, u_k, dt_k) ↦ x_{k+1}``, for data whose steps differ."""
+    sym = ca.SX if f.is_a("SXFunction") else ca.MX
+    x = sym.sym("x", f.size1_in(0))
+    u = sym.sym("u", f.size1_in(1))
+    dt = sym.sym("dt")
+    return ca.Function("rk4_dt", [x, u, dt], [_rk4(f, x, u, dt)], ["x", "u", "dt"], ["x_next"])
 
 
 def rk4_step_staged(f: ca.Function, dt: float) -> ca.Function:
@@ -74,48 +89,6 @@ def rollout_staged(f: ca.Function, dt: float, x0: np.ndarray, u_stages: np.ndarr
     acc = step.mapaccum("rollout", K)
     X = acc(np.asarray(x0, float), u_stages[:, 0].T, u_stages[:, 1].T, u_stages[:, 2].T)
     return np.vstack([np.asarray(x0, float).reshape(1, -1), np.asarray(X).T])
-
-
-@dataclass
-class Dataset:
-    """Trajectories of a plant: ``t`` ``(T+1,)``, ``x`` ``(N, T+1, n_x)``, ``u`` ``(N, T, n_u)``.
-
-    ``u[:, k]`` is held on ``[t_k, t_{k+1})`` (the data ``τ^i`` of Section 5).
-    """
-
-    t: np.ndarray
-    x: np.ndarray
-    u: np.ndarray
-    meta: dict = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        if self.x.ndim != 3 or self.u.ndim != 3:
-            raise ValueError(f"dataset arrays must be 3-D, got x {self.x.shape}, u {self.u.shape}")
-        if self.x.shape[0] != self.u.shape[0] or self.x.shape[1] != self.u.shape[1] + 1:
-            raise ValueError(f"dataset shapes disagree: x {self.x.shape}, u {self.u.shape}; "
-                             "expected x (N, T+1, n) and u (N, T, m)")
-        if self.t.shape != (self.x.shape[1],):
-            raise ValueError(f"dataset time grid has shape {self.t.shape}, expected ({self.x.shape[1]},)")
-        if not (np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.u))):
-            raise ValueError("dataset contains NaN or infinite values")
-
-    @property
-    def n_transitions(self) -> int:
-        """Number of (x_k, u_k, x_{k+1}) samples τ^i_k in the dataset (Section 5)."""
-        return self.u.shape[0] * self.u.shape[1]
-
-    def save(self, path: str | Path) -> None:
-        """Write to ``path`` (``.npz``) atomically."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
-        os.close(fd)
-        try:
-            np.savez_compressed(tmp, t=self.t, x=self.x, u=self.u, meta=np.array(repr(self.meta)))
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
 
 
 def sample_dataset(

@@ -2,8 +2,9 @@
 
 Residual targets come from one-step finite differences of plant data,
 ``Δ(τ_k) = (x_{k+1} − x_k)/(t_{k+1} − t_k) − f̄(x_k, u_k)`` (``targets="euler"``, the
-paper's formula) or ``(x_{k+1} − RK4_f̄(x_k, u_k))/dt`` (``targets="rk4"``, the
-published implementation's).  Each learned block ``Δ̂_i`` is a
+paper's formula) or ``(x_{k+1} − RK4_f̄(x_k, u_k))/dt_k`` (``targets="rk4"``, the
+published implementation's), each with the transition's own step ``dt_k``, optionally after
+smoothing noisy recorded data (:func:`residual_targets`).  Each learned block ``Δ̂_i`` is a
 :class:`~flatres.residual.BlockMLP` fitted with Adam on the squared error.
 """
 
@@ -24,11 +25,12 @@ from pydantic import BaseModel
 from tqdm.auto import tqdm
 
 from . import __version__
-from .config import TrainConfig
-from .errors import CheckpointError
+from .config import SmoothingConfig, TrainConfig
+from .data import Dataset, local_polynomial, smoothing_spline
+from .errors import CheckpointError, UsageError
 from .files import atomic_file
 from .residual import NeuralResidual, ResidualStructure, periodic_inputs
-from .simulate import Dataset, rk4_step
+from .simulate import rk4_step, rk4_step_dt
 from .system import PureFeedbackSystem
 
 CHECKPOINT_FORMAT = 2
@@ -48,53 +50,124 @@ class TrainReport(BaseModel):
     val_loss: list[float]
     wall_time_s: float
     targets: str
+    smoothing: str = "none"
+
+
+def min_samples(config: TrainConfig | None = None, method: str | None = None,
+                smoothing: SmoothingConfig | None = None) -> int:
+    """The fewest samples a trajectory needs for the residual targets of ``config`` (or ``method`` and
+    ``smoothing``): 2 for the finite differences of Section 5 (one transition), ``window`` for
+    Savitzky–Golay smoothing, 5 for a smoothing spline."""
+    sm = smoothing if smoothing is not None else (config.smoothing if config is not None else SmoothingConfig())
+    if sm.method == "savgol":
+        return max(2, sm.window)
+    if sm.method == "spline":
+        return 5
+    return 2
+
+
+def _smooth(t: np.ndarray, g: np.ndarray, sm: SmoothingConfig) -> np.ndarray:
+    if sm.method == "savgol":
+        return local_polynomial(t, g, sm.window, sm.order)
+    return smoothing_spline(t, g, sm.lam)
 
 
 def residual_targets(system: PureFeedbackSystem, data: Dataset, structure: ResidualStructure,
-                     method: str = "euler") -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """Inputs ``z = (x_j)_{j ∈ deps(i)}`` and finite-difference targets of ``Δ_i`` per learned block ``i``.
+                     method: str = "euler", smoothing: SmoothingConfig | None = None
+                     ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    r"""Inputs ``z = (x_j)_{j ∈ deps(i)}`` and finite-difference targets of ``Δ_i`` per learned block ``i``.
 
-    Targets follow the paper's Section 5 (``method="euler"``) or the published
-    implementation (``method="rk4"``); see the module docstring.  A block whose
-    targets need sub-states that the plant does not expose is refused.
+    For each transition ``τ_k = (x_k, u_k, x_{k+1})`` of a trajectory, with its own step
+    ``dt_k = t_{k+1} − t_k`` (trajectories have their own time arrays, steps may differ), the targets
+    are the paper's Section 5 one-step finite difference (``method="euler"``)::
+
+        Δ_i(τ_k) = (x_{i,k+1} − x_{i,k}) / dt_k − f̄_i(x_{1,k} … x_{i+1,k})
+
+    or the published implementation's (``method="rk4"``), with an RK4 step of the nominal plant of
+    that transition's own ``dt_k``::
+
+        Δ_i(τ_k) = (x_{i,k+1} − [RK4_{dt_k} f̄(x_k, u_k)]_i) / dt_k
+
+    Both are differences of one sequence per trajectory, the state minus the integrated nominal
+    increments ``n_{i,k}`` (``dt_k f̄_i(x_k)``, or ``[RK4_{dt_k} f̄(x_k, u_k)]_i − x_{i,k}``)::
+
+        g_{i,0} = x_{i,0},   g_{i,k+1} = g_{i,k} + (x_{i,k+1} − x_{i,k}) − n_{i,k},
+        Δ_i(τ_k) = (g_{i,k+1} − g_{i,k}) / dt_k
+
+    **Smoothing** (``smoothing.method`` ``"savgol"`` or ``"spline"``) smooths ``g_i`` on each
+    trajectory's own times before the difference: ``Δ̃_i(τ_k) = (g̃_{i,k+1} − g̃_{i,k}) / dt_k``.  Along
+    the plant, ``ġ_i ≈ Δ_i(x_1 … x_i)(t)`` is continuous (Definition 1: ``Δ_i`` reads states only),
+    while ``ẋ_i`` itself jumps wherever the held input jumps (``f̄_i`` reads ``x_{i+1}``, for the
+    quadrotor the thrust ``F``); so ``g_i`` can be smoothed where ``x_i`` could not.  Measurement
+    noise of standard deviation ``σ`` on ``x_i`` enters a plain target as about ``√2 σ / dt``; the
+    smoothed difference averages it over the window.  Noise on the states that ``f̄_i`` reads enters
+    ``n_{i,k}``, a random walk in ``g_i``, and is averaged the same way.  The network's inputs ``z``
+    and the arguments of ``f̄`` stay the measured states.  Without smoothing the targets are
+    computed directly by the formulas above.
+
+    A block whose targets need sub-states that the plant does not expose is refused; a trajectory
+    shorter than :func:`min_samples` or with a step ``dt_k ≤ 0`` is refused, naming its file, row and
+    column when it came from one (:class:`~flatres.errors.UsageError`).
     """
+    sm = smoothing if smoothing is not None else SmoothingConfig()
+    if method not in ("euler", "rk4"):
+        raise ValueError(f"unknown target method {method!r}; expected 'euler' or 'rk4'")
     q = system.observable_depth
     m = system.m
-    dt_all = np.diff(data.t)
-    if np.any(dt_all <= 0):
-        raise ValueError("dataset time grid is not increasing")
-    N, T = data.u.shape[:2]
-    obs = system.observe().map(N * T)
-    xk = data.x[:, :-1].reshape(N * T, -1)
-    xk1 = data.x[:, 1:].reshape(N * T, -1)
-    uk = data.u.reshape(N * T, -1)
-    dt = np.tile(dt_all, N)[:, None]
-    Ok = np.asarray(obs(xk.T, uk.T)).T
-    Ok1 = np.asarray(obs(xk1.T, uk.T)).T
-    if method == "rk4":
-        if not np.allclose(dt_all, dt_all[0]):
-            raise ValueError("targets='rk4' needs a uniform time grid")
-        step = rk4_step(system.plant_dynamics(None), float(dt_all[0])).map(N * T)
-        pred = np.asarray(step(xk.T, uk.T)).T
-        Opred = np.asarray(obs(pred.T, uk.T)).T
-    elif method != "euler":
-        raise ValueError(f"unknown target method {method!r}; expected 'euler' or 'rk4'")
-    out = {}
-    for i, deps in structure.blocks.items():
+    need_rows = min_samples(method=method, smoothing=sm)
+    trajs = data.trajectories
+    for tr in trajs:
+        if tr.n_samples < need_rows:
+            how = "" if sm.method == "none" else f" with {sm.method} smoothing (window {sm.window})"
+            raise UsageError(f"{tr.where(0, 'trajectory')}: trajectory {tr.name!r} has {tr.n_samples} sample(s); "
+                             f"the {method} targets{how} need at least {need_rows}")
+        d = tr.dt
+        bad = np.flatnonzero(~(d > 0))
+        if bad.size:
+            k = int(bad[0]) + 1
+            raise UsageError(f"{tr.where(k, 't')}: t = {float(tr.t[k])!r} does not increase from "
+                             f"t = {float(tr.t[k - 1])!r}; t must increase within a trajectory")
+    for i in structure.blocks:
         need = i + 1 if method == "euler" else i
         if need > q:
             raise ValueError(
                 f"system {system.name}: residual block {i} cannot be learned from plant data: its targets need "
                 f"x_{need}, but the plant exposes only x_1 … x_{q}"
             )
+    xk, uk, xk1, dt_flat = data.transitions()
+    M = xk.shape[0]
+    obs = system.observe().map(M)
+    dt = dt_flat[:, None]
+    Ok = np.asarray(obs(xk.T, uk.T)).T
+    Ok1 = np.asarray(obs(xk1.T, uk.T)).T
+    if method == "rk4":
+        f = system.plant_dynamics(None)
+        if np.all(np.abs(dt_flat - dt_flat[0]) <= 1e-9 * dt_flat[0]):  # one step for all: a constant RK4 step
+            pred = np.asarray(rk4_step(f, float(dt_flat[0])).map(M)(xk.T, uk.T)).T
+        else:
+            pred = np.asarray(rk4_step_dt(f).map(M)(xk.T, uk.T, dt_flat[None, :])).T
+        Opred = np.asarray(obs(pred.T, uk.T)).T
+    ends = np.cumsum([tr.n_samples - 1 for tr in trajs])
+    out = {}
+    for i, deps in structure.blocks.items():
         sl = slice((i - 1) * m, i * m)
         if method == "euler":
             xs, _ = system.symbols()
             fi = ca.Function("fi", [ca.vertcat(*xs[: i + 1])], [system.f_bar[i - 1](xs[: i + 1])])
-            fbar = np.asarray(fi.map(N * T)(Ok[:, : (i + 1) * m].T)).T
-            target = (Ok1[:, sl] - Ok[:, sl]) / dt - fbar
+            fbar = np.asarray(fi.map(M)(Ok[:, : (i + 1) * m].T)).T
+        if sm.method == "none":
+            if method == "euler":
+                target = (Ok1[:, sl] - Ok[:, sl]) / dt - fbar
+            else:
+                target = (Ok1[:, sl] - Opred[:, sl]) / dt
         else:
-            target = (Ok1[:, sl] - Opred[:, sl]) / dt
+            nominal = dt * fbar if method == "euler" else Opred[:, sl] - Ok[:, sl]
+            steps = (Ok1[:, sl] - Ok[:, sl]) - nominal
+            target = np.empty_like(steps)
+            for tr, b in zip(trajs, ends):
+                a = b - (tr.n_samples - 1)
+                g = Ok[a, sl] + np.vstack([np.zeros((1, m)), np.cumsum(steps[a:b], axis=0)])
+                target[a:b] = np.diff(_smooth(tr.t, g, sm), axis=0) / dt[a:b]
         z = np.concatenate([Ok[:, (j - 1) * m : j * m] for j in deps], axis=1)
         out[i] = (z, target)
     return out
@@ -112,7 +185,7 @@ def train_residual(system: PureFeedbackSystem, data: Dataset, structure: Residua
     if progress is None:
         progress = sys.stderr.isatty()
     dtype = torch.float32 if config.dtype == "float32" else torch.float64
-    targets = residual_targets(system, data, structure, config.targets)
+    targets = residual_targets(system, data, structure, config.targets, config.smoothing)
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     res = residual_skeleton(system, structure, config)
@@ -165,7 +238,8 @@ def train_residual(system: PureFeedbackSystem, data: Dataset, structure: Residua
     res.module.eval()
     res.module.double()
     report = TrainReport(seed=seed, n_train=n_tr, n_val=n_val, epochs=config.epochs, train_loss=train_hist,
-                         val_loss=val_hist, wall_time_s=time.perf_counter() - t0, targets=config.targets)
+                         val_loss=val_hist, wall_time_s=time.perf_counter() - t0, targets=config.targets,
+                         smoothing=config.smoothing.method)
     return res, report
 
 
