@@ -273,34 +273,91 @@ def _prepare_out(path: str, what: str = "--out") -> Path:
         raise UsageError(str(e).replace("--out", what, 1)) from None
 
 
+def _estimate_files(paths: list[str]) -> float:
+    """Bytes of reading recorded data files: Python cells of a ``.csv`` (about 16 per byte of text), the
+    arrays of an ``.npz`` (their uncompressed size, twice)."""
+    import zipfile
+
+    total = 0.0
+    for p in paths:
+        f = Path(p)
+        if not f.is_file():
+            raise UsageError(f"--data {p}: no such file" if not f.exists() else f"--data {p}: not a regular file")
+        if f.suffix.lower() == ".npz":
+            try:
+                with zipfile.ZipFile(f) as z:
+                    total += 2.0 * sum(i.file_size for i in z.infolist())
+            except (zipfile.BadZipFile, OSError) as e:
+                raise UsageError(f"{p}: not a readable .npz file ({e})") from None
+        else:
+            total += 16.0 * f.stat().st_size
+    return total
+
+
+def _file_record(path: str, data) -> dict:
+    """Where a checkpoint's training data came from: path, SHA-256, trajectories and transitions."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return {"path": str(Path(path).resolve()), "sha256": h.hexdigest(), "trajectories": data.n_trajectories,
+            "transitions": data.n_transitions}
+
+
 def cmd_train(args) -> int:
-    """``flatres train``: sample plant data and fit Δ̂_Θ (Section 5, eq. loss-fn); writes a checkpoint."""
+    """``flatres train``: fit Δ̂_Θ (Section 5, eq. loss-fn) and write a checkpoint, on plant data sampled from
+    the simulated real system, or with ``--data FILE …`` on recorded files (no simulation happens)."""
     import torch
 
     from .admission import admit_model
+    from .data import Dataset
     from .experiments.reproduce import sample_data
-    from .train import save_checkpoint, train_residual
+    from .train import min_samples, save_checkpoint, train_residual
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
+    if args.smoothing is not None:
+        cfg = with_overrides(cfg, {"train.smoothing.method": args.smoothing})
     system = plugin.build(cfg)
     out = Path(args.out) if args.out else Path("results") / f"{system.name}-{cfg.name}-seed{args.seed}.pt"
     if out.is_dir():
         raise UsageError(f"--out {out} is a folder; give the checkpoint's file name")
+    if not args.gap_factor > 1:
+        raise UsageError(f"--gap-factor must be above 1 (a multiple of the median step), got {args.gap_factor:g}")
     _prepare_out(str(out.parent), "--out (its folder)")
-    _require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
-                    "steps)", _estimate_data(system, cfg), args, "use fewer --n-trajectories")
+    if args.data:
+        _require_budget(f"reading --data {' '.join(args.data)}", _estimate_files(args.data), args,
+                        "split the files")
+    else:
+        _require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
+                        "steps)", _estimate_data(system, cfg), args, "use fewer --n-trajectories")
     admit_model(plugin, cfg)
     if args.threads:
         torch.set_num_threads(args.threads)
-    data = sample_data(plugin, cfg, args.seed)
-    print(f"{system.name} ({cfg.name}): {data.n_transitions} transitions, {cfg.train.epochs} epochs, "
+    config = cfg.model_dump(mode="json")
+    if args.data:
+        parts = [Dataset.load(p, system, nonfinite=args.nonfinite, gap_factor=args.gap_factor,
+                              min_samples=min_samples(cfg.train)) for p in args.data]
+        data = Dataset.concatenate(parts)
+        config["data"] = {"recorded": [_file_record(p, d) for p, d in zip(args.data, parts)],
+                          "nonfinite": args.nonfinite, "gap_factor": args.gap_factor}
+        source = f"{data.n_trajectories} recorded trajectories from {', '.join(args.data)}"
+    else:
+        data = sample_data(plugin, cfg, args.seed)
+        source = f"{data.n_trajectories} simulated trajectories"
+    smoothing = cfg.train.smoothing.method
+    print(f"{system.name} ({cfg.name}): {data.n_transitions} transitions ({source}), targets {cfg.train.targets}"
+          + (f" smoothed ({smoothing})" if smoothing != "none" else "") + f", {cfg.train.epochs} epochs, "
           f"seed {args.seed}", file=sys.stderr)
     res, rep = train_residual(system, data, plugin.residual_structure(cfg), cfg.train, args.seed,
                               progress=None if not args.quiet else False)
-    save_checkpoint(out, res, system=system.name, config=cfg.model_dump(mode="json"), report=rep)
+    save_checkpoint(out, res, system=system.name, config=config, report=rep)
     print(json.dumps({"checkpoint": str(out), "wall_time_s": round(rep.wall_time_s, 2),
                       "train_loss": rep.train_loss[-1], "val_loss": rep.val_loss[-1],
-                      "n_train": rep.n_train, "n_val": rep.n_val}, indent=2))
+                      "n_train": rep.n_train, "n_val": rep.n_val,
+                      "data": list(args.data) if args.data else "simulated", "targets": rep.targets,
+                      "smoothing": rep.smoothing}, indent=2))
     return EXIT_OK
 
 
@@ -405,10 +462,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(fn=cmd_check)
 
-    p = sub.add_parser("train", help="sample data and train one residual model", parents=[common])
+    p = sub.add_parser("train", help="train one residual model, on sampled plant data or on recorded files (--data)",
+                       parents=[common])
     p.add_argument("system")
     _add_overrides(p)
-    p.add_argument("--seed", type=_count(0), default=0, help="seed of the data and the training (default: %(default)s)")
+    p.add_argument("--data", action="append", metavar="FILE",
+                   help="train on recorded plant data instead of simulating: a .csv or .npz file in long format "
+                        "(columns trajectory, t, the plant's state and input names; repeatable, the files are "
+                        "joined; default: none, sample the configuration's protocol)")
+    p.add_argument("--nonfinite", choices=["refuse", "drop"], default="refuse",
+                   help="--data rows with NaN, inf or empty cells: refuse the file, or drop the rows and split "
+                        "their trajectories there (default: %(default)s)")
+    p.add_argument("--gap-factor", type=_positive_float, default=5.0, metavar="K",
+                   help="--data: a step longer than K times the file's median step splits its trajectory "
+                        "(default: %(default)s)")
+    p.add_argument("--smoothing", choices=["none", "savgol", "spline"], default=None,
+                   help="smooth before differentiating the residual targets, for noisy recorded data: Savitzky-Golay "
+                        "or a smoothing spline; an alias of --set train.smoothing.method=… (default: the "
+                        "configuration's)")
+    p.add_argument("--seed", type=_count(0), default=0,
+                   help="seed of the training, and of the sampled data without --data (default: %(default)s)")
     p.add_argument("--out", default=None, help="checkpoint path (default results/SYSTEM-CONFIG-seedS.pt)")
     p.add_argument("--threads", type=_count(1), default=None, help="torch threads (default: torch's)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

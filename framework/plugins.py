@@ -14,6 +14,7 @@ from functools import lru_cache
 import pluggy
 
 from .config import ExperimentConfig, ReferenceConfig
+from .errors import UsageError
 from .reference import Reference, circle, lemniscate, polynomial
 from .residual import LowerTriangularResidual, ResidualStructure
 from .system import PureFeedbackSystem
@@ -24,12 +25,20 @@ hookimpl = pluggy.HookimplMarker(PROJECT)
 
 
 class SystemPlugin:
-    """What a system plugin supplies (DESIGN.md §4); subclass and override.
+    """What a system plugin supplies; subclass and override.
 
     ``build`` returns the nominal pure-feedback model (Assumption 1) with its
-    inverse maps (Assumption 3) and plant view; ``true_residual`` the residual
-    used to simulate the real system; ``configs`` the named experiment
-    configurations, ``default_config`` the name used when none is given.
+    inverse maps (Assumption 3) and plant view; ``configs`` the named experiment
+    configurations, ``default_config`` the name used when none is given; ``check_region``
+    the box where Assumptions 2 and 3 should hold.
+
+    The real system is optional: ``true_residual`` (the residual Δ of eq. ``residual-defn``) and
+    ``true_plant`` (the real plant, by default ``f̄ + Δ`` through the plant view) raise
+    ``NotImplementedError`` when the plugin has none.  Without them a plugin still checks
+    (``flatres check``) and learns from recorded data (``flatres train SYSTEM --data FILE``); what
+    simulates the real system (sampled data, the open and closed loops) needs ``true_plant`` or
+    ``true_residual`` and says so (:func:`real_plant`); the ``true`` rows of the experiments need
+    ``true_residual`` and are left out without it.
     """
 
     name: str = ""
@@ -37,7 +46,7 @@ class SystemPlugin:
     default_config: str = "default"
 
     def configs(self) -> dict[str, ExperimentConfig]:
-        """The named experiment configurations of this system (DESIGN.md §5)."""
+        """The named experiment configurations of this system."""
         raise NotImplementedError
 
     def build(self, config: ExperimentConfig) -> PureFeedbackSystem:
@@ -45,14 +54,19 @@ class SystemPlugin:
         raise NotImplementedError
 
     def true_residual(self, config: ExperimentConfig) -> LowerTriangularResidual:
-        """The residual Δ of the real system (eq. residual-defn), lower-triangular (Definition 1)."""
+        """The residual Δ of the real system (eq. residual-defn), lower-triangular (Definition 1).
+
+        Optional: the default raises ``NotImplementedError``, which means "no true residual" (a system
+        known only from recorded data, or one whose real plant is given by :meth:`true_plant` alone).
+        """
         raise NotImplementedError
 
     def true_plant(self, config: ExperimentConfig):
         """The real system simulated in experiments: ``ẋ_p = f_p(x_p, u_p)`` as a CasADi Function.
 
-        Default: the plant view of ``f̄ + Δ`` with :meth:`true_residual`.  A plugin whose real system
-        is simulated by another engine (Pinocchio for the arm) returns that Function instead.
+        Default: the plant view of ``f̄ + Δ`` with :meth:`true_residual` (``NotImplementedError`` when
+        there is none).  A plugin whose real system is simulated by another engine (Pinocchio for the
+        arm) returns that Function instead, with or without a :meth:`true_residual`.
         """
         return self.build(config).plant_dynamics(self.true_residual(config))
 
@@ -89,6 +103,31 @@ class SystemPlugin:
     def references(self, config: ExperimentConfig) -> list[Reference]:
         """The configuration's reference trajectories y_ref(t) (Section 6)."""
         return [self.reference(rc, config) for rc in config.references]
+
+
+def true_residual_or_none(plugin: SystemPlugin, config: ExperimentConfig) -> LowerTriangularResidual | None:
+    """The plugin's true residual Δ (eq. residual-defn), or ``None`` when it gives none."""
+    try:
+        return plugin.true_residual(config)
+    except NotImplementedError:
+        return None
+
+
+def real_plant(plugin: SystemPlugin, config: ExperimentConfig, purpose: str):
+    """The real plant ``ẋ_p = f_p(x_p, u_p)`` that ``purpose`` simulates (:meth:`SystemPlugin.true_plant`).
+
+    A plugin that gives neither ``true_plant`` nor ``true_residual`` is refused with a
+    :class:`~flatres.errors.UsageError` that names ``purpose`` and what it needs.
+    """
+    try:
+        return plugin.true_plant(config)
+    except NotImplementedError:
+        raise UsageError(
+            f"system {plugin.name}: {purpose} simulates the real system, which needs the plugin to give "
+            "`true_plant` (the real plant ẋ_p = f_p(x_p, u_p) as a CasADi Function) or `true_residual` (the "
+            "residual Δ of the real system, from which the plant f̄ + Δ is built); it gives neither. "
+            f"A model can still be learned from recorded data: flatres train {plugin.name} --data FILE"
+        ) from None
 
 
 class FlatresSpec:

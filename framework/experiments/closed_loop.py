@@ -33,7 +33,7 @@ from ..control.linear import ChainDesign
 from ..control.nmpc import NMPC
 from ..errors import NonFiniteError
 from ..flatmap import compose
-from ..plugins import get_system
+from ..plugins import get_system, real_plant, true_residual_or_none
 from ..reference import Reference
 from ..residual import LowerTriangularResidual
 from ..simulate import rk4_step
@@ -240,8 +240,8 @@ def _seed_job(args):
     config = ExperimentConfig.model_validate_json(config_json)
     plugin = get_system(system_name)
     system = plugin.build(config)
-    true = plugin.true_residual(config)
-    plant = plugin.true_plant(config)
+    plant = real_plant(plugin, config, "the closed-loop experiment")
+    true = true_residual_or_none(plugin, config)  # without it, no rows with the true model
     cl = config.closed_loop
     res, _, _ = trained_model(system_name, config, seed, Path(models_dir) if models_dir else None)
     fm = compose(system, res)
@@ -254,8 +254,9 @@ def _seed_job(args):
         cell["flat-nominal"], _ = run_flat(system, None, true, ref, cl, x0, seed, plant=plant)
         if run_nmpc_too:
             cell["nmpc"] = run_nmpc(system, res, true, ref, cl, x0, u0, seed, plant=plant)
-            cell["true:nmpc"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed, plant=plant)
-            cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed, plant=plant)
+            if true is not None:
+                cell["true:nmpc"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed, plant=plant)
+                cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed, plant=plant)
         out[ref.name] = {k: (v.error, v.path.tolist() if seed == 0 else None, v.times_ns.tolist(), v.saturations,
                              v.solver_failures, v.backend, v.nonfinite_events) for k, v in cell.items()}
         out[ref.name]["backend"] = backend

@@ -28,7 +28,7 @@ from ..config import ExperimentConfig
 from ..errors import CheckpointError
 from ..files import write_atomic
 from ..flatmap import compose
-from ..plugins import get_system
+from ..plugins import get_system, real_plant, true_residual_or_none
 from ..simulate import sample_dataset
 from ..train import architecture_difference, load_checkpoint, residual_skeleton, save_checkpoint, train_residual
 from .open_loop import evaluate_open_loop
@@ -66,16 +66,20 @@ class OpenLoopResults(BaseModel):
 
 
 def sample_data(plugin, config: ExperimentConfig, seed: int):
-    """Plant data of the configuration's sampling protocol with ``seed`` (true residual in the plant)."""
+    """Plant data of the configuration's sampling protocol with ``seed``, simulated on the real plant
+    (:func:`~flatres.plugins.real_plant`: the plugin's ``true_plant``, by default ``f̄ + Δ`` with its true
+    residual); a :class:`~flatres.simulate.Dataset` whose columns carry the plant's names and units."""
     system = plugin.build(config)
     d = config.data
-    return sample_dataset(
-        plugin.true_plant(config),
+    plant = real_plant(plugin, config, "sampling training data")
+    data = sample_dataset(
+        plant,
         n_trajectories=d.n_trajectories, n_steps=d.n_steps, dt=d.dt,
         x0_low=np.array(d.x0_low), x0_high=np.array(d.x0_high),
         u_low=np.array(d.u_low), u_high=np.array(d.u_high), seed=seed,
         u_clip=system.plant_input_bounds,
     )
+    return data.label(system.plant_state_names, system.plant_input_names, system.units)
 
 
 def _training_key(cfg: dict) -> dict:
@@ -163,8 +167,8 @@ def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, li
     system = plugin.build(config)
     res, t_train, _ = trained_model(system_name, config, seed, Path(models_dir) if models_dir else None)
     fm = compose(system, res)
-    true = plugin.true_residual(config)
-    plant = plugin.true_plant(config)
+    true = true_residual_or_none(plugin, config)
+    plant = real_plant(plugin, config, "the open-loop experiment")
     errs, sats, paths = {}, {}, {}
     for ref in plugin.references(config):
         r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt, plant=plant)
@@ -210,12 +214,15 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
         admit_experiment(plugin, config, allow_infeasible=allow_infeasible,
                          warn=lambda msg: print(msg, file=sys.stderr))
     system = plugin.build(config)
-    true = plugin.true_residual(config)
-    plant = plugin.true_plant(config)
+    plant = real_plant(plugin, config, "the open-loop experiment")
+    true = true_residual_or_none(plugin, config)
+    if true is None:
+        print(f"flatres: system {system.name} gives no true_residual: the open loop's 'true' rows (the flat map "
+              "of f̄ + Δ) are left out", file=sys.stderr)
     refs = plugin.references(config)
     rows: list[OpenLoopRow] = []
     paths: dict[tuple[str, str], np.ndarray] = {}
-    for label, res in (("nominal", None), ("true", true)):
+    for label, res in (("nominal", None), ("true", true)) if true is not None else (("nominal", None),):
         fm = compose(system, res)
         for ref in refs:
             r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt, plant=plant)
