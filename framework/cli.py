@@ -332,13 +332,13 @@ def cmd_train(args) -> int:
     else:
         _require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
                         "steps)", _estimate_data(system, cfg), args, "use fewer --n-trajectories")
+    parts = [Dataset.load(p, system, nonfinite=args.nonfinite, gap_factor=args.gap_factor,
+                          min_samples=min_samples(cfg.train)) for p in args.data or []]
     admit_model(plugin, cfg)
     if args.threads:
         torch.set_num_threads(args.threads)
     config = cfg.model_dump(mode="json")
     if args.data:
-        parts = [Dataset.load(p, system, nonfinite=args.nonfinite, gap_factor=args.gap_factor,
-                              min_samples=min_samples(cfg.train)) for p in args.data]
         data = Dataset.concatenate(parts)
         config["data"] = {"recorded": [_file_record(p, d) for p, d in zip(args.data, parts)],
                           "nonfinite": args.nonfinite, "gap_factor": args.gap_factor}

@@ -444,7 +444,7 @@ def _err(file, row, column, what: str) -> UsageError:
 
 
 def _suggest(name: str, expected: Sequence[str]) -> str:
-    close = difflib.get_close_matches(name, expected, n=1)
+    close = difflib.get_close_matches(name, expected, n=1, cutoff=0.5)
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
@@ -566,12 +566,17 @@ def _read_csv(path: Path, expected: list[str], plugin_units: dict[str, str]) -> 
 
 
 def _read_npz(path: Path, expected: list[str], plugin_units: dict[str, str]) -> _Table:
+    import zipfile
+
     file = str(path)
+    if not zipfile.is_zipfile(path):
+        raise UsageError(f"{file}: not a readable .npz file (not a zip archive of arrays)")
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-    except ValueError as e:
-        raise UsageError(f"{file}: not a plain .npz of arrays ({e}); flatres never unpickles data files") from None
+    except ValueError:
+        raise UsageError(f"{file}: an array holds Python objects (pickled data), which flatres never unpickles; "
+                         "store numbers and text only") from None
     except (OSError, EOFError) as e:
         raise UsageError(f"{file}: not a readable .npz file ({e})") from None
     except Exception as e:  # noqa: BLE001 - zipfile.BadZipFile and friends: a damaged or foreign file
