@@ -25,6 +25,7 @@ nav:
       - flatres.regularity: api/regularity.md
       - flatres.reference: api/reference.md
       - flatres.simulate: api/simulate.md
+      - flatres.data: api/data.md
       - flatres.train: api/train.md
       - flatres.plugins: api/plugins.md
       - flatres.config: api/config.md

@@ -75,21 +75,21 @@ def _smooth(t: np.ndarray, g: np.ndarray, sm: SmoothingConfig) -> np.ndarray:
 def residual_targets(system: PureFeedbackSystem, data: Dataset, structure: ResidualStructure,
                      method: str = "euler", smoothing: SmoothingConfig | None = None
                      ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    r"""Inputs ``z = (x_j)_{j ∈ deps(i)}`` and finite-difference targets of ``Δ_i`` per learned block ``i``.
+    """Inputs ``z = (x_j)_{j ∈ deps(i)}`` and finite-difference targets of ``Δ_i`` per learned block ``i``.
 
     For each transition ``τ_k = (x_k, u_k, x_{k+1})`` of a trajectory, with its own step
     ``dt_k = t_{k+1} − t_k`` (trajectories have their own time arrays, steps may differ), the targets
-    are the paper's Section 5 one-step finite difference (``method="euler"``)::
+    are the paper's Section 5 one-step finite difference (``method="euler"``):
 
         Δ_i(τ_k) = (x_{i,k+1} − x_{i,k}) / dt_k − f̄_i(x_{1,k} … x_{i+1,k})
 
     or the published implementation's (``method="rk4"``), with an RK4 step of the nominal plant of
-    that transition's own ``dt_k``::
+    that transition's own ``dt_k``:
 
         Δ_i(τ_k) = (x_{i,k+1} − [RK4_{dt_k} f̄(x_k, u_k)]_i) / dt_k
 
     Both are differences of one sequence per trajectory, the state minus the integrated nominal
-    increments ``n_{i,k}`` (``dt_k f̄_i(x_k)``, or ``[RK4_{dt_k} f̄(x_k, u_k)]_i − x_{i,k}``)::
+    increments ``n_{i,k}`` (``dt_k f̄_i(x_k)``, or ``[RK4_{dt_k} f̄(x_k, u_k)]_i − x_{i,k}``):
 
         g_{i,0} = x_{i,0},   g_{i,k+1} = g_{i,k} + (x_{i,k+1} − x_{i,k}) − n_{i,k},
         Δ_i(τ_k) = (g_{i,k+1} − g_{i,k}) / dt_k
