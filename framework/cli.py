@@ -323,6 +323,8 @@ def cmd_train(args) -> int:
     out = Path(args.out) if args.out else Path("results") / f"{system.name}-{cfg.name}-seed{args.seed}.pt"
     if out.is_dir():
         raise UsageError(f"--out {out} is a folder; give the checkpoint's file name")
+    if args.data and args.n_trajectories is not None:
+        raise UsageError("--n-trajectories sets the size of the simulated data; with --data nothing is simulated")
     if not args.gap_factor > 1:
         raise UsageError(f"--gap-factor must be above 1 (a multiple of the median step), got {args.gap_factor:g}")
     _prepare_out(str(out.parent), "--out (its folder)")

@@ -53,10 +53,9 @@ class TrainReport(BaseModel):
     smoothing: str = "none"
 
 
-def min_samples(config: TrainConfig | None = None, method: str | None = None,
-                smoothing: SmoothingConfig | None = None) -> int:
-    """The fewest samples a trajectory needs for the residual targets of ``config`` (or ``method`` and
-    ``smoothing``): 2 for the finite differences of Section 5 (one transition), ``window`` for
+def min_samples(config: TrainConfig | None = None, smoothing: SmoothingConfig | None = None) -> int:
+    """The fewest samples a trajectory needs for the residual targets of ``config`` (or of ``smoothing``):
+    2 for the finite differences of Section 5 (one transition, Euler or RK4), ``window`` for
     Savitzky–Golay smoothing, 5 for a smoothing spline."""
     sm = smoothing if smoothing is not None else (config.smoothing if config is not None else SmoothingConfig())
     if sm.method == "savgol":
@@ -114,7 +113,7 @@ def residual_targets(system: PureFeedbackSystem, data: Dataset, structure: Resid
         raise ValueError(f"unknown target method {method!r}; expected 'euler' or 'rk4'")
     q = system.observable_depth
     m = system.m
-    need_rows = min_samples(method=method, smoothing=sm)
+    need_rows = min_samples(smoothing=sm)
     trajs = data.trajectories
     for tr in trajs:
         if tr.n_samples < need_rows:
