@@ -20,7 +20,7 @@ from flatres.experiments.open_loop import evaluate_open_loop
 from flatres.experiments.reproduce import sample_data
 from flatres.files import default_file_mode
 from flatres.flatmap import compose
-from flatres.plugins import SystemPlugin, get_system, real_plant, registry
+from flatres.plugins import SystemPlugin, get_system, real_plant, register, unregister
 from flatres.residual import ResidualStructure
 from flatres.simulate import rk4_step_dt, sample_dataset
 from flatres.system import PureFeedbackSystem
@@ -429,11 +429,11 @@ class DintPlant(DintRecorded):
 
 
 @pytest.fixture
-def dint_plugins(monkeypatch):
-    reg = registry()
-    for p in (DintRecorded(), DintPlant()):
-        monkeypatch.setitem(reg, p.name, p)
-    return reg
+def dint_plugins():
+    plugins = {p.name: register(p, replace=True) for p in (DintRecorded(), DintPlant())}
+    yield plugins
+    for name in plugins:
+        unregister(name)
 
 
 def test_plugin_without_true_residual_learns_from_a_file_and_runs_the_closed_loop(dint_plugins, tmp_path, capsys):
