@@ -246,6 +246,23 @@ def test_a_clean_small_file_loads(quad, tmp_path):
     assert list(data.trajectories[1].rows) == [8, 9, 10]
 
 
+def test_smoothing_settings(tmp_path, capsys):
+    from pydantic import ValidationError
+
+    from flatres.config import TrainConfig
+
+    assert TrainConfig(smoothing="savgol").smoothing == SmoothingConfig(method="savgol")  # --set train.smoothing=…
+    with pytest.raises(ValidationError, match="window must be odd"):
+        SmoothingConfig(method="savgol", window=10)
+    with pytest.raises(ValidationError, match="order 5 must be below the window 5"):
+        SmoothingConfig(method="savgol", window=5, order=5)
+    path = _csv(tmp_path, _rows(4))
+    assert main(["train", "quad2d", "--data", path, "--n-trajectories", "5"]) == 2
+    assert "with --data nothing is simulated" in capsys.readouterr().err
+    assert main(["train", "quad2d", "--data", path, "--set", "train.smoothing.window=4"]) == 2
+    assert "train.smoothing" in capsys.readouterr().err
+
+
 BAD = {
     "non-increasing t": (lambda rows: rows[:2] + [rows[2].replace("0.0200", "0.0100")] + rows[3:], 6, "t",
                          "t = 0.01 does not increase from the previous row's t = 0.01 (row 5) within trajectory '0'"),
