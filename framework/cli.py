@@ -315,7 +315,9 @@ def cmd_train(args) -> int:
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
     if args.smoothing is not None:
-        cfg = with_overrides(cfg, {"train.smoothing.method": args.smoothing})
+        from .api import _apply
+
+        cfg = _apply(cfg, {"train.smoothing.method": args.smoothing})
     system = plugin.build(cfg)
     out = Path(args.out) if args.out else Path("results") / f"{system.name}-{cfg.name}-seed{args.seed}.pt"
     if out.is_dir():
