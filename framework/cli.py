@@ -356,6 +356,7 @@ def cmd_train(args) -> int:
     save_checkpoint(out, res, system=system.name, config=config, report=rep)
     print(json.dumps({"checkpoint": str(out), "wall_time_s": round(rep.wall_time_s, 2),
                       "train_loss": rep.train_loss[-1], "val_loss": rep.val_loss[-1],
+                      "objective": rep.objective[-1],
                       "n_train": rep.n_train, "n_val": rep.n_val,
                       "data": list(args.data) if args.data else "simulated", "targets": rep.targets,
                       "smoothing": rep.smoothing}, indent=2))
@@ -557,7 +558,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seed of the training, and of the sampled data without --data (default: %(default)s)")
     p.add_argument("--out", default=None, help="checkpoint path (default results/SYSTEM-CONFIG-seedS.pt)")
     p.add_argument("--threads", type=_count(1), default=None, help="torch threads (default: torch's)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or progress lines")
     p.set_defaults(fn=cmd_train)
 
     p = sub.add_parser("reproduce", help="reproduce the paper's experiment for a system", parents=[common])

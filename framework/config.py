@@ -338,3 +338,39 @@ def config_from_text(text: str, model_cls: type[BaseModel], source: str = "<text
     except (ValueError, tomllib.TOMLDecodeError) as e:
         raise ValueError(f"{source}: not valid TOML or JSON ({e})") from None
     return model_cls.model_validate(data)
+
+
+# --------------------------------------------------------------------------- comparability with a named protocol
+#: the parts of a configuration that make its results comparable with the figures of its named protocol
+PROTOCOL_KEYS = ("params", "residual", "data", "train", "open_loop", "closed_loop", "references")
+
+
+def _diff(a, b, path: str, out: list[str], limit: int) -> None:
+    if len(out) >= limit:
+        return
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b), key=str):
+            _diff(a.get(k), b.get(k), f"{path}.{k}" if path else str(k), out, limit)
+    elif isinstance(a, list) and isinstance(b, list) and len(a) == len(b) and any(
+            isinstance(x, (dict, list)) for x in a + b):
+        for i, (x, y) in enumerate(zip(a, b)):
+            _diff(x, y, f"{path}.{i}", out, limit)
+    elif a != b:
+        def short(v):
+            t = repr(v)
+            return t if len(t) <= 24 else t[:21] + "…"
+
+        out.append(f"{path} ({short(b)} → {short(a)})")
+
+
+def protocol_differences(config: BaseModel, protocol: BaseModel | None, limit: int = 8) -> list[str]:
+    """The settings (dotted keys, ``protocol value → this value``) in which ``config`` differs from the named
+    ``protocol`` it carries the figures of (its ``paper_figures``); ``["not a named configuration"]`` without one."""
+    if protocol is None:
+        return [f"configuration {getattr(config, 'name', '?')!r} is not one of the system's named configurations"]
+    a = config.model_dump(mode="json")
+    b = protocol.model_dump(mode="json")
+    out: list[str] = []
+    for key in PROTOCOL_KEYS:
+        _diff(a.get(key), b.get(key), key, out, limit)
+    return out

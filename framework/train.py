@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import math
 import pickle
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -22,13 +21,13 @@ import casadi as ca
 import numpy as np
 import torch
 from pydantic import BaseModel
-from tqdm.auto import tqdm
 
 from . import __version__
 from .config import SmoothingConfig, TrainConfig
 from .data import Dataset, local_polynomial, smoothing_spline
 from .errors import CheckpointError, UsageError
 from .files import atomic_file
+from .progress import Progress
 from .residual import NeuralResidual, ResidualStructure, periodic_inputs
 from .simulate import rk4_step, rk4_step_dt
 from .system import PureFeedbackSystem
@@ -39,7 +38,9 @@ CHECKPOINT_FORMAT = 2
 class TrainReport(BaseModel):
     """What a training run did: sizes, losses per epoch, wall time.
 
-    ``train_loss`` is the optimised (normalised) loss, ``val_loss`` the mean squared error in raw units.
+    ``train_loss`` and ``val_loss`` are the loss of eq. ``loss-fn`` in the same raw units (mean squared
+    residual error, summed over blocks) on the training and validation samples; ``objective`` is what
+    Adam minimised (per-output normalised unless ``TrainConfig.loss = "raw"``).
     """
 
     seed: int
@@ -48,6 +49,7 @@ class TrainReport(BaseModel):
     epochs: int
     train_loss: list[float]
     val_loss: list[float]
+    objective: list[float] = []
     wall_time_s: float
     targets: str
     smoothing: str = "none"
@@ -181,8 +183,6 @@ def train_residual(system: PureFeedbackSystem, data: Dataset, structure: Residua
     network is returned in float64 so its CasADi twin agrees to rounding.
     """
     t0 = time.perf_counter()
-    if progress is None:
-        progress = sys.stderr.isatty()
     dtype = torch.float32 if config.dtype == "float32" else torch.float64
     targets = residual_targets(system, data, structure, config.targets, config.smoothing)
     gen = torch.Generator().manual_seed(seed)
@@ -205,39 +205,44 @@ def train_residual(system: PureFeedbackSystem, data: Dataset, structure: Residua
     opt = torch.optim.Adam(res.module.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     n_tr = tr_idx.numel()
     n_batches = (n_tr + config.batch_size - 1) // config.batch_size
-    train_hist, val_hist = [], []
-    bar = tqdm(total=config.epochs * n_batches, desc=desc, unit="batch", disable=not progress, leave=False,
-               mininterval=0.5)
+    train_hist, val_hist, obj_hist = [], [], []
+    bar = Progress(config.epochs, desc, "epoch", Progress.mode_of(progress), leave=False)
     res.module.train()
     for _epoch in range(config.epochs):
         order = tr_idx[torch.randperm(n_tr, generator=gen)]
-        running = 0.0
+        running, running_raw = 0.0, 0.0
         for b in range(n_batches):
             idx = order[b * config.batch_size : (b + 1) * config.batch_size]
             opt.zero_grad(set_to_none=True)
             loss = 0.0
+            raw = 0.0
             for i, (zt, yt) in tensors.items():
                 scale = res.module[str(i)].out_std if config.loss == "normalised" else 1.0
-                loss = loss + torch.mean(((res.torch_block(i, zt[idx]) - yt[idx]) / scale) ** 2)
+                err = res.torch_block(i, zt[idx]) - yt[idx]
+                loss = loss + torch.mean((err / scale) ** 2)
+                raw += float(torch.mean(err.detach() ** 2))
             loss.backward()
             opt.step()
             running += float(loss.detach()) * idx.numel()
-            bar.update(1)
-        train_hist.append(running / n_tr)
-        with torch.no_grad():  # validation loss in raw units (eq. loss-fn, mean over samples)
+            running_raw += raw * idx.numel()
+        obj_hist.append(running / n_tr)
+        train_hist.append(running_raw / n_tr)
+        with torch.no_grad():  # validation loss in raw units (eq. loss-fn, mean over samples), as the train loss
             vl = sum(float(torch.mean((res.torch_block(i, zt[val_idx]) - yt[val_idx]) ** 2))
                      for i, (zt, yt) in tensors.items()) if n_val else float("nan")
         val_hist.append(vl)
         bar.set_postfix(train=f"{train_hist[-1]:.3g}", val=f"{vl:.3g}")
-        if not np.isfinite(train_hist[-1]):
+        bar.update(1)
+        if not np.isfinite(obj_hist[-1]):
             bar.close()
-            raise FloatingPointError(f"training diverged at epoch {_epoch + 1} (loss {train_hist[-1]}); "
+            raise FloatingPointError(f"training diverged at epoch {_epoch + 1} (loss {obj_hist[-1]}); "
                                      f"lower the learning rate (now {config.lr})")
     bar.close()
     res.module.eval()
     res.module.double()
     report = TrainReport(seed=seed, n_train=n_tr, n_val=n_val, epochs=config.epochs, train_loss=train_hist,
-                         val_loss=val_hist, wall_time_s=time.perf_counter() - t0, targets=config.targets,
+                         val_loss=val_hist, objective=obj_hist, wall_time_s=time.perf_counter() - t0,
+                         targets=config.targets,
                          smoothing=config.smoothing.method)
     return res, report
 

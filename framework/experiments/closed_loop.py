@@ -27,7 +27,7 @@ from pydantic import BaseModel
 from .. import __version__
 from ..admission import admit_experiment
 from ..angles import wrap
-from ..config import ClosedLoopConfig, ExperimentConfig
+from ..config import ClosedLoopConfig, ExperimentConfig, protocol_differences
 from ..control.flat import FlatnessController
 from ..control.linear import ChainDesign
 from ..control.nmpc import NMPC
@@ -230,6 +230,8 @@ class ClosedLoopResults(BaseModel):
     true_model_rows: list[ClosedLoopRow]
     command: str
     flatres_version: str = __version__
+    #: settings in which this run differs from its named protocol (then no paper figures are printed)
+    protocol_differences: list[str] = []
 
 
 def _seed_job(args):
@@ -287,8 +289,6 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
         raise ValueError(f"--seeds must be at least 1, got {seeds}")
     if not 0 <= nmpc_seeds <= seeds:
         raise ValueError(f"--nmpc-seeds must be between 0 and --seeds = {seeds}, got {nmpc_seeds}")
-    if progress is None:
-        progress = sys.stderr.isatty()
     plugin = get_system(system_name)
     if not admitted:
         admit_experiment(plugin, config, allow_infeasible=allow_infeasible,
@@ -321,7 +321,8 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
         system=system_name, config=config, seeds=list(range(seeds)), nmpc_seeds=list(range(nmpc_seeds)),
         flat_output=list(system.substate_names[0]),
         flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]],
-        rows=rows, true_model_rows=true_rows, command=command)
+        rows=rows, true_model_rows=true_rows, command=command,
+        protocol_differences=protocol_differences(config, plugin.configs().get(config.name)))
     from .report import closed_loop_figure, closed_loop_markdown
 
     out.mkdir(parents=True, exist_ok=True)

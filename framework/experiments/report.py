@@ -34,9 +34,11 @@ def open_loop_markdown(res: OpenLoopResults) -> str:
     ]
     figs = {}
     models = {r.model for r in res.rows}
-    for pf in [f for f in cfg.paper_figures if f.model in models]:
+    comparable = not res.protocol_differences
+    paper_figures = cfg.paper_figures if comparable else []
+    for pf in [f for f in paper_figures if f.model in models]:
         figs.setdefault((pf.reference, pf.model), []).append(pf)
-    sources = sorted({pf.source for pf in cfg.paper_figures if pf.model in models})
+    sources = sorted({pf.source for pf in paper_figures if pf.model in models})
     head = "| reference | model | flatres |" + "".join(f" {s} |" for s in sources)
     lines += [head, "|" + "---|" * (3 + len(sources))]
     for row in res.rows:
@@ -54,6 +56,7 @@ def open_loop_markdown(res: OpenLoopResults) -> str:
         lines.append(f"| {row.reference} | {row.model} | {ours} |" + "".join(f" {c} |" for c in cells))
     sat = sum(r.saturations for r in res.rows)
     t = np.array(res.train_time_s)
+    lines += _not_comparable(res)
     lines += [
         "",
         f"Input saturations during the open-loop rollouts: {sat}.",
@@ -77,6 +80,14 @@ def open_loop_markdown(res: OpenLoopResults) -> str:
     return "\n".join(lines)
 
 
+def _not_comparable(res) -> list[str]:
+    """A note where the run's settings differ from its named protocol (no paper figures are printed then)."""
+    if not res.protocol_differences or not res.config.paper_figures:
+        return []
+    return ["", f"Not comparable with the published figures of configuration `{res.config.name}`: this run differs "
+            f"from its protocol in {', '.join(res.protocol_differences)}, so no paper column is printed."]
+
+
 def _save(fig, path: Path, command: str) -> None:
     """Write a figure as PNG atomically, with the command that made it in its footer."""
     if command:
@@ -93,41 +104,64 @@ def _label(res: OpenLoopResults, i: int) -> str:
     return f"{res.flat_output[i]} ({unit})" if unit else res.flat_output[i]
 
 
+JOINT_COLOURS = plt.get_cmap("tab10").colors
+
+
+def _draw(ax, curves, res, dt: float) -> None:
+    """Draw flat-output paths: a planar flat output as a path in the plane (the paper's figures); otherwise each
+    component against time, one colour per component and one line style per curve, with units on the axis."""
+    planar = curves[0][1].shape[1] == 2
+    if planar:
+        for label, y, style in curves:
+            ax.plot(y[:, 0], y[:, 1], label=label, **style)
+        yr = curves[0][1]
+        ax.plot(yr[0, 0], yr[0, 1], "ko", ms=4)
+        ax.set_xlabel(_label(res, 0))
+        ax.set_ylabel(_label(res, 1))
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.legend(fontsize=8, loc="best")
+        return
+    n = curves[0][1].shape[1]
+    for _name, y, style in curves:
+        style = {k: v for k, v in style.items() if k != "color"}
+        t = dt * np.arange(y.shape[0])
+        for c in range(n):
+            ax.plot(t, y[:, c], color=JOINT_COLOURS[c % len(JOINT_COLOURS)], **style)
+    from matplotlib.lines import Line2D
+
+    styles = [Line2D([], [], color="0.3", **{k: v for k, v in st.items() if k != "color"}, label=lab)
+              for lab, _, st in curves]
+    joints = [Line2D([], [], color=JOINT_COLOURS[c % len(JOINT_COLOURS)], lw=2, label=_label(res, c))
+              for c in range(n)]
+    first = ax.legend(handles=styles, fontsize=7, loc="upper left")
+    ax.add_artist(first)
+    ax.legend(handles=joints, fontsize=7, loc="lower right", ncol=2 if n > 4 else 1)
+    ax.set_xlabel("t (s)")
+    units = {u for u in res.flat_output_units if u}
+    ax.set_ylabel(f"flat output ({', '.join(sorted(units))})" if units else "flat output")
+
+
 def open_loop_figure(res: OpenLoopResults, paths: dict, path: Path) -> None:
-    """Reference, nominal and learned open-loop paths per reference, like the paper's Figure 2."""
+    """Reference, nominal and learned open-loop paths per reference, like the paper's Figure 2; the learned path
+    drawn is one seed's (the seed with the median error), labelled with that seed and its own error."""
     refs = [r.reference for r in res.rows if r.model == "nominal"]
     fig, axes = plt.subplots(1, len(refs), figsize=(5.2 * len(refs), 4.8), squeeze=False)
     err = {(r.reference, r.model): r for r in res.rows}
     dt = res.config.open_loop.dt
     for ax, ref in zip(axes[0], refs):
         seed = int(paths[(ref, "learned-seed")][0])
+        lr = err[(ref, "learned")]
+        own = lr.errors[res.seeds.index(seed)]
         curves = [
             ("reference", paths[(ref, "reference")], dict(color="k", ls="--", lw=1.5)),
             (f"nominal (e = {_fmt(err[(ref, 'nominal')].error_mean)})", paths[(ref, "nominal")],
-             dict(color="tab:red", lw=1.4)),
-            (f"learned, seed {seed} (median e = {_fmt(float(np.median(err[(ref, 'learned')].errors)))})",
-             paths[(ref, "learned")], dict(color="tab:blue", lw=1.4)),
+             dict(color="tab:red", lw=1.4, ls=":")),
+            (f"learned, seed {seed} (e = {_fmt(own)}; median of {len(lr.errors)} seeds "
+             f"{_fmt(float(np.median(lr.errors)))})", paths[(ref, "learned")], dict(color="tab:blue", lw=1.4)),
         ]
-        planar = curves[0][1].shape[1] == 2
-        for label, y, style in curves:
-            if planar:  # the flat output is a point in the plane: draw the path, as the paper's Figure 2
-                ax.plot(y[:, 0], y[:, 1], label=label, **style)
-            else:  # otherwise each component against time
-                t = dt * np.arange(y.shape[0])
-                for c in range(y.shape[1]):
-                    ax.plot(t, y[:, c], label=label if c == 0 else None, alpha=1.0 - 0.5 * c / y.shape[1], **style)
+        _draw(ax, curves, res, dt)
         ax.set_title(f"{ref}")
-        if planar:
-            yr = curves[0][1]
-            ax.plot(yr[0, 0], yr[0, 1], "ko", ms=4)
-            ax.set_xlabel(_label(res, 0))
-            ax.set_ylabel(_label(res, 1))
-            ax.set_aspect("equal", adjustable="datalim")
-        else:
-            ax.set_xlabel("t (s)")
-            ax.set_ylabel(", ".join(res.flat_output))
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="best")
     fig.suptitle(f"Open-loop rollouts on the true {res.system} ({res.config.name})", fontsize=11)
     _save(fig, path, res.command)
 
@@ -139,7 +173,8 @@ def _us(x: float) -> str:
 def closed_loop_markdown(res) -> str:
     """Table 2 of the paper beside flatres' closed-loop figures, with timing and the configuration."""
     cfg, cl = res.config, res.config.closed_loop
-    figs = {(pf.reference, pf.model): pf for pf in cfg.paper_figures if pf.source == "paper, Table 2"}
+    paper_figures = cfg.paper_figures if not res.protocol_differences else []
+    figs = {(pf.reference, pf.model): pf for pf in paper_figures if pf.source == "paper, Table 2"}
     lines = [
         f"# Closed-loop tracking error, {res.system}, configuration `{cfg.name}`",
         "",
@@ -169,11 +204,12 @@ def closed_loop_markdown(res) -> str:
         tn = np.median([r.time_per_update_s.median for r in nmpc])
         lines.append(f"Median time per update: learned flatness controller {_us(tf)}, NMPC {_us(tn)}; "
                      f"ratio NMPC / flatness = {tn / tf:.0f}.")
-    timing = [pf for pf in cfg.paper_figures if pf.model.startswith("time:")]
+    timing = [pf for pf in paper_figures if pf.model.startswith("time:")]
     if timing:
         lines.append("For comparison: " + "; ".join(
             f"{pf.model[5:]} {_us(pf.mean)}" + (f" ± {_us(pf.std)}" if pf.std else "") + f" ({pf.source})"
             for pf in timing) + ".")
+    lines += _not_comparable(res)[1:]
     lines += [
         f"Flat controller backend: {flat[0].backend if flat else ''}. Rows `flat-true` and `nmpc-true` use the "
         "true residual in the controller's model.",
@@ -196,36 +232,40 @@ def closed_loop_markdown(res) -> str:
 
 
 def closed_loop_figure(res, paths: dict, path: Path) -> None:
-    """Tracked paths of seed 0 per reference and the compute time per update (log scale), like Figure 3."""
+    """Tracked paths of seed 0 per reference (like the paper's Figure 3), the tracking error over time of each
+    controller (log scale), and the compute time per update."""
     refs = sorted({r.reference for r in res.rows}, key=[r.reference for r in res.rows].index)
-    fig, axes = plt.subplots(1, len(refs) + 1, figsize=(5.0 * (len(refs) + 1), 4.6), squeeze=False)
+    n = len(refs)
+    fig, axes = plt.subplots(2, n + 1, figsize=(5.0 * (n + 1), 8.4), squeeze=False,
+                             gridspec_kw={"height_ratios": [1.4, 1.0]})
     colors = {"flat-nominal": "tab:red", "flat-learned": "tab:blue", "nmpc": "tab:green"}
+    styles = {"flat-nominal": ":", "flat-learned": "-", "nmpc": "-."}
     err = {(r.reference, r.controller): r for r in res.rows}
     dt = res.config.closed_loop.dt
-    for ax, ref in zip(axes[0], refs):
+    from ..angles import wrap
+
+    periods = np.array([0.0] * len(res.flat_output))
+    for ax, eax, ref in zip(axes[0], axes[1], refs):
         yr = paths[(ref, "reference")]
         curves = [("reference", yr, dict(color="k", ls="--", lw=1.5))]
         for c in ("flat-nominal", "flat-learned", "nmpc"):
             if (ref, c) in paths:
-                curves.append((f"{c} (e = {_fmt(err[(ref, c)].errors[0])})", paths[(ref, c)],
-                               dict(color=colors[c], lw=1.2)))
-        planar = yr.shape[1] == 2
-        for label, y, style in curves:
-            if planar:
-                ax.plot(y[:, 0], y[:, 1], label=label, **style)
-            else:
+                y = paths[(ref, c)]
+                curves.append((f"{c} (e = {_fmt(err[(ref, c)].errors[0])})", y,
+                               dict(color=colors[c], lw=1.2, ls=styles[c])))
                 t = dt * np.arange(y.shape[0])
-                for c in range(y.shape[1]):
-                    ax.plot(t, y[:, c], label=label if c == 0 else None, **style)
+                e = np.linalg.norm(wrap(y - yr[: y.shape[0]], periods), axis=1)
+                eax.semilogy(t[1:], np.maximum(e[1:], 1e-12), color=colors[c], lw=1.0, label=c)
+        _draw(ax, curves, res, dt)
         ax.set_title(f"{ref} (seed 0)")
-        if planar:
-            ax.set_xlabel(_label(res, 0))
-            ax.set_ylabel(_label(res, 1))
-            ax.set_aspect("equal", adjustable="datalim")
-        else:
-            ax.set_xlabel("t (s)")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="best")
+        units = {u for u in res.flat_output_units if u}
+        eax.set_xlabel("t (s)")
+        eax.set_ylabel(f"‖y − y_ref‖ ({', '.join(sorted(units))})" if units else "‖y − y_ref‖")
+        eax.set_title(f"{ref}: tracking error over time (seed 0)")
+        eax.grid(alpha=0.3, which="both")
+        eax.legend(fontsize=8)
+    axes[1][-1].axis("off")
     ax = axes[0][-1]
     names = [c for c in ("flat-nominal", "flat-learned", "nmpc") if any(r.controller == c for r in res.rows)]
     med = [np.median([r.time_per_update_s.median for r in res.rows if r.controller == c]) for c in names]
@@ -236,6 +276,7 @@ def closed_loop_figure(res, paths: dict, path: Path) -> None:
     for x, v, top in zip(xs, med, p95):
         ax.text(x, max(v, top) * 1.5, _us(v), ha="center", fontsize=8)
     ax.set_yscale("log")
+    ax.set_ylim(min(med) / 3, max(max(p95), max(med)) * 4)
     ax.set_xticks(xs, names)
     ax.set_ylabel("wall time per control update (s)")
     ax.set_title("compute time per update")

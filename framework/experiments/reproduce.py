@@ -20,15 +20,15 @@ from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel
-from tqdm.auto import tqdm
 
 from .. import __version__
 from ..admission import admit_experiment
-from ..config import ExperimentConfig
+from ..config import ExperimentConfig, protocol_differences
 from ..errors import CheckpointError
 from ..files import write_atomic
 from ..flatmap import compose
 from ..plugins import get_system, real_plant, true_residual_or_none
+from ..progress import Progress
 from ..simulate import sample_dataset
 from ..train import architecture_difference, load_checkpoint, residual_skeleton, save_checkpoint, train_residual
 from .open_loop import evaluate_open_loop
@@ -62,6 +62,8 @@ class OpenLoopResults(BaseModel):
     train_time_s: list[float]
     command: str
     flatres_version: str = __version__
+    #: settings in which this run differs from its named protocol (then no paper figures are printed)
+    protocol_differences: list[str] = []
     failures: list[str] = []
 
 
@@ -189,7 +191,7 @@ def run_seed_jobs(job, args: list, jobs: int, desc: str, progress: bool) -> list
     """Run ``job(a)`` for every per-seed argument tuple, in ``jobs`` spawned processes, with a progress bar;
     results sorted by seed (the first element each job returns)."""
     results = []
-    bar = tqdm(total=len(args), desc=desc, unit="seed", disable=not progress)
+    bar = Progress(len(args), desc, "seed", Progress.mode_of(progress))
     if jobs == 1:
         for a in args:
             results.append(job(a))
@@ -216,8 +218,6 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
     """
     if seeds < 1:
         raise ValueError(f"--seeds must be at least 1, got {seeds}")
-    if progress is None:
-        progress = sys.stderr.isatty()
     plugin = get_system(system_name)
     if not admitted:
         admit_experiment(plugin, config, allow_infeasible=allow_infeasible,
@@ -260,7 +260,8 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
     out_res = OpenLoopResults(system=system_name, config=config, seeds=list(range(seeds)),
                               flat_output=list(system.substate_names[0]),
                               flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]], rows=rows,
-                              train_time_s=[r[4] for r in results], command=command, failures=failures)
+                              train_time_s=[r[4] for r in results], command=command, failures=failures,
+                              protocol_differences=protocol_differences(config, plugin.configs().get(config.name)))
     from .report import open_loop_figure, open_loop_markdown
 
     out.mkdir(parents=True, exist_ok=True)
