@@ -310,6 +310,7 @@ def cmd_train(args) -> int:
 
     from .admission import admit_model
     from .data import Dataset
+    from .experiments.executor import job_threads
     from .experiments.reproduce import sample_data
     from .train import min_samples, save_checkpoint, train_residual
 
@@ -336,8 +337,7 @@ def cmd_train(args) -> int:
     parts = [Dataset.load(p, system, nonfinite=args.nonfinite, gap_factor=args.gap_factor,
                           min_samples=min_samples(cfg.train)) for p in args.data or []]
     admit_model(plugin, cfg)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    torch.set_num_threads(job_threads(args.threads))
     config = cfg.model_dump(mode="json")
     if args.data:
         data = Dataset.concatenate(parts)
@@ -405,7 +405,8 @@ def cmd_reproduce(args) -> int:
             print(f"flatres: moved {len(moved)} earlier result file(s) into {moved[0].parent} "
                   "(another run's, or about to be rewritten)", file=sys.stderr)
         if args.part in ("open-loop", "all"):
-            res = run_open_loop(plugin.name, cfg, args.seeds, out, jobs=args.jobs, command=command, admitted=True)
+            res = run_open_loop(plugin.name, cfg, args.seeds, out, jobs=args.jobs, command=command, admitted=True,
+                                threads=args.threads)
             print((out / "open_loop.md").read_text())
             print(f"wrote {out / 'open_loop.json'}, {out / 'open_loop.md'}, {out / 'open_loop.png'}")
             bad += [f"open loop {r.reference}/{r.model}" for r in res.rows if not np.isfinite(r.error_mean)]
@@ -415,7 +416,7 @@ def cmd_reproduce(args) -> int:
 
             nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
             res = run_closed_loop(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=args.jobs, command=command,
-                                  admitted=True)
+                                  admitted=True, threads=args.threads)
             print((out / "closed_loop.md").read_text())
             print(f"wrote {out / 'closed_loop.json'}, {out / 'closed_loop.md'}, {out / 'closed_loop.png'}")
             bad += [f"closed loop {r.reference}/{r.controller}" for r in res.rows if not np.isfinite(r.error_mean)]
@@ -557,7 +558,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_count(0), default=0,
                    help="seed of the training, and of the sampled data without --data (default: %(default)s)")
     p.add_argument("--out", default=None, help="checkpoint path (default results/SYSTEM-CONFIG-seedS.pt)")
-    p.add_argument("--threads", type=_count(1), default=None, help="torch threads (default: torch's)")
+    p.add_argument("--threads", type=_count(1), default=None,
+                   help="torch threads of the training (default: 1, the fastest on a shared machine; see "
+                        "benchmarks/threads.py)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or progress lines")
     p.set_defaults(fn=cmd_train)
 
@@ -573,6 +576,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder (created; locked while the run lasts)")
     p.add_argument("--jobs", type=_count(1), default=min(2, os.cpu_count() or 1),
                    help="seeds run in parallel processes (default: %(default)s)")
+    p.add_argument("--threads", type=_count(1), default=None,
+                   help="torch threads of each parallel job (default: 1)")
     p.add_argument("--allow-infeasible", action="store_true",
                    help="run references that fail their admission (singular, branch jump, input bounds) anyway")
     p.set_defaults(fn=cmd_reproduce)

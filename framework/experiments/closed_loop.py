@@ -13,7 +13,6 @@ the noisy input; a non-finite measurement, reference or input stops the run with
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -38,6 +37,7 @@ from ..reference import Reference
 from ..residual import LowerTriangularResidual
 from ..simulate import rk4_step
 from ..system import PureFeedbackSystem
+from .executor import job_threads
 from .reproduce import run_seed_jobs, trained_model, write_atomic
 
 CONTROLLERS = ("flat-nominal", "flat-learned", "nmpc")
@@ -279,7 +279,7 @@ def _row(ref: str, name: str, cells: list, backend: str) -> ClosedLoopRow:
 
 def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc_seeds: int, out: Path,
                     jobs: int = 1, command: str = "", progress: bool | None = None, allow_infeasible: bool = False,
-                    admitted: bool = False) -> ClosedLoopResults:
+                    admitted: bool = False, threads: int | None = None) -> ClosedLoopResults:
     """Closed-loop experiment over seeds ``0 … seeds−1`` (NMPC on the first ``nmpc_seeds``); writes
     ``closed_loop.json``, ``closed_loop.md`` and ``closed_loop.png`` into ``out``.  The model and the
     references are admitted first (:func:`flatres.admission.admit_experiment`) unless ``admitted``."""
@@ -297,7 +297,7 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
     refs = plugin.references(config)
     models_dir = out / "models"
     jobs = max(1, min(jobs, seeds))
-    threads = max(1, (os.cpu_count() or 1) // jobs)
+    threads = job_threads(threads)  # torch threads per job (--threads; default 1)
     args = [(system_name, config.model_dump_json(), s, s < nmpc_seeds, str(models_dir), threads)
             for s in range(seeds)]
     results = run_seed_jobs(_seed_job, args, jobs, f"{system_name} {config.name}: closed loop", progress)

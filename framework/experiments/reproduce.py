@@ -12,9 +12,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Literal
 
@@ -28,9 +26,9 @@ from ..errors import CheckpointError
 from ..files import write_atomic
 from ..flatmap import compose
 from ..plugins import get_system, real_plant, true_residual_or_none
-from ..progress import Progress
 from ..simulate import sample_dataset
 from ..train import architecture_difference, load_checkpoint, residual_skeleton, save_checkpoint, train_residual
+from .executor import Executor, LocalExecutor, job_threads
 from .open_loop import evaluate_open_loop
 
 MODELS = ("nominal", "true", "learned")
@@ -89,6 +87,43 @@ def _training_key(cfg: dict) -> dict:
     return {k: cfg.get(k) for k in ("system", "params", "residual", "data", "train")}
 
 
+#: a models folder holding this file names its checkpoints by the hash of their training key
+#: (``HASH-seedS.pt``, :func:`training_key_hash`) instead of by configuration name (``CONFIG-seedS.pt``)
+HASHED_MODELS_MARKER = ".flatres-models-by-training-key"
+
+
+def training_key_hash(config: ExperimentConfig | dict) -> str:
+    """The content address of the models a configuration trains: the first 16 hex digits of the SHA-256 of its
+    training key (system, params, residual, data, train; canonical JSON).  With the seed it names one model
+    ``Δ̂_Θ`` (Section 5): two configurations with the same hash train bit-identical models for a seed."""
+    import hashlib
+
+    cfg = config.model_dump(mode="json") if isinstance(config, ExperimentConfig) else config
+    text = json.dumps(_training_key(cfg), sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+def init_hashed_models(models_dir: str | Path) -> Path:
+    """Create ``models_dir`` (if needed) as a content-addressed model cache (:data:`HASHED_MODELS_MARKER`):
+    :func:`trained_model` then keeps the model of a configuration and seed in ``HASH-seedS.pt``."""
+    models_dir = Path(models_dir)
+    marker = models_dir / HASHED_MODELS_MARKER
+    if not marker.is_file():
+        write_atomic(marker, "flatres: the checkpoints in this folder are named HASH-seedS.pt, HASH the first 16 "
+                             "hex digits of the SHA-256 of their training settings (system, params, residual, "
+                             "data, train) as canonical JSON\n")
+    return models_dir
+
+
+def model_path(models_dir: str | Path, config: ExperimentConfig, seed: int) -> Path:
+    """Where :func:`trained_model` keeps the model of ``config`` and ``seed`` in ``models_dir``:
+    ``HASH-seedS.pt`` in a content-addressed folder (:func:`init_hashed_models`), else ``CONFIG-seedS.pt``."""
+    models_dir = Path(models_dir)
+    if (models_dir / HASHED_MODELS_MARKER).is_file():
+        return models_dir / f"{training_key_hash(config)}-seed{seed}.pt"
+    return models_dir / f"{config.name}-seed{seed}.pt"
+
+
 def _first_difference(a, b, where: str = "") -> str | None:
     """The first place (``data.n_trajectories``) where two JSON values differ, with both values."""
     if isinstance(a, dict) and isinstance(b, dict):
@@ -125,7 +160,9 @@ def _reuse_difference(res, meta: dict, system_name: str, cfg_dump: dict, expecte
 
 def trained_model(system_name: str, config: ExperimentConfig, seed: int, models_dir: Path | None,
                   progress: bool = False):
-    """Train the residual ``Δ̂_Θ`` of ``seed`` (Section 5), or reload ``models_dir/NAME-seedS.pt``.
+    """Train the residual ``Δ̂_Θ`` of ``seed`` (Section 5), or reload it from ``models_dir``: the file
+    ``NAME-seedS.pt``, or in a content-addressed folder (:func:`init_hashed_models`, the sweeps' cache)
+    ``HASH-seedS.pt`` with ``HASH`` = :func:`training_key_hash` of the configuration (:func:`model_path`).
 
     A checkpoint is reused only when its system, training settings (system, params, residual, data,
     train) and architecture (residual structure of Definition 1, hidden sizes, activation, periodic
@@ -138,7 +175,7 @@ def trained_model(system_name: str, config: ExperimentConfig, seed: int, models_
     cfg_dump = config.model_dump(mode="json")
     system = plugin.build(config)
     structure = plugin.residual_structure(config)
-    ckpt = models_dir / f"{config.name}-seed{seed}.pt" if models_dir is not None else None
+    ckpt = model_path(models_dir, config, seed) if models_dir is not None else None
     if ckpt is not None and (ckpt.exists() or ckpt.is_symlink()):
         try:
             res, meta = load_checkpoint(ckpt)
@@ -178,39 +215,26 @@ def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, li
     return seed, errs, sats, paths, t_train
 
 
-def _quiet_worker() -> None:
-    """Worker processes do not repeat the parent's plugin-loading warnings."""
-    import warnings
-
-    from ..plugins import FlatresPluginWarning
-
-    warnings.simplefilter("ignore", FlatresPluginWarning)
-
-
-def run_seed_jobs(job, args: list, jobs: int, desc: str, progress: bool) -> list:
-    """Run ``job(a)`` for every per-seed argument tuple, in ``jobs`` spawned processes, with a progress bar;
-    results sorted by seed (the first element each job returns)."""
-    results = []
-    bar = Progress(len(args), desc, "seed", Progress.mode_of(progress))
-    if jobs == 1:
-        for a in args:
-            results.append(job(a))
-            bar.update(1)
+def run_seed_jobs(job, args: list, jobs: int, desc: str, progress: bool | None,
+                  executor: Executor | None = None) -> list:
+    """Run ``job(a)`` for every per-seed argument tuple with a progress bar; results sorted by seed (the first
+    element each job returns).  The jobs run on ``executor`` (:mod:`flatres.experiments.executor`), by
+    default a :class:`~flatres.experiments.executor.LocalExecutor` of ``jobs`` spawned processes."""
+    if executor is None:
+        with LocalExecutor(max(1, jobs)) as ex:
+            results = ex.map(job, args, desc, "seed", progress)
     else:
-        import multiprocessing as mp
-
-        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"), initializer=_quiet_worker) as ex:
-            for r in ex.map(job, args):
-                results.append(r)
-                bar.update(1)
-    bar.close()
+        results = executor.map(job, args, desc, "seed", progress)
     return sorted(results, key=lambda r: r[0])
 
 
 def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: Path, jobs: int = 1,
                   command: str = "", progress: bool | None = None, allow_infeasible: bool = False,
-                  admitted: bool = False) -> OpenLoopResults:
+                  admitted: bool = False, threads: int | None = None) -> OpenLoopResults:
     """Run the open-loop experiment over seeds ``0 … seeds−1`` and write the results into ``out``.
+
+    ``jobs`` seeds run at once in spawned processes, each with ``threads`` torch threads (default
+    :data:`~flatres.experiments.executor.DEFAULT_THREADS`).
 
     Before any training, the model and every reference are admitted
     (:func:`flatres.admission.admit_experiment`; ``admitted=True`` when the caller already did).
@@ -241,7 +265,7 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
             paths[(ref.name, "reference")] = r.reference
     models_dir = out / "models"
     jobs = max(1, min(jobs, seeds))
-    threads = max(1, (os.cpu_count() or 1) // jobs)
+    threads = job_threads(threads)
     args = [(system_name, config.model_dump_json(), s, str(models_dir), threads) for s in range(seeds)]
     results = run_seed_jobs(_seed_job, args, jobs, f"{system_name} {config.name}: train + open loop", progress)
     for ref in refs:

@@ -1,0 +1,258 @@
+"""Where the per-seed jobs of the experiments run: local processes or a Ray cluster, behind one interface.
+
+The experiments of the paper (Section 6: Table 1 over seeds, Table 2 over seeds, and sweeps over
+settings × seeds) are made of independent tasks, each one a call ``job(args)`` of a module-level
+function with plain-data arguments (the configuration as JSON, the seed, a models folder, the torch
+thread count).  An :class:`Executor` runs a list of such calls and returns their results **in the
+order of the arguments**, whatever order they finished in, so that what is computed from them does
+not depend on where or when each task ran:
+
+* :class:`LocalExecutor` (``--executor local``, the default): ``jobs = 1`` runs in this process;
+  ``jobs > 1`` in that many *spawned* worker processes (:class:`concurrent.futures.ProcessPoolExecutor`).
+* :class:`RayExecutor` (``--executor ray``, the optional extra ``flatres[ray]``): the tasks of an
+  existing Ray cluster (``address``), or of a local Ray started with this machine's CPUs.  Each task
+  reserves as many Ray CPUs as it uses torch threads.
+
+Threads: every job sets its own torch thread count (``torch.set_num_threads``).  The default is
+:data:`DEFAULT_THREADS` = 1 per job: on a shared two-core machine a two-thread training of quad2d took
+458 s beside other work and a one-thread one 32 s (``benchmarks/threads.py`` measures it again).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from ..errors import UsageError
+from ..progress import Progress
+
+#: torch threads per job unless ``--threads`` says otherwise (module docstring)
+DEFAULT_THREADS = 1
+
+EXECUTORS = ("local", "ray")
+
+__all__ = ["DEFAULT_THREADS", "EXECUTORS", "Executor", "LocalExecutor", "RayExecutor", "make_executor",
+           "job_threads", "default_jobs"]
+
+
+def job_threads(threads: int | None = None) -> int:
+    """The torch threads of one job: ``threads`` when given (at least 1), else :data:`DEFAULT_THREADS`."""
+    if threads is None:
+        return DEFAULT_THREADS
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise UsageError(f"--threads must be a whole number >= 1, got {threads!r}")
+    return threads
+
+
+def default_jobs() -> int:
+    """Parallel local jobs when ``--jobs`` is not given: 2, or 1 on a one-core machine."""
+    return min(2, os.cpu_count() or 1)
+
+
+def _quiet_worker() -> None:
+    """Worker processes do not repeat the parent's plugin-loading warnings."""
+    import warnings
+
+    from ..plugins import FlatresPluginWarning
+
+    warnings.simplefilter("ignore", FlatresPluginWarning)
+
+
+def _in_process(job: Callable[[Any], Any], a: Any) -> Any:
+    """``job(a)`` in this process, leaving this process's torch thread count as it was."""
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        return job(a)
+    finally:
+        if torch.get_num_threads() != before:
+            torch.set_num_threads(before)
+
+
+class Executor:
+    """Runs ``job(a)`` for every ``a`` of a list and returns the results in the list's order.
+
+    ``name`` is ``"local"`` or ``"ray"``; ``workers`` how many tasks run at once (for the memory
+    estimate and the messages).  Use it as a context manager, or call :meth:`close`.
+    """
+
+    name = ""
+    workers = 1
+
+    def map(self, job: Callable[[Any], Any], args: Sequence[Any], desc: str = "", unit: str = "task",
+            progress: bool | str | None = None) -> list:
+        """The results ``[job(a) for a in args]``, computed by this executor, with a progress bar or lines
+        (:class:`~flatres.progress.Progress`); the first exception a task raises is raised here."""
+        raise NotImplementedError
+
+    def describe(self) -> str:
+        """One phrase naming where the tasks run, for messages and the results' JSON."""
+        return self.name
+
+    def close(self) -> None:
+        """Release the workers (processes, or this process's connection to Ray)."""
+
+    def __enter__(self) -> Executor:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class LocalExecutor(Executor):
+    """``jobs`` spawned worker processes on this machine (``jobs = 1``: this process, no workers).
+
+    A fresh pool is used for each :meth:`map`, so no worker keeps state (a compiled controller, a torch
+    thread setting) from one list of tasks to the next.
+    """
+
+    name = "local"
+
+    def __init__(self, jobs: int = 1):
+        if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+            raise UsageError(f"--jobs must be a whole number >= 1, got {jobs!r}")
+        self.workers = jobs
+
+    def describe(self) -> str:
+        return "this process" if self.workers == 1 else f"{self.workers} local processes"
+
+    def map(self, job, args, desc="", unit="task", progress=None) -> list:
+        args = list(args)
+        bar = Progress(len(args), desc, unit, Progress.mode_of(progress))
+        results: list = [None] * len(args)
+        try:
+            if self.workers == 1 or len(args) <= 1:
+                for i, a in enumerate(args):
+                    results[i] = _in_process(job, a)
+                    bar.update(1)
+                return results
+            import multiprocessing as mp
+            from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+
+            n = min(self.workers, len(args))
+            with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=_quiet_worker) as ex:
+                index = {ex.submit(job, a): i for i, a in enumerate(args)}
+                pending = set(index)
+                while pending:
+                    done, pending = wait(pending, return_when=FIRST_EXCEPTION)
+                    for f in done:
+                        if f.exception() is not None:
+                            for p in pending:
+                                p.cancel()
+                            raise f.exception()
+                        results[index[f]] = f.result()
+                        bar.update(1)
+            return results
+        finally:
+            bar.close()
+
+
+def _ray_task(job, a, quiet: bool = True):
+    """One task on a Ray worker: the job, with the plugin warnings silenced as in a local worker."""
+    if quiet:
+        _quiet_worker()
+    return job(a)
+
+
+class RayExecutor(Executor):
+    """The tasks of a Ray cluster: the one at ``address`` (``ray://HOST:PORT``, ``HOST:PORT`` or ``auto``), or,
+    without it, a local Ray started here with ``num_cpus`` CPUs (default: this machine's).
+
+    Each task reserves ``cpus_per_task`` Ray CPUs (the torch threads of the job).  A Ray that this
+    process had already connected to (``ray.is_initialized()``) is used as it is and left running; a
+    Ray that this executor started or connected to is shut down (or disconnected) by :meth:`close`.
+    A cluster's workers need flatres and its plugins installed (the same version as here); the
+    tasks read and write the models folder, so on several machines it must be a shared file system.
+    """
+
+    name = "ray"
+
+    def __init__(self, address: str | None = None, num_cpus: int | None = None, cpus_per_task: int = 1):
+        try:
+            import ray
+        except ImportError:
+            raise UsageError("--executor ray needs Ray, which is not installed: pip install 'flatres[ray]' "
+                             "(or pip install ray)") from None
+        if address is not None and num_cpus is not None:
+            raise UsageError("--address connects to an existing Ray cluster, whose CPUs are its own; give --jobs "
+                             "only for a local Ray")
+        if num_cpus is not None and (isinstance(num_cpus, bool) or not isinstance(num_cpus, int) or num_cpus < 1):
+            raise UsageError(f"--jobs must be a whole number >= 1, got {num_cpus!r}")
+        self._ray = ray
+        self.address = address
+        self.cpus_per_task = max(1, int(cpus_per_task))
+        self._owned = False
+        if not ray.is_initialized():
+            kwargs: dict[str, Any] = {"include_dashboard": False, "logging_level": "WARNING",
+                                      "configure_logging": True}
+            if address is not None:
+                kwargs["address"] = address
+            else:
+                kwargs["num_cpus"] = num_cpus or os.cpu_count() or 1
+            try:
+                ray.init(**kwargs)
+            except Exception as e:  # noqa: BLE001 - Ray raises many kinds; each becomes one line
+                where = f"the Ray cluster at {address}" if address else "a local Ray"
+                raise UsageError(f"--executor ray: could not start or reach {where} "
+                                 f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
+            self._owned = True
+        cpus = int(ray.cluster_resources().get("CPU", 0))
+        if cpus < self.cpus_per_task:
+            self.close()
+            raise UsageError(f"--threads {self.cpus_per_task}: each task would reserve {self.cpus_per_task} Ray CPUs, "
+                             f"and the Ray cluster has {cpus}")
+        self.workers = max(1, cpus // self.cpus_per_task)
+        self._remote = ray.remote(num_cpus=self.cpus_per_task)(_ray_task)
+
+    def describe(self) -> str:
+        where = f"the Ray cluster at {self.address}" if self.address else "a local Ray"
+        return f"{where} ({self.workers} tasks at once)"
+
+    def map(self, job, args, desc="", unit="task", progress=None) -> list:
+        ray = self._ray
+        args = list(args)
+        bar = Progress(len(args), desc, unit, Progress.mode_of(progress))
+        refs = [self._remote.remote(job, a) for a in args]
+        index = {r: i for i, r in enumerate(refs)}
+        results: list = [None] * len(args)
+        pending = list(refs)
+        try:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                for r in done:
+                    try:
+                        results[index[r]] = ray.get(r)
+                    except ray.exceptions.RayTaskError as e:
+                        for p in pending:
+                            ray.cancel(p)
+                        cause = getattr(e, "cause", None)
+                        if isinstance(cause, BaseException):
+                            raise cause from None
+                        raise
+                    bar.update(1)
+            return results
+        finally:
+            bar.close()
+
+    def close(self) -> None:
+        if self._owned and self._ray.is_initialized():
+            self._ray.shutdown()
+        self._owned = False
+
+
+def make_executor(kind: str = "local", *, jobs: int | None = None, address: str | None = None,
+                  threads: int | None = None) -> Executor:
+    """The executor ``kind`` (``"local"`` or ``"ray"``) for jobs of ``threads`` torch threads each.
+
+    ``local``: ``jobs`` processes (default :func:`default_jobs`); ``address`` is refused.  ``ray``: the
+    cluster at ``address``, or a local Ray with ``jobs`` CPUs (default: this machine's).
+    """
+    if kind == "local":
+        if address is not None:
+            raise UsageError("--address is the address of a Ray cluster; it needs --executor ray")
+        return LocalExecutor(default_jobs() if jobs is None else jobs)
+    if kind == "ray":
+        return RayExecutor(address=address, num_cpus=jobs, cpus_per_task=job_threads(threads))
+    raise UsageError(f"--executor must be one of {', '.join(EXECUTORS)}, got {kind!r}")
