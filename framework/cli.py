@@ -363,6 +363,20 @@ def cmd_train(args) -> int:
     return EXIT_OK
 
 
+def _check_steps(cfg, part: str, where: str = "") -> None:
+    """Refuse a reference whose duration is not a whole number of the open loop's (and, for the closed-loop part,
+    the control period's) steps; ``where`` starts the message (a sweep names its setting)."""
+    steps = {"open_loop.dt": cfg.open_loop.dt}
+    if part in ("closed-loop", "all"):
+        steps["closed_loop.dt"] = cfg.closed_loop.dt
+    for rc in cfg.references:
+        T = rc.duration if rc.duration is not None else rc.period
+        for key, dt in steps.items():
+            if abs(round(T / dt) * dt - T) > 1e-9 * max(1.0, T) or round(T / dt) < 1:
+                raise UsageError(f"{where}reference {rc.name}: duration {T:g} s is not a whole number of steps of "
+                                 f"{key} = {dt:g} s; choose a --duration that is")
+
+
 #: result families a part writes (``NAME.json``, ``NAME.md``, ``NAME.png``)
 PART_FILES = {"open-loop": ["open_loop"], "closed-loop": ["closed_loop"], "all": ["open_loop", "closed_loop"]}
 
@@ -379,15 +393,7 @@ def cmd_reproduce(args) -> int:
     if args.part in ("closed-loop", "all") and cfg.closed_loop is None:
         raise UsageError(f"configuration {cfg.name} of {plugin.name} has no closed_loop settings; "
                          "use --part open-loop")
-    steps = {"open_loop.dt": cfg.open_loop.dt}
-    if args.part in ("closed-loop", "all"):
-        steps["closed_loop.dt"] = cfg.closed_loop.dt
-    for rc in cfg.references:
-        T = rc.duration if rc.duration is not None else rc.period
-        for key, dt in steps.items():
-            if abs(round(T / dt) * dt - T) > 1e-9 * max(1.0, T) or round(T / dt) < 1:
-                raise UsageError(f"reference {rc.name}: duration {T:g} s is not a whole number of steps of "
-                                 f"{key} = {dt:g} s; choose a --duration that is")
+    _check_steps(cfg, args.part)
     system = plugin.build(cfg)
     _require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
                     "steps)", _estimate_data(system, cfg) * min(args.jobs, args.seeds), args,
@@ -422,6 +428,93 @@ def cmd_reproduce(args) -> int:
             bad += [f"closed loop {r.reference}/{r.controller}" for r in res.rows if not np.isfinite(r.error_mean)]
     if failures:
         raise AdmissionError("; ".join(failures))
+    if bad:
+        raise NonFiniteError(f"non-finite results in {', '.join(bad)}")
+    return EXIT_OK
+
+
+#: shorthand options and the dotted key each one sets (a --grid over the key refuses the option)
+_SHORTHAND_KEYS = {"n_trajectories": "data.n_trajectories", "epochs": "train.epochs", "targets": "train.targets",
+                   "loss": "train.loss", "urdf": "params.urdf"}
+
+
+def cmd_sweep(args) -> int:
+    """``flatres sweep``: the open-loop (Table 1) and closed-loop (Table 2) experiments over the product of a grid
+    of configuration overrides × seeds, on local processes or a Ray cluster; one table and a figure per key."""
+    import importlib.util
+
+    from .experiments.executor import default_jobs, make_executor
+    from .experiments.sweep import (
+        admit_settings,
+        grid_settings,
+        parse_grid,
+        retire_sweep,
+        run_sweep,
+        setting_configs,
+        setting_text,
+    )
+    from .files import RunLock
+
+    if args.executor == "ray" and importlib.util.find_spec("ray") is None:
+        raise UsageError("--executor ray needs Ray, which is not installed: pip install 'flatres[ray]' "
+                         "(or pip install ray)")
+    if args.address is not None and args.executor != "ray":
+        raise UsageError("--address is the address of a Ray cluster; it needs --executor ray")
+    if args.address is not None and args.jobs is not None:
+        raise UsageError("--address connects to an existing Ray cluster, whose CPUs are its own; give --jobs only "
+                         "for local processes or a local Ray")
+    grid = parse_grid(args.grid)
+    given = {item.partition("=")[0] for item in args.set or []}
+    for key in grid:
+        if key in given:
+            raise UsageError(f"--grid {key} and --set {key} both set {key}; give it in one place")
+        for opt, k in _SHORTHAND_KEYS.items():
+            if k == key and getattr(args, opt, None) is not None:
+                raise UsageError(f"--grid {key} and --{opt.replace('_', '-')} both set {key}; give it in one place")
+        if args.duration is not None and key.startswith("references.") and key.endswith(".duration"):
+            raise UsageError(f"--grid {key} and --duration both set {key}; give it in one place")
+    plugin, base = _system_and_config(args.system, args.config, args)
+    if args.nmpc_seeds is not None and args.nmpc_seeds > args.seeds:
+        raise UsageError(f"--nmpc-seeds must be between 0 and --seeds = {args.seeds}, got {args.nmpc_seeds}")
+    settings = grid_settings(grid)
+    configs = setting_configs(plugin, base, settings)
+    for st, c in zip(settings, configs):
+        if args.part in ("closed-loop", "all") and c.closed_loop is None:
+            raise UsageError(f"--grid setting {setting_text(st)}: configuration {c.name} of {plugin.name} has no "
+                             "closed_loop settings; use --part open-loop")
+        _check_steps(c, args.part, f"--grid setting {setting_text(st)}: ")
+    if args.executor == "local":
+        at_once = args.jobs or default_jobs()
+    else:
+        at_once = 1 if args.address else max(1, (args.jobs or os.cpu_count() or 1) // (args.threads or 1))
+    for st, c in zip(settings, configs):
+        system = plugin.build(c)
+        where = f" (--grid setting {setting_text(st)})" if len(settings) > 1 else ""
+        _require_budget(f"the data of {system.name} ({c.data.n_trajectories} trajectories of {c.data.n_steps} "
+                        f"steps){where}", _estimate_data(system, c) * at_once, args,
+                        "use fewer --n-trajectories or --jobs")
+        _require_budget(f"the reference evaluations{where}", _estimate_references(system, c) * at_once, args,
+                        "use a shorter --duration")
+    out = _prepare_out(args.out)
+    command = "flatres " + " ".join(shlex.quote(a) for a in (argv_for_record or sys.argv[1:]))
+    admit_settings(plugin, settings, configs, args.allow_infeasible)
+    with RunLock(out, command):
+        moved = retire_sweep(out, base.model_dump_json())
+        if moved:
+            print(f"flatres: moved {len(moved)} earlier result file(s) into {moved[0].parent} "
+                  "(another run's, or about to be rewritten)", file=sys.stderr)
+        with make_executor(args.executor, jobs=args.jobs, address=args.address, threads=args.threads) as ex:
+            res = run_sweep(plugin.name, base, grid, args.seeds, out, part=args.part, nmpc_seeds=args.nmpc_seeds,
+                            executor=ex, threads=args.threads, command=command, admitted=True)
+    from .experiments.sweep import figure_name
+
+    print((out / "sweep.md").read_text())
+    print(f"wrote {out / 'sweep.json'}, {out / 'sweep.md'}, "
+          + ", ".join(str(out / figure_name(k)) for k in res.grid))
+    bad = [f"{setting_text(r.setting)} {r.part} {r.reference}/{r.name}" for r in res.rows
+           if not np.isfinite(r.error_mean)]
+    if res.failures:
+        raise AdmissionError("; ".join(res.failures))
     if bad:
         raise NonFiniteError(f"non-finite results in {', '.join(bad)}")
     return EXIT_OK
@@ -581,6 +674,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-infeasible", action="store_true",
                    help="run references that fail their admission (singular, branch jump, input bounds) anyway")
     p.set_defaults(fn=cmd_reproduce)
+
+    p = sub.add_parser("sweep", help="the experiments over a grid of settings × seeds, on local processes or Ray",
+                       parents=[common])
+    p.add_argument("system")
+    p.add_argument("--grid", action="append", required=True, metavar="KEY=V1,V2,…",
+                   help="sweep one setting by its dotted key (as --set) over the values, e.g. "
+                        "--grid train.epochs=5,10,20 or --grid train.hidden=[16],[32,32] (repeatable: the product "
+                        "of the grids is run)")
+    p.add_argument("--part", choices=["open-loop", "closed-loop", "all"], required=True,
+                   help="open-loop (Table 1), closed-loop (Table 2) or both, for every setting")
+    p.add_argument("--seeds", type=_count(1), required=True, help="train and evaluate seeds 0 … N-1 per setting")
+    p.add_argument("--nmpc-seeds", type=_count(0), default=None,
+                   help="closed loop: run the NMPC baseline on the first K seeds only (default: all)")
+    _add_overrides(p)
+    p.add_argument("--out", required=True,
+                   help="output folder (created; locked while the run lasts; its models/ and tasks/ are reused)")
+    p.add_argument("--executor", choices=["local", "ray"], default="local",
+                   help="where the tasks run: local processes, or Ray (pip install 'flatres[ray]') (default: "
+                        "%(default)s)")
+    p.add_argument("--address", default=None,
+                   help="--executor ray: the address of an existing Ray cluster (default: start a local Ray with "
+                        "this machine's CPUs)")
+    p.add_argument("--jobs", type=_count(1), default=None,
+                   help="tasks at once: local processes (default: 2, or 1 on a one-core machine), or the CPUs of a "
+                        "local Ray (default: this machine's)")
+    p.add_argument("--threads", type=_count(1), default=None, help="torch threads of each task (default: 1)")
+    p.add_argument("--allow-infeasible", action="store_true",
+                   help="run references that fail their admission (singular, branch jump, input bounds) anyway")
+    p.set_defaults(fn=cmd_sweep)
 
     p = sub.add_parser("export", help="the flatness controller with a trained model as standalone C (one .c file, "
                                       "a header, a harness and a Makefile)", parents=[common])
