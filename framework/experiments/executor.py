@@ -104,8 +104,9 @@ class Executor:
 class LocalExecutor(Executor):
     """``jobs`` spawned worker processes on this machine (``jobs = 1``: this process, no workers).
 
-    A fresh pool is used for each :meth:`map`, so no worker keeps state (a compiled controller, a torch
-    thread setting) from one list of tasks to the next.
+    The pool starts with the first :meth:`map` of more than one task and serves every later one (its
+    workers import torch, CasADi and the plugins once), until :meth:`close`.  A job in this process
+    leaves the process's torch thread count as it found it.
     """
 
     name = "local"
@@ -114,39 +115,52 @@ class LocalExecutor(Executor):
         if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
             raise UsageError(f"--jobs must be a whole number >= 1, got {jobs!r}")
         self.workers = jobs
+        self._pool = None
 
     def describe(self) -> str:
         return "this process" if self.workers == 1 else f"{self.workers} local processes"
 
+    def _get_pool(self):
+        if self._pool is None:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
+                                             initializer=_quiet_worker)
+        return self._pool
+
     def map(self, job, args, desc="", unit="task", progress=None) -> list:
+        from concurrent.futures import FIRST_EXCEPTION, wait
+
         args = list(args)
         bar = Progress(len(args), desc, unit, Progress.mode_of(progress))
         results: list = [None] * len(args)
         try:
-            if self.workers == 1 or len(args) <= 1:
+            if self.workers == 1 or len(args) <= 1 and self._pool is None:
                 for i, a in enumerate(args):
                     results[i] = _in_process(job, a)
                     bar.update(1)
                 return results
-            import multiprocessing as mp
-            from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
-
-            n = min(self.workers, len(args))
-            with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=_quiet_worker) as ex:
-                index = {ex.submit(job, a): i for i, a in enumerate(args)}
-                pending = set(index)
-                while pending:
-                    done, pending = wait(pending, return_when=FIRST_EXCEPTION)
-                    for f in done:
-                        if f.exception() is not None:
-                            for p in pending:
-                                p.cancel()
-                            raise f.exception()
-                        results[index[f]] = f.result()
-                        bar.update(1)
+            pool = self._get_pool()
+            index = {pool.submit(job, a): i for i, a in enumerate(args)}
+            pending = set(index)
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_EXCEPTION)
+                for f in done:
+                    if f.exception() is not None:
+                        for p in pending:
+                            p.cancel()
+                        raise f.exception()
+                    results[index[f]] = f.result()
+                    bar.update(1)
             return results
         finally:
             bar.close()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
 
 
 def _ray_task(job, a, quiet: bool = True):
