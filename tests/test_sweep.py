@@ -48,8 +48,19 @@ def local_sweep(tmp_path_factory):
 # --------------------------------------------------------------------------- local and Ray agree
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install 'flatres[ray]')")
 def test_ray_and_local_sweeps_agree_bit_for_bit(local_sweep, tmp_path):
+    import ray
+
+    from flatres.experiments.executor import RayExecutor
+
     out = tmp_path / "ray"
-    assert main([*TINY, "--out", str(out), "--executor", "ray", "--jobs", "2"]) == 0
+    with RayExecutor(num_cpus=2) as ex:  # a local Ray with 2 CPUs; the command below uses it as it finds it
+        assert ex.workers == 2
+        assert ex.map(slow_square, [0, 1, 2, 3], progress=False) == [0, 1, 4, 9]
+        with pytest.raises(UsageError, match="task 2 refused"):  # the task's own exception, not Ray's wrapper
+            ex.map(fails_on_two, [0, 1, 2, 3], progress=False)
+        assert main([*TINY, "--out", str(out), "--executor", "ray"]) == 0
+        assert ray.is_initialized()
+    assert not ray.is_initialized()
     local, ray = json.loads((local_sweep / "sweep.json").read_text()), json.loads((out / "sweep.json").read_text())
     assert "Ray" in ray["executor"] and "Ray" not in local["executor"]
     assert _rows(out) == _rows(local_sweep)  # every error of every seed, exactly
@@ -61,6 +72,7 @@ def test_ray_and_local_sweeps_agree_bit_for_bit(local_sweep, tmp_path):
 def test_the_sweep_has_a_row_per_setting_reference_and_model(local_sweep):
     res = json.loads((local_sweep / "sweep.json").read_text())
     assert res["grid"] == {"train.epochs": [1, 2]} and res["settings"] == [{"train.epochs": 1}, {"train.epochs": 2}]
+    assert res["tasks_run"] == 5 and res["tasks_cached"] == 0 and all(m["trained_now"] for m in res["models"])
     refs = ["circle", "lemniscate"]
     got = {(r["setting"]["train.epochs"], r["part"], r["reference"], r["name"]) for r in res["rows"]}
     want = {(e, "open-loop", ref, m) for e in (1, 2) for ref in refs for m in ("nominal", "true", "learned")}
@@ -85,7 +97,8 @@ def test_a_finished_sweep_reruns_from_its_caches(local_sweep, capsys):
     before = _rows(local_sweep)
     assert main([*TINY, "--out", str(local_sweep), "--jobs", "1"]) == 0
     res = json.loads((local_sweep / "sweep.json").read_text())
-    assert res["tasks_run"] == 0 and res["tasks_cached"] == 6
+    # 5 evaluations: the nominal and true open loops (shared: they do not read train.*), 2 × open, 2 × closed loop
+    assert res["tasks_run"] == 0 and res["tasks_cached"] == 5
     assert _rows(local_sweep) == before
     # an interrupted sweep (evaluations lost, models kept) evaluates again without training
     for p in (local_sweep / "tasks").iterdir():
@@ -94,7 +107,7 @@ def test_a_finished_sweep_reruns_from_its_caches(local_sweep, capsys):
     capsys.readouterr()
     assert main([*TINY, "--out", str(local_sweep), "--jobs", "1"]) == 0
     res = json.loads((local_sweep / "sweep.json").read_text())
-    assert res["tasks_run"] == 6 and not any(m["trained_now"] for m in res["models"])
+    assert res["tasks_run"] == 5 and not any(m["trained_now"] for m in res["models"])
     assert {p.name: p.stat().st_mtime_ns for p in (local_sweep / "models").glob("*.pt")} == stamps
     assert "train:" not in capsys.readouterr().err
     assert _rows(local_sweep) == before

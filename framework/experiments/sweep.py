@@ -343,11 +343,17 @@ def run_sweep(system_name: str, base: ExperimentConfig, grid: Mapping[str, Seque
         # ---- the evaluations, and which of them are already done
         cfg_json = [c.model_dump_json() for c in configs]
         keys = [training_key_hash(c) for c in configs]
-        specs: list[tuple[tuple, tuple]] = []  # ((setting index, kind, seed), (kind, args, cache file))
+        # each evaluation by its cache file: settings that would repeat one share it
+        specs: dict[Path, tuple[str, tuple]] = {}  # cache file -> (kind, job arguments)
+        where: dict[tuple, Path] = {}  # (setting index, kind, seed) -> cache file
 
         def add(i: int, kind: str, seed: int | None, args: tuple, nmpc: bool = False) -> None:
-            cache = tasks_dir / f"{_task_key(kind, system_name, cfg_json[i], seed, nmpc)}.json"
-            specs.append(((i, kind, seed), (kind, args, cache)))
+            cfg = cfg_json[i]
+            if kind == "fixed":  # the nominal and true-residual open loops do not read the data or training settings
+                cfg = json.dumps({k: v for k, v in json.loads(cfg).items() if k not in ("data", "train")})
+            cache = tasks_dir / f"{_task_key(kind, system_name, cfg, seed, nmpc)}.json"
+            specs.setdefault(cache, (kind, args))
+            where[(i, kind, seed)] = cache
 
         for i, cj in enumerate(cfg_json):
             if "open-loop" in parts:
@@ -358,21 +364,22 @@ def run_sweep(system_name: str, base: ExperimentConfig, grid: Mapping[str, Seque
                 for s in range(seeds):
                     add(i, "closed-loop", s, (system_name, cj, s, s < nmpc_seeds, str(models_dir), threads),
                         s < nmpc_seeds)
-        results: dict[tuple, Any] = {}
-        todo = []
-        for where, spec in specs:
-            hit = _cached(spec[2], spec[0])
+        found: dict[Path, Any] = {}
+        todo: list[tuple[Path, tuple[str, tuple]]] = []
+        for cache, (kind, args) in specs.items():
+            hit = _cached(cache, kind)
             if hit is not None:
-                results[where] = hit
+                found[cache] = hit
             else:
-                todo.append((where, spec))
+                todo.append((cache, (kind, args)))
         # ---- round 1: every model the remaining evaluations need, trained once
-        need: dict[tuple[str, int], int] = {}
-        for (i, kind, s), _ in todo:
+        need: dict[tuple[str, int], tuple[str, int, ExperimentConfig]] = {}
+        for _, (kind, args) in todo:
             if kind != "fixed":
-                need.setdefault((keys[i], s), i)
-        train = [(system_name, cfg_json[i], s, str(models_dir), threads) for (k, s), i in need.items()
-                 if not model_path(models_dir, configs[i], s).exists()]
+                cfg = configs[cfg_json.index(args[1])]
+                need.setdefault((training_key_hash(cfg), args[2]), (args[1], args[2], cfg))
+        train = [(system_name, cj, s, str(models_dir), threads) for cj, s, cfg in need.values()
+                 if not model_path(models_dir, cfg, s).exists()]
         trained: dict[tuple[str, int], tuple[float, bool]] = {}
         if train:
             for key, s, wall, reused in executor.map(_train_job, train, f"{system_name} sweep: train", "model",
@@ -380,9 +387,11 @@ def run_sweep(system_name: str, base: ExperimentConfig, grid: Mapping[str, Seque
                 trained[(key, s)] = (wall, not reused)
         # ---- round 2: the evaluations
         if todo:
-            done = executor.map(_task, [spec for _, spec in todo], f"{system_name} sweep: evaluate", "task", progress)
-            for (where, _), r in zip(todo, done):
-                results[where] = json.loads(json.dumps(r))  # the form a cached result has
+            done = executor.map(_task, [(kind, args, cache) for cache, (kind, args) in todo],
+                                f"{system_name} sweep: evaluate", "task", progress)
+            for (cache, _), r in zip(todo, done):
+                found[cache] = json.loads(json.dumps(r))  # the form a cached result has
+        results = {w: found[cache] for w, cache in where.items()}
     finally:
         if own:
             executor.close()
@@ -390,10 +399,14 @@ def run_sweep(system_name: str, base: ExperimentConfig, grid: Mapping[str, Seque
     used = sorted({(keys[i], s) for i in range(len(settings)) for s in range(seeds)})
     models = [SweepModel(file=f"{k}-seed{s}.pt", seed=s, training_key=k, trained_now=trained.get((k, s), (0, False))[1],
                          wall_time_s=trained[(k, s)][0] if (k, s) in trained else None) for k, s in used]
-    tol = base.open_loop.true_tolerance
-    failures = [f"setting {setting_text(r.setting)}: the true residual's open-loop error on {r.reference} is "
-                f"{r.error_mean:.3g}, above open_loop.true_tolerance = {tol:g}" for r in rows
-                if r.part == "open-loop" and r.name == "true" and not r.error_mean <= tol]
+    tolerance = {json.dumps(st, sort_keys=True): c.open_loop.true_tolerance for st, c in zip(settings, configs)}
+    failures = []
+    for r in rows:
+        tol = tolerance[json.dumps(r.setting, sort_keys=True)]
+        if r.part == "open-loop" and r.name == "true" and not r.error_mean <= tol:
+            failures.append(f"setting {setting_text(r.setting)}: the true residual's open-loop error on {r.reference} "
+                            f"is {r.error_mean:.3g}, above open_loop.true_tolerance = {tol:g}: the plugin's model, "
+                            "its true plant or the integration step disagree")
     system = plugin.build(base)
     res = SweepResults(
         system=system_name, part=part, config=base, grid=grid, settings=settings, training_keys=keys,
