@@ -333,7 +333,7 @@ def run_sweep(system_name: str, base: ExperimentConfig, grid: Mapping[str, Seque
                                  "settings; use --part open-loop")
     if not admitted:
         admit_settings(plugin, settings, configs, allow_infeasible)
-    out = Path(out)
+    out = Path(out).absolute()  # the tasks may run in another working folder (a Ray worker)
     models_dir = init_hashed_models(out / "models")
     tasks_dir = out / "tasks"
     tasks_dir.mkdir(parents=True, exist_ok=True)
