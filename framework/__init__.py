@@ -23,7 +23,7 @@ __version__ = "0.1.0"
 #: public name -> module that defines it
 _EXPORTS = {
     # the workflow
-    "system": "api", "systems": "api", "Experiment": "api", "resolve_config": "api",
+    "system": "api", "experiment": "api", "systems": "api", "Experiment": "api", "resolve_config": "api",
     # Assumption 1, the plant view, angles and singular sets
     "PureFeedbackSystem": "system", "PlantView": "system", "SingularSet": "system",
     # Definition 1

@@ -309,3 +309,7 @@ def systems() -> Sequence[str]:
     from .plugins import registry
 
     return sorted(registry())
+
+
+#: the same as :func:`system`, under a name that no module shadows
+experiment = system

@@ -208,6 +208,31 @@ class PaperFigure(_Strict):
     source: str = "paper, Table 1"
 
 
+class PlanningConfig(_Strict):
+    """The planning experiment (``flatres reproduce SYSTEM --part planning``): ``pairs`` start/goal pairs drawn
+    with ``seed`` — the start uniform in ``start_box`` (flat-output coordinates; empty: the middle half of the
+    plugin's ``check_region``), the goal at a flat-output distance uniform in ``distance`` in a uniform random
+    direction, both inside the region — each planned in ``duration`` s.  ``endpoint_state`` fixes further
+    coordinates at both endpoints (the unicycle's speed), ``align`` names a heading coordinate set to the
+    direction from start to goal; ``request`` overrides fields of the plan request (``flatres.planning``)."""
+
+    pairs: int = Field(10, gt=0)
+    seed: int = Field(0, ge=0)
+    duration: float = Field(3.0, gt=0)
+    distance: tuple[float, float] = (0.5, 1.5)
+    start_box: dict[str, tuple[float, float]] = {}
+    endpoint_state: dict[str, float] = {}
+    align: str | None = None
+    request: dict[str, object] = {}
+
+    @model_validator(mode="after")
+    def _ranges(self) -> "PlanningConfig":
+        a, b = self.distance
+        if not 0 < a <= b:
+            raise ValueError(f"distance must be 0 < low <= high, got {self.distance}")
+        return self
+
+
 class ExperimentConfig(_Strict):
     """One named configuration of a system's experiment (DESIGN.md §5: ``paper`` and ``paper-text`` for quad2d)."""
 
@@ -221,6 +246,7 @@ class ExperimentConfig(_Strict):
     open_loop: OpenLoopConfig = OpenLoopConfig()
     closed_loop: ClosedLoopConfig | None = None
     references: list[ReferenceConfig]
+    planning: PlanningConfig = PlanningConfig()
     paper_figures: list[PaperFigure] = []
 
 

@@ -9,6 +9,7 @@ code handles SX expressions and MX graphs that call external Functions.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -47,6 +48,7 @@ class FlatMap:
     flat: ca.Function
     forward: ca.Function
     forward_full: ca.Function
+    n_extra: int = 0  #: extra symbolic inputs of every Function (a parametric residual's weights)
 
     # ------------------------------------------------------------------ numeric entry points
     def jet_names(self, order: int | None = None) -> list[str]:
@@ -107,13 +109,15 @@ def flat_rate(flat_map: FlatMap) -> ca.Function:
     return ca.Function(f"{s.name}_flat_rate", [J], [xu, rate], ["jet"], ["xu", "rate"])
 
 
-def compose(system: PureFeedbackSystem, residual: LowerTriangularResidual | None = None) -> FlatMap:
+def compose(system: PureFeedbackSystem, residual: LowerTriangularResidual | None = None,
+            extra_inputs: Sequence = ()) -> FlatMap:
     """Build ``Φ̂_k`` recursively (Theorem 3, eq. ``pert-flat-map-construction``):
 
     ``Φ̂_1(y) = y``,
     ``Φ̂_k = h_{k-1}(Φ̂_1 … Φ̂_{k-1}, DΦ̂_{k-1}·[ẏ; …; y^(k-1)] − Δ̂_{k-1}(Φ̂_1 … Φ̂_{k-1}))``
     for ``k = 2 … r+1``, with ``Ψ̂ = Φ̂_{r+1}``.  With ``residual=None`` this is the
-    nominal flat map ``(Φ̄, Ψ̄)`` of Theorem 1.
+    nominal flat map ``(Φ̄, Ψ̄)`` of Theorem 1.  ``extra_inputs`` are further symbolic inputs of every
+    Function (the weights ``θ`` of a parametric residual, so that one expression serves every trained model).
     """
     m, r, sym = system.m, system.r, system.symbolic
     if residual is not None:
@@ -137,10 +141,12 @@ def compose(system: PureFeedbackSystem, residual: LowerTriangularResidual | None
     name = system.name
     Jx = sym.sym("jet", r * m)
     # Φ̂_1 … Φ̂_r do not read y^(r); evaluate them with y^(r) = 0 (inlined for SX)
-    x_of_jx = ca.Function("phi_full", [J], [x])(ca.vertcat(Jx, sym.zeros(m)))
-    phi = ca.Function(f"{name}_phi", [Jx], [x_of_jx], ["jet"], ["x"])
-    psi = ca.Function(f"{name}_psi", [J], [u], ["jet"], ["u"])
-    flat = ca.Function(f"{name}_flat", [J], [x, u], ["jet"], ["x", "u"])
+    ex = list(extra_inputs)
+    exn = [f"p{i}" for i in range(len(ex))]
+    x_of_jx = ca.Function("phi_full", [J, *ex], [x])(ca.vertcat(Jx, sym.zeros(m)), *ex)
+    phi = ca.Function(f"{name}_phi", [Jx, *ex], [x_of_jx], ["jet", *exn], ["x"])
+    psi = ca.Function(f"{name}_psi", [J, *ex], [u], ["jet", *exn], ["u"])
+    flat = ca.Function(f"{name}_flat", [J, *ex], [x, u], ["jet", *exn], ["x", "u"])
 
     # forward map: state -> jet under the augmented dynamics
     xs, _ = system.symbols()
@@ -150,11 +156,11 @@ def compose(system: PureFeedbackSystem, residual: LowerTriangularResidual | None
     zs = [xs[0]]
     for _k in range(1, r + 1):
         zs.append(ca.jtimes(zs[-1], xv, fhat))
-    forward = ca.Function(f"{name}_forward", [xv], [ca.vertcat(*zs[:r])], ["x"], ["jet"])
+    forward = ca.Function(f"{name}_forward", [xv, *ex], [ca.vertcat(*zs[:r])], ["x", *exn], ["jet"])
     if ca.depends_on(ca.vertcat(*zs[:r]), uv):
         raise RuntimeError(f"system {name}: y … y^(r-1) depend on u; the system is not in pure-feedback form")
-    forward_full = ca.Function(f"{name}_forward_full", [xv, uv], [ca.vertcat(*zs)], ["x", "u"], ["jet"])
-    return FlatMap(system, residual, phi, psi, flat, forward, forward_full)
+    forward_full = ca.Function(f"{name}_forward_full", [xv, uv, *ex], [ca.vertcat(*zs)], ["x", "u", *exn], ["jet"])
+    return FlatMap(system, residual, phi, psi, flat, forward, forward_full, len(ex))
 
 
 def measured_jet(system: PureFeedbackSystem, residual: LowerTriangularResidual | None, q: int) -> ca.Function:

@@ -112,7 +112,21 @@ def sample_region(system: PureFeedbackSystem, box: dict[str, tuple[float, float]
     return P
 
 
+_BLOCK_FUNCTIONS: dict[int, tuple] = {}
+
+
 def _block_functions(system: PureFeedbackSystem):
+    hit = _BLOCK_FUNCTIONS.get(id(system))
+    if hit is not None and hit[0] is system:
+        return hit[1]
+    out = _make_block_functions(system)
+    if len(_BLOCK_FUNCTIONS) >= 64:  # a small cache: the systems of the last few builds
+        _BLOCK_FUNCTIONS.pop(next(iter(_BLOCK_FUNCTIONS)))
+    _BLOCK_FUNCTIONS[id(system)] = (system, out)
+    return out
+
+
+def _make_block_functions(system: PureFeedbackSystem):
     xs, xu = system.symbols()
     jac, cons = [], []
     for i in range(1, system.r + 1):

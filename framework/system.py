@@ -15,6 +15,8 @@ own extension states.
 from __future__ import annotations
 
 import math
+import sys
+import types
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -339,3 +341,17 @@ class PureFeedbackSystem:
     def plant_input_names(self) -> list[str]:
         """Names of the plant input entries."""
         return list(self.plant.input_names) if self.plant else list(self.input_names)
+
+
+class _CallableModule(types.ModuleType):
+    """``flatres.system`` is this module *and* the entry point of the Python workflow: ``flatres.system("quad2d",
+    config="paper", overrides={...})`` is :func:`flatres.api.system` (the package attribute ``system`` names this
+    module once it is imported, so the module forwards calls)."""
+
+    def __call__(self, *args, **kwargs):
+        from .api import system
+
+        return system(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule

@@ -238,9 +238,11 @@ def closed_loop_figure(res, paths: dict, path: Path) -> None:
     n = len(refs)
     fig, axes = plt.subplots(2, n + 1, figsize=(5.0 * (n + 1), 8.4), squeeze=False,
                              gridspec_kw={"height_ratios": [1.4, 1.0]})
-    colors = {"flat-nominal": "tab:red", "flat-learned": "tab:blue", "nmpc": "tab:green"}
-    styles = {"flat-nominal": ":", "flat-learned": "-", "nmpc": "-."}
+    colors = {"flat-nominal": "tab:red", "flat-learned": "tab:blue", "nmpc": "tab:green", "flat-true": "tab:purple",
+              "nmpc-paper": "tab:olive", "nmpc-agnostic": "tab:brown"}
+    styles = {"flat-nominal": ":", "flat-learned": "-", "nmpc": "-.", "flat-true": "--"}
     err = {(r.reference, r.controller): r for r in res.rows}
+    controllers = [c for c in dict.fromkeys(r.controller for r in res.rows)]
     dt = res.config.closed_loop.dt
     from ..angles import wrap
 
@@ -248,14 +250,14 @@ def closed_loop_figure(res, paths: dict, path: Path) -> None:
     for ax, eax, ref in zip(axes[0], axes[1], refs):
         yr = paths[(ref, "reference")]
         curves = [("reference", yr, dict(color="k", ls="--", lw=1.5))]
-        for c in ("flat-nominal", "flat-learned", "nmpc"):
+        for c in controllers:
             if (ref, c) in paths:
                 y = paths[(ref, c)]
                 curves.append((f"{c} (e = {_fmt(err[(ref, c)].errors[0])})", y,
-                               dict(color=colors[c], lw=1.2, ls=styles[c])))
+                               dict(color=colors.get(c, "tab:gray"), lw=1.2, ls=styles.get(c, "-"))))
                 t = dt * np.arange(y.shape[0])
                 e = np.linalg.norm(wrap(y - yr[: y.shape[0]], periods), axis=1)
-                eax.semilogy(t[1:], np.maximum(e[1:], 1e-12), color=colors[c], lw=1.0, label=c)
+                eax.semilogy(t[1:], np.maximum(e[1:], 1e-12), color=colors.get(c, "tab:gray"), lw=1.0, label=c)
         _draw(ax, curves, res, dt)
         ax.set_title(f"{ref} (seed 0)")
         ax.grid(alpha=0.3)
@@ -267,11 +269,11 @@ def closed_loop_figure(res, paths: dict, path: Path) -> None:
         eax.legend(fontsize=8)
     axes[1][-1].axis("off")
     ax = axes[0][-1]
-    names = [c for c in ("flat-nominal", "flat-learned", "nmpc") if any(r.controller == c for r in res.rows)]
+    names = controllers
     med = [np.median([r.time_per_update_s.median for r in res.rows if r.controller == c]) for c in names]
     p95 = [np.median([r.time_per_update_s.p95 for r in res.rows if r.controller == c]) for c in names]
     xs = np.arange(len(names))
-    ax.bar(xs, med, color=[colors[c] for c in names], alpha=0.8, label="median")
+    ax.bar(xs, med, color=[colors.get(c, "tab:gray") for c in names], alpha=0.8, label="median")
     ax.scatter(xs, p95, color="k", marker="_", s=400, label="95th percentile", zorder=3)
     for x, v, top in zip(xs, med, p95):
         ax.text(x, max(v, top) * 1.5, _us(v), ha="center", fontsize=8)
@@ -284,3 +286,164 @@ def closed_loop_figure(res, paths: dict, path: Path) -> None:
     ax.legend(fontsize=8)
     fig.suptitle(f"Closed-loop tracking on the true {res.system} ({res.config.name})", fontsize=11)
     _save(fig, path, res.command)
+
+
+# --------------------------------------------------------------------------- planning
+def planning_markdown(res) -> str:
+    """The planning experiment's table: final and tracking errors per model and mode, and the planning time."""
+    pc = res.config.planning
+    units = {u for u in res.flat_output_units if u}
+    unit = f" ({', '.join(sorted(units))})" if units else ""
+    lines = [
+        f"# Planning with the learned model, {res.system}, configuration `{res.config.name}`",
+        "",
+        f"Command: `{res.command}`" if res.command else "",
+        "",
+        f"{len(res.pairs)} fixed start/goal pairs (seed {pc.seed}), flat-output distance {pc.distance[0]:g}–"
+        f"{pc.distance[1]:g}, {pc.duration:g} s each, planned with each model within the plant's input bounds and "
+        f"executed on the true plant: open loop (the planning model's feed-forward Ψ̂) and closed loop (the flatness "
+        f"controller on that model). Learned: seeds 0…{res.seeds[-1]} ({len(res.seeds)} models).",
+        "",
+        f"| model | mode | final error{unit}: mean | median | max | mean tracking error{unit} | plans | refused |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in res.rows:
+        lines.append(f"| {r.model} | {r.mode} | {_fmt(r.final_error_mean)} | {_fmt(r.final_error_median)} | "
+                     f"{_fmt(r.final_error_max)} | {_fmt(r.tracking_error_mean)} | {r.n_plans} | {r.refused} |")
+    lines += ["", "| model | planning time: median | p95 | plans timed |", "|---|---|---|---|"]
+    for label, t in res.plan_time_s.items():
+        lines.append(f"| {label} | {_us(t['median']) if t['n'] else '—'} | {_us(t['p95']) if t['n'] else '—'} | "
+                     f"{int(t['n'])} |")
+    ol = {r.model: r for r in res.rows if r.mode == "open-loop"}
+    if "nominal" in ol and "learned" in ol and ol["learned"].final_error_mean > 0:
+        lines += ["", f"Open loop, final error: nominal / learned = "
+                      f"{ol['nominal'].final_error_mean / ol['learned'].final_error_mean:.1f}."]
+    if res.refusals:
+        lines += ["", "Refused plans:", ""] + [f"* {x}" for x in res.refusals]
+    lines += ["", "Planning time is measured after the first plan of each model (which builds the solver).",
+              "", "Figure: `planning.png`, made by the command above.", ""]
+    return "\n".join(lines)
+
+
+def planning_figure(res, paths: dict, path: Path) -> None:
+    """The planned manoeuvres, the deviation from the plan over time of each model's execution on the true plant
+    (first manoeuvre, log scale), and the final error per model and mode."""
+    models = [m for m in ("nominal", "true", "learned") if m in paths]
+    colours = {"nominal": "tab:red", "true": "tab:green", "learned": "tab:blue"}
+    styles = {"open-loop": "-", "closed-loop": "--"}
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.8))
+    ax = axes[0]
+    ref_model = models[0]
+    for i, (p, _run) in enumerate(paths[ref_model]):
+        if p is None:
+            continue
+        t = np.linspace(0.0, p.duration, 301)
+        y = p.spline().jet(t, 0)
+        if y.shape[1] == 2:
+            ax.plot(y[:, 0], y[:, 1], "k-", lw=1.2)
+            ax.plot(y[0, 0], y[0, 1], "ko", ms=4)
+            ax.plot(y[-1, 0], y[-1, 1], "k*", ms=8)
+            ax.text(y[0, 0], y[0, 1], f" {i}", fontsize=8)
+        else:
+            for c in range(y.shape[1]):
+                ax.plot(t, y[:, c], color=JOINT_COLOURS[c % 10], lw=1.0, label=_label(res, c) if i == 0 else None)
+    if res.flat_output and len(res.flat_output) == 2:
+        ax.set_xlabel(_label(res, 0))
+        ax.set_ylabel(_label(res, 1))
+        ax.set_aspect("equal", adjustable="datalim")
+    else:
+        ax.set_xlabel("t (s)")
+        ax.legend(fontsize=7)
+    ax.set_title(f"planned manoeuvres ({ref_model} model; start ●, goal ★)", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax = axes[1]
+    for label in models:
+        p, run = paths[label][0]
+        if p is None or not run:
+            continue
+        for mode, (_f, _e, yy) in run.items():
+            yy = np.asarray(yy)
+            dt = res.config.open_loop.dt if mode == "open-loop" else res.config.closed_loop.dt
+            t = dt * np.arange(yy.shape[0])
+            e = np.linalg.norm(yy - p.spline().jet(t, 0), axis=1)
+            ax.semilogy(t[1:], np.maximum(e[1:], 1e-12), color=colours[label], ls=styles[mode], lw=1.1,
+                        label=f"{label}, {mode}")
+    ax.set_xlabel("t (s)")
+    units = {u for u in res.flat_output_units if u}
+    ax.set_ylabel(f"‖y − y_plan‖ ({', '.join(sorted(units))})" if units else "‖y − y_plan‖")
+    ax.set_title("deviation from the plan on the true plant (manoeuvre 0)", fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    ax = axes[2]
+    modes = ["open-loop", "closed-loop"]
+    w = 0.38
+    for j, mode in enumerate(modes):
+        vals = [next((r.final_error_mean for r in res.rows if r.model == m and r.mode == mode), np.nan) for m in models]
+        ax.bar(np.arange(len(models)) + (j - 0.5) * w, vals, w, color=[colours[m] for m in models],
+               alpha=1.0 if mode == "open-loop" else 0.5, label=mode, edgecolor="k")
+    ax.set_yscale("log")
+    ax.set_xticks(np.arange(len(models)), models)
+    ax.set_ylabel("final error, mean over plans" + (f" ({', '.join(sorted(units))})" if units else ""))
+    ax.set_title("final error (solid: open loop, light: closed loop)", fontsize=10)
+    ax.grid(alpha=0.3, which="both", axis="y")
+    fig.suptitle(f"Plans with each model, executed on the true {res.system} ({res.config.name})", fontsize=11)
+    _save(fig, path, res.command)
+
+
+def plan_figure(system, flat_map, result, path: Path, command: str = "") -> None:
+    """One plan: the flat output, the states and the plant inputs against their bounds over time (fine grid)."""
+    from ..angles import unwrap
+
+    T = result.duration
+    t = np.linspace(0.0, T, 10 * max(50, result.segments * 20) + 1)
+    jets = result.spline().jet(t, system.r)
+    x, u = flat_map.state_and_input(jets)
+    x = unwrap(x, system.periods(system.state_names))
+    xp, up = (np.asarray(a).T for a in system.pf_to_plant().map(t.size)(x.T, u.T))
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.6))
+    ys = list(system.substate_names[0])
+    ax = axes[0]
+    if len(ys) == 2:
+        ax.plot(jets[:, 0], jets[:, 1], "k-", lw=1.5)
+        ax.plot(jets[0, 0], jets[0, 1], "ko", ms=5, label="start")
+        ax.plot(jets[-1, 0], jets[-1, 1], "k*", ms=9, label="goal")
+        ax.set_xlabel(f"{ys[0]} ({system.units.get(ys[0], '')})")
+        ax.set_ylabel(f"{ys[1]} ({system.units.get(ys[1], '')})")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.legend(fontsize=8)
+    else:
+        for c, n in enumerate(ys):
+            ax.plot(t, jets[:, c], color=JOINT_COLOURS[c % 10], label=f"{n} ({system.units.get(n, '')})")
+        ax.set_xlabel("t (s)")
+        ax.legend(fontsize=7)
+    ax.set_title("flat output")
+    ax.grid(alpha=0.3)
+    ax = axes[1]
+    names = system.plant_state_names
+    for c, n in enumerate(names):
+        ax.plot(t, xp[:, c], color=JOINT_COLOURS[c % 10], lw=1.1, label=f"{n} ({system.units.get(n, '')})")
+    ax.set_xlabel("t (s)")
+    ax.set_title("plant state")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    ax = axes[2]
+    lo, hi = system.plant_input_bounds
+    for c, n in enumerate(system.plant_input_names):
+        col = JOINT_COLOURS[c % 10]
+        if np.isfinite(lo[c]) and np.isfinite(hi[c]) and hi[c] > lo[c]:
+            mid, half = 0.5 * (hi[c] + lo[c]), 0.5 * (hi[c] - lo[c])
+            ax.plot(t, (up[:, c] - mid) / half, color=col, lw=1.3,
+                    label=f"{n}: [{lo[c]:g}, {hi[c]:g}] {system.units.get(n, '')}")
+        else:
+            ax.plot(t, up[:, c], color=col, lw=1.3, label=f"{n} ({system.units.get(n, '')}, unbounded)")
+    for b in (-1.0, 1.0):
+        ax.axhline(b, color="k", ls=":", lw=1.0)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("input scaled to its bounds (−1 … 1)")
+    ax.set_title("plant input (dotted: bounds)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.suptitle(f"Plan for {system.name} with the {result.model} model: T = {T:.3g} s, cost {result.cost:.4g}, "
+                 f"largest bound violation on the fine grid {result.max_relative_violation:.2g} (relative)",
+                 fontsize=10)
+    _save(fig, path, command)

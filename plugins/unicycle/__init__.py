@@ -63,6 +63,7 @@ from flatres.config import (
     DataConfig,
     ExperimentConfig,
     NMPCConfig,
+    PlanningConfig,
     ReferenceConfig,
     TrainConfig,
 )
@@ -172,6 +173,9 @@ def _default_config() -> ExperimentConfig:
                           epochs=20, val_fraction=0.2, targets="rk4"),
         references=[ReferenceConfig(name="lemniscate", period=8.0, params={"a": 1.2, "b": 1.2}),
                     ReferenceConfig(name="circle", period=7.0)],
+        # planning: state to state at 1 m/s, heading along the displacement (the unicycle is not flat at rest)
+        planning=PlanningConfig(pairs=5, duration=4.0, distance=(1.0, 2.0), endpoint_state={"v": 1.0},
+                                align="theta"),
         closed_loop=ClosedLoopConfig(
             dt=0.01,
             continuous_poles=list(CONTROLLER_POLES),

@@ -1,0 +1,1 @@
+"""Adapters to other control libraries (optional extras)."""
