@@ -150,9 +150,11 @@ def compose(system: PureFeedbackSystem, residual: LowerTriangularResidual | None
     zs = [xs[0]]
     for _k in range(1, r + 1):
         zs.append(ca.jtimes(zs[-1], xv, fhat))
-    forward = ca.Function(f"{name}_forward", [xv], [ca.vertcat(*zs[:r])], ["x"], ["jet"])
     if ca.depends_on(ca.vertcat(*zs[:r]), uv):
         raise RuntimeError(f"system {name}: y … y^(r-1) depend on u; the system is not in pure-feedback form")
+    # y … y^(r-1) do not depend on u, but an MX graph can still hold u (a slice of [f̂_1; …; f̂_r]); evaluate at u = 0
+    z_of_x = ca.Function("z_full", [xv, uv], [ca.vertcat(*zs[:r])])(xv, sym.zeros(m))
+    forward = ca.Function(f"{name}_forward", [xv], [z_of_x], ["x"], ["jet"])
     forward_full = ca.Function(f"{name}_forward_full", [xv, uv], [ca.vertcat(*zs)], ["x", "u"], ["jet"])
     return FlatMap(system, residual, phi, psi, flat, forward, forward_full)
 
