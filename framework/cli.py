@@ -190,8 +190,9 @@ def _parse_box(items: list[str]) -> dict[str, tuple[float, float]]:
 
 
 def cmd_check(args) -> int:
-    """``flatres check``: Assumption 2 (regularity) and Assumption 3 (consistency of h_k) over a box, and with
-    ``--references`` the admission of every reference (regularity, consistency, branch jumps, input bounds)."""
+    """``flatres check``: Assumption 2 (regularity) and Assumption 3 (consistency of h_k) over a box, with
+    ``--references`` the admission of every reference (regularity, consistency, branch jumps, input bounds), and
+    with ``--properties`` the property suite of :mod:`flatres.testing` (exit code 3 when a property fails)."""
     from .regularity import check_model, sample_region
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
@@ -205,6 +206,26 @@ def cmd_check(args) -> int:
     _require_budget(f"--points {args.points}", 8.0 * (args.points + n_special) * (system.n + system.m)
                     * (4 + 2 * system.r * system.m), args, "use fewer --points")
     box.update(extra)
+    if args.examples is not None and not args.properties:
+        raise UsageError(f"--examples {args.examples} is the number of examples of each property; give it with "
+                         "--properties")
+    if args.properties:  # the property suite of flatres.testing, on check_region with the --box overrides
+        if args.references:
+            raise UsageError("give --references or --properties, not both")
+        try:
+            from .testing import run_suite
+            from .testing.properties import PropertyReport
+        except ModuleNotFoundError as e:
+            raise UsageError(f"--properties needs {e.name} (install flatres with its dev extra: "
+                             "pip install 'flatres[dev]')") from None
+
+        def progress(r: PropertyReport) -> None:
+            if sys.stderr.isatty():
+                print(f"flatres: {r.property}: {r.status} ({r.examples} examples, {r.seconds:.1f} s)", file=sys.stderr)
+
+        rep = run_suite(plugin, cfg, examples=args.examples, seed=args.seed, box=extra, progress=progress)
+        print(rep.model_dump_json(indent=2) if args.json else rep.table())
+        return EXIT_OK if rep.ok else EXIT_CHECK
     if args.references:
         return _check_references(plugin, cfg, system, args)
     pts = sample_region(system, box, args.points, seed=args.seed)
@@ -454,6 +475,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--references", action="store_true",
                    help="check every reference of the configuration instead: regularity, singular sets, "
                         "consistency, branch jumps and input bounds along (Φ̂, Ψ̂)(jet_ref(t))")
+    p.add_argument("--properties", action="store_true",
+                   help="run the property suite of flatres.testing instead (Assumptions 2-3, Theorems 2-3, "
+                        "Definition 1, the twin, external Functions, the closed loop) on random examples, seeded "
+                        "by --seed; prints one row per property with the shrunk counterexample of a failure")
+    p.add_argument("--examples", type=_count(1), default=None, metavar="N",
+                   help="with --properties: examples of every property (default: per property, from the "
+                        "hypothesis profile 'default')")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(fn=cmd_check)
 
