@@ -35,7 +35,8 @@ _LAZY = {
     "format_table": "properties", "run_property": "properties", "run_suite": "properties",
     "round_trip_error": "properties", "closed_loop_errors": "properties",
     "region_points": "strategies", "singular_points": "strategies", "structures": "strategies",
-    "neural_residuals": "strategies", "references": "strategies", "BranchJumpInRegion": "strategies",
+    "neural_residuals": "strategies", "references": "strategies", "FlatMapFailsInRegion": "strategies",
+    "RejectionLog": "strategies",
     "with_callbacks": "external", "ExternalFunction": "external",
 }
 

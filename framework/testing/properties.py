@@ -53,6 +53,7 @@ from ..angles import wrap
 from ..flatmap import compose
 from ..plugins import SystemPlugin
 from .strategies import (
+    RejectionLog,
     fmt,
     neural_residuals,
     periods_of,
@@ -79,6 +80,8 @@ IDENTITY_TOL = 1e-8
 TWIN_TOL = 1e-9
 #: the closed-loop error must fall by at least this factor when the control rate doubles
 CLOSED_LOOP_FALL = 0.9
+#: a property gives up drawing after this many rejected examples per requested example (plus 30)
+MAX_REJECTIONS_PER_EXAMPLE = 3
 
 
 class Violation(AssertionError):
@@ -195,7 +198,7 @@ class Case:
         self.periods = periods_of(s, self.names)
         self.x_periods, self.u_periods = self.periods[: s.n], self.periods[s.n :]
         self.y_periods = self.periods[: s.m]
-        self.rejections: list[str] = []
+        self.rejections = RejectionLog()
 
     @cached_property
     def true_residual(self):
@@ -496,7 +499,8 @@ def _closed_loop(case: Case, data, notes: list[str]) -> None:
     dt0 = case.config.closed_loop.dt
     base = 2 * dt0
     durations = sorted({max(1, round(T / base)) * base for T in (1.0, 1.5)})
-    ref = _reference(case, data, notes, compose(case.system, case.true_residual), durations=durations)
+    ref = _reference(case, data, notes, compose(case.system, case.true_residual), durations=durations,
+                     model="true")
     errors = closed_loop_errors(case, ref, (2 * dt0, dt0, dt0 / 2))
     _note(notes, "closed-loop errors", ", ".join(f"{1 / dt:g} Hz: {e:.4g}" for dt, e in errors))
     for (dt_a, ea), (dt_b, eb) in zip(errors[:-1], errors[1:]):
@@ -572,7 +576,7 @@ def _settings(n: int, phases) -> settings:
 
 
 def _describe_failure(notes: list[str], exc: BaseException) -> tuple[str, str]:
-    msg = str(exc) if isinstance(exc, Violation) else f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+    msg = str(exc) if isinstance(exc, AssertionError) else f"{type(exc).__name__}: {' '.join(str(exc).split())}"
     return "\n".join(notes), msg
 
 
@@ -605,8 +609,11 @@ def run_property(name: str, plugin: SystemPlugin, config=None, *, examples: int 
     seed = _seed_for(name, case.system.name) if seed is None else int(seed)
     stats = {"valid": 0, "failed": 0, "rejected": 0, "first": None}
     case.rejections.clear()
+    budget = MAX_REJECTIONS_PER_EXAMPLE * n + 30
 
     def first_pass(data):
+        if stats["rejected"] > budget:  # give up drawing: the remaining calls return at once
+            return
         notes: list[str] = []
         try:
             prop.body(case, data, notes)

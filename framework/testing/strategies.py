@@ -35,10 +35,22 @@ from ..system import PureFeedbackSystem
 Box = dict[str, tuple[float, float]]
 
 
-class BranchJumpInRegion(AssertionError):
-    """``Φ̂`` or ``Ψ̂`` (Theorem 3) jumps along a reference that stays inside the plugin's ``check_region``, away
-    from its declared singular sets: the flat map is not continuous on the region where it should be a
-    diffeomorphism, so no example is rejected for it; the property that drew the reference fails."""
+class FlatMapFailsInRegion(AssertionError):
+    """Along a reference whose ``(Φ̂, Ψ̂)`` (Theorem 3) stays inside the plugin's ``check_region`` and away from its
+    declared singular sets, the reference admission finds a branch jump, a failure of consistency
+    (Assumption 3) or of regularity (Assumption 2), or a non-finite value: the model is wrong where it should be
+    a diffeomorphism, so the reference is not skipped and the property that drew it fails."""
+
+
+class RejectionLog(list):
+    """Why drawn examples were rejected (one line each), with a short ``repr`` (hypothesis prints arguments)."""
+
+    def __repr__(self) -> str:
+        return f"<{len(self)} rejections>"
+
+
+#: admission conditions that a reference inside the region, off the declared singular sets, must never fail
+MODEL_CONDITIONS = {"branch-jump", "consistency", "regularity", "non-finite"}
 
 
 def periods_of(system: PureFeedbackSystem, names: Sequence[str]) -> np.ndarray:
@@ -305,7 +317,7 @@ def needs_motion(system: PureFeedbackSystem, flat_map, box: Box) -> bool:
 @st.composite
 def references(draw, system: PureFeedbackSystem, flat_map, box: Box, durations: Sequence[float] = (2.0, 3.0),
                admit: bool = True, n_check: int = 160, families: Sequence[str] | None = None,
-               rejections: list | None = None) -> Reference:
+               rejections: RejectionLog | None = None, model: str = "under test") -> Reference:
     """A smooth reference ``y_ref(t)``, ``t ∈ [0, T]`` (``T`` from ``durations``), for the flat map ``(Φ̂, Ψ̂)``
     of ``flat_map`` (Theorem 3): a sum of a few sinusoids (``oscillation``), an ellipse with harmonics
     (``orbit``) or a bent line (``sweep``) around a random point of the box of ``y = x_1``.  Systems that are
@@ -315,9 +327,10 @@ def references(draw, system: PureFeedbackSystem, flat_map, box: Box, durations: 
     whose ``(Φ̂, Ψ̂)`` stays in ``box`` on ``n_check`` samples (angles modulo their period) and, with
     ``admit``, that :func:`flatres.admission.check_reference` admits (Assumption 2 along the reference,
     declared singular sets, consistency, no branch jump, plant input bounds) is returned; if none fits, the
-    example is rejected and the reason appended to ``rejections``.  A reference whose only admission failure
-    is a branch jump raises :class:`BranchJumpInRegion` instead: inside the region that is a bug of the
-    model (an ``atan2`` heading whose angle is not declared periodic), not a reference to skip."""
+    example is rejected and the reason appended to ``rejections`` (a :class:`RejectionLog`).  Inside the region,
+    a branch jump, a consistency or regularity failure or a non-finite value (:data:`MODEL_CONDITIONS`) is a bug
+    of the model (an ``atan2`` heading whose angle is not declared periodic, a wrong ``h_k``), not a reference
+    to skip: it raises :class:`FlatMapFailsInRegion`."""
     m = system.m
     ys = list(system.substate_names[0])
     lo, hi = box_arrays(box, ys)
@@ -339,13 +352,15 @@ def references(draw, system: PureFeedbackSystem, flat_map, box: Box, durations: 
         if admit:
             from ..admission import check_reference
 
-            rep = check_reference(flat_map, ref)
+            rep = check_reference(flat_map, ref, model=model)
             if not rep.ok:
-                if {f.condition for f in rep.failures} == {"branch-jump"}:
-                    raise BranchJumpInRegion(
-                        f"(Φ̂, Ψ̂) jump along a reference that stays inside check_region and away from the "
-                        f"declared singular sets: {rep.message()}; an h_k has a branch cut inside the region "
-                        "(an angle not declared in PureFeedbackSystem.periodic?)")
+                model = [f for f in rep.failures if f.condition in MODEL_CONDITIONS]
+                if model:
+                    hint = " (an angle not declared in PureFeedbackSystem.periodic?)" if any(
+                        f.condition == "branch-jump" for f in model) else ""
+                    raise FlatMapFailsInRegion(
+                        f"(Φ̂, Ψ̂) fail along a reference that stays inside check_region: {rep.message()}{hint}; "
+                        f"the reference: {ref.description}")
                 why = rep.message()
                 continue
         return ref
