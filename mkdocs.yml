@@ -18,6 +18,7 @@ nav:
   - Built-in systems: systems.md
   - Command line: cli.md
   - What flatres refuses, and how: refusals.md
+  - Testing your system: testing.md
   - API reference:
       - api/index.md
       - flatres.system: api/system.md

@@ -107,7 +107,8 @@ def test_math_page_has_arithmatex_and_no_pseudo_latex(site):
     # no combining accents (the old monospace pseudo-math, e.g. a combining circumflex after Φ) left
     # anywhere in the page sources, outside code (which quotes what the program prints)
     for md in (ROOT / "docs").glob("*.md"):
-        prose = re.sub(r"`[^`\n]*`", "", md.read_text(encoding="utf-8"))
+        text = re.sub(r"^```.*?^```", "", md.read_text(encoding="utf-8"), flags=re.M | re.S)  # fenced code
+        prose = re.sub(r"`[^`\n]*`", "", text)
         bad = re.findall(r".[\u0300-\u036f]", prose)
         assert not bad, f"{md.name}: combining accents {sorted(set(bad))}"
     assert "DESIGN.md" not in html
