@@ -33,31 +33,40 @@ class ExternalFunction(ca.Callback):
         self.construct(name, {"enable_fd": False})
 
     def get_n_in(self):
+        """CasADi Callback API: as many inputs as ``f``."""
         return self.f.n_in()
 
     def get_n_out(self):
+        """CasADi Callback API: as many outputs as ``f``."""
         return self.f.n_out()
 
     def get_sparsity_in(self, i):
+        """CasADi Callback API: input ``i`` dense, of ``f``'s shape."""
         return ca.Sparsity.dense(self.f.size1_in(i), self.f.size2_in(i))
 
     def get_sparsity_out(self, i):
+        """CasADi Callback API: output ``i`` dense, of ``f``'s shape."""
         return ca.Sparsity.dense(self.f.size1_out(i), self.f.size2_out(i))
 
     def get_name_in(self, i):
+        """CasADi Callback API: ``f``'s input names."""
         return self.f.name_in(i)
 
     def get_name_out(self, i):
+        """CasADi Callback API: ``f``'s output names."""
         return self.f.name_out(i)
 
     def eval(self, arg):
+        """The numeric evaluation: ``f`` on the numeric arguments (the block of Assumption 1 or 3)."""
         out = self.f.call([ca.DM(a) for a in arg])
         return [ca.densify(ca.DM(o)) for o in out]
 
     def has_jacobian(self):
+        """CasADi Callback API: a Jacobian is provided (:meth:`get_jacobian`)."""
         return True
 
     def get_jacobian(self, name, inames, onames, opts):
+        """The Jacobian of ``f`` as another external Function (``depth`` levels), then symbolic."""
         J = self.f.jacobian()
         if self.depth > 0:
             inner = ExternalFunction(f"{name}_x", _dense_outputs(J), self.depth - 1)

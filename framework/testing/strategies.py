@@ -188,6 +188,7 @@ class _Design:
         self.terms, self.drift = terms, drift
 
     def reference(self, time_scale: float = 1.0, amplitude: float = 1.0) -> Reference:
+        """The flat-output reference ``y_ref(t)`` (Section 6) at time scale ``s`` and amplitude scale ``a``."""
         T, c, w, terms, v = self.duration, self.centre, self.half, self.terms, self.drift
         s, a = float(time_scale), float(amplitude)
 
