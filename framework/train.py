@@ -2,8 +2,9 @@
 
 Residual targets come from one-step finite differences of plant data,
 ``Δ(τ_k) = (x_{k+1} − x_k)/(t_{k+1} − t_k) − f̄(x_k, u_k)`` (``targets="euler"``, the
-paper's formula) or ``(x_{k+1} − RK4_f̄(x_k, u_k))/dt`` (``targets="rk4"``, the
-published implementation's).  Each learned block ``Δ̂_i`` is a
+paper's formula) or ``(x_{k+1} − RK4_f̄(x_k, u_k))/dt_k`` (``targets="rk4"``, the
+published implementation's), each with the transition's own step ``dt_k``, optionally after
+smoothing noisy recorded data (:func:`residual_targets`).  Each learned block ``Δ̂_i`` is a
 :class:`~flatres.residual.BlockMLP` fitted with Adam on the squared error.
 """
 
@@ -12,7 +13,6 @@ from __future__ import annotations
 import json
 import math
 import pickle
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -21,14 +21,15 @@ import casadi as ca
 import numpy as np
 import torch
 from pydantic import BaseModel
-from tqdm.auto import tqdm
 
 from . import __version__
-from .config import TrainConfig
-from .errors import CheckpointError
+from .config import SmoothingConfig, TrainConfig
+from .data import Dataset, local_polynomial, smoothing_spline
+from .errors import CheckpointError, UsageError
 from .files import atomic_file
+from .progress import Progress
 from .residual import NeuralResidual, ResidualStructure, periodic_inputs
-from .simulate import Dataset, rk4_step
+from .simulate import rk4_step, rk4_step_dt
 from .system import PureFeedbackSystem
 
 CHECKPOINT_FORMAT = 2
@@ -37,7 +38,9 @@ CHECKPOINT_FORMAT = 2
 class TrainReport(BaseModel):
     """What a training run did: sizes, losses per epoch, wall time.
 
-    ``train_loss`` is the optimised (normalised) loss, ``val_loss`` the mean squared error in raw units.
+    ``train_loss`` and ``val_loss`` are the loss of eq. ``loss-fn`` in the same raw units (mean squared
+    residual error, summed over blocks) on the training and validation samples; ``objective`` is what
+    Adam minimised (per-output normalised unless ``TrainConfig.loss = "raw"``).
     """
 
     seed: int
@@ -46,55 +49,126 @@ class TrainReport(BaseModel):
     epochs: int
     train_loss: list[float]
     val_loss: list[float]
+    objective: list[float] = []
     wall_time_s: float
     targets: str
+    smoothing: str = "none"
+
+
+def min_samples(config: TrainConfig | None = None, smoothing: SmoothingConfig | None = None) -> int:
+    """The fewest samples a trajectory needs for the residual targets of ``config`` (or of ``smoothing``):
+    2 for the finite differences of Section 5 (one transition, Euler or RK4), ``window`` for
+    Savitzky–Golay smoothing, 5 for a smoothing spline."""
+    sm = smoothing if smoothing is not None else (config.smoothing if config is not None else SmoothingConfig())
+    if sm.method == "savgol":
+        return max(2, sm.window)
+    if sm.method == "spline":
+        return 5
+    return 2
+
+
+def _smooth(t: np.ndarray, g: np.ndarray, sm: SmoothingConfig) -> np.ndarray:
+    if sm.method == "savgol":
+        return local_polynomial(t, g, sm.window, sm.order)
+    return smoothing_spline(t, g, sm.lam)
 
 
 def residual_targets(system: PureFeedbackSystem, data: Dataset, structure: ResidualStructure,
-                     method: str = "euler") -> dict[int, tuple[np.ndarray, np.ndarray]]:
+                     method: str = "euler", smoothing: SmoothingConfig | None = None
+                     ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """Inputs ``z = (x_j)_{j ∈ deps(i)}`` and finite-difference targets of ``Δ_i`` per learned block ``i``.
 
-    Targets follow the paper's Section 5 (``method="euler"``) or the published
-    implementation (``method="rk4"``); see the module docstring.  A block whose
-    targets need sub-states that the plant does not expose is refused.
+    For each transition ``τ_k = (x_k, u_k, x_{k+1})`` of a trajectory, with its own step
+    ``dt_k = t_{k+1} − t_k`` (trajectories have their own time arrays, steps may differ), the targets
+    are the paper's Section 5 one-step finite difference (``method="euler"``):
+
+        Δ_i(τ_k) = (x_{i,k+1} − x_{i,k}) / dt_k − f̄_i(x_{1,k} … x_{i+1,k})
+
+    or the published implementation's (``method="rk4"``), with an RK4 step of the nominal plant of
+    that transition's own ``dt_k``:
+
+        Δ_i(τ_k) = (x_{i,k+1} − [RK4_{dt_k} f̄(x_k, u_k)]_i) / dt_k
+
+    Both are differences of one sequence per trajectory, the state minus the integrated nominal
+    increments ``n_{i,k}`` (``dt_k f̄_i(x_k)``, or ``[RK4_{dt_k} f̄(x_k, u_k)]_i − x_{i,k}``):
+
+        g_{i,0} = x_{i,0},   g_{i,k+1} = g_{i,k} + (x_{i,k+1} − x_{i,k}) − n_{i,k},
+        Δ_i(τ_k) = (g_{i,k+1} − g_{i,k}) / dt_k
+
+    **Smoothing** (``smoothing.method`` ``"savgol"`` or ``"spline"``) smooths ``g_i`` on each
+    trajectory's own times before the difference: ``Δ̃_i(τ_k) = (g̃_{i,k+1} − g̃_{i,k}) / dt_k``.  Along
+    the plant, ``ġ_i ≈ Δ_i(x_1 … x_i)(t)`` is continuous (Definition 1: ``Δ_i`` reads states only),
+    while ``ẋ_i`` itself jumps wherever the held input jumps (``f̄_i`` reads ``x_{i+1}``, for the
+    quadrotor the thrust ``F``); so ``g_i`` can be smoothed where ``x_i`` could not.  Measurement
+    noise of standard deviation ``σ`` on ``x_i`` enters a plain target as about ``√2 σ / dt``; the
+    smoothed difference averages it over the window.  Noise on the states that ``f̄_i`` reads enters
+    ``n_{i,k}``, a random walk in ``g_i``, and is averaged the same way.  The network's inputs ``z``
+    and the arguments of ``f̄`` stay the measured states.  Without smoothing the targets are
+    computed directly by the formulas above.
+
+    A block whose targets need sub-states that the plant does not expose is refused; a trajectory
+    shorter than :func:`min_samples` or with a step ``dt_k ≤ 0`` is refused, naming its file, row and
+    column when it came from one (:class:`~flatres.errors.UsageError`).
     """
+    sm = smoothing if smoothing is not None else SmoothingConfig()
+    if method not in ("euler", "rk4"):
+        raise ValueError(f"unknown target method {method!r}; expected 'euler' or 'rk4'")
     q = system.observable_depth
     m = system.m
-    dt_all = np.diff(data.t)
-    if np.any(dt_all <= 0):
-        raise ValueError("dataset time grid is not increasing")
-    N, T = data.u.shape[:2]
-    obs = system.observe().map(N * T)
-    xk = data.x[:, :-1].reshape(N * T, -1)
-    xk1 = data.x[:, 1:].reshape(N * T, -1)
-    uk = data.u.reshape(N * T, -1)
-    dt = np.tile(dt_all, N)[:, None]
-    Ok = np.asarray(obs(xk.T, uk.T)).T
-    Ok1 = np.asarray(obs(xk1.T, uk.T)).T
-    if method == "rk4":
-        if not np.allclose(dt_all, dt_all[0]):
-            raise ValueError("targets='rk4' needs a uniform time grid")
-        step = rk4_step(system.plant_dynamics(None), float(dt_all[0])).map(N * T)
-        pred = np.asarray(step(xk.T, uk.T)).T
-        Opred = np.asarray(obs(pred.T, uk.T)).T
-    elif method != "euler":
-        raise ValueError(f"unknown target method {method!r}; expected 'euler' or 'rk4'")
-    out = {}
-    for i, deps in structure.blocks.items():
+    need_rows = min_samples(smoothing=sm)
+    trajs = data.trajectories
+    for tr in trajs:
+        if tr.n_samples < need_rows:
+            how = "" if sm.method == "none" else f" with {sm.method} smoothing (window {sm.window})"
+            raise UsageError(f"{tr.where(0, 'trajectory')}: trajectory {tr.name!r} has {tr.n_samples} sample(s); "
+                             f"the {method} targets{how} need at least {need_rows}")
+        d = tr.dt
+        bad = np.flatnonzero(~(d > 0))
+        if bad.size:
+            k = int(bad[0]) + 1
+            raise UsageError(f"{tr.where(k, 't')}: t = {float(tr.t[k])!r} does not increase from "
+                             f"t = {float(tr.t[k - 1])!r}; t must increase within a trajectory")
+    for i in structure.blocks:
         need = i + 1 if method == "euler" else i
         if need > q:
             raise ValueError(
                 f"system {system.name}: residual block {i} cannot be learned from plant data: its targets need "
                 f"x_{need}, but the plant exposes only x_1 … x_{q}"
             )
+    xk, uk, xk1, dt_flat = data.transitions()
+    M = xk.shape[0]
+    obs = system.observe().map(M)
+    dt = dt_flat[:, None]
+    Ok = np.asarray(obs(xk.T, uk.T)).T
+    Ok1 = np.asarray(obs(xk1.T, uk.T)).T
+    if method == "rk4":
+        f = system.plant_dynamics(None)
+        if np.all(np.abs(dt_flat - dt_flat[0]) <= 1e-9 * dt_flat[0]):  # one step for all: a constant RK4 step
+            pred = np.asarray(rk4_step(f, float(dt_flat[0])).map(M)(xk.T, uk.T)).T
+        else:
+            pred = np.asarray(rk4_step_dt(f).map(M)(xk.T, uk.T, dt_flat[None, :])).T
+        Opred = np.asarray(obs(pred.T, uk.T)).T
+    ends = np.cumsum([tr.n_samples - 1 for tr in trajs])
+    out = {}
+    for i, deps in structure.blocks.items():
         sl = slice((i - 1) * m, i * m)
         if method == "euler":
             xs, _ = system.symbols()
             fi = ca.Function("fi", [ca.vertcat(*xs[: i + 1])], [system.f_bar[i - 1](xs[: i + 1])])
-            fbar = np.asarray(fi.map(N * T)(Ok[:, : (i + 1) * m].T)).T
-            target = (Ok1[:, sl] - Ok[:, sl]) / dt - fbar
+            fbar = np.asarray(fi.map(M)(Ok[:, : (i + 1) * m].T)).T
+        if sm.method == "none":
+            if method == "euler":
+                target = (Ok1[:, sl] - Ok[:, sl]) / dt - fbar
+            else:
+                target = (Ok1[:, sl] - Opred[:, sl]) / dt
         else:
-            target = (Ok1[:, sl] - Opred[:, sl]) / dt
+            nominal = dt * fbar if method == "euler" else Opred[:, sl] - Ok[:, sl]
+            steps = (Ok1[:, sl] - Ok[:, sl]) - nominal
+            target = np.empty_like(steps)
+            for tr, b in zip(trajs, ends):
+                a = b - (tr.n_samples - 1)
+                g = Ok[a, sl] + np.vstack([np.zeros((1, m)), np.cumsum(steps[a:b], axis=0)])
+                target[a:b] = np.diff(_smooth(tr.t, g, sm), axis=0) / dt[a:b]
         z = np.concatenate([Ok[:, (j - 1) * m : j * m] for j in deps], axis=1)
         out[i] = (z, target)
     return out
@@ -109,10 +183,8 @@ def train_residual(system: PureFeedbackSystem, data: Dataset, structure: Residua
     network is returned in float64 so its CasADi twin agrees to rounding.
     """
     t0 = time.perf_counter()
-    if progress is None:
-        progress = sys.stderr.isatty()
     dtype = torch.float32 if config.dtype == "float32" else torch.float64
-    targets = residual_targets(system, data, structure, config.targets)
+    targets = residual_targets(system, data, structure, config.targets, config.smoothing)
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     res = residual_skeleton(system, structure, config)
@@ -133,39 +205,45 @@ def train_residual(system: PureFeedbackSystem, data: Dataset, structure: Residua
     opt = torch.optim.Adam(res.module.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     n_tr = tr_idx.numel()
     n_batches = (n_tr + config.batch_size - 1) // config.batch_size
-    train_hist, val_hist = [], []
-    bar = tqdm(total=config.epochs * n_batches, desc=desc, unit="batch", disable=not progress, leave=False,
-               mininterval=0.5)
+    train_hist, val_hist, obj_hist = [], [], []
+    bar = Progress(config.epochs, desc, "epoch", Progress.mode_of(progress), leave=False)
     res.module.train()
     for _epoch in range(config.epochs):
         order = tr_idx[torch.randperm(n_tr, generator=gen)]
-        running = 0.0
+        running, running_raw = 0.0, 0.0
         for b in range(n_batches):
             idx = order[b * config.batch_size : (b + 1) * config.batch_size]
             opt.zero_grad(set_to_none=True)
             loss = 0.0
+            raw = 0.0
             for i, (zt, yt) in tensors.items():
                 scale = res.module[str(i)].out_std if config.loss == "normalised" else 1.0
-                loss = loss + torch.mean(((res.torch_block(i, zt[idx]) - yt[idx]) / scale) ** 2)
+                err = res.torch_block(i, zt[idx]) - yt[idx]
+                loss = loss + torch.mean((err / scale) ** 2)
+                raw += float(torch.mean(err.detach() ** 2))
             loss.backward()
             opt.step()
             running += float(loss.detach()) * idx.numel()
-            bar.update(1)
-        train_hist.append(running / n_tr)
-        with torch.no_grad():  # validation loss in raw units (eq. loss-fn, mean over samples)
+            running_raw += raw * idx.numel()
+        obj_hist.append(running / n_tr)
+        train_hist.append(running_raw / n_tr)
+        with torch.no_grad():  # validation loss in raw units (eq. loss-fn, mean over samples), as the train loss
             vl = sum(float(torch.mean((res.torch_block(i, zt[val_idx]) - yt[val_idx]) ** 2))
                      for i, (zt, yt) in tensors.items()) if n_val else float("nan")
         val_hist.append(vl)
         bar.set_postfix(train=f"{train_hist[-1]:.3g}", val=f"{vl:.3g}")
-        if not np.isfinite(train_hist[-1]):
+        bar.update(1)
+        if not np.isfinite(obj_hist[-1]):
             bar.close()
-            raise FloatingPointError(f"training diverged at epoch {_epoch + 1} (loss {train_hist[-1]}); "
+            raise FloatingPointError(f"training diverged at epoch {_epoch + 1} (loss {obj_hist[-1]}); "
                                      f"lower the learning rate (now {config.lr})")
     bar.close()
     res.module.eval()
     res.module.double()
     report = TrainReport(seed=seed, n_train=n_tr, n_val=n_val, epochs=config.epochs, train_loss=train_hist,
-                         val_loss=val_hist, wall_time_s=time.perf_counter() - t0, targets=config.targets)
+                         val_loss=val_hist, objective=obj_hist, wall_time_s=time.perf_counter() - t0,
+                         targets=config.targets,
+                         smoothing=config.smoothing.method)
     return res, report
 
 

@@ -27,13 +27,13 @@ from pydantic import BaseModel
 from .. import __version__
 from ..admission import admit_experiment
 from ..angles import wrap
-from ..config import ClosedLoopConfig, ExperimentConfig
+from ..config import ClosedLoopConfig, ExperimentConfig, protocol_differences
 from ..control.flat import FlatnessController
 from ..control.linear import ChainDesign
 from ..control.nmpc import NMPC
 from ..errors import NonFiniteError
 from ..flatmap import compose
-from ..plugins import get_system
+from ..plugins import get_system, real_plant, true_residual_or_none
 from ..reference import Reference
 from ..residual import LowerTriangularResidual
 from ..simulate import rk4_step
@@ -230,6 +230,8 @@ class ClosedLoopResults(BaseModel):
     true_model_rows: list[ClosedLoopRow]
     command: str
     flatres_version: str = __version__
+    #: settings in which this run differs from its named protocol (then no paper figures are printed)
+    protocol_differences: list[str] = []
 
 
 def _seed_job(args):
@@ -240,8 +242,8 @@ def _seed_job(args):
     config = ExperimentConfig.model_validate_json(config_json)
     plugin = get_system(system_name)
     system = plugin.build(config)
-    true = plugin.true_residual(config)
-    plant = plugin.true_plant(config)
+    plant = real_plant(plugin, config, "the closed-loop experiment")
+    true = true_residual_or_none(plugin, config)  # without it, no rows with the true model
     cl = config.closed_loop
     res, _, _ = trained_model(system_name, config, seed, Path(models_dir) if models_dir else None)
     fm = compose(system, res)
@@ -254,8 +256,9 @@ def _seed_job(args):
         cell["flat-nominal"], _ = run_flat(system, None, true, ref, cl, x0, seed, plant=plant)
         if run_nmpc_too:
             cell["nmpc"] = run_nmpc(system, res, true, ref, cl, x0, u0, seed, plant=plant)
-            cell["true:nmpc"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed, plant=plant)
-            cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed, plant=plant)
+            if true is not None:
+                cell["true:nmpc"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed, plant=plant)
+                cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed, plant=plant)
         out[ref.name] = {k: (v.error, v.path.tolist() if seed == 0 else None, v.times_ns.tolist(), v.saturations,
                              v.solver_failures, v.backend, v.nonfinite_events) for k, v in cell.items()}
         out[ref.name]["backend"] = backend
@@ -286,8 +289,6 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
         raise ValueError(f"--seeds must be at least 1, got {seeds}")
     if not 0 <= nmpc_seeds <= seeds:
         raise ValueError(f"--nmpc-seeds must be between 0 and --seeds = {seeds}, got {nmpc_seeds}")
-    if progress is None:
-        progress = sys.stderr.isatty()
     plugin = get_system(system_name)
     if not admitted:
         admit_experiment(plugin, config, allow_infeasible=allow_infeasible,
@@ -320,7 +321,8 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
         system=system_name, config=config, seeds=list(range(seeds)), nmpc_seeds=list(range(nmpc_seeds)),
         flat_output=list(system.substate_names[0]),
         flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]],
-        rows=rows, true_model_rows=true_rows, command=command)
+        rows=rows, true_model_rows=true_rows, command=command,
+        protocol_differences=protocol_differences(config, plugin.configs().get(config.name)))
     from .report import closed_loop_figure, closed_loop_markdown
 
     out.mkdir(parents=True, exist_ok=True)
