@@ -143,7 +143,7 @@ def test_python_control_gives_the_same_unconstrained_trajectory(quad):
     planner with one polynomial piece of degree 2r+1 solve the same rest-to-rest problem: the same trajectory to
     1e-6; solve_flat_optimal runs on the learned-like (random) model too."""
     fs = pytest.importorskip("control.flatsys")
-    from flatres.interop.control import flat_system, flag_of_jet, jet_of_flag
+    from flatres.interop.control import flag_of_jet, flat_system, jet_of_flag
 
     s = quad.model
     r = s.r
