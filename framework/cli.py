@@ -452,7 +452,8 @@ def cmd_reproduce(args) -> int:
         if args.part == "planning":
             from .experiments.planning import run_planning
 
-            res = run_planning(plugin.name, cfg, args.seeds, out, jobs=args.jobs, command=command)
+            res = run_planning(plugin.name, cfg, args.seeds, out, jobs=args.jobs, command=command,
+                               threads=args.threads)
             print((out / "planning.md").read_text())
             print(f"wrote {out / 'planning.json'}, {out / 'planning.md'}, {out / 'planning.png'}")
     if failures:

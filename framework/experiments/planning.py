@@ -188,11 +188,10 @@ def _timing(ts: list[float]) -> dict[str, float]:
 
 
 def run_planning(system_name: str, config: ExperimentConfig, seeds: int, out: Path, jobs: int = 1,
-                 command: str = "", progress: bool | None = None) -> PlanningResults:
+                 command: str = "", progress: bool | None = None, threads: int | None = None) -> PlanningResults:
     """The planning experiment (module docstring) over seeds ``0 … seeds−1``; writes ``planning.json``,
-    ``planning.md`` and ``planning.png`` into ``out``."""
-    import os
-
+    ``planning.md`` and ``planning.png`` into ``out``.  Each job uses ``threads`` torch threads (default 1)."""
+    from .executor import job_threads
     from .reproduce import run_seed_jobs
 
     if seeds < 1:
@@ -215,7 +214,7 @@ def run_planning(system_name: str, config: ExperimentConfig, seeds: int, out: Pa
         paths[label] = [(p, r) for p, r in zip(plans, runs)][:3]
     models_dir = out / "models"
     jobs = max(1, min(jobs, seeds))
-    threads = max(1, (os.cpu_count() or 1) // jobs)
+    threads = job_threads(threads)
     args = [(system_name, config.model_dump_json(), s, str(models_dir), threads) for s in range(seeds)]
     results = run_seed_jobs(_seed_job, args, jobs, f"{system_name} {config.name}: planning", progress)
     learned_runs, learned_times, n_ref = [], [], 0
