@@ -179,6 +179,8 @@ class RayExecutor(Executor):
     Ray that this executor started or connected to is shut down (or disconnected) by :meth:`close`.
     A cluster's workers need flatres and its plugins installed (the same version as here); the
     tasks read and write the models folder, so on several machines it must be a shared file system.
+    Ray's usage-statistics report is turned off (``RAY_USAGE_STATS_ENABLED=0``) unless the environment
+    sets it.
     """
 
     name = "ray"
@@ -198,6 +200,8 @@ class RayExecutor(Executor):
         self.address = address
         self.cpus_per_task = max(1, int(cpus_per_task))
         self._owned = False
+        # Ray reports usage statistics over the network unless told not to; a sweep sends nothing anywhere
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
         if not ray.is_initialized():
             kwargs: dict[str, Any] = {"include_dashboard": False, "logging_level": "WARNING",
                                       "configure_logging": True}
