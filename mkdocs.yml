@@ -14,6 +14,7 @@ nav:
   - Home: index.md
   - The math, mapped to code: math.md
   - Closed-loop control: control.md
+  - Planning with a learned model: planning.md
   - Writing a system plugin: plugins.md
   - Built-in systems: systems.md
   - Command line: cli.md
@@ -21,6 +22,9 @@ nav:
   - Testing your system: testing.md
   - API reference:
       - api/index.md
+      - flatres.api: api/api.md
+      - flatres.planning: api/planning.md
+      - flatres.interop.control: api/interop.control.md
       - flatres.system: api/system.md
       - flatres.residual: api/residual.md
       - flatres.flatmap: api/flatmap.md

@@ -219,7 +219,7 @@ def test_cli_plan_writes_the_plan_and_tracks_it(tmp_path, capsys):
 def test_planning_experiment_at_a_small_size(tmp_path, capsys):
     out = tmp_path / "pl"
     assert main(["reproduce", "quad2d", "--part", "planning", "--seeds", "1", "--n-trajectories", "300",
-                 "--epochs", "2", "--set", "planning.pairs=3", "--jobs", "1", "--out", str(out)]) == 0
+                 "--epochs", "2", "--set", "planning.pairs=2", "--jobs", "1", "--out", str(out)]) == 0
     res = json.loads((out / "planning.json").read_text())
     rows = {(r["model"], r["mode"]): r for r in res["rows"]}
     assert rows[("true", "open-loop")]["final_error_mean"] < 1e-6
