@@ -234,7 +234,8 @@ class PlanningConfig(_Strict):
 
 
 class ExperimentConfig(_Strict):
-    """One named configuration of a system's experiment (DESIGN.md §5: ``paper`` and ``paper-text`` for quad2d)."""
+    """One named configuration of a system's experiment (for quad2d: ``paper``, the published implementation's
+    settings, and ``paper-text``, the paper's text)."""
 
     system: str
     name: str

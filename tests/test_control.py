@@ -140,7 +140,7 @@ def test_nmpc_returns_a_feasible_first_input_from_rest_with_the_true_drag(monkey
     for _ in range(3):
         u = ctrl(x0, win)
     assert ctrl.failures == 0
-    # R on the raw thrust pulls the plan below hover (DESIGN.md §5): the known bias of the paper's cost
+    # R on the raw thrust pulls the plan below hover: the known bias of the paper's NMPC cost
     biased = NMPC(s, true, NMPCConfig(horizon=10, track=[1.0, 1.0], R=1e-3))
     biased.reset(x0, u0)
     assert biased(x0, win)[0] < 9.81 - 0.1 and biased.failures == 0

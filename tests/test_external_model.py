@@ -1,4 +1,5 @@
-"""A plugin whose model exists only as numeric code (DESIGN.md §2, the Callback route).
+"""A plugin whose model exists only as numeric code (the Callback route: Pinocchio's PyPI wheel has no
+pinocchio.casadi).
 
 The arm's f̄_2 is a ``casadi.Callback`` around ``pin.aba`` whose Jacobian is another Callback returning
 the blocks of ``computeABADerivatives``; h_2 is a Callback around ``pin.rnea`` (Jacobian from

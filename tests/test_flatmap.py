@@ -179,7 +179,7 @@ def test_quad2d_open_loop_true_and_nominal(config):
 
 
 def test_smooth_norm_differentiates_at_rest():
-    """‖v‖ v in the true drag has a finite derivative at v = 0 (DESIGN.md §6)."""
+    """‖v‖ v in the true drag has a finite derivative at v = 0 (CasADi's norm_2 has a NaN derivative there)."""
     from flatres.plugins import get_system
 
     plugin = get_system("quad2d")

@@ -63,7 +63,7 @@ def test_rolling_resistance_opposes_motion_and_is_smooth_at_rest(uni):
     # magnitude: Coulomb μ g plus viscous and quadratic terms, of the order of a real wheeled robot
     mu_g = cfg.params["mu_rr"] * cfg.params["g"]
     assert mu_g < rolling_resistance(1.0, cfg.params) < mu_g + cfg.params["c_v"] + cfg.params["c_d"] + 1e-12
-    # first and second derivatives exist at v = 0 (DESIGN.md §6)
+    # first and second derivatives exist at v = 0 (CasADi's norm_2 would have a NaN derivative there)
     x = ca.SX.sym("x", 4)
     d = f(x)
     J = ca.Function("J", [x], [ca.jacobian(d, x), ca.jacobian(ca.jacobian(d, x)[:, 2], x)])
@@ -88,7 +88,7 @@ def test_heading_drift_is_proportional_to_speed_and_depends_on_position(uni):
 
 
 def test_inverse_map_is_differentiable_at_rest(uni):
-    """h_1's speed entry ‖ṗ‖ is written sqrt(ṗ·ṗ + ε²): a finite derivative at ṗ = 0 (DESIGN.md §6)."""
+    """h_1's speed entry ‖ṗ‖ is written sqrt(ṗ·ṗ + ε²): a finite derivative at ṗ = 0 (norm_2's is NaN)."""
     _, _, system = uni
     xs, _ = system.symbols()
     pd = ca.SX.sym("pd", 2)

@@ -3,7 +3,8 @@
 A normal CasADi ``Function`` call from Python costs about 20 µs; the buffer API
 (arguments and results bound once to numpy arrays) a few µs; generated C code,
 compiled with the machine's C compiler at first use and cached on disk, about
-1 µs of work (DESIGN.md §2, §6).  Without a compiler the interpreted Function is
+1 µs of work (measured on a 2-core machine;
+the docs' control page has the figures).  Without a compiler the interpreted Function is
 used, and :attr:`CompiledFunction.backend` says so.
 """
 

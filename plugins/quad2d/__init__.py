@@ -37,20 +37,20 @@ NORM_EPS = 1e-6
 
 
 def smooth_norm(v, eps: float = NORM_EPS):
-    """``sqrt(v·v + ε²)``: ``‖v‖`` with a derivative at ``v = 0`` (DESIGN.md §6)."""
+    """``sqrt(v·v + ε²)``: ``‖v‖`` with a derivative at ``v = 0`` (CasADi's norm_2 has a NaN derivative at zero)."""
     return ca.sqrt(ca.dot(v, v) + eps**2)
 
 
 G = 9.81
 X0_BOX = [1.0, 1.0, 0.5, 0.5, 0.05, 0.1]  # p_x, p_y, v_x, v_y, θ, ω
-#: closed loop as the published implementation ran it (DESIGN.md §5): discrete poles per axis of the
+#: closed loop as the published implementation ran it: discrete poles per axis of the
 #: 4-state chain discretised exactly at 0.01 s, noise on every state and on (F, τ)
 CONTROLLER_POLES = [0.99, 0.978, 0.98, 0.991]
 OBSERVER_POLES = [0.45, 0.55, 0.4, 0.5]
 NOISE = {"meas_noise_std": [1e-3] * 6, "input_noise_std": [1e-2, 1e-3]}
 
 
-#: the published implementation run on this machine class (float32 torch), DESIGN.md §5
+#: the published implementation run on this machine class (float32 torch)
 PUBLISHED = {
     "paper": {("circle", "nominal"): 0.3123, ("lemniscate", "nominal"): 0.2382, ("circle", "true"): 6.8e-7,
               ("lemniscate", "true"): 4.4e-6, ("circle", "learned"): (0.0285, 0.0065),

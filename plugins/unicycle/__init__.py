@@ -9,7 +9,8 @@ Regularity (Assumption 2): ``det D_{(v,θ)} f̄_1 = v`` and ``D_u f̄_2 = I``, s
 with flat output ``y = p`` wherever ``v ≠ 0``.  Inverse maps (Assumption 3, eq. ``defn-of-g``):
 ``h_1(p, ṗ) = (‖ṗ‖, atan2(ṗ_y, ṗ_x))``, valid for ``v > 0`` and ``θ ∈ (−π, π]``, and
 ``h_2(x_1, x_2, ẋ_2) = ẋ_2``.  ``‖ṗ‖`` is written ``sqrt(ṗ·ṗ + ε²)``, ``ε = 1e-6`` m/s, so that its
-derivative exists at ``ṗ = 0`` (DESIGN.md §6); this changes the speed by at most ``ε²/(2v)``
+derivative exists at ``ṗ = 0`` (CasADi's norm_2 has a NaN derivative at zero); this
+changes the speed by at most ``ε²/(2v)``
 (``5e-13`` m/s at ``v = 1``).
 
 The plant is the pure-feedback model itself: its plant view selects every coordinate (state
@@ -72,7 +73,7 @@ from flatres.reference import Reference
 from flatres.residual import AnalyticResidual, ResidualStructure
 from flatres.system import PlantView, PureFeedbackSystem, SingularSet
 
-#: ε of the smooth norm and the smooth absolute value, m/s (DESIGN.md §6)
+#: ε of the smooth norm and the smooth absolute value, m/s (CasADi's norm_2 has a NaN derivative at zero)
 NORM_EPS = 1e-6
 
 #: parameters of the ``default`` configuration (units in the module docstring)
@@ -87,7 +88,8 @@ PARAMS: dict[str, float] = {
 
 # --------------------------------------------------------------------------- smooth helpers
 def smooth_norm(w, eps: float = NORM_EPS):
-    """``sqrt(w·w + ε²)``: ``‖w‖`` with a derivative at ``w = 0`` (DESIGN.md §6), used in ``h_1`` (Assumption 3)."""
+    """``sqrt(w·w + ε²)``: ``‖w‖`` with a derivative at ``w = 0`` (``norm_2``'s is NaN there), used in ``h_1``
+    (Assumption 3)."""
     return ca.sqrt(ca.dot(w, w) + eps**2)
 
 
