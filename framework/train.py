@@ -240,6 +240,9 @@ def train_residual(system: PureFeedbackSystem, data: Dataset, structure: Residua
     bar.close()
     res.module.eval()
     res.module.double()
+    from .domain import training_domain
+
+    res.domain = training_domain(res, {i: z[tr_idx.numpy()] for i, (z, _) in targets.items()}, seed)
     report = TrainReport(seed=seed, n_train=n_tr, n_val=n_val, epochs=config.epochs, train_loss=train_hist,
                          val_loss=val_hist, objective=obj_hist, wall_time_s=time.perf_counter() - t0,
                          targets=config.targets,
@@ -355,7 +358,9 @@ def save_checkpoint(path: str | Path, residual: NeuralResidual, *, system: str, 
     and shapes of the state entries), ``config``, ``report`` and the flatres version.
     """
     path = Path(path)
+    dom = getattr(residual, "domain", None)
     meta = {"system": str(system), **residual_architecture(residual), "config": config,
+            "domain": dom.model_dump(mode="json") if dom is not None else None,
             "report": report.model_dump(mode="json") if report is not None else None,
             "flatres_version": __version__}
     try:
@@ -502,4 +507,11 @@ def load_checkpoint(path: str | Path) -> tuple[NeuralResidual, dict]:
         raise _ckpt_error(path, f"its state_dict does not fit the declared architecture ({_first_sentence(e)})"
                           ) from None
     res.module.eval()
+    if meta.get("domain") is not None:
+        from .domain import TrainingDomain
+
+        try:
+            res.domain = TrainingDomain.model_validate(meta["domain"])
+        except ValueError as e:
+            raise _ckpt_error(path, f"its training domain is malformed ({_first_sentence(e)})") from None
     return res, meta

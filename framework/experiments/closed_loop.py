@@ -31,6 +31,7 @@ from ..config import ClosedLoopConfig, ExperimentConfig, protocol_differences
 from ..control.flat import FlatnessController
 from ..control.linear import ChainDesign
 from ..control.nmpc import NMPC
+from ..domain import aggregate, along_reference
 from ..errors import NonFiniteError
 from ..flatmap import compose
 from ..plugins import get_system, real_plant, true_residual_or_none
@@ -214,6 +215,10 @@ class ClosedLoopRow(BaseModel):
     solver_failures: int | None = None
     backend: str = ""
     nonfinite_events: int = 0
+    #: where the reference leaves the learned model's training data (rows with the learned model)
+    ood_fraction: float | None = None
+    ood_first_t: float | None = None
+    ood_where: str | None = None
 
 
 class ClosedLoopResults(BaseModel):
@@ -262,10 +267,11 @@ def _seed_job(args):
         out[ref.name] = {k: (v.error, v.path.tolist() if seed == 0 else None, v.times_ns.tolist(), v.saturations,
                              v.solver_failures, v.backend, v.nonfinite_events) for k, v in cell.items()}
         out[ref.name]["backend"] = backend
+        out[ref.name]["ood"] = along_reference(res, fm, ref, cl.dt)
     return seed, out
 
 
-def _row(ref: str, name: str, cells: list, backend: str) -> ClosedLoopRow:
+def _row(ref: str, name: str, cells: list, backend: str, ood: list | None = None) -> ClosedLoopRow:
     e = np.array([c[0] for c in cells])
     ns = np.concatenate([np.asarray(c[2]) for c in cells])
     fails = [c[4] for c in cells]
@@ -274,7 +280,7 @@ def _row(ref: str, name: str, cells: list, backend: str) -> ClosedLoopRow:
                          errors=e.tolist(), time_per_update_s=TimingStats.of(ns),
                          saturations=int(sum(c[3] for c in cells)),
                          solver_failures=None if fails[0] is None else int(sum(fails)), backend=backend,
-                         nonfinite_events=int(sum(c[6] for c in cells)))
+                         nonfinite_events=int(sum(c[6] for c in cells)), **aggregate(ood or []))
 
 
 def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc_seeds: int, out: Path,
@@ -307,7 +313,9 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
         for name in CONTROLLERS:
             cells = [r[1][ref.name][name] for r in results if name in r[1][ref.name]]
             if cells:
-                rows.append(_row(ref.name, name, cells, cells[0][5] if name == "nmpc" else backend))
+                learned = name != "flat-nominal"  # the rows that use the learned model
+                ood = [r[1][ref.name].get("ood") for r in results if name in r[1][ref.name]] if learned else None
+                rows.append(_row(ref.name, name, cells, cells[0][5] if name == "nmpc" else backend, ood))
                 if cells[0][1] is not None:
                     paths[(ref.name, name)] = np.asarray(cells[0][1])
         for name in ("true:flat", "true:nmpc"):

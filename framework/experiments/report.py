@@ -56,6 +56,7 @@ def open_loop_markdown(res: OpenLoopResults) -> str:
         lines.append(f"| {row.reference} | {row.model} | {ours} |" + "".join(f" {c} |" for c in cells))
     sat = sum(r.saturations for r in res.rows)
     t = np.array(res.train_time_s)
+    lines += _ood_lines(res.rows)
     lines += _not_comparable(res)
     lines += [
         "",
@@ -78,6 +79,17 @@ def open_loop_markdown(res: OpenLoopResults) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _ood_lines(rows) -> list[str]:
+    """A warning for each row whose reference leaves the learned model's training data."""
+    out = []
+    for r in rows:
+        if r.ood_fraction:
+            out.append(f"**Warning: out of the training data.** On {r.reference} the learned model is evaluated "
+                       f"outside the region its data covered {100 * r.ood_fraction:.0f} % of the time, first at "
+                       f"t = {r.ood_first_t:.2f} s ({r.ood_where}); its error there is extrapolation.")
+    return ([""] + out) if out else []
 
 
 def _not_comparable(res) -> list[str]:
@@ -198,6 +210,7 @@ def closed_loop_markdown(res) -> str:
                      f"{row.saturations} | {fails} | {row.nonfinite_events} |")
     flat = [r for r in res.rows if r.controller == "flat-learned"]
     nmpc = [r for r in res.rows if r.controller == "nmpc"]
+    lines += _ood_lines([r for r in res.rows if r.controller == "flat-learned"])
     lines += [""]
     if flat and nmpc:
         tf = np.median([r.time_per_update_s.median for r in flat])

@@ -24,6 +24,7 @@ from pydantic import BaseModel
 from .. import __version__
 from ..admission import admit_experiment
 from ..config import ExperimentConfig, protocol_differences
+from ..domain import aggregate, along_reference
 from ..errors import CheckpointError
 from ..files import write_atomic
 from ..flatmap import compose
@@ -47,6 +48,11 @@ class OpenLoopRow(BaseModel):
     n_seeds: int
     errors: list[float]
     saturations: int
+    #: where the reference leaves the learned model's training data (learned rows): the largest fraction of the
+    #: time over seeds, the earliest time, and the block input that left first
+    ood_fraction: float | None = None
+    ood_first_t: float | None = None
+    ood_where: str | None = None
 
 
 class OpenLoopResults(BaseModel):
@@ -171,11 +177,12 @@ def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, li
     fm = compose(system, res)
     true = true_residual_or_none(plugin, config)
     plant = real_plant(plugin, config, "the open-loop experiment")
-    errs, sats, paths = {}, {}, {}
+    errs, sats, paths, ood = {}, {}, {}, {}
     for ref in plugin.references(config):
         r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt, plant=plant)
         errs[ref.name], sats[ref.name], paths[ref.name] = r.error, r.saturations, r.path.tolist()
-    return seed, errs, sats, paths, t_train
+        ood[ref.name] = along_reference(res, fm, ref, config.open_loop.dt)
+    return seed, errs, sats, paths, t_train, ood
 
 
 def _quiet_worker() -> None:
@@ -248,7 +255,8 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
         e = np.array([r[1][ref.name] for r in results])
         rows.append(OpenLoopRow(reference=ref.name, model="learned", error_mean=float(e.mean()),
                                 error_std=float(e.std(ddof=1)) if e.size > 1 else 0.0, n_seeds=e.size,
-                                errors=e.tolist(), saturations=int(sum(r[2][ref.name] for r in results))))
+                                errors=e.tolist(), saturations=int(sum(r[2][ref.name] for r in results)),
+                                **aggregate([r[5][ref.name] for r in results])))
         # the representative learned path: the seed with the median error
         med = int(np.argsort(e)[len(e) // 2])
         paths[(ref.name, "learned")] = np.asarray(results[med][3][ref.name])
