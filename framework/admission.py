@@ -326,7 +326,9 @@ def admit_experiment(plugin, config, *, allow_infeasible: bool = False, warn: Ca
     system = plugin.build(config)
     maps = {"nominal": compose(system, None)}
     true = _true_residual_or_none(plugin, config)
-    if true is not None:
+    from .flatmap import is_lower_triangular
+
+    if true is not None and is_lower_triangular(true):  # a true residual beyond Definition 1 has no flat map
         maps["true"] = compose(system, true)
     reports = [check_reference(fm, ref, model=label) for ref in plugin.references(config) for label, fm in maps.items()]
     require_admitted(reports, allow_infeasible, warn)

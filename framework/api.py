@@ -42,17 +42,12 @@ def _validation_message(e: ValidationError, prefix: str = "") -> str:
 def validate_params(plugin: SystemPlugin, config: ExperimentConfig) -> ExperimentConfig:
     """The configuration with its ``params`` checked (and defaults filled) by the plugin's typed parameter model
     ``SystemPlugin.params_model``, when it has one; a wrong or unknown parameter is refused naming ``params.KEY``."""
-    model = getattr(plugin, "params_model", None)
-    if model is None:
+    if getattr(plugin, "params_model", None) is None:
         return config
     try:
-        typed = model.model_validate(dict(config.params))
+        return plugin.typed_params(config)
     except ValidationError as e:
         raise UsageError(f"invalid parameters of {plugin.name}: {_validation_message(e, 'params')}") from None
-    params = typed.model_dump(mode="json")
-    if params == dict(config.params):
-        return config
-    return type(config).model_validate({**config.model_dump(), "params": params})
 
 
 def load_config_file(plugin: SystemPlugin, path: str | Path) -> ExperimentConfig:

@@ -265,7 +265,9 @@ def _check_references(plugin, cfg, system, args) -> int:
 
     maps = {"nominal": compose(system, None)}
     true = _true_residual_or_none(plugin, cfg)
-    if true is not None:
+    from .flatmap import is_lower_triangular
+
+    if true is not None and is_lower_triangular(true):
         maps["true"] = compose(system, true)
     reports = [check_reference(fm, ref, model=label) for ref in plugin.references(cfg) for label, fm in maps.items()]
     if args.json:

@@ -401,3 +401,12 @@ def protocol_differences(config: BaseModel, protocol: BaseModel | None, limit: i
     for key in PROTOCOL_KEYS:
         _diff(a.get(key), b.get(key), key, out, limit)
     return out
+
+
+def named_protocol(plugin, name: str) -> BaseModel | None:
+    """The plugin's named configuration ``name`` (with its typed parameters), or ``None`` when it has none: the
+    protocol a run's figures are compared with (:func:`protocol_differences`)."""
+    try:
+        return plugin.config(name)
+    except KeyError:
+        return None

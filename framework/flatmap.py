@@ -24,6 +24,27 @@ from .system import PureFeedbackSystem
 Expr = Any
 
 
+class NotFlatError(ValueError):
+    """The composer was given a residual that is not lower-triangular (Definition 1): no flat map exists."""
+
+
+def is_lower_triangular(residual) -> bool:
+    """Whether a residual satisfies Definition 1 (its structure says so; a structure-agnostic model does not)."""
+    structure = getattr(residual, "structure", None)
+    return bool(getattr(residual, "lower_triangular", True)) and bool(getattr(structure, "lower_triangular", True))
+
+
+def describe_dependence(residual) -> str:
+    """What a non-lower-triangular residual reads, in words."""
+    structure = getattr(residual, "structure", None)
+    if getattr(residual, "inputs_description", None):
+        return residual.inputs_description
+    if structure is None:
+        return "unknown dependence"
+    return "; ".join(f"Δ_{i} reads " + ", ".join(f"x_{j}" if j <= structure.r else "u" for j in deps)
+                     for i, deps in sorted(structure.blocks.items()))
+
+
 def _shift(J: Expr, m: int, r: int, sym) -> Expr:
     """Time derivative of the jet ``[y; ẏ; …; y^(r)]`` as far as it is known: ``[ẏ; …; y^(r); 0]``."""
     return ca.vertcat(J[m:], sym.zeros(m))
@@ -120,6 +141,12 @@ def compose(system: PureFeedbackSystem, residual: LowerTriangularResidual | None
     Function (the weights ``θ`` of a parametric residual, so that one expression serves every trained model).
     """
     m, r, sym = system.m, system.r, system.symbolic
+    if residual is not None and not is_lower_triangular(residual):
+        raise NotFlatError(
+            f"residual {getattr(residual, 'name', type(residual).__name__)} of system {system.name} is not "
+            f"lower-triangular ({describe_dependence(residual)}): Definition 1 does not hold, so Theorem 2 does not "
+            "say that f̄ + Δ is flat and Theorem 3 gives no flat map. It can be simulated (a true plant) and used by "
+            "an NMPC, not by the composer, the flatness controller or the planner")
     if residual is not None:
         if residual.m != m or residual.structure.r != r:
             raise ValueError(

@@ -78,12 +78,22 @@ class SystemPlugin:
 
     # ------------------------------------------------------------ shared defaults
     def config(self, name: str | None = None) -> ExperimentConfig:
-        """The named configuration, or the default one."""
+        """The named configuration, or the default one, with its ``params`` completed by :attr:`params_model`."""
         cfgs = self.configs()
         name = name or self.default_config
         if name not in cfgs:
             raise KeyError(f"system {self.name} has no configuration {name!r}; choose one of {sorted(cfgs)}")
-        return cfgs[name]
+        return self.typed_params(cfgs[name])
+
+    def typed_params(self, config: ExperimentConfig) -> ExperimentConfig:
+        """The configuration with ``params`` validated and completed by :attr:`params_model` (unchanged without
+        one); raises pydantic's ``ValidationError`` naming the parameter."""
+        if self.params_model is None:
+            return config
+        params = self.params_model.model_validate(dict(config.params)).model_dump(mode="json")
+        if params == dict(config.params):
+            return config
+        return type(config).model_validate({**config.model_dump(), "params": params})
 
     def residual_structure(self, config: ExperimentConfig) -> ResidualStructure:
         """Structure of the learned residual (Definition 1) from the configuration."""

@@ -31,12 +31,17 @@ class ResidualStructure(BaseModel):
     """Which residual blocks ``Δ_i`` exist and which sub-states ``x_j`` (``j ≤ i``) each reads (Definition 1).
 
     ``blocks`` maps a 1-based block index ``i`` to the 1-based sub-state indices it depends on.
+    ``lower_triangular=False`` describes a residual that is *not* lower-triangular (block ``i`` may read
+    ``x_{i+1} … x_r`` and ``u = x_{r+1}``): a real disturbance such as the quadrotor's body-frame rotor drag,
+    which depends on the attitude.  Such a residual can be simulated (the true plant) and used in an NMPC,
+    but the augmented model need not be flat: the composer refuses it.
     """
 
     model_config = ConfigDict(frozen=True)
 
     r: int
     blocks: dict[int, tuple[int, ...]]
+    lower_triangular: bool = True
 
     @field_validator("r")
     @classmethod
@@ -59,6 +64,11 @@ class ResidualStructure(BaseModel):
             for j in deps:
                 if j < 1:
                     raise ValueError(f"residual block {i} depends on x_{j}: sub-states are numbered from 1")
+                if not self.lower_triangular:
+                    if j > self.r + 1:
+                        raise ValueError(f"residual block {i} depends on x_{j}: there are x_1 … x_{self.r} and "
+                                         f"u = x_{self.r + 1}")
+                    continue
                 if j > i:
                     raise ValueError(
                         f"residual block {i} cannot depend on x_{j}: Definition 1 (lower-triangular residual) "
@@ -270,6 +280,9 @@ class NeuralResidual(LowerTriangularResidual):
 
     def __init__(self, structure: ResidualStructure, m: int, hidden: Sequence[int] = (32,),
                  activation: str = "gelu", periodic: dict[int, dict[int, float]] | None = None):
+        if not structure.lower_triangular:
+            raise ValueError("a learned residual must be lower-triangular (Definition 1), or the learned model loses "
+                             "flatness; for a structure-agnostic model use flatres.baselines.AgnosticResidual")
         self.structure = structure
         self.m = m
         self.hidden = list(hidden)

@@ -183,11 +183,20 @@ def train_residual(system: PureFeedbackSystem, data: Dataset, structure: Residua
     network is returned in float64 so its CasADi twin agrees to rounding.
     """
     t0 = time.perf_counter()
-    dtype = torch.float32 if config.dtype == "float32" else torch.float64
     targets = residual_targets(system, data, structure, config.targets, config.smoothing)
-    gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     res = residual_skeleton(system, structure, config)
+    return fit_residual(res, targets, config, seed, progress, desc, t0)
+
+
+def fit_residual(res, targets: dict[int, tuple[np.ndarray, np.ndarray]], config: TrainConfig, seed: int,
+                 progress: bool | None = None, desc: str = "training",
+                 t0: float | None = None) -> tuple[NeuralResidual, TrainReport]:
+    """Fit the blocks of ``res`` (a module dict of :class:`~flatres.residual.BlockMLP` s) to per-block inputs and
+    targets ``{i: (z, y)}`` by Adam on eq. ``loss-fn`` (Section 5): the shared loop of every learned model."""
+    t0 = time.perf_counter() if t0 is None else t0
+    dtype = torch.float32 if config.dtype == "float32" else torch.float64
+    gen = torch.Generator().manual_seed(seed)
     res.module.to(dtype)
     M = next(iter(targets.values()))[0].shape[0]
     perm = torch.randperm(M, generator=gen)

@@ -64,7 +64,7 @@ def test_round_trip_stores_the_architecture_as_plain_data(tmp_path):
     meta = json.loads(raw["meta"])
     assert meta["system"] == "quad2d" and meta["m"] == 2 and meta["hidden"] == [6, 5]
     assert meta["activation"] == "tanh" and meta["periodic"] is None and meta["flatres_version"] == __version__
-    assert meta["structure"] == {"r": 4, "blocks": {"2": [1, 2], "4": [3]}}
+    assert meta["structure"] == {"r": 4, "blocks": {"2": [1, 2], "4": [3]}, "lower_triangular": True}
     assert meta["layout"]["2.layers.0.weight"] == [6, 4] and meta["layout"]["4.in_mean"] == [2]
     assert meta["layout"] == {k: list(v.shape) for k, v in res.state_dict().items()}
     back, bmeta = load_checkpoint(path)

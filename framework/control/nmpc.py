@@ -32,7 +32,7 @@ import numpy as np
 from ..angles import periodic_square
 from ..config import NMPCConfig
 from ..errors import NonFiniteError
-from ..flatmap import compose
+from ..flatmap import compose, is_lower_triangular
 from ..reference import Reference
 from ..residual import LowerTriangularResidual
 from ..system import PureFeedbackSystem
@@ -58,7 +58,9 @@ class NMPC:
         if not 1 <= n_track <= min(system.observable_depth, system.r):
             raise ValueError(f"NMPC tracks {n_track} sub-states; the plant of {system.name} exposes "
                              f"x_1 … x_{min(system.observable_depth, system.r)}")
-        self.flat_map = compose(system, residual)
+        # the references come from the flat map of the same model, or, for a model beyond Definition 1 (a
+        # structure-agnostic residual, a true residual that reads later sub-states), of the nominal one
+        self.flat_map = compose(system, residual if is_lower_triangular(residual) else None)
         self._build()
         self.failures = 0
         self.statuses: list[str] = []

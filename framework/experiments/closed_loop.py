@@ -27,13 +27,13 @@ from pydantic import BaseModel
 from .. import __version__
 from ..admission import admit_experiment
 from ..angles import wrap
-from ..config import ClosedLoopConfig, ExperimentConfig, protocol_differences
+from ..config import ClosedLoopConfig, ExperimentConfig, named_protocol, protocol_differences
 from ..control.flat import FlatnessController
 from ..control.linear import ChainDesign
 from ..control.nmpc import NMPC
 from ..domain import aggregate, along_reference
 from ..errors import NonFiniteError
-from ..flatmap import compose
+from ..flatmap import compose, is_lower_triangular
 from ..plugins import get_system, real_plant, true_residual_or_none
 from ..reference import Reference
 from ..residual import LowerTriangularResidual
@@ -263,7 +263,8 @@ def _seed_job(args):
             cell["nmpc"] = run_nmpc(system, res, true, ref, cl, x0, u0, seed, plant=plant)
             if true is not None:
                 cell["true:nmpc"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed, plant=plant)
-                cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed, plant=plant)
+                if is_lower_triangular(true):  # beyond Definition 1 the true model has no flatness controller
+                    cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed, plant=plant)
         out[ref.name] = {k: (v.error, v.path.tolist() if seed == 0 else None, v.times_ns.tolist(), v.saturations,
                              v.solver_failures, v.backend, v.nonfinite_events) for k, v in cell.items()}
         out[ref.name]["backend"] = backend
@@ -330,7 +331,7 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
         flat_output=list(system.substate_names[0]),
         flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]],
         rows=rows, true_model_rows=true_rows, command=command,
-        protocol_differences=protocol_differences(config, plugin.configs().get(config.name)))
+        protocol_differences=protocol_differences(config, named_protocol(plugin, config.name)))
     from .report import closed_loop_figure, closed_loop_markdown
 
     out.mkdir(parents=True, exist_ok=True)

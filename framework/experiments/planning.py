@@ -20,7 +20,7 @@ from pydantic import BaseModel
 
 from .. import __version__
 from ..angles import wrap
-from ..config import ExperimentConfig, protocol_differences
+from ..config import ExperimentConfig, named_protocol, protocol_differences
 from ..errors import AdmissionError
 from ..files import write_atomic
 from ..flatmap import compose
@@ -204,7 +204,9 @@ def run_planning(system_name: str, config: ExperimentConfig, seeds: int, out: Pa
     pairs = planning_pairs(plugin, config)
     rows, timing, refusals, paths = [], {}, [], {}
     maps = {"nominal": compose(system, None)}
-    if true is not None:
+    from ..flatmap import is_lower_triangular
+
+    if true is not None and is_lower_triangular(true):
         maps["true"] = compose(system, true)
     for label, fm in maps.items():
         plans, times, refused = _plan_all(fm, config, pairs, label)
@@ -234,7 +236,7 @@ def run_planning(system_name: str, config: ExperimentConfig, seeds: int, out: Pa
         pairs=[{"start": a, "goal": b} for a, b in pairs], flat_output=list(system.substate_names[0]),
         flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]], rows=rows,
         plan_time_s=timing, refusals=refusals, command=command,
-        protocol_differences=protocol_differences(config, plugin.configs().get(config.name)))
+        protocol_differences=protocol_differences(config, named_protocol(plugin, config.name)))
     from .report import planning_figure, planning_markdown
 
     out.mkdir(parents=True, exist_ok=True)

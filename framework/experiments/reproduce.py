@@ -23,7 +23,7 @@ from pydantic import BaseModel
 
 from .. import __version__
 from ..admission import admit_experiment
-from ..config import ExperimentConfig, protocol_differences
+from ..config import ExperimentConfig, named_protocol, protocol_differences
 from ..domain import aggregate, along_reference
 from ..errors import CheckpointError
 from ..files import write_atomic
@@ -238,7 +238,10 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
     refs = plugin.references(config)
     rows: list[OpenLoopRow] = []
     paths: dict[tuple[str, str], np.ndarray] = {}
-    for label, res in (("nominal", None), ("true", true)) if true is not None else (("nominal", None),):
+    from ..flatmap import is_lower_triangular
+
+    with_true = true is not None and is_lower_triangular(true)  # beyond Definition 1 the true model has no flat map
+    for label, res in (("nominal", None), ("true", true)) if with_true else (("nominal", None),):
         fm = compose(system, res)
         for ref in refs:
             r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt, plant=plant)
@@ -269,7 +272,7 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
                               flat_output=list(system.substate_names[0]),
                               flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]], rows=rows,
                               train_time_s=[r[4] for r in results], command=command, failures=failures,
-                              protocol_differences=protocol_differences(config, plugin.configs().get(config.name)))
+                              protocol_differences=protocol_differences(config, named_protocol(plugin, config.name)))
     from .report import open_loop_figure, open_loop_markdown
 
     out.mkdir(parents=True, exist_ok=True)

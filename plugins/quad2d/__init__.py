@@ -61,6 +61,8 @@ PUBLISHED = {
 
 
 def _paper_figures(config_name: str) -> list[PaperFigure]:
+    if config_name not in PUBLISHED:
+        return []
     t1 = "paper, Table 1"
     src = "published implementation, this machine class, seeds 0-2" if config_name == "paper" else \
         "published implementation, this machine class, seeds 0-1"
@@ -118,6 +120,20 @@ def _config(name: str, description: str, n_traj: int, duration: float, F_low: fl
     )
 
 
+def _body_drag() -> ExperimentConfig:
+    """``body-drag``: the `paper` protocol with the rotor drag in the body frame (a disturbance that reads the
+    attitude θ ∈ x_3, so it is not lower-triangular); the learned model is the best lower-triangular one,
+    Δ̂_2(x_1, x_2), and the paper's figures do not apply."""
+    base = _config(
+        "body-drag", "paper protocol, rotor drag in the body frame: the true residual reads the attitude and is not "
+        "lower-triangular (Definition 1); learned: the best lower-triangular model Δ̂_2(p, v)",
+        5000, 0.3, 0.9 * G, 1.1 * G, "body", "rk4",
+        ClosedLoopConfig(controller_poles=CONTROLLER_POLES, observer_poles=OBSERVER_POLES, **NOISE,
+                         nmpc=NMPCConfig(horizon=20, dt=0.01, substeps=1, track=[1.0, 1.0], R=1e-3)))
+    return base.model_copy(update={"residual": {2: [1, 2]}, "paper_figures": [],
+                                   "params": {**base.params, "d_x": 0.3, "d_z": 0.05}})
+
+
 class Quad2DParams(BaseModel):
     """Parameters of the planar quadrotor (eq. ``2dquad``) and its true residual (eq. ``2d-quad-disturbance``)."""
 
@@ -128,7 +144,9 @@ class Quad2DParams(BaseModel):
     g: PositiveFloat = G  #: m/s²
     C_p: NonNegativeFloat = 0.1  #: parasitic drag coefficient, 1/m
     C_r: NonNegativeFloat = 0.01  #: rotor drag coefficient, 1/s
-    rotor_drag: Literal["x", "isotropic"] = "x"  #: Δ^r on v_x only (published code) or on v
+    rotor_drag: Literal["x", "isotropic", "body"] = "x"  #: Δ^r on v_x only (published code), on v, or body frame
+    d_x: NonNegativeFloat = 0.3  #: body-frame rotor drag across the thrust axis (``rotor_drag = "body"``), 1/s
+    d_z: NonNegativeFloat = 0.05  #: body-frame rotor drag along the thrust axis, 1/s
     F_max: PositiveFloat = 25.0  #: thrust limit of the plant, N
     tau_max: PositiveFloat = 0.5  #: torque limit of the plant, N m
 
@@ -158,6 +176,7 @@ class Quad2D(SystemPlugin):
                     gains=[3.96, 12.08, 13.16, 6.03], observer_poles=OBSERVER_POLES, **NOISE,
                     nmpc=NMPCConfig(horizon=100, dt=0.01, substeps=1, track=[1.0], R=1e-3, terminal=1.0),
                 )),
+            "body-drag": _body_drag(),
         }
 
     def build(self, config: ExperimentConfig) -> PureFeedbackSystem:
@@ -222,12 +241,30 @@ class Quad2D(SystemPlugin):
         )
 
     def true_residual(self, config: ExperimentConfig) -> AnalyticResidual:
-        """Δ_2(v) = Δ^r(v) − C_p ‖v‖ v (eq. 2d-quad-disturbance) on the velocity block."""
+        """Δ_2(v) = Δ^r(v) − C_p ‖v‖ v (eq. 2d-quad-disturbance) on the velocity block.
+
+        With ``rotor_drag = "body"`` the rotor drag acts in the body frame,
+        ``Δ^r = −R(θ) diag(d_x, d_z) R(θ)ᵀ v`` (``R(θ)`` from body to world, body z along the thrust): it reads
+        θ, which is in ``x_3``, so this residual is *not* lower-triangular (Definition 1) — the real system is
+        simulated with it, but no flat map of ``f̄ + Δ`` exists.
+        """
         P = config.params
         C_r, C_p = float(P["C_r"]), float(P["C_p"])
         mode = P["rotor_drag"]
-        if mode not in ("x", "isotropic"):
-            raise ValueError(f"quad2d: rotor_drag must be 'x' or 'isotropic', got {mode!r}")
+        if mode not in ("x", "isotropic", "body"):
+            raise ValueError(f"quad2d: rotor_drag must be 'x', 'isotropic' or 'body', got {mode!r}")
+        if mode == "body":
+            dx, dz = float(P.get("d_x", 0.3)), float(P.get("d_z", 0.05))
+
+            def delta2_body(v, x3):
+                """Δ_2 = −R(θ) diag(d_x, d_z) R(θ)ᵀ v − C_p ‖v‖ v: body-frame rotor drag (not Definition 1)."""
+                c, s_ = ca.cos(x3[1]), ca.sin(x3[1])
+                R = ca.vertcat(ca.horzcat(c, -s_), ca.horzcat(s_, c))
+                D = ca.diag(ca.vertcat(dx, dz))
+                return -ca.mtimes(R, ca.mtimes(D, ca.mtimes(R.T, v))) - C_p * smooth_norm(v) * v
+
+            return AnalyticResidual(ResidualStructure(r=4, blocks={2: (2, 3)}, lower_triangular=False), 2,
+                                    {2: delta2_body}, name="quad2d-body-drag")
         mask = ca.DM([1.0, 0.0]) if mode == "x" else ca.DM([1.0, 1.0])
 
         def delta2(v):
