@@ -234,7 +234,8 @@ class PlanningConfig(_Strict):
 
 
 class ExperimentConfig(_Strict):
-    """One named configuration of a system's experiment (DESIGN.md §5: ``paper`` and ``paper-text`` for quad2d)."""
+    """One named configuration of a system's experiment (for quad2d: ``paper``, the published implementation's
+    settings, and ``paper-text``, the paper's text)."""
 
     system: str
     name: str
@@ -400,3 +401,12 @@ def protocol_differences(config: BaseModel, protocol: BaseModel | None, limit: i
     for key in PROTOCOL_KEYS:
         _diff(a.get(key), b.get(key), key, out, limit)
     return out
+
+
+def named_protocol(plugin, name: str) -> BaseModel | None:
+    """The plugin's named configuration ``name`` (with its typed parameters), or ``None`` when it has none: the
+    protocol a run's figures are compared with (:func:`protocol_differences`)."""
+    try:
+        return plugin.config(name)
+    except KeyError:
+        return None

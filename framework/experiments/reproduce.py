@@ -21,7 +21,8 @@ from pydantic import BaseModel
 
 from .. import __version__
 from ..admission import admit_experiment
-from ..config import ExperimentConfig, protocol_differences
+from ..config import ExperimentConfig, named_protocol, protocol_differences
+from ..domain import aggregate, along_reference
 from ..errors import CheckpointError
 from ..files import write_atomic
 from ..flatmap import compose
@@ -45,6 +46,11 @@ class OpenLoopRow(BaseModel):
     n_seeds: int
     errors: list[float]
     saturations: int
+    #: where the reference leaves the learned model's training data (learned rows): the largest fraction of the
+    #: time over seeds, the earliest time, and the block input that left first
+    ood_fraction: float | None = None
+    ood_first_t: float | None = None
+    ood_where: str | None = None
 
 
 class OpenLoopResults(BaseModel):
@@ -208,11 +214,12 @@ def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, li
     fm = compose(system, res)
     true = true_residual_or_none(plugin, config)
     plant = real_plant(plugin, config, "the open-loop experiment")
-    errs, sats, paths = {}, {}, {}
+    errs, sats, paths, ood = {}, {}, {}, {}
     for ref in plugin.references(config):
         r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt, plant=plant)
         errs[ref.name], sats[ref.name], paths[ref.name] = r.error, r.saturations, r.path.tolist()
-    return seed, errs, sats, paths, t_train
+        ood[ref.name] = along_reference(res, fm, ref, config.open_loop.dt)
+    return seed, errs, sats, paths, t_train, ood
 
 
 def run_seed_jobs(job, args: list, jobs: int, desc: str, progress: bool | None,
@@ -255,7 +262,10 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
     refs = plugin.references(config)
     rows: list[OpenLoopRow] = []
     paths: dict[tuple[str, str], np.ndarray] = {}
-    for label, res in (("nominal", None), ("true", true)) if true is not None else (("nominal", None),):
+    from ..flatmap import is_lower_triangular
+
+    with_true = true is not None and is_lower_triangular(true)  # beyond Definition 1 the true model has no flat map
+    for label, res in (("nominal", None), ("true", true)) if with_true else (("nominal", None),):
         fm = compose(system, res)
         for ref in refs:
             r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt, plant=plant)
@@ -272,7 +282,8 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
         e = np.array([r[1][ref.name] for r in results])
         rows.append(OpenLoopRow(reference=ref.name, model="learned", error_mean=float(e.mean()),
                                 error_std=float(e.std(ddof=1)) if e.size > 1 else 0.0, n_seeds=e.size,
-                                errors=e.tolist(), saturations=int(sum(r[2][ref.name] for r in results))))
+                                errors=e.tolist(), saturations=int(sum(r[2][ref.name] for r in results)),
+                                **aggregate([r[5][ref.name] for r in results])))
         # the representative learned path: the seed with the median error
         med = int(np.argsort(e)[len(e) // 2])
         paths[(ref.name, "learned")] = np.asarray(results[med][3][ref.name])
@@ -285,7 +296,7 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
                               flat_output=list(system.substate_names[0]),
                               flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]], rows=rows,
                               train_time_s=[r[4] for r in results], command=command, failures=failures,
-                              protocol_differences=protocol_differences(config, plugin.configs().get(config.name)))
+                              protocol_differences=protocol_differences(config, named_protocol(plugin, config.name)))
     from .report import open_loop_figure, open_loop_markdown
 
     out.mkdir(parents=True, exist_ok=True)
