@@ -87,6 +87,10 @@ def test_the_sweep_has_a_row_per_setting_reference_and_model(local_sweep):
     nominal = {(r["reference"], r["error_mean"]) for r in res["rows"] if r["name"] == "nominal"}
     assert len(nominal) == 2
     assert all(r["error_mean"] < 1e-6 for r in res["rows"] if r["name"] == "true")
+    # the training domain of the learned models is checked along every reference, and only for them
+    for r in res["rows"]:
+        uses_model = r["name"] in ("learned", "flat-learned")
+        assert (r["ood_fraction"] is not None) == uses_model, r
     md = (local_sweep / "sweep.md").read_text()
     assert "| `train.epochs` | reference | model |" in md and "sweep_train.epochs.png" in md
     png = local_sweep / figure_name("train.epochs")

@@ -77,6 +77,11 @@ class SweepRow(BaseModel):
     nonfinite_events: int = 0
     backend: str = ""
     time_per_update_s: TimingStats | None = None
+    #: rows with a learned model: where the reference leaves its training domain (the largest fraction of the
+    #: samples outside over the seeds, the earliest time, what left first; :mod:`flatres.domain`)
+    ood_fraction: float | None = None
+    ood_first_t: float | None = None
+    ood_where: str | None = None
 
 
 class SweepModel(BaseModel):
@@ -251,15 +256,20 @@ def _train_job(args) -> list:
     return [training_key_hash(config), seed, float(wall), bool(reused)]
 
 
+def _plain(v):
+    """A job's value as JSON data (a pydantic report, e.g. the out-of-domain one, as its dict)."""
+    return v.model_dump(mode="json") if isinstance(v, BaseModel) else v
+
+
 def _compact(kind: str, result) -> dict | list:
-    """What a sweep keeps of a per-seed job's result: no paths (JSON-safe, small)."""
-    if kind == "open-loop":
-        _seed, errs, sats, _paths, _t = result
-        return {"errors": errs, "saturations": sats}
-    if kind == "closed-loop":
-        _seed, out = result
-        return {ref: {name: ([c[0], None, *c[2:]] if name != "backend" else c) for name, c in cells.items()}
-                for ref, cells in out.items()}
+    """What a sweep keeps of a per-seed job's result: errors, saturations, the closed loop's cells without their
+    paths, the out-of-domain reports; JSON data, small."""
+    if kind == "open-loop":  # (seed, errors, saturations, paths, training time, out-of-domain reports)
+        ood = result[5] if len(result) > 5 else {}
+        return {"errors": result[1], "saturations": result[2], "ood": {k: _plain(v) for k, v in ood.items()}}
+    if kind == "closed-loop":  # (seed, {reference: {controller: cell tuple, "backend": str, "ood": report}})
+        return {ref: {name: ([c[0], None, *c[2:]] if isinstance(c, (tuple, list)) else _plain(c))
+                      for name, c in cells.items()} for ref, cells in result[1].items()}
     return result
 
 
@@ -462,7 +472,15 @@ def admit_settings(plugin, settings, configs, allow_infeasible: bool = False) ->
             raise AdmissionError(f"--grid setting {setting_text(s)}: {e}", getattr(e, "report", None)) from None
 
 
+def _reports(items) -> list:
+    """Out-of-domain reports back from their JSON form (``None`` where a model carries no training domain)."""
+    from ..domain import DomainReport
+
+    return [DomainReport.model_validate(d) if isinstance(d, dict) else None for d in items]
+
+
 def _rows(plugin, settings, configs, keys, results, parts, seeds) -> list[SweepRow]:
+    from ..domain import aggregate
     from .closed_loop import _row
 
     rows: list[SweepRow] = []
@@ -483,7 +501,8 @@ def _rows(plugin, settings, configs, keys, results, parts, seeds) -> list[SweepR
                 mean, std = _stats(e)
                 rows.append(SweepRow(setting=setting, part="open-loop", reference=ref, name="learned",
                                      error_mean=mean, error_std=std, n_seeds=int(e.size), errors=e.tolist(),
-                                     saturations=int(sum(r["saturations"][ref] for r in learned)), models=files))
+                                     saturations=int(sum(r["saturations"][ref] for r in learned)), models=files,
+                                     **aggregate(_reports(r.get("ood", {}).get(ref) for r in learned))))
         if "closed-loop" in parts:
             per_seed = [results[(i, "closed-loop", s)] for s in range(seeds)]
             for ref in refs:
@@ -493,14 +512,16 @@ def _rows(plugin, settings, configs, keys, results, parts, seeds) -> list[SweepR
                     cells = [r[ref][name] for r in per_seed if name in r[ref]]
                     if not cells:
                         continue
-                    row = _row(ref, label, cells, cells[0][5] if "nmpc" in name else backend)
-                    learned = name in ("flat-learned", "nmpc")
+                    learned = name in ("flat-learned", "nmpc")  # the rows that use the learned model
+                    ood = _reports(r[ref].get("ood") for r in per_seed if name in r[ref]) if learned else None
+                    row = _row(ref, label, cells, cells[0][5] if "nmpc" in name else backend, ood)
                     rows.append(SweepRow(
                         setting=setting, part="closed-loop", reference=ref, name=label, error_mean=row.error_mean,
                         error_std=row.error_std, n_seeds=row.n_seeds, errors=row.errors, saturations=row.saturations,
                         models=files[: row.n_seeds] if learned else [], solver_failures=row.solver_failures,
                         nonfinite_events=row.nonfinite_events, backend=row.backend,
-                        time_per_update_s=row.time_per_update_s))
+                        time_per_update_s=row.time_per_update_s, ood_fraction=row.ood_fraction,
+                        ood_first_t=row.ood_first_t, ood_where=row.ood_where))
     return rows
 
 
@@ -551,6 +572,13 @@ def sweep_markdown(res: SweepResults) -> str:
                           "" if r.solver_failures is None else str(r.solver_failures)]
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
+    outside = [r for r in res.rows if r.ood_fraction and r.name in ("learned", "flat-learned")]
+    if outside:
+        lines += ["## Out of the training data", "",
+                  *(f"* {setting_text(r.setting)}, {r.part}, {r.reference}: the learned model is evaluated outside "
+                    f"the region its data covered {100 * r.ood_fraction:.0f} % of the time, first at "
+                    f"t = {r.ood_first_t:.2f} s ({r.ood_where}); its error there is extrapolation."
+                    for r in outside), ""]
     if res.failures:
         lines += ["## Failures", "", *(f"* {f}" for f in res.failures), ""]
     lines += ["Figures: " + ", ".join(f"`{figure_name(k)}`" for k in keys) + ", made by the command above.", ""]
