@@ -6,9 +6,10 @@ For each thread setting (``default``: no ``--threads``, what the command does by
 the training of the residual ``Δ̂_Θ`` (Section 5) runs as its own ``flatres train SYSTEM --quiet``
 process, first alone ("idle"), then while this script keeps ``--busy`` other processes busy with a
 pure-Python loop ("busy"; they are ended by their PID when the training is done).  Reported per
-setting: the wall time of the whole command and the training time it reports (``wall_time_s``), idle
-and busy, and their ratio.  The machine's load average before each run is printed too: on a shared
-machine "idle" means without the loop of this script, not without everything else.
+setting: the wall time of the whole command, its CPU time and the training time it reports
+(``wall_time_s``), idle and busy, and their ratio.  The machine's load average before each run is
+printed too: on a shared machine "idle" means without the loop of this script, not without everything
+else, and under ``nice`` the training and the loop share what the machine's other work leaves over.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -35,13 +37,17 @@ def _train(system: str, threads: str, out: Path, extra: list[str]) -> dict:
     if threads != "default":
         cmd += ["--threads", threads]
     load = os.getloadavg()[0]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip()}")
     report = json.loads(proc.stdout)
-    return {"command": " ".join(cmd), "wall_s": wall, "train_s": float(report["wall_time_s"]), "load_before": load}
+    return {"command": " ".join(cmd), "wall_s": wall, "cpu_s": cpu, "train_s": float(report["wall_time_s"]),
+            "load_before": load}
 
 
 def _busy(n: int) -> list[subprocess.Popen]:
@@ -88,9 +94,10 @@ def main(argv=None) -> int:
                 row = {"threads": threads, "run": k, "idle": idle, "busy": busy,
                        "ratio_wall": busy["wall_s"] / idle["wall_s"], "ratio_train": busy["train_s"] / idle["train_s"]}
                 results.append(row)
-                print(f"threads {threads:>7s}: idle {idle['wall_s']:7.1f} s (training {idle['train_s']:6.1f} s, load "
-                      f"{idle['load_before']:.1f}); busy {busy['wall_s']:7.1f} s (training {busy['train_s']:6.1f} s, "
-                      f"load {busy['load_before']:.1f}); busy/idle {row['ratio_wall']:.2f} (training "
+                print(f"threads {threads:>7s}: idle {idle['wall_s']:7.1f} s (training {idle['train_s']:6.1f} s, CPU "
+                      f"{idle['cpu_s']:6.1f} s, load {idle['load_before']:.1f}); busy {busy['wall_s']:7.1f} s "
+                      f"(training {busy['train_s']:6.1f} s, CPU {busy['cpu_s']:6.1f} s, load "
+                      f"{busy['load_before']:.1f}); busy/idle {row['ratio_wall']:.2f} (training "
                       f"{row['ratio_train']:.2f})", flush=True)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
