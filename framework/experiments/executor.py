@@ -186,6 +186,8 @@ class RayExecutor(Executor):
     name = "ray"
 
     def __init__(self, address: str | None = None, num_cpus: int | None = None, cpus_per_task: int = 1):
+        # Ray reports usage statistics over the network unless told not to; a sweep sends nothing anywhere
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
         try:
             import ray
         except ImportError:
@@ -200,8 +202,6 @@ class RayExecutor(Executor):
         self.address = address
         self.cpus_per_task = max(1, int(cpus_per_task))
         self._owned = False
-        # Ray reports usage statistics over the network unless told not to; a sweep sends nothing anywhere
-        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
         if not ray.is_initialized():
             kwargs: dict[str, Any] = {"include_dashboard": False, "logging_level": "WARNING",
                                       "configure_logging": True}
