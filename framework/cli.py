@@ -163,8 +163,14 @@ def cmd_list(args) -> int:
         print("no systems registered (entry-point group 'flatres')")
         return EXIT_RUNTIME
     for name, sp in sorted(reg.items()):
-        cfgs = sp.configs()
-        s = sp.build(sp.config())
+        try:
+            cfgs = sp.configs()
+            s = sp.build(sp.config())
+        except Exception as e:  # noqa: BLE001 - one broken system must not hide the others
+            print(f"flatres: warning: system {name} cannot build its default configuration "
+                  f"({type(e).__name__}: {' '.join(str(e).split())[:200]}); listed without its sizes", file=sys.stderr)
+            print(f"{name:12s} (not buildable)")
+            continue
         print(f"{name:12s} m={s.m} r={s.r}  configs: {', '.join(sorted(cfgs))} (default: {sp.default_config})")
         print(f"{'':12s} {sp.description}")
     return EXIT_OK
