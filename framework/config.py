@@ -13,7 +13,9 @@ class _Strict(BaseModel):
 
 class DataConfig(_Strict):
     """Data collection (the paper's Appendix): ``n_trajectories`` of ``duration`` s sampled every ``dt`` s
-    on the plant, ``x(0) ~ U[x0_low, x0_high]``, a fresh ``u ~ U[u_low, u_high]`` held over each step."""
+    on the plant, ``x(0) ~ U[x0_low, x0_high]``, a fresh ``u ~ U[u_low, u_high]`` held over each step.
+    ``measurement_noise``: standard deviation of white noise added to every *recorded* plant state (the
+    simulation itself is exact), the recorded data a sensor would give."""
 
     n_trajectories: int = Field(gt=0)
     duration: float = Field(gt=0)
@@ -22,6 +24,7 @@ class DataConfig(_Strict):
     x0_high: list[float]
     u_low: list[float]
     u_high: list[float]
+    measurement_noise: float = Field(0.0, ge=0)
 
     @property
     def n_steps(self) -> int:

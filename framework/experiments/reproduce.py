@@ -87,6 +87,10 @@ def sample_data(plugin, config: ExperimentConfig, seed: int):
         u_low=np.array(d.u_low), u_high=np.array(d.u_high), seed=seed,
         u_clip=system.plant_input_bounds,
     )
+    if d.measurement_noise > 0:  # what a sensor records: the same trajectories with white measurement noise
+        rng = np.random.default_rng([seed, 7919])
+        data = type(data)(data.t, data.x + d.measurement_noise * rng.standard_normal(data.x.shape), data.u,
+                          dict(data.meta))
     return data.label(system.plant_state_names, system.plant_input_names, system.units)
 
 
