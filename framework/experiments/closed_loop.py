@@ -252,9 +252,12 @@ def _seed_job(args):
     cl = config.closed_loop
     res, _, _ = trained_model(system_name, config, seed, Path(models_dir) if models_dir else None)
     fm = compose(system, res)
+    # every controller starts from the same plant state: the reference's state under the real system (the true
+    # model's flat map), or the nominal one's when the true residual is unknown or not lower-triangular
+    start_map = compose(system, true) if true is not None and is_lower_triangular(true) else compose(system, None)
     out = {}
     for ref in plugin.references(config):
-        xp0, up0 = system.pf_to_plant()(*fm.flat(ref.jet(0.0, system.r)[0]))
+        xp0, up0 = system.pf_to_plant()(*start_map.flat(ref.jet(0.0, system.r)[0]))
         x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
         cell = {}
         cell["flat-learned"], backend = run_flat(system, res, true, ref, cl, x0, seed, plant=plant)
