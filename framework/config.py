@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+#: RK4 sub-steps of the true plant per step: a whole number >= 1, or "auto" (from the plant's stiffness)
+Substeps = Annotated[int, Field(ge=1)] | Literal["auto"]
 
 
 class _Strict(BaseModel):
@@ -22,6 +25,9 @@ class DataConfig(_Strict):
     x0_high: list[float]
     u_low: list[float]
     u_high: list[float]
+    #: RK4 steps of the true plant per sampling step: "auto" chooses them from its local stiffness
+    #: (:func:`flatres.integration.choose_substeps`; 1 for a non-stiff plant), a number is checked
+    plant_substeps: Substeps = "auto"
 
     @property
     def n_steps(self) -> int:
@@ -73,6 +79,10 @@ class TrainConfig(_Strict):
     loss: Literal["normalised", "raw"] = "normalised"
     #: angle inputs (``PureFeedbackSystem.periodic``) enter learned blocks as (cos, sin) features
     periodic_features: bool = True
+    #: model acceptance (:mod:`flatres.acceptance`): held-out trajectories (None: a tenth of the data's, at
+    #: least 20) and the largest accepted ratio of the learned to the nominal one-step error on them
+    held_out_trajectories: int | None = Field(None, gt=0)
+    accept_ratio: float = Field(1.0, gt=0)
 
     @field_validator("hidden")
     @classmethod
@@ -85,10 +95,27 @@ class TrainConfig(_Strict):
 class OpenLoopConfig(_Strict):
     """Open-loop evaluation (Section 6.1): RK4 step ``dt`` of the rollout on the true dynamics;
     ``true_tolerance``: largest error (flat-output units) accepted for the true residual's map,
-    whose open loop is exact up to the integration error (Theorem 3); above it the run fails."""
+    whose open loop is exact up to the integration error (Theorem 3); above it the run fails.
+
+    ``horizon``: over how long the error ``e`` is averaged: ``"reference"`` (the reference's duration,
+    the paper's protocol) or ``"growth"`` for a plant without open-loop stability — the first time at
+    which the true plant's linearisation along the reference amplifies an initial deviation by
+    ``growth_limit`` (:func:`flatres.experiments.open_loop.growth_horizon`), at most the duration;
+    ``horizons``: further horizons (s) at which the error is reported beside it."""
 
     dt: float = Field(0.01, gt=0)
     true_tolerance: float = Field(1e-6, gt=0)
+    plant_substeps: Substeps = "auto"
+    horizon: Literal["reference", "growth"] = "reference"
+    growth_limit: float = Field(10.0, gt=1)
+    horizons: list[float] = []
+
+    @field_validator("horizons")
+    @classmethod
+    def _horizons(cls, v: list[float]) -> list[float]:
+        if any(not h > 0 for h in v):
+            raise ValueError(f"horizons must be positive times in s, got {v}")
+        return sorted(set(v))
 
 
 class NMPCConfig(_Strict):
@@ -143,6 +170,8 @@ class ClosedLoopConfig(_Strict):
     backend: Literal["c", "buffer"] = "c"
     #: a non-finite measurement, reference or input: stop the run ("raise") or hold the last finite input
     on_nonfinite: Literal["raise", "hold"] = "raise"
+    #: RK4 steps of the true plant per control period ("auto": from its stiffness along the references)
+    plant_substeps: Substeps = "auto"
     sensor_faults: list[SensorFault] = []
 
     @model_validator(mode="after")

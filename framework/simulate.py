@@ -15,16 +15,24 @@ import casadi as ca
 import numpy as np
 
 
-def rk4_step(f: ca.Function, dt: float) -> ca.Function:
-    """One classical RK4 step of ``ẋ = f(x, u)`` with a zero-order-hold input: ``(x_k, u_k) ↦ x_{k+1}``."""
+def rk4_step(f: ca.Function, dt: float, substeps: int = 1) -> ca.Function:
+    """One classical RK4 step of ``ẋ = f(x, u)`` with a zero-order-hold input: ``(x_k, u_k) ↦ x_{k+1}``;
+    with ``substeps = S``, ``S`` RK4 steps of ``dt/S`` with the input held (a stiff plant:
+    :func:`flatres.integration.choose_substeps`)."""
+    if not (isinstance(substeps, (int, np.integer)) and substeps >= 1):
+        raise ValueError(f"substeps must be a whole number >= 1, got {substeps!r}")
     sym = ca.SX if f.is_a("SXFunction") else ca.MX
     x = sym.sym("x", f.size1_in(0))
     u = sym.sym("u", f.size1_in(1))
-    k1 = f(x, u)
-    k2 = f(x + dt / 2 * k1, u)
-    k3 = f(x + dt / 2 * k2, u)
-    k4 = f(x + dt * k3, u)
-    return ca.Function("rk4", [x, u], [x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)], ["x", "u"], ["x_next"])
+    h = dt / substeps
+    xn = x
+    for _ in range(int(substeps)):
+        k1 = f(xn, u)
+        k2 = f(xn + h / 2 * k1, u)
+        k3 = f(xn + h / 2 * k2, u)
+        k4 = f(xn + h * k3, u)
+        xn = xn + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function("rk4", [x, u], [xn], ["x", "u"], ["x_next"])
 
 
 def rk4_step_staged(f: ca.Function, dt: float) -> ca.Function:
@@ -130,9 +138,11 @@ def sample_dataset(
     u_high: np.ndarray,
     seed: int,
     u_clip: tuple[np.ndarray, np.ndarray] | None = None,
+    substeps: int = 1,
 ) -> Dataset:
     """The sampling protocol of the paper's Appendix: ``x(0) ~ U[x_lb, x_ub]``, a fresh ``u ~ U[u_lb, u_ub]``
-    held over each step, RK4 on the plant ``plant(x, u)``; inputs are clipped to the plant's limits."""
+    held over each step, RK4 on the plant ``plant(x, u)`` (``substeps`` RK4 steps per sampling step);
+    inputs are clipped to the plant's limits."""
     if n_trajectories < 1 or n_steps < 1:
         raise ValueError(f"need at least one trajectory and one step, got {n_trajectories} and {n_steps}")
     if not dt > 0:
@@ -148,6 +158,7 @@ def sample_dataset(
     U = rng.uniform(u_low, u_high, size=(n_trajectories, n_steps, u_low.size))
     if u_clip is not None:
         U = np.clip(U, u_clip[0], u_clip[1])
-    X = rollout_zoh(rk4_step(plant, dt), x0, U)
+    X = rollout_zoh(rk4_step(plant, dt, substeps), x0, U)
     t = dt * np.arange(n_steps + 1)
-    return Dataset(t, X, U, {"seed": seed, "dt": dt})
+    meta = {"seed": seed, "dt": dt} if substeps == 1 else {"seed": seed, "dt": dt, "substeps": int(substeps)}
+    return Dataset(t, X, U, meta)

@@ -37,12 +37,24 @@ def open_loop_markdown(res: OpenLoopResults) -> str:
     for pf in [f for f in cfg.paper_figures if f.model in models]:
         figs.setdefault((pf.reference, pf.model), []).append(pf)
     sources = sorted({pf.source for pf in cfg.paper_figures if pf.model in models})
-    head = "| reference | model | flatres |" + "".join(f" {s} |" for s in sources)
-    lines += [head, "|" + "---|" * (3 + len(sources))]
+    extra = sorted({h for r in res.rows for h in r.errors_at}, key=float)
+    if res.horizon_rule:
+        note = " Columns `e(T)`: the error over the first T s." if extra else ""
+        lines += [f"Horizon: {res.horizon_rule}.{note}", ""]
+    head = ("| reference | model | flatres |" + "".join(f" e({h} s) |" for h in extra)
+            + "".join(f" {s} |" for s in sources))
+    lines += [head, "|" + "---|" * (3 + len(extra) + len(sources))]
+    failed = [a for a in res.acceptance if not a.accepted]
     for row in res.rows:
         ours = _fmt(row.error_mean)
         if row.n_seeds > 1:
             ours += f" ± {_fmt(row.error_std)} (n={row.n_seeds})"
+        if row.model == "learned" and failed:
+            ours += f" ⚠ {len(failed)} failed fit{'s' if len(failed) > 1 else ''}"
+        for h in extra:
+            v = np.asarray(row.errors_at.get(h, []), float)
+            ours += " | " + ("" if v.size == 0 else _fmt(float(v.mean())) + (f" ± {_fmt(float(v.std(ddof=1)))}"
+                                                                              if v.size > 1 else ""))
         cells = []
         for src in sources:
             hit = [pf for pf in figs.get((row.reference, row.model), []) if pf.source == src]
@@ -54,6 +66,13 @@ def open_loop_markdown(res: OpenLoopResults) -> str:
         lines.append(f"| {row.reference} | {row.model} | {ours} |" + "".join(f" {c} |" for c in cells))
     sat = sum(r.saturations for r in res.rows)
     t = np.array(res.train_time_s)
+    if res.acceptance:
+        ratios = np.array([a.ratio for a in res.acceptance])
+        lines += ["", f"Model acceptance (held-out one-step error, learned / nominal): median {np.median(ratios):.3g} "
+                      f"(max {ratios.max():.3g}) over {len(ratios)} models, "
+                      f"{res.acceptance[0].n_trajectories} held-out trajectories each; accepted below "
+                      f"{res.acceptance[0].accept_ratio:g}."]
+        lines += [f"**Warning: {a.message}.**" for a in failed]
     lines += [
         "",
         f"Input saturations during the open-loop rollouts: {sat}.",

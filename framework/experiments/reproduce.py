@@ -23,13 +23,15 @@ from pydantic import BaseModel
 from tqdm.auto import tqdm
 
 from .. import __version__
+from ..acceptance import Acceptance, accept_model
 from ..admission import admit_experiment
 from ..config import ExperimentConfig
 from ..flatmap import compose
+from ..integration import data_substeps
 from ..plugins import get_system
 from ..simulate import sample_dataset
 from ..train import load_checkpoint, save_checkpoint, train_residual
-from .open_loop import evaluate_open_loop
+from .open_loop import evaluate_open_loop, mean_to, open_loop_protocol, path_errors
 
 MODELS = ("nominal", "true", "learned")
 
@@ -44,6 +46,9 @@ class OpenLoopRow(BaseModel):
     n_seeds: int
     errors: list[float]
     saturations: int
+    #: the horizon (s) of ``error_mean`` (``OpenLoopConfig.horizon``) and the errors (per seed) at further horizons
+    horizon_s: float | None = None
+    errors_at: dict[str, list[float]] = {}
 
 
 class OpenLoopResults(BaseModel):
@@ -60,6 +65,10 @@ class OpenLoopResults(BaseModel):
     command: str
     flatres_version: str = __version__
     failures: list[str] = []
+    #: how the horizon of the errors was chosen, the true plant's RK4 sub-steps, and the learned models' acceptance
+    horizon_rule: str = ""
+    plant_substeps: dict[str, int] = {}
+    acceptance: list[Acceptance] = []
 
 
 def write_atomic(path: Path, data: bytes | str) -> None:
@@ -76,7 +85,8 @@ def write_atomic(path: Path, data: bytes | str) -> None:
 
 
 def sample_data(plugin, config: ExperimentConfig, seed: int):
-    """Plant data of the configuration's sampling protocol with ``seed`` (true residual in the plant)."""
+    """Plant data of the configuration's sampling protocol with ``seed`` (true residual in the plant), with the
+    RK4 sub-steps that the plant's stiffness needs (:func:`flatres.integration.data_substeps`)."""
     system = plugin.build(config)
     d = config.data
     return sample_dataset(
@@ -84,7 +94,7 @@ def sample_data(plugin, config: ExperimentConfig, seed: int):
         n_trajectories=d.n_trajectories, n_steps=d.n_steps, dt=d.dt,
         x0_low=np.array(d.x0_low), x0_high=np.array(d.x0_high),
         u_low=np.array(d.u_low), u_high=np.array(d.u_high), seed=seed,
-        u_clip=system.plant_input_bounds,
+        u_clip=system.plant_input_bounds, substeps=data_substeps(plugin, config),
     )
 
 
@@ -112,7 +122,7 @@ def trained_model(system_name: str, config: ExperimentConfig, seed: int, models_
     return res, report.wall_time_s, False
 
 
-def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, list], float]:
+def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, list], float, Acceptance]:
     system_name, config_json, seed, models_dir, threads = args
     import torch
 
@@ -121,14 +131,16 @@ def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, li
     plugin = get_system(system_name)
     system = plugin.build(config)
     res, t_train, _ = trained_model(system_name, config, seed, Path(models_dir) if models_dir else None)
+    acc = accept_model(plugin, config, res, seed)
     fm = compose(system, res)
     true = plugin.true_residual(config)
     plant = plugin.true_plant(config)
+    substeps = open_loop_protocol(plugin, config).substeps
     errs, sats, paths = {}, {}, {}
     for ref in plugin.references(config):
-        r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt, plant=plant)
+        r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt, plant=plant, substeps=substeps)
         errs[ref.name], sats[ref.name], paths[ref.name] = r.error, r.saturations, r.path.tolist()
-    return seed, errs, sats, paths, t_train
+    return seed, errs, sats, paths, t_train, acc
 
 
 def run_seed_jobs(job, args: list, jobs: int, desc: str, progress: bool) -> list:
@@ -172,26 +184,41 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
     true = plugin.true_residual(config)
     plant = plugin.true_plant(config)
     refs = plugin.references(config)
+    proto = open_loop_protocol(plugin, config, warn=lambda msg: print(f"flatres: warning: {msg}", file=sys.stderr))
+    dt = config.open_loop.dt
+
+    def scored(ref, full: list[float], ps: list) -> tuple[list[float], dict[str, list[float]]]:
+        """Per-seed errors at the protocol's horizon (the whole duration: as evaluated) and at further horizons."""
+        errs = [path_errors(system, p, paths[(ref.name, "reference")]) for p in ps]
+        at = {f"{h:g}": [mean_to(e, h, dt) for e in errs] for h in proto.horizons[ref.name]}
+        if proto.horizon[ref.name] >= ref.duration - 1e-9:
+            return list(full), at
+        return [mean_to(e, proto.horizon[ref.name], dt) for e in errs], at
+
     rows: list[OpenLoopRow] = []
     paths: dict[tuple[str, str], np.ndarray] = {}
     for label, res in (("nominal", None), ("true", true)):
         fm = compose(system, res)
         for ref in refs:
-            r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt, plant=plant)
-            rows.append(OpenLoopRow(reference=ref.name, model=label, error_mean=r.error, error_std=0.0, n_seeds=1,
-                                    errors=[r.error], saturations=r.saturations))
+            r = evaluate_open_loop(system, fm, true, ref, dt, plant=plant, substeps=proto.substeps)
             paths[(ref.name, label)] = r.path
             paths[(ref.name, "reference")] = r.reference
+            e, at = scored(ref, [r.error], [r.path])
+            rows.append(OpenLoopRow(reference=ref.name, model=label, error_mean=e[0], error_std=0.0, n_seeds=1,
+                                    errors=e, saturations=r.saturations, horizon_s=proto.horizon[ref.name],
+                                    errors_at=at))
     models_dir = out / "models"
     jobs = max(1, min(jobs, seeds))
     threads = max(1, (os.cpu_count() or 1) // jobs)
     args = [(system_name, config.model_dump_json(), s, str(models_dir), threads) for s in range(seeds)]
     results = run_seed_jobs(_seed_job, args, jobs, f"{system_name} {config.name}: train + open loop", progress)
     for ref in refs:
-        e = np.array([r[1][ref.name] for r in results])
+        e, at = scored(ref, [r[1][ref.name] for r in results], [r[3][ref.name] for r in results])
+        e = np.array(e)
         rows.append(OpenLoopRow(reference=ref.name, model="learned", error_mean=float(e.mean()),
                                 error_std=float(e.std(ddof=1)) if e.size > 1 else 0.0, n_seeds=e.size,
-                                errors=e.tolist(), saturations=int(sum(r[2][ref.name] for r in results))))
+                                errors=e.tolist(), saturations=int(sum(r[2][ref.name] for r in results)),
+                                horizon_s=proto.horizon[ref.name], errors_at=at))
         # the representative learned path: the seed with the median error
         med = int(np.argsort(e)[len(e) // 2])
         paths[(ref.name, "learned")] = np.asarray(results[med][3][ref.name])
@@ -203,7 +230,13 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
     out_res = OpenLoopResults(system=system_name, config=config, seeds=list(range(seeds)),
                               flat_output=list(system.substate_names[0]),
                               flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]], rows=rows,
-                              train_time_s=[r[4] for r in results], command=command, failures=failures)
+                              train_time_s=[r[4] for r in results], command=command, failures=failures,
+                              horizon_rule=proto.rule,
+                              plant_substeps={"data": data_substeps(plugin, config), "open_loop": proto.substeps},
+                              acceptance=[r[5] for r in results])
+    for a in out_res.acceptance:
+        if not a.accepted:
+            print(f"flatres: warning: {a.message}", file=sys.stderr)
     from .report import open_loop_figure, open_loop_markdown
 
     out.mkdir(parents=True, exist_ok=True)
