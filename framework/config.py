@@ -28,6 +28,9 @@ class DataConfig(_Strict):
     #: RK4 steps of the true plant per sampling step: "auto" chooses them from its local stiffness
     #: (:func:`flatres.integration.choose_substeps`; 1 for a non-stiff plant), a number is checked
     plant_substeps: Substeps = "auto"
+    #: "box": u ~ U[u_low, u_high]; "hold": u = u_hold(x_k) + U[u_low, u_high] around the nominal input that holds
+    #: the state still (:func:`flatres.simulate.holding_input`; an arm's gravity compensation)
+    inputs: Literal["box", "hold"] = "box"
 
     @property
     def n_steps(self) -> int:
@@ -74,6 +77,9 @@ class TrainConfig(_Strict):
     epochs: int = Field(20, gt=0)
     val_fraction: float = Field(0.2, ge=0, lt=1)
     targets: Literal["euler", "rk4"] = "euler"
+    #: the state a step's target is paired with: "start" (x_k, the paper's) or "midpoint" ((x_k + x_{k+1})/2,
+    #: which removes the O(dt) bias of a finite difference: :func:`flatres.train.residual_targets`)
+    targets_at: Literal["start", "midpoint"] = "start"
     dtype: Literal["float32", "float64"] = "float32"
     normalise: bool = True
     loss: Literal["normalised", "raw"] = "normalised"
@@ -107,7 +113,7 @@ class OpenLoopConfig(_Strict):
     true_tolerance: float = Field(1e-6, gt=0)
     plant_substeps: Substeps = "auto"
     horizon: Literal["reference", "growth"] = "reference"
-    growth_limit: float = Field(10.0, gt=1)
+    growth_limit: float = Field(2.0, gt=1)
     horizons: list[float] = []
 
     @field_validator("horizons")
@@ -122,7 +128,15 @@ class NMPCConfig(_Strict):
     """NMPC baseline (Section 6): ``horizon`` steps of ``dt`` s (each ``substeps`` RK4 steps), weights
     ``track`` on the sub-states ``x_1, x_2, …`` (one weight per tracked sub-state), ``R`` on the raw
     plant input, ``terminal`` on the flat output at the end of the horizon; IPOPT ``tol``, ``max_iter``
-    and initial barrier parameter ``mu_init`` (small, for warm starts)."""
+    and initial barrier parameter ``mu_init`` (small, for warm starts).
+
+    How the solver is built (:class:`flatres.control.nmpc.NMPC`): ``hessian`` — IPOPT's ``"exact"`` Hessian of
+    the Lagrangian (second derivatives through the model and the residual's twin), the ``"gauss-newton"``
+    one of the least-squares cost (first derivatives only), or ``"limited-memory"`` (L-BFGS); ``jit`` — compile
+    the stage Function and its derivatives to C (``"on"``), interpret them (``"off"``), or ``"auto"``: compile
+    when the expressions to compile are at most ``jit_max_size`` SX instructions, with ``-O0`` above
+    :data:`flatres.control.nmpc.JIT_FULL_OPT_MAX` of them, so that the C build stays bounded;
+    ``jit_opt_level``: the C compiler's ``-O`` level (``"on"``, and ``"auto"`` for small expressions)."""
 
     horizon: int = Field(20, gt=0)
     dt: float = Field(0.01, gt=0)
@@ -134,6 +148,10 @@ class NMPCConfig(_Strict):
     tol: float = Field(1e-6, gt=0)
     mu_init: float = Field(1e-6, gt=0)
     state_bounds: dict[str, tuple[float, float]] = {}
+    hessian: Literal["exact", "gauss-newton", "limited-memory"] = "exact"
+    jit: Literal["on", "off", "auto"] = "auto"
+    jit_opt_level: int = Field(1, ge=0, le=3)
+    jit_max_size: int = Field(1_000_000, gt=0)
 
     @field_validator("track")
     @classmethod

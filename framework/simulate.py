@@ -139,10 +139,16 @@ def sample_dataset(
     seed: int,
     u_clip: tuple[np.ndarray, np.ndarray] | None = None,
     substeps: int = 1,
+    u_hold: ca.Function | None = None,
 ) -> Dataset:
     """The sampling protocol of the paper's Appendix: ``x(0) ~ U[x_lb, x_ub]``, a fresh ``u ~ U[u_lb, u_ub]``
     held over each step, RK4 on the plant ``plant(x, u)`` (``substeps`` RK4 steps per sampling step);
-    inputs are clipped to the plant's limits."""
+    inputs are clipped to the plant's limits.
+
+    With ``u_hold`` (a Function ``x_p ↦ u_p``, :func:`holding_input`) the box is relative to it: the input of
+    step ``k`` is ``u_hold(x_k) + U[u_lb, u_ub]``, the excitation around the input that holds the plant still
+    (for an arm: random torques around gravity compensation at the current configuration, as an arm is
+    excited for identification), so that the data's accelerations stay those of the box, wherever it is."""
     if n_trajectories < 1 or n_steps < 1:
         raise ValueError(f"need at least one trajectory and one step, got {n_trajectories} and {n_steps}")
     if not dt > 0:
@@ -158,7 +164,52 @@ def sample_dataset(
     U = rng.uniform(u_low, u_high, size=(n_trajectories, n_steps, u_low.size))
     if u_clip is not None:
         U = np.clip(U, u_clip[0], u_clip[1])
-    X = rollout_zoh(rk4_step(plant, dt, substeps), x0, U)
+    if u_hold is None:
+        X = rollout_zoh(rk4_step(plant, dt, substeps), x0, U)
+    else:
+        X, U = _rollout_around(rk4_step(plant, dt, substeps), u_hold, x0, U, u_clip)
     t = dt * np.arange(n_steps + 1)
     meta = {"seed": seed, "dt": dt} if substeps == 1 else {"seed": seed, "dt": dt, "substeps": int(substeps)}
     return Dataset(t, X, U, meta)
+
+
+def _rollout_around(step: ca.Function, u_hold: ca.Function, x0: np.ndarray, dU: np.ndarray,
+                    u_clip: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray]:
+    """Batched rollout with the input ``u_k = u_hold(x_k) + dU[:, k]`` (clipped), held over each step; returns the
+    states ``(N, T+1, n)`` and the inputs applied ``(N, T, m)``."""
+    N, T = dU.shape[:2]
+    stepN, holdN = step.map(N), u_hold.map(N)
+    X = np.empty((N, T + 1, x0.shape[1]))
+    U = np.empty_like(dU)
+    X[:, 0] = x0
+    xk = x0.T
+    for k in range(T):
+        uk = np.asarray(holdN(xk)).T + dU[:, k]
+        if u_clip is not None:
+            uk = np.clip(uk, u_clip[0], u_clip[1])
+        U[:, k] = uk
+        xk = np.asarray(stepN(xk, uk.T))
+        X[:, k + 1] = xk.T
+    return X, U
+
+
+def holding_input(system) -> ca.Function:
+    """``x_p ↦ u_p = h_r(x_1 … x_r, 0)``: the nominal input that holds the last sub-state still, ``ẋ_r = 0``
+    (Assumption 3's inverse map; for an arm ``h_2(q, q̇, 0) = C(q, q̇) q̇ + g(q)``, gravity compensation).
+
+    Defined for a plant whose state is the whole pure-feedback state and whose inputs are ``u`` (no dynamic
+    extension); otherwise a ValueError says why."""
+    pv = system.plant
+    if pv is not None and (sorted(pv.state_index) != list(range(system.n))
+                           or any(k != "u" for k, _ in pv.input_source)):
+        raise ValueError(f"system {system.name}: inputs around the holding input need a plant whose state is the "
+                         "pure-feedback state and whose inputs are u (this plant view extends them dynamically)")
+    n = system.n
+    xp = system.symbolic.sym("xp", n)
+    order = list(pv.state_index) if pv is not None else list(range(n))
+    entries = [None] * n
+    for a, j in enumerate(order):
+        entries[j] = xp[a]
+    u = system.h[system.r - 1](system.split(ca.vertcat(*entries)), system.symbolic.zeros(system.m))
+    up = ca.vertcat(*[u[j] for _, j in pv.input_source]) if pv is not None else u
+    return ca.Function("u_hold", [xp], [up], ["xp"], ["up"])

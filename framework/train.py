@@ -46,13 +46,19 @@ class TrainReport(BaseModel):
 
 
 def residual_targets(system: PureFeedbackSystem, data: Dataset, structure: ResidualStructure,
-                     method: str = "euler") -> dict[int, tuple[np.ndarray, np.ndarray]]:
+                     method: str = "euler", at: str = "start") -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """Inputs ``z = (x_j)_{j ∈ deps(i)}`` and finite-difference targets of ``Δ_i`` per learned block ``i``.
 
     Targets follow the paper's Section 5 (``method="euler"``) or the published
-    implementation (``method="rk4"``); see the module docstring.  A block whose
+    implementation (``method="rk4"``); see the module docstring.  ``at="start"`` pairs the target of
+    step ``k`` with the inputs at ``x_k`` (the paper's ``Δ(τ_k)``); ``at="midpoint"`` with
+    ``(x_k + x_{k+1})/2``: a finite difference over a step is the step's mean of ``Δ``, which equals
+    ``Δ`` at the start up to ``(dt/2) dΔ/dt`` and at the midpoint up to ``O(dt²)`` (on a stiff residual,
+    friction on a light link, the first is a bias of several percent).  A block whose
     targets need sub-states that the plant does not expose is refused.
     """
+    if at not in ("start", "midpoint"):
+        raise ValueError(f"unknown target point {at!r}; expected 'start' or 'midpoint'")
     q = system.observable_depth
     m = system.m
     dt_all = np.diff(data.t)
@@ -90,7 +96,8 @@ def residual_targets(system: PureFeedbackSystem, data: Dataset, structure: Resid
             target = (Ok1[:, sl] - Ok[:, sl]) / dt - fbar
         else:
             target = (Ok1[:, sl] - Opred[:, sl]) / dt
-        z = np.concatenate([Ok[:, (j - 1) * m : j * m] for j in deps], axis=1)
+        Oz = Ok if at == "start" else 0.5 * (Ok + Ok1)
+        z = np.concatenate([Oz[:, (j - 1) * m : j * m] for j in deps], axis=1)
         out[i] = (z, target)
     return out
 
@@ -107,7 +114,7 @@ def train_residual(system: PureFeedbackSystem, data: Dataset, structure: Residua
     if progress is None:
         progress = sys.stderr.isatty()
     dtype = torch.float32 if config.dtype == "float32" else torch.float64
-    targets = residual_targets(system, data, structure, config.targets)
+    targets = residual_targets(system, data, structure, config.targets, config.targets_at)
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     periodic = periodic_inputs(system, structure) if config.periodic_features else None

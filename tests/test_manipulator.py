@@ -194,7 +194,7 @@ def test_true_residual_is_physical(plugin):
     cfg = plugin.config()
     arm = mp.arm_of(cfg)
     rp = mp.residual_params(cfg)
-    assert rp.viscous > 0 and rp.coulomb > 0 and rp.payload > 0
+    assert min(rp.viscous) > 0 and min(rp.coulomb) > 0 and rp.payload > 0
     data = arm.model.createData()
     friction_only = rp.__class__(rp.viscous, rp.coulomb, rp.eps, 0.0)
     payload_only = rp.__class__(0.0, 0.0, rp.eps, rp.payload)

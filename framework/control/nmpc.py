@@ -5,7 +5,7 @@ Given the measured plant state ``ξ``, solve
     min  Σ_{k<N} Σ_j w_j ‖x_{j,k} − x_{j,ref}(t_k)‖² + ‖u_k‖²_R  +  w_T ‖y_N − y_ref(t_N)‖²
     s.t. x_{k+1} = RK4(f_p, x_k, u_k),  x_0 = ξ,  u_lb ≤ u_k ≤ u_ub
 
-by multiple shooting with IPOPT (exact Hessian of an SX graph, which contains the
+by multiple shooting with IPOPT (by default the exact Hessian of an SX graph, which contains the
 residual's exact CasADi twin), warm-started from the previous solution shifted
 by one step.  ``f_p`` is the plant's vector field with the model's residual
 (``PureFeedbackSystem.plant_dynamics``); the tracked sub-states ``x_j`` are read
@@ -19,12 +19,23 @@ references are unwrapped along time onto the plant's branch, so that neither a `
 ``atan2`` nor a wound-up heading costs anything.  A non-finite measurement raises
 :class:`~flatres.errors.NonFiniteError` (``on_nonfinite="raise"``) or applies the previous plan
 shifted by one step and counts the event (``"hold"``).
+
+**Bounded build time** (``NMPCConfig.hessian``, ``jit``): the exact Hessian differentiates the RK4 steps twice
+through the model (for an arm, ``M(q)⁻¹`` of the rigid-body dynamics and the learned network), and compiling
+it to C grows with the expression: for a 6-joint arm gcc ran longer than ten minutes.  The cost is a sum of
+squares, ``J = Σ ‖r_k‖²`` (an angle's periodic square is ``((P/π) sin(π e/P))²``), so a Gauss-Newton Hessian
+``2 λ_f Σ J_{r_k}ᵀ J_{r_k}`` (first derivatives only, exact at a zero-residual optimum; the constraints' second
+derivatives are left out) or IPOPT's limited-memory quasi-Newton Hessian need no second derivatives.  With
+``jit = "auto"`` the stage Function and the derivatives the chosen Hessian needs are compiled only when their
+SX expressions hold at most ``jit_max_size`` instructions, otherwise interpreted.  The build time (the solver's
+construction, including any C compilation) and the choices made are kept in :attr:`NMPC.build_info`.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+import time
 
 import casadi as ca
 import numpy as np
@@ -37,8 +48,15 @@ from ..reference import Reference
 from ..residual import LowerTriangularResidual
 from ..system import PureFeedbackSystem
 
-#: solvers built in this process, by architecture (the weights of a learned residual are parameters)
-_SOLVERS: dict[str, ca.Function] = {}
+#: ``jit = "auto"``: the stage is compiled with ``-O{jit_opt_level}`` up to this many SX instructions and with
+#: ``-O0`` above it (up to ``NMPCConfig.jit_max_size``).  Measured on the 2-core machine of the benchmarks, idle:
+#: gcc compiles a stage Jacobian at about 3,000 SX instructions per second with -O1 and 13,000 with -O0 (a
+#: 6-joint arm's: 286,000 instructions, 96 s and 21 s), and the -O0 code runs about 1.6 times slower.
+JIT_FULL_OPT_MAX = 200_000
+
+#: solvers built in this process, by architecture (the weights of a learned residual are parameters), with
+#: their build information
+_SOLVERS: dict[str, tuple[ca.Function, dict]] = {}
 
 
 class NMPC:
@@ -46,8 +64,8 @@ class NMPC:
 
     def __init__(self, system: PureFeedbackSystem, residual: LowerTriangularResidual | None, config: NMPCConfig,
                  jit: bool | None = None, on_nonfinite: str = "raise"):
-        if jit is None:  # FLATRES_NMPC_JIT=0 skips the C build of the stage Function (quick tests)
-            jit = os.environ.get("FLATRES_NMPC_JIT", "1") != "0"
+        if jit is None and os.environ.get("FLATRES_NMPC_JIT", "1") == "0":
+            jit = False  # FLATRES_NMPC_JIT=0 skips the C build of the stage Function (quick tests)
         if on_nonfinite not in ("raise", "hold"):
             raise ValueError(f"unknown non-finite policy {on_nonfinite!r}; expected 'raise' or 'hold'")
         self.system, self.residual, self.cfg, self.jit = system, residual, config, jit
@@ -68,6 +86,7 @@ class NMPC:
         self._lam_g = None
 
     def _build(self) -> None:
+        t_start = time.perf_counter()
         s, c = self.system, self.cfg
         m, N = s.m, c.horizon
         sym = s.symbolic
@@ -103,19 +122,20 @@ class NMPC:
         cost = sum(W[j] * sq(e[j], j) for j in range(n_tr) if W[j] != 0) + c.R * ca.dot(uk, uk)
         eN = obs(xk, uk)[:m] - rk[:m]
         term_cost = sum(sq(eN[j], j) for j in range(m))
-        jit_opts = {}
-        if sym is ca.SX and self.jit and _has_compiler():
-            from .fast import cache_dir
 
-            jit_dir = cache_dir() / "jit"
-            jit_dir.mkdir(parents=True, exist_ok=True)
-            # temporary C sources and objects go to the cache folder and are removed once loaded
-            jit_opts = {"jit": True, "compiler": "shell", "jit_cleanup": True, "jit_name": "nmpc_stage",
-                        "jit_options": {"flags": ["-O1"], "verbose": False, "directory": str(jit_dir) + os.sep}}
-        self.backend = "IPOPT, multiple shooting, exact Hessian, " + (
-            "stage Function compiled to C (jit)" if jit_opts else "interpreted")
+        def lsq(err, j):  # the least-squares residual whose square is sq(err, j)
+            return (periods[j] / np.pi) * ca.sin(np.pi * err / periods[j]) if periods[j] > 0 else err
+
+        # the same cost as residuals, ‖r‖² = cost, for the Gauss-Newton Hessian
+        r_stage = ca.vertcat(*[np.sqrt(W[j]) * lsq(e[j], j) for j in range(n_tr) if W[j] != 0],
+                             np.sqrt(c.R) * uk if c.R > 0 else sym(0, 1))
+        r_term = ca.vertcat(*[np.sqrt(c.terminal) * lsq(eN[j], j) for j in range(m)]) if c.terminal > 0 \
+            else sym(0, 1)
         stage = ca.Function("stage", [xk, uk, rk, theta], [xn, cost])
         term = ca.Function("term", [xk, uk, rk], [c.terminal * term_cost])
+        jit_opts, jit_reason = self._jit_choice(stage, (xk, uk, rk, theta), xn, cost, r_stage)
+        self.backend = f"IPOPT, multiple shooting, {c.hessian} Hessian, " + (
+            f"stage Function compiled to C (jit, -O{self._jit_level})" if jit_opts else "interpreted")
         lo, hi = s.plant_input_bounds
         xlo, xhi = np.full(nx, -np.inf), np.full(nx, np.inf)
         names = s.plant_state_names
@@ -135,10 +155,16 @@ class NMPC:
         key = hashlib.sha256((stage.serialize() + term.serialize() + c.model_dump_json()
                               + repr(jit_opts)).encode()).hexdigest()
         if key in _SOLVERS:
-            self.solver = _SOLVERS[key]
+            self.solver, info = _SOLVERS[key]
+            self.build_info = {**info, "reused": True, "setup_time_s": time.perf_counter() - t_start}
             return
-        if jit_opts:
+        exact = c.hessian == "exact"
+        if exact and jit_opts:
             stage = ca.Function("stage", [xk, uk, rk, theta], [xn, cost], jit_opts)
+        # without second derivatives the dynamics and the cost are separate Functions: only the dynamics (and
+        # its Jacobian, for the constraints) is large, the cost residuals are cheap and need no compilation
+        dyn = None if exact else ca.Function("dyn", [xk, uk, theta], [xn], jit_opts)
+        res_fn = None if exact else ca.Function("stage_r", [xk, uk, rk], [r_stage])
         S = nx + nu
         w = ca.MX.sym("w", N * S + nx)
         XU = ca.reshape(w[: N * S], S, N)
@@ -147,8 +173,14 @@ class NMPC:
         x0 = ca.MX.sym("x0", nx)
         R = ca.MX.sym("ref", n_tr, N + 1)
         th = ca.MX.sym("theta", theta.numel())
-        Xn, L = stage.map(N)(X[:, :N], U, R[:, :N], ca.repmat(th, 1, N))
-        J = ca.sum2(L) + term(X[:, N], U[:, N - 1], R[:, N])
+        if exact:
+            Xn, L = stage.map(N)(X[:, :N], U, R[:, :N], ca.repmat(th, 1, N))
+            J = ca.sum2(L) + term(X[:, N], U[:, N - 1], R[:, N])
+        else:
+            Xn = dyn.map(N)(X[:, :N], U, ca.repmat(th, 1, N))
+            term_r = ca.Function("term_r", [xk, uk, rk], [r_term])
+            rv = ca.vertcat(ca.vec(res_fn.map(N)(X[:, :N], U, R[:, :N])), term_r(X[:, N], U[:, N - 1], R[:, N]))
+            J = ca.sumsqr(rv)
         g = ca.vertcat(X[:, 0] - x0, ca.vec(X[:, 1:] - Xn))
         p = ca.vertcat(x0, ca.vec(R), th)
         opts = {
@@ -159,11 +191,69 @@ class NMPC:
                 # IPOPT near the previous solution (3 iterations per solve instead of 17 on quad2d)
                 "warm_start_init_point": "yes", "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9,
                 "bound_push": 1e-9, "bound_frac": 1e-9, "mu_init": c.mu_init,
-                "linear_solver": "mumps", "hessian_approximation": "exact",
+                "linear_solver": "mumps",
+                "hessian_approximation": "limited-memory" if c.hessian == "limited-memory" else "exact",
             },
         }
+        if c.hessian == "gauss-newton":
+            # Gauss-Newton: the Hessian of the Lagrangian is 2 λ_f J_rᵀ J_r of the stacked cost residuals
+            Jr = ca.jacobian(rv, w)
+            lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", g.numel())
+            opts["hess_lag"] = ca.Function("nlp_hess_l", [w, p, lam_f, lam_g],
+                                           [ca.triu(2 * lam_f * ca.mtimes(Jr.T, Jr))],
+                                           ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
         self.solver = ca.nlpsol("nmpc", "ipopt", {"x": w, "f": J, "g": g, "p": p}, opts)
-        _SOLVERS[key] = self.solver
+        info = {"hessian": c.hessian, "jit": bool(jit_opts), "jit_reason": jit_reason,
+                "jit_opt_level": self._jit_level if jit_opts else None,
+                "build_time_s": time.perf_counter() - t_start, "reused": False}
+        info["setup_time_s"] = info["build_time_s"]
+        self.build_info = info
+        _SOLVERS[key] = (self.solver, info)
+
+    def _jit_choice(self, stage: ca.Function, args, xn, cost, r_stage) -> tuple[dict, str]:
+        """The jit options of the stage Function and why (``NMPCConfig.jit``; the module docstring)."""
+        c, sym = self.cfg, self.system.symbolic
+        self._jit_level = None
+        if self.jit is False:
+            return {}, "jit turned off (FLATRES_NMPC_JIT=0 or jit=False)"
+        mode = "on" if self.jit is True else c.jit
+        if mode == "off":
+            return {}, "jit = off"
+        if sym is not ca.SX:
+            return {}, "the model calls external Functions (MX graph): interpreted"
+        if not _has_compiler():
+            return {}, "no C compiler found: interpreted"
+        size = self._compiled_size(stage, args, xn, cost, r_stage)
+        level = c.jit_opt_level
+        if mode == "auto" and size > c.jit_max_size:
+            return {}, (f"jit = auto: the expressions to compile hold {size} SX instructions, above jit_max_size = "
+                        f"{c.jit_max_size}: interpreted")
+        if mode == "auto" and size > JIT_FULL_OPT_MAX:
+            level = 0
+        self._jit_level = level
+        from .fast import cache_dir
+
+        jit_dir = cache_dir() / "jit"
+        jit_dir.mkdir(parents=True, exist_ok=True)
+        # temporary C sources and objects go to the cache folder and are removed once loaded
+        opts = {"jit": True, "compiler": "shell", "jit_cleanup": True, "jit_name": "nmpc_stage",
+                "jit_options": {"flags": [f"-O{level}"], "verbose": os.environ.get("FLATRES_JIT_VERBOSE") == "1",
+                                "directory": str(jit_dir) + os.sep}}
+        return opts, f"jit = {mode}: {size} SX instructions compiled with -O{level}"
+
+    def _compiled_size(self, stage: ca.Function, args, xn, cost, r_stage) -> int:
+        """SX instructions of what the chosen Hessian compiles: the stage, its Jacobian and, for the exact
+        Hessian, the Hessian of a stage's Lagrangian ``ℓ + λᵀ x_{k+1}`` in ``(x_k, u_k)``."""
+        xk, uk = args[0], args[1]
+        z = ca.vertcat(xk, uk)
+        size = stage.n_instructions()
+        out = ca.vertcat(xn, r_stage if self.cfg.hessian == "gauss-newton" else cost)
+        size += ca.Function("stage_jac", list(args), [ca.jacobian(out, z)]).n_instructions()
+        if self.cfg.hessian == "exact":
+            lam = ca.SX.sym("lam", xn.numel())
+            H, _ = ca.hessian(cost + ca.dot(lam, xn), z)
+            size += ca.Function("stage_hess", [*args, lam], [H]).n_instructions()
+        return int(size)
 
     # ------------------------------------------------------------------ references
     def reference_track(self, reference: Reference, t: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:

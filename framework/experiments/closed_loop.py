@@ -25,6 +25,7 @@ import numpy as np
 from pydantic import BaseModel
 
 from .. import __version__
+from ..acceptance import Acceptance, accept_model
 from ..admission import admit_experiment
 from ..angles import wrap
 from ..config import ClosedLoopConfig, ExperimentConfig
@@ -33,6 +34,7 @@ from ..control.linear import ChainDesign
 from ..control.nmpc import NMPC
 from ..errors import NonFiniteError
 from ..flatmap import compose
+from ..integration import reference_substeps
 from ..plugins import get_system
 from ..reference import Reference
 from ..residual import LowerTriangularResidual
@@ -56,13 +58,15 @@ class ClosedLoopRun:
     backend: str = ""
     nonfinite_events: int = 0
     states: np.ndarray | None = None
+    build_info: dict | None = None
 
 
 def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangularResidual | None,
                          controller: Callable[[np.ndarray, object], np.ndarray], step_args: Sequence,
                          reference: Reference, dt: float, x0: np.ndarray, *, meas_noise_std=(),
                          input_noise_std=(), seed: int = 0, plant=None,
-                         sensor: Callable[[int, np.ndarray], np.ndarray] | None = None) -> ClosedLoopRun:
+                         sensor: Callable[[int, np.ndarray], np.ndarray] | None = None,
+                         substeps: int = 1) -> ClosedLoopRun:
     """Run ``controller(meas, step_args[k])`` at every ``t_k = k dt`` on the true plant (ZOH, RK4; Section 6.2).
 
     ``step_args[k]`` is what the controller needs besides the measurement at step ``k`` (the
@@ -70,7 +74,8 @@ def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangu
     is ``plant`` (a CasADi Function) or, without it, the plant view of ``f̄ + true_residual``.
     ``sensor(k, meas)`` may replace the noisy measurement of step ``k`` (fault injection: dropouts,
     NaN samples).  The controller's ``last_clipped`` and ``nonfinite_events`` attributes, when it
-    has them, enter the saturation count and the run's ``nonfinite_events``.
+    has them, enter the saturation count and the run's ``nonfinite_events``.  The plant is integrated
+    with ``substeps`` RK4 steps per control period (a stiff plant: :func:`flatres.integration.choose_substeps`).
     """
     K = int(round(reference.duration / dt))
     if len(step_args) < K:
@@ -78,7 +83,7 @@ def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangu
     f = plant if plant is not None else system.plant_dynamics(true_residual)
     from ..control.fast import BufferCall
 
-    step = BufferCall(rk4_step(f, dt))
+    step = BufferCall(rk4_step(f, dt, substeps))
     n_x = f.size1_in(0)
     lo, hi = system.plant_input_bounds
     rng = np.random.default_rng(seed)
@@ -153,7 +158,7 @@ def flat_design(system: PureFeedbackSystem, cl: ClosedLoopConfig, dt: float | No
 
 
 def run_flat(system, residual, true_residual, reference, cl: ClosedLoopConfig, x0, seed: int,
-             backend: str | None = None, plant=None, sensor=None) -> tuple[ClosedLoopRun, str]:
+             backend: str | None = None, plant=None, sensor=None, substeps: int = 1) -> tuple[ClosedLoopRun, str]:
     """The flatness controller of Section 6 with ``residual`` (None: nominal) on the true plant."""
     ctrl = FlatnessController(system, residual, flat_design(system, cl), cl.flat_state, backend or cl.backend,
                               on_nonfinite=cl.on_nonfinite)
@@ -162,13 +167,14 @@ def run_flat(system, residual, true_residual, reference, cl: ClosedLoopConfig, x
     ctrl.reset(jets[0])
     run = simulate_closed_loop(system, true_residual, ctrl, jets, reference, cl.dt, x0,
                                meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed,
-                               plant=plant, sensor=sensor or fault_sensor(system, cl))
+                               plant=plant, sensor=sensor or fault_sensor(system, cl), substeps=substeps)
     return run, ctrl.backend_used
 
 
 def run_nmpc(system, residual, true_residual, reference, cl: ClosedLoopConfig, x0, u0, seed: int,
-             plant=None, sensor=None) -> ClosedLoopRun:
-    """The NMPC baseline with ``residual`` on the true plant."""
+             plant=None, sensor=None, substeps: int = 1) -> ClosedLoopRun:
+    """The NMPC baseline with ``residual`` on the true plant; the run's ``build_info`` holds the solver's build
+    time and choices (:attr:`flatres.control.nmpc.NMPC.build_info`)."""
     ctrl = NMPC(system, residual, cl.nmpc, on_nonfinite=cl.on_nonfinite)
     K = int(round(reference.duration / cl.dt))
     N = cl.nmpc.horizon
@@ -178,9 +184,10 @@ def run_nmpc(system, residual, true_residual, reference, cl: ClosedLoopConfig, x
     ctrl.reset(x0, u0)
     run = simulate_closed_loop(system, true_residual, ctrl, windows, reference, cl.dt, x0,
                                meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed,
-                               plant=plant, sensor=sensor or fault_sensor(system, cl))
+                               plant=plant, sensor=sensor or fault_sensor(system, cl), substeps=substeps)
     run.solver_failures = ctrl.failures
     run.backend = ctrl.backend
+    run.build_info = dict(ctrl.build_info)
     return run
 
 
@@ -214,6 +221,10 @@ class ClosedLoopRow(BaseModel):
     solver_failures: int | None = None
     backend: str = ""
     nonfinite_events: int = 0
+    #: NMPC: the solver's build time (s; the longest over the seeds' processes, a solver reused within a
+    #: process costs nothing) and how it was built (Hessian, jit)
+    build_time_s: float | None = None
+    build: dict | None = None
 
 
 class ClosedLoopResults(BaseModel):
@@ -230,6 +241,9 @@ class ClosedLoopResults(BaseModel):
     true_model_rows: list[ClosedLoopRow]
     command: str
     flatres_version: str = __version__
+    #: the true plant's RK4 sub-steps per control period, and the learned models' acceptance (held-out data)
+    plant_substeps: int = 1
+    acceptance: list[Acceptance] = []
 
 
 def _seed_job(args):
@@ -244,34 +258,49 @@ def _seed_job(args):
     plant = plugin.true_plant(config)
     cl = config.closed_loop
     res, _, _ = trained_model(system_name, config, seed, Path(models_dir) if models_dir else None)
+    acc = accept_model(plugin, config, res, seed)
+    S = closed_loop_substeps(plugin, config)
     fm = compose(system, res)
     out = {}
     for ref in plugin.references(config):
         xp0, up0 = system.pf_to_plant()(*fm.flat(ref.jet(0.0, system.r)[0]))
         x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
         cell = {}
-        cell["flat-learned"], backend = run_flat(system, res, true, ref, cl, x0, seed, plant=plant)
-        cell["flat-nominal"], _ = run_flat(system, None, true, ref, cl, x0, seed, plant=plant)
+        cell["flat-learned"], backend = run_flat(system, res, true, ref, cl, x0, seed, plant=plant, substeps=S)
+        cell["flat-nominal"], _ = run_flat(system, None, true, ref, cl, x0, seed, plant=plant, substeps=S)
         if run_nmpc_too:
-            cell["nmpc"] = run_nmpc(system, res, true, ref, cl, x0, u0, seed, plant=plant)
-            cell["true:nmpc"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed, plant=plant)
-            cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed, plant=plant)
+            cell["nmpc"] = run_nmpc(system, res, true, ref, cl, x0, u0, seed, plant=plant, substeps=S)
+            cell["true:nmpc"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed, plant=plant, substeps=S)
+            cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed, plant=plant, substeps=S)
         out[ref.name] = {k: (v.error, v.path.tolist() if seed == 0 else None, v.times_ns.tolist(), v.saturations,
-                             v.solver_failures, v.backend, v.nonfinite_events) for k, v in cell.items()}
+                             v.solver_failures, v.backend, v.nonfinite_events, v.build_info)
+                         for k, v in cell.items()}
         out[ref.name]["backend"] = backend
-    return seed, out
+    return seed, out, acc
+
+
+def closed_loop_substeps(plugin, config, warn=None) -> int:
+    """The true plant's RK4 sub-steps per control period (``ClosedLoopConfig.plant_substeps``): from its
+    stiffness along the references (:func:`flatres.integration.reference_substeps`)."""
+    cl = config.closed_loop
+    return reference_substeps(plugin, config, cl.dt, cl.plant_substeps,
+                              what=f"{plugin.name} {config.name}: closed loop at dt = {cl.dt:g} s", warn=warn)
 
 
 def _row(ref: str, name: str, cells: list, backend: str) -> ClosedLoopRow:
     e = np.array([c[0] for c in cells])
     ns = np.concatenate([np.asarray(c[2]) for c in cells])
     fails = [c[4] for c in cells]
+    builds = [c[7] for c in cells if c[7]]
+    fresh = [b for b in builds if not b.get("reused")] or builds
     return ClosedLoopRow(reference=ref, controller=name, error_mean=float(e.mean()),
                          error_std=float(e.std(ddof=1)) if e.size > 1 else 0.0, n_seeds=int(e.size),
                          errors=e.tolist(), time_per_update_s=TimingStats.of(ns),
                          saturations=int(sum(c[3] for c in cells)),
                          solver_failures=None if fails[0] is None else int(sum(fails)), backend=backend,
-                         nonfinite_events=int(sum(c[6] for c in cells)))
+                         nonfinite_events=int(sum(c[6] for c in cells)),
+                         build_time_s=max(b["build_time_s"] for b in fresh) if fresh else None,
+                         build=fresh[0] if fresh else None)
 
 
 def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc_seeds: int, out: Path,
@@ -320,7 +349,11 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
         system=system_name, config=config, seeds=list(range(seeds)), nmpc_seeds=list(range(nmpc_seeds)),
         flat_output=list(system.substate_names[0]),
         flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]],
-        rows=rows, true_model_rows=true_rows, command=command)
+        rows=rows, true_model_rows=true_rows, command=command, plant_substeps=closed_loop_substeps(plugin, config),
+        acceptance=[r[2] for r in results])
+    for a in res.acceptance:
+        if not a.accepted:
+            print(f"flatres: warning: {a.message}", file=sys.stderr)
     from .report import closed_loop_figure, closed_loop_markdown
 
     out.mkdir(parents=True, exist_ok=True)

@@ -120,7 +120,7 @@ class GrowthHorizon:
 
 
 def growth_horizon(system: PureFeedbackSystem, flat_map: FlatMap, reference: Reference, dt: float, plant,
-                   scale: np.ndarray, limit: float = 10.0) -> GrowthHorizon:
+                   scale: np.ndarray, limit: float = 2.0) -> GrowthHorizon:
     """The open-loop protocol's horizon for a plant without open-loop stability (Section 6.1 generalised).
 
     An open loop applies ``Ψ̂(jet_ref(t))`` without feedback: any initial or model error then grows with the
@@ -128,10 +128,15 @@ def growth_horizon(system: PureFeedbackSystem, flat_map: FlatMap, reference: Ref
     model's error grows until it says nothing about the model.  The rule: linearise the true plant
     ``A(t) = ∂f_p/∂x_p`` along the exact trajectory ``(Φ̂, Ψ̂)(jet_ref(t))`` of ``flat_map`` (the true model),
     propagate ``Φ((k+1)τ, 0) = exp(A((k + ½)τ) τ) Φ(kτ, 0)``, and stop at the first ``t`` where
-    ``‖D⁻¹ Φ(t, 0) D‖₂ ≥ limit`` — an initial deviation (relative to ``D``, the data box's half-widths of the
-    plant state) has grown ``limit``-fold — or at the reference's duration.  A plant whose deviations do not
-    grow (a quadrotor or a car, whose linearisations are chains of integrators with damping, at the paper's
-    durations) keeps the whole duration.
+    ``‖C D⁻¹ Φ(t, 0) D‖₂ ≥ limit`` — an initial deviation of the state (relative to ``D``, the data box's
+    half-widths of the plant state) has grown ``limit``-fold in the flat output ``y = C x_p`` — or at the
+    reference's duration.  With the default ``limit = 2`` (the doubling horizon) the plant at most doubles what
+    the model's errors put in, so the error up to it measures the model rather than the plant's instability;
+    beyond it an unstable arm amplifies any error into a fall, and the errors of different models no longer
+    rank them.  A plant whose deviations do not grow keeps the whole duration (the shipped 3-link arm, which
+    works below its shoulder, at 8 s).  The rule measures any growth, polynomial included: a chain of
+    integrators (a quadrotor, a car) doubles deviations within a few seconds, which is why it is not the
+    default of :class:`~flatres.config.OpenLoopConfig` (the paper's protocol scores the whole duration).
     """
     from scipy.linalg import expm
 

@@ -183,6 +183,18 @@ def closed_loop_markdown(res) -> str:
     flat = [r for r in res.rows if r.controller == "flat-learned"]
     nmpc = [r for r in res.rows if r.controller == "nmpc"]
     lines += [""]
+    built = [r for r in res.rows + res.true_model_rows if r.build_time_s is not None]
+    if built:
+        lines.append("NMPC solver build (construction, C compilation included): " + "; ".join(
+            f"{r.controller} {r.build_time_s:.1f} s" for r in built if r.reference == built[0].reference)
+            + (f" ({built[0].build.get('hessian', '')} Hessian; {built[0].build.get('jit_reason', '')})"
+               if built[0].build else "") + ".")
+    acc = getattr(res, "acceptance", [])
+    if acc:
+        ratios = np.array([a.ratio for a in acc])
+        lines.append(f"Model acceptance (held-out one-step error, learned / nominal): median {np.median(ratios):.3g} "
+                     f"(max {ratios.max():.3g}) over {len(acc)} models.")
+        lines += [f"**Warning: {a.message}.**" for a in acc if not a.accepted]
     if flat and nmpc:
         tf = np.median([r.time_per_update_s.median for r in flat])
         tn = np.median([r.time_per_update_s.median for r in nmpc])

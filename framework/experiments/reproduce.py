@@ -29,7 +29,7 @@ from ..config import ExperimentConfig
 from ..flatmap import compose
 from ..integration import data_substeps
 from ..plugins import get_system
-from ..simulate import sample_dataset
+from ..simulate import holding_input, sample_dataset
 from ..train import load_checkpoint, save_checkpoint, train_residual
 from .open_loop import evaluate_open_loop, mean_to, open_loop_protocol, path_errors
 
@@ -95,6 +95,7 @@ def sample_data(plugin, config: ExperimentConfig, seed: int):
         x0_low=np.array(d.x0_low), x0_high=np.array(d.x0_high),
         u_low=np.array(d.u_low), u_high=np.array(d.u_high), seed=seed,
         u_clip=system.plant_input_bounds, substeps=data_substeps(plugin, config),
+        u_hold=holding_input(system) if d.inputs == "hold" else None,
     )
 
 

@@ -75,18 +75,26 @@ from .model import (
     true_plant,
 )
 
-#: every parameter of the experiment, with its default (units in the comments); ``urdf`` is set per config
+#: every parameter of the experiment, with its default (units in the comments); ``urdf`` is set per config.
+#: Robot-dependent numbers default to ``"auto"`` or to a rule on the URDF's limits (:func:`derived_defaults`);
+#: a value the user sets replaces the derived one.
 DEFAULT_PARAMS: dict[str, float | str] = {
     "urdf": str(SHIPPED_URDF),
     "joints": "",  # comma-separated actuated joints; empty: every non-mimic 1-DoF joint
     "tool": "",  # link carrying the payload; empty: the link frame farthest from the last joint
     "gravity": G_STANDARD,  # m/s², in Pinocchio and adam alike
-    # per-joint numbers are in the joint's unit: rad (N m) for a revolute joint, m (N) for a prismatic one
-    "friction_viscous": 0.3,  # F_v, N m s/rad (N s/m)
-    "friction_coulomb": 0.5,  # F_c, N m (N)
-    "coulomb_eps": 0.2,  # ε of tanh(q̇/ε), rad/s (m/s) (RK4 at 10 ms resolves velocity reversals)
+    # per-joint numbers are in the joint's unit: rad (N m) for a revolute joint, m (N) for a prismatic one.
+    # Friction of the true plant, per joint: a number (every joint), comma-separated numbers (one per joint) or
+    # "auto": the URDF's <dynamics damping friction> where it declares a positive value, else the fractions below
+    "friction_viscous": "auto",  # F_v, N m s/rad (N s/m); auto: viscous_fraction × effort / velocity limit
+    "friction_coulomb": "auto",  # F_c, N m (N); auto: coulomb_fraction × effort
+    "coulomb_eps": "auto",  # ε of tanh(q̇/ε), rad/s (m/s); auto: coulomb_eps_fraction × velocity limit
+    "viscous_fraction": 0.01,  # viscous friction torque at the velocity limit, as a fraction of the effort limit
+    "coulomb_fraction": 0.01,  # Coulomb friction, as a fraction of the effort limit
+    "coulomb_eps_fraction": 1 / 15,  # ε as a fraction of the velocity limit (0.2 rad/s at 3 rad/s)
     "payload_mass": 0.3,  # m_p, kg
     "effort_default": 1000.0,  # torque limit (N m) of a joint whose URDF gives none (effort 0)
+    "velocity_default": 3.0,  # rad/s (m/s) for the friction rules of a joint whose URDF gives no velocity limit
     # data and check boxes, per joint: q ∈ c ± w, q̇ ∈ ±dq_max, τ around gravity compensation
     "q_halfwidth": 0.6,  # w, rad (m) (at most 90 % of half the joint's range, [-π, π] for a continuous joint;
     #                      c = 0 moved inside the limits)
@@ -96,15 +104,61 @@ DEFAULT_PARAMS: dict[str, float | str] = {
     "noise_q": 1e-3,  # rad
     "noise_dq": 1e-2,  # rad/s
     "noise_tau": 1e-2,  # N m
+    # controllers in time units (1/s, s); the discrete poles and horizon steps follow the control period
+    "controller_rates": "189.71199848858813, 160.94379124341003",  # flat controller: poles exp(−rate·dt)
+    "observer_rates": "10.536051565782628, 7.257069283483537",  # Luenberger observer: poles exp(−rate·dt)
+    "nmpc_horizon_s": 0.2,  # NMPC prediction horizon, s (steps = horizon / closed_loop.nmpc.dt)
 }
+
+#: parameters written by the configuration itself (outputs, :class:`ManipulatorConfig`): the derived friction and,
+#: for every list field generated from the parameters, the value it was generated with
+DERIVED_KEYS = ("derived_friction_viscous", "derived_friction_coulomb", "derived_coulomb_eps")
+#: list fields generated from the parameters: (section, field) -> record key in ``params``
+GENERATED = {("data", "x0_low"): "derived_x0_low", ("data", "x0_high"): "derived_x0_high",
+             ("data", "u_low"): "derived_u_low", ("data", "u_high"): "derived_u_high",
+             ("closed_loop", "meas_noise_std"): "derived_meas_noise_std",
+             ("closed_loop", "input_noise_std"): "derived_input_noise_std",
+             ("closed_loop", "controller_poles"): "derived_controller_poles",
+             ("closed_loop", "observer_poles"): "derived_observer_poles",
+             ("nmpc", "horizon"): "derived_nmpc_horizon"}
 
 
 def _params(config: ExperimentConfig | dict) -> dict[str, Any]:
     P = config.params if isinstance(config, ExperimentConfig) else config
-    unknown = sorted(set(P) - set(DEFAULT_PARAMS))
+    known = set(DEFAULT_PARAMS) | set(DERIVED_KEYS) | set(GENERATED.values())
+    unknown = sorted(set(P) - known)
     if unknown:
         raise UsageError(f"manipulator: unknown parameters {unknown}; known: {sorted(DEFAULT_PARAMS)}")
-    return {**DEFAULT_PARAMS, **P}
+    return {**DEFAULT_PARAMS, **{k: v for k, v in P.items() if k in DEFAULT_PARAMS}}
+
+
+def _numbers(text: float | str, name: str) -> list[float]:
+    """A parameter given as a number or as comma-separated numbers."""
+    if isinstance(text, (int, float)):
+        vals = [float(text)]
+    else:
+        try:
+            vals = [float(t) for t in str(text).replace(";", ",").split(",") if t.strip()]
+        except ValueError:
+            raise UsageError(f"manipulator: parameter {name} = {text!r} is not a number or a comma-separated list of "
+                             "numbers") from None
+    if not vals or not all(math.isfinite(v) for v in vals):
+        raise UsageError(f"manipulator: parameter {name} = {text!r} needs finite numbers")
+    return vals
+
+
+def _per_joint(P: dict, name: str, m: int, auto: np.ndarray, joints: tuple[str, ...]) -> np.ndarray:
+    """Parameter ``name`` for each of the ``m`` joints: ``auto`` for "auto", a number for all, or one per joint."""
+    v = P[name]
+    if isinstance(v, str) and v.strip().lower() == "auto":
+        return np.asarray(auto, float)
+    vals = _numbers(v, name)
+    if len(vals) == 1:
+        return np.full(m, vals[0])
+    if len(vals) != m:
+        raise UsageError(f"manipulator: parameter {name} lists {len(vals)} values; the arm has {m} joints "
+                         f"({', '.join(joints)}); give one number, one per joint, or 'auto'")
+    return np.asarray(vals, float)
 
 
 def arm_of(config: ExperimentConfig | dict) -> Arm:
@@ -115,16 +169,17 @@ def arm_of(config: ExperimentConfig | dict) -> Arm:
 
 
 def residual_params(config: ExperimentConfig | dict) -> ResidualParams:
-    """The true residual's ``F_v``, ``F_c``, ``ε`` and ``m_p`` (Definition 1's ``Δ_2``, module docstring)."""
-    P = _params(config)
-    return ResidualParams(float(P["friction_viscous"]), float(P["friction_coulomb"]), float(P["coulomb_eps"]),
-                          float(P["payload_mass"]))
+    """The true residual's ``F_v``, ``F_c``, ``ε`` per joint and ``m_p`` (Definition 1's ``Δ_2``, module docstring),
+    with the derived defaults of :func:`derived_defaults`."""
+    R = joint_ranges(config)
+    return ResidualParams(tuple(R.viscous), tuple(R.coulomb), tuple(R.eps), float(_params(config)["payload_mass"]))
 
 
 @dataclass(frozen=True)
 class JointRanges:
-    """Per-joint boxes generated from the arm (the data protocol of the paper's Appendix): positions
-    ``center ± half``, velocities ``±dq``, torques ``[u_low, u_high]``, torque limits ``effort``."""
+    """What the arm's limits and the parameters give per joint (:func:`derived_defaults`): the data's positions
+    ``center ± half``, velocities ``±dq``, torques ``[u_low, u_high]``, torque limits ``effort``, and the true
+    plant's friction ``viscous``, ``coulomb``, ``eps``."""
 
     center: np.ndarray
     half: np.ndarray
@@ -132,57 +187,118 @@ class JointRanges:
     u_low: np.ndarray
     u_high: np.ndarray
     effort: np.ndarray
+    viscous: np.ndarray
+    coulomb: np.ndarray
+    eps: np.ndarray
+    du: np.ndarray
 
 
 def joint_ranges(config: ExperimentConfig | dict) -> JointRanges:
-    """The sampling boxes of the data (the paper's Appendix protocol), generated per joint.
-
-    Positions ``c ± w`` (``w = min(q_halfwidth, 0.9 (q_max − q_min)/2)``, ``c = 0`` moved inside the
-    limits; ``[q_min, q_max]`` is the URDF's range, one turn ``[−π, π]`` for a ``continuous`` joint, which has
-    none: :attr:`.model.Arm.lower`), velocities ``±min(dq_max, 0.9 v_max)``, and torques around gravity
-    compensation: the range over the position box of both the nominal holding torque ``g(q)`` and the true one
-    ``g(q) − τ_Δ(q, 0)`` (with the payload), widened by ``tau_acc_margin · max M_jj + F_c + F_v dq``
-    so that the data's torques cover those that accelerate the arm along the references; clipped
-    to the torque limits.  Every number is in its joint's unit (rad or m, N m or N).
-    """
+    """The derived defaults of :func:`derived_defaults` for a configuration (cached by its parameters and the
+    URDF's modification time)."""
     P = _params(config)
     path = Path(str(P["urdf"]))
     mtime = path.stat().st_mtime if path.is_file() else 0.0  # a changed file gives fresh ranges
     return _joint_ranges(tuple(sorted(P.items())), mtime)
 
 
+derived_defaults = joint_ranges
+
+
 @lru_cache(maxsize=32)
 def _joint_ranges(items: tuple, mtime: float) -> JointRanges:
+    """The robot-derived defaults (the data protocol of the paper's Appendix and the true residual of
+    Definition 1, for any arm).
+
+    * **Position box** ``c ± w``: ``w = min(q_halfwidth, 0.9 (q_max − q_min)/2)``, ``c = 0`` moved inside the
+      limits (``[q_min, q_max]`` the URDF's range, one turn ``[−π, π]`` for a ``continuous`` joint:
+      :attr:`.model.Arm.lower`).
+    * **Velocity box** ``±min(dq_max, 0.9 v_max)``.
+    * **Friction** of the true plant, per joint: the URDF's ``<dynamics damping friction>`` where positive,
+      else ``F_c = coulomb_fraction · effort`` and ``F_v = viscous_fraction · effort / v_max`` (the friction
+      torque at full speed is that fraction of the effort limit); ``ε = coulomb_eps_fraction · v_max``.  A
+      joint without an effort limit uses its largest holding torque over the position box (plus
+      ``tau_acc_margin · max M_jj``) in place of the effort, and ``velocity_default`` in place of ``v_max``.
+      Relative to each joint's own limits, a light distal link gets a light friction, and the true plant stays
+      smooth (``F_c/(ε M_jj)`` is the friction's local rate near a velocity reversal).
+    * **Torque box** around the nominal holding torque (``DataConfig.inputs = "hold"``, the default: random
+      torques around gravity compensation at the current state, :func:`flatres.simulate.holding_input`):
+      ``±du`` with ``du = tau_acc_margin · max M_jj + F_c + F_v dq + max |τ_payload(q)|`` over the position
+      box (400 sampled configurations, its centre and corners), so that the data's torques cover the true
+      holding torque and those that accelerate the arm along the references, while the accelerations stay
+      ``tau_acc_margin``-sized on every link, light or heavy.  The absolute box (``inputs = "box"``): the range
+      over the position box of the nominal ``g(q)`` and of the true holding torque ``g(q) − τ_Δ(q, 0)`` widened
+      by ``tau_acc_margin · max M_jj + F_c + F_v dq``, clipped to the effort limits.  (A torque range as wide as
+      the gravity load's over the box gives a light distal link accelerations of hundreds of rad/s² at
+      configurations where the range is far from its holding torque, and finite-difference targets
+      (eq. ``loss-fn``) with an error of order ``dt · ∂Δ/∂q̇ · q̈``.)
+
+    Every number is in its joint's unit (rad or m, N m or N).
+    """
     P = dict(items)
     arm = arm_of(P)
-    rp = residual_params(P)
+    m = arm.m
     lo, hi = arm.lower, arm.upper
     w = np.minimum(float(P["q_halfwidth"]), 0.9 * (hi - lo) / 2)
     c = np.clip(0.0, lo + w, hi - w)
     vlim = arm.velocity_limit
     dq = np.where(vlim > 0, np.minimum(float(P["dq_max"]), 0.9 * vlim), float(P["dq_max"]))
-    effort = arm.effort_limit
-    effort = np.where(effort > 0, effort, float(P["effort_default"]))
+    effort_urdf = arm.effort_limit
+    effort = np.where(effort_urdf > 0, effort_urdf, float(P["effort_default"]))
     rng = np.random.default_rng(0)
-    Q = np.vstack([c, c - w, c + w, rng.uniform(c - w, c + w, size=(400, arm.m))])
-    q = ca.SX.sym("q", arm.m)
-    z = ca.SX.zeros(arm.m)
+    Q = np.vstack([c, c - w, c + w, rng.uniform(c - w, c + w, size=(400, m))])
+    q = ca.SX.sym("q", m)
+    z = ca.SX.zeros(m)
     g = arm.bias(q, z)
-    static = ca.Function("static", [q], [g, g - residual_torque_expr(arm, q, z, rp), ca.diag(arm.M(q))])
+    payload_only = ResidualParams(0.0, 0.0, 1.0, float(P["payload_mass"]))  # at q̇ = 0 friction vanishes
+    static = ca.Function("static", [q], [g, g - residual_torque_expr(arm, q, z, payload_only), ca.diag(arm.M(q))])
     gn, gt, Md = (np.asarray(a).T for a in static.map(Q.shape[0])(Q.T))
     tmin = np.minimum(gn.min(0), gt.min(0))
     tmax = np.maximum(gn.max(0), gt.max(0))
-    margin = float(P["tau_acc_margin"]) * Md.max(0) + rp.coulomb + rp.viscous * dq
-    return JointRanges(c, w, dq, np.maximum(tmin - margin, -effort), np.minimum(tmax + margin, effort), effort)
+    acc = float(P["tau_acc_margin"]) * Md.max(0)
+    # the torque scale of the friction rules: the effort limit, or what the joint needs when the URDF gives none
+    holding = np.maximum(np.abs(tmin), np.abs(tmax)) + acc
+    scale = np.where(effort_urdf > 0, effort_urdf, holding)
+    v_ref = np.where(vlim > 0, vlim, float(P["velocity_default"]))
+    damping = np.asarray(arm.urdf.damping or (0.0,) * m, float)
+    friction = np.asarray(arm.urdf.friction or (0.0,) * m, float)
+    Fv = _per_joint(P, "friction_viscous", m,
+                    np.where(damping > 0, damping, float(P["viscous_fraction"]) * scale / v_ref), arm.joints)
+    Fc = _per_joint(P, "friction_coulomb", m,
+                    np.where(friction > 0, friction, float(P["coulomb_fraction"]) * scale), arm.joints)
+    eps = _per_joint(P, "coulomb_eps", m, float(P["coulomb_eps_fraction"]) * v_ref, arm.joints)
+    if np.any(Fv < 0) or np.any(Fc < 0) or not np.all(eps > 0):
+        raise UsageError(f"manipulator: friction must be >= 0 and its smoothing ε > 0; got friction_viscous "
+                         f"{Fv.tolist()}, friction_coulomb {Fc.tolist()}, coulomb_eps {eps.tolist()}")
+    margin = acc + Fc + Fv * dq
+    du = margin + np.abs(gt - gn).max(0)
+    return JointRanges(c, w, dq, np.maximum(tmin - margin, -effort), np.minimum(tmax + margin, effort), effort,
+                       Fv, Fc, eps, du)
+
+
+def _fmt_list(v) -> str:
+    return ", ".join(repr(float(a)) for a in np.atleast_1d(v))
+
+
+def _same(a, b) -> bool:
+    """Whether a field's value equals its recorded generated value (both numbers or lists of numbers)."""
+    try:
+        return np.array_equal(np.asarray(a, float), np.asarray(b, float))
+    except (TypeError, ValueError):
+        return False
 
 
 class ManipulatorConfig(ExperimentConfig):
-    """An :class:`~flatres.config.ExperimentConfig` whose per-joint lists follow the URDF.
+    """An :class:`~flatres.config.ExperimentConfig` whose robot-dependent numbers follow the URDF.
 
-    Whenever it is validated (built, or re-validated with another ``params["urdf"]`` as the
-    command line's ``--urdf`` does), the data's ``x0``/``u`` boxes and the closed loop's noise
-    vectors are generated from the arm (:func:`joint_ranges`, ``noise_*`` parameters), so they have
-    the arm's ``m``.  Set them through the parameters, not the lists.
+    Whenever it is validated (built, re-validated with another ``params["urdf"]`` as the command line's ``--urdf``
+    does, or after ``--set``), the fields listed in :data:`GENERATED` are generated from the parameters and the
+    arm (:func:`derived_defaults`): the data's ``x0``/``u`` boxes, the closed loop's noise vectors, the flat
+    controller's and observer's discrete poles (``exp(−rate · dt)`` of ``controller_rates``/``observer_rates``)
+    and the NMPC's horizon in steps (``nmpc_horizon_s / dt``).  The value each field was generated with is
+    recorded in ``params["derived_…"]``, and the friction the true plant uses in ``params["derived_friction_…"]``,
+    so that the resolved configuration shows them.  A field whose value differs from its record was set by the
+    user: it is kept (and no longer generated).  Change the robot-dependent numbers through the parameters.
     """
 
     @model_validator(mode="before")
@@ -193,43 +309,95 @@ class ManipulatorConfig(ExperimentConfig):
         if not isinstance(data, dict) or "params" not in data or "data" not in data:
             return data
         data = dict(data)
-        P = _params(data["params"])
+        raw = dict(data["params"])
+        P = _params(raw)
         R = joint_ranges(P)
-        d = data["data"].model_dump() if isinstance(data["data"], BaseModel) else dict(data["data"])
-        d.update(x0_low=(np.r_[R.center - R.half, -R.dq]).tolist(), x0_high=(np.r_[R.center + R.half, R.dq]).tolist(),
-                 u_low=R.u_low.tolist(), u_high=R.u_high.tolist())
-        data["data"] = d
-        cl = data.get("closed_loop")
+        m = R.center.size
+        params = {k: v for k, v in raw.items() if k in DEFAULT_PARAMS}
+        params.update({"derived_friction_viscous": _fmt_list(R.viscous),
+                       "derived_friction_coulomb": _fmt_list(R.coulomb), "derived_coulomb_eps": _fmt_list(R.eps)})
+        sections = {}
+        for name in ("data", "closed_loop"):
+            sec = data.get(name)
+            sections[name] = sec.model_dump() if isinstance(sec, BaseModel) else (dict(sec) if sec is not None else None)
+        cl = sections["closed_loop"]
+        nm = None
         if cl is not None:
-            cl = cl.model_dump() if isinstance(cl, BaseModel) else dict(cl)
-            m = R.center.size
-            cl.update(meas_noise_std=[float(P["noise_q"])] * m + [float(P["noise_dq"])] * m,
-                      input_noise_std=[float(P["noise_tau"])] * m)
+            nm = cl.get("nmpc")
+            nm = nm.model_dump() if isinstance(nm, BaseModel) else dict(nm) if nm is not None else {}
+            cl["nmpc"] = nm
+        hold = sections["data"].get("inputs", "box") == "hold"
+        want: dict[tuple[str, str], Any] = {
+            ("data", "x0_low"): np.r_[R.center - R.half, -R.dq].tolist(),
+            ("data", "x0_high"): np.r_[R.center + R.half, R.dq].tolist(),
+            ("data", "u_low"): (-R.du if hold else R.u_low).tolist(), ("data", "u_high"): (R.du if hold else R.u_high).tolist(),
+        }
+        if cl is not None:
+            dt = float(cl.get("dt", 0.01))
+            want[("closed_loop", "meas_noise_std")] = [float(P["noise_q"])] * m + [float(P["noise_dq"])] * m
+            want[("closed_loop", "input_noise_std")] = [float(P["noise_tau"])] * m
+            for fld, key in (("controller_poles", "controller_rates"), ("observer_poles", "observer_rates")):
+                rates = _numbers(P[key], key)
+                if any(r <= 0 for r in rates):
+                    raise UsageError(f"manipulator: {key} = {P[key]!r} must be positive rates (1/s)")
+                want[("closed_loop", fld)] = [math.exp(-r * dt) for r in rates]
+            ndt = float(nm.get("dt", 0.01))
+            hs = float(P["nmpc_horizon_s"])
+            if not hs > 0:
+                raise UsageError(f"manipulator: nmpc_horizon_s = {hs} must be a positive time (s)")
+            want[("nmpc", "horizon")] = max(1, int(round(hs / ndt)))
+        for (sec, fld), value in want.items():
+            key = GENERATED[(sec, fld)]
+            target = nm if sec == "nmpc" else sections[sec]
+            current = target.get(fld)
+            recorded = raw.get(key)
+            # generated unless the user changed it since: no record yet (first validation), or still the record
+            untouched = current is None or (isinstance(current, list) and not current) or recorded is None or (
+                recorded != "set" and _same(current, _numbers(recorded, key)))
+            if untouched:
+                if sec == "closed_loop" and fld == "controller_poles":
+                    # the poles are one of the exclusive gain sources: the generated poles replace the others
+                    if cl.get("gains") is None and cl.get("continuous_poles") is None:
+                        target[fld] = value
+                        params[key] = _fmt_list(value)
+                    else:
+                        params[key] = "set"
+                    continue
+                target[fld] = value
+                params[key] = str(value) if fld == "horizon" else _fmt_list(value)
+            else:
+                params[key] = "set"  # the user's value, kept
+        data["params"] = params
+        data["data"] = sections["data"]
+        if cl is not None:
             data["closed_loop"] = cl
         return data
 
 
 # --------------------------------------------------------------------------- configurations
-#: flat controller (Section 6): discrete poles of the r = 2 chain per joint, placed on its exact 100 Hz
-#: discretisation (continuous equivalents −190 and −160 rad/s): stiff feedback on the chain; the
-#: Luenberger observer measuring q and q̇ is slow (discrete poles 0.9, 0.93: time constants 0.1 s and
-#: 0.14 s), so it filters the measurement noise and leans on the (learned) model's prediction.
-#: Chosen by a sweep on seed 0 (faster observers or slower controllers track worse, faster
-#: controllers with fast observers destabilise); the NMPC's weights were swept the same way and the
-#: strongest setting found is the baseline: horizon 0.2 s, track q (weight 1) and q̇ (0.001),
-#: terminal weight 10 on q, R = 1e-6 on the raw torque (small: it would otherwise pull the plan
-#: away from gravity compensation), IPOPT to 1e-8.
-CONTROLLER_POLES = [0.15, 0.2]
-OBSERVER_POLES = [0.9, 0.93]
+#: flat controller (Section 6): poles of the r = 2 chain per joint, given in time units (``controller_rates``,
+#: ``observer_rates``: discrete pole ``exp(−rate · dt)`` on the chain's exact discretisation at the control
+#: period; at 100 Hz 0.15 and 0.2, i.e. 190 and 161 /s): stiff feedback on the chain; the Luenberger observer
+#: measuring q and q̇ is slow (0.9 and 0.93 at 100 Hz: time constants 0.095 s and 0.14 s), so it filters the
+#: measurement noise and leans on the (learned) model's prediction.  The flat controller cancels the arm's
+#: dynamics through Ψ̂ = M(q) ν + h + …, so the chain it acts on is the same for every arm and the rates need no
+#: robot's numbers.  Chosen by a sweep on seed 0 of the shipped arm (faster observers or slower controllers
+#: track worse, faster controllers with fast observers destabilise); the NMPC's weights were swept the same
+#: way and the strongest setting found is the baseline: horizon 0.2 s (``nmpc_horizon_s``), track q
+#: (weight 1) and q̇ (0.001), terminal weight 10 on q, R = 1e-6 on the raw torque (small: it would otherwise
+#: pull the plan away from gravity compensation), IPOPT to 1e-8.
 
 
 def _closed_loop() -> ClosedLoopConfig:
+    # the poles, the noise vectors and the NMPC's horizon in steps are generated from the parameters
     return ClosedLoopConfig(
-        dt=0.01, controller_poles=CONTROLLER_POLES, observer_poles=OBSERVER_POLES, flat_state="observer",
-        # noise vectors are generated per joint from noise_q / noise_dq / noise_tau
+        dt=0.01, controller_poles=[0.5, 0.5], observer_poles=[0.5, 0.5], flat_state="observer",
         meas_noise_std=[], input_noise_std=[],
-        nmpc=NMPCConfig(horizon=20, dt=0.01, substeps=1, track=[1.0, 0.001], R=1e-6, terminal=10.0,
-                        max_iter=100, tol=1e-8, mu_init=1e-6),
+        # Gauss-Newton Hessian of the least-squares tracking cost: first derivatives only, so that the solver
+        # of a 6- or 7-joint arm builds in bounded time (the exact one compiles second derivatives of the
+        # rigid-body dynamics through the learned network); jit chosen from the expression size
+        nmpc=NMPCConfig(horizon=1, dt=0.01, substeps=1, track=[1.0, 0.001], R=1e-6, terminal=10.0,
+                        max_iter=100, tol=1e-8, mu_init=1e-6, hessian="gauss-newton", jit="auto"),
     )
 
 
@@ -244,14 +412,22 @@ def make_config(name: str = "default", description: str = "", **params: float | 
         params=P,
         residual={2: [1, 2]},
         # 1 kHz sampling, as arm controllers and encoders run: the finite-difference targets' O(dt)
-        # bias (eq. loss-fn) stays small next to the residual (at 100 Hz it is 5-10x larger)
-        data=DataConfig(n_trajectories=20000, duration=0.01, dt=0.001, x0_low=[], x0_high=[], u_low=[], u_high=[]),
+        # bias (eq. loss-fn) stays small next to the residual (at 100 Hz it is 5-10x larger); torques
+        # drawn around gravity compensation at the current state (inputs="hold"), so that every link,
+        # light or heavy, sees accelerations of tau_acc_margin (derived_defaults)
+        data=DataConfig(n_trajectories=20000, duration=0.01, dt=0.001, x0_low=[], x0_high=[], u_low=[], u_high=[],
+                        inputs="hold"),
         # one hidden layer of 32 GELU units, as the paper's quadrotor: the NMPC baseline carries the
         # network's exact twin inside its RK4 steps and exact Hessian, which a deeper network makes
         # too large to compile (a [64, 64] network: > 20 min of gcc, 1.2 s per interpreted solve)
+        # targets paired with the step's midpoint: a step's finite difference is the mean of Δ over it, and
+        # the friction of a light link changes Δ fast enough that pairing it with x_k leaves a bias that
+        # was the floor of the loss (normalised loss 0.05 → 0.004 on the planar 4-link arm, 30 epochs)
         train=TrainConfig(hidden=[32], activation="gelu", lr=3e-3, weight_decay=1e-6, batch_size=512,
-                          epochs=30, val_fraction=0.2, targets="rk4"),
-        open_loop=OpenLoopConfig(dt=0.01),
+                          epochs=30, val_fraction=0.2, targets="rk4", targets_at="midpoint"),
+        # an arm away from its hanging pose is open-loop unstable: the error is scored over the growth horizon
+        # (OpenLoopConfig, flatres.experiments.open_loop.growth_horizon) and reported at 0.5, 1 and 2 s
+        open_loop=OpenLoopConfig(dt=0.01, horizon="growth", horizons=[0.5, 1.0, 2.0]),
         closed_loop=_closed_loop(),
         references=[ReferenceConfig(name="sines", period=8.0, params={"amplitude": 0.8}),
                     ReferenceConfig(name="multisine", period=8.0, params={"amplitude": 0.8})],
@@ -275,13 +451,14 @@ def _erd_configs() -> dict[str, ManipulatorConfig]:
         ur5, panda = erd_urdf("ur5"), erd_urdf("panda")
     except (ImportError, KeyError, OSError):
         return {}
+    # friction, boxes, references and controllers all come from the robot (derived defaults); only the payload
+    # and the tool frame are chosen here
     return {
         "ur5": make_config("ur5", "UR5 (example-robot-data), 6 joints, 2 kg payload at tool0", urdf=ur5,
-                           tool="tool0", payload_mass=2.0, friction_viscous=1.0, friction_coulomb=2.0),
+                           tool="tool0", payload_mass=2.0),
         "panda": make_config("panda", "Franka Panda (example-robot-data), the 7 arm joints, fingers fixed, "
                              "1 kg payload at the hand's TCP", urdf=panda,
-                             joints=",".join(f"panda_joint{i}" for i in range(1, 8)), payload_mass=1.0,
-                             friction_viscous=0.5, friction_coulomb=0.5),
+                             joints=",".join(f"panda_joint{i}" for i in range(1, 8)), payload_mass=1.0),
     }
 
 

@@ -58,7 +58,9 @@ class PreparedURDF:
     """A URDF text whose movable joints are exactly the selected ones (:func:`prepare_urdf`).
 
     ``kinds[j]`` is ``"revolute"`` or ``"prismatic"`` (the unit of ``q_j``: rad or m), ``continuous[j]``
-    whether joint ``j`` was ``continuous`` in the file (a revolute joint without limits).
+    whether joint ``j`` was ``continuous`` in the file (a revolute joint without limits); ``damping[j]`` and
+    ``friction[j]`` the joint's ``<dynamics damping friction>`` (0 where the file gives none; neither engine
+    reads them, the true residual's friction may: :func:`flatres_manipulator.residual_params`).
     """
 
     path: str
@@ -66,6 +68,8 @@ class PreparedURDF:
     joints: tuple[str, ...]
     kinds: tuple[str, ...]
     continuous: tuple[bool, ...]
+    damping: tuple[float, ...] = ()
+    friction: tuple[float, ...] = ()
 
 
 def _numbers(e: ET.Element, attr: str, n: int, default: str, where: str) -> list[float]:
@@ -214,9 +218,18 @@ def prepare_urdf(path: str | os.PathLike, joints: str | list[str] | tuple[str, .
         raise UsageError(f"manipulator: {p.name} has no movable joint; the plugin reads {SUPPORTED}")
     for link in root.findall("link"):
         _check_inertial(link, f"link {link.get('name')!r} of {p.name}")
-    kinds, continuous = {}, {}
+    kinds, continuous, damping, friction = {}, {}, {}, {}
     for name, j in all_joints.items():
         kind = j.get("type")
+        dyn = j.find("dynamics")
+        damping[name], friction[name] = 0.0, 0.0
+        if dyn is not None:
+            where = f"joint {name!r} of {p.name}"
+            damping[name] = _numbers(dyn, "damping", 1, "0", where)[0]
+            friction[name] = _numbers(dyn, "friction", 1, "0", where)[0]
+            if damping[name] < 0 or friction[name] < 0:
+                raise UsageError(f"manipulator: {where}: <dynamics damping={dyn.get('damping')!r} "
+                                 f"friction={dyn.get('friction')!r}> must not be negative")
         for e in j.findall("dynamics"):  # damping/friction (and vendors' extra attributes) are used by neither engine
             j.remove(e)
         _complete_origin(j, f"joint {name!r} ({kind}) of {p.name}")
@@ -235,7 +248,8 @@ def prepare_urdf(path: str | os.PathLike, joints: str | list[str] | tuple[str, .
     # Pinocchio's joint order (depth-first over the tree) is the coordinate order of both engines
     order = [n for n in _pinocchio_from_xml(xml, p).names[1:]]
     return PreparedURDF(str(p.resolve()), xml, tuple(order), tuple(kinds[n] for n in order),
-                        tuple(continuous[n] for n in order))
+                        tuple(continuous[n] for n in order), tuple(damping[n] for n in order),
+                        tuple(friction[n] for n in order))
 
 
 def _pinocchio_from_xml(xml: str, path: Path) -> pin.Model:
@@ -444,33 +458,53 @@ def load_arm(urdf: str | os.PathLike, joints: str = "", tool: str = "", gravity:
 
 
 # --------------------------------------------------------------------------- the true residual's physics
+def _per_joint(v) -> tuple[float, ...] | float:
+    return tuple(float(a) for a in v) if isinstance(v, (tuple, list, np.ndarray)) else float(v)
+
+
 @dataclass(frozen=True)
 class ResidualParams:
     """Parameters of the true residual (the plugin's module docstring gives the formula).
 
     ``viscous`` ``F_v`` (N m s/rad; N s/m for a prismatic joint), ``coulomb`` ``F_c`` (N m; N),
-    ``eps`` ``ε`` of the smooth Coulomb law ``F_c tanh(q̇/ε)`` (rad/s; m/s), ``payload`` the
-    payload's mass ``m_p`` (kg) at the tool frame's origin; the same for every joint.
+    ``eps`` ``ε`` of the smooth Coulomb law ``F_c tanh(q̇/ε)`` (rad/s; m/s): each one number for every joint or
+    a tuple with one per joint; ``payload`` the payload's mass ``m_p`` (kg) at the tool frame's origin.
     """
 
-    viscous: float
-    coulomb: float
-    eps: float
+    viscous: tuple[float, ...] | float
+    coulomb: tuple[float, ...] | float
+    eps: tuple[float, ...] | float
     payload: float
 
     def __post_init__(self) -> None:
-        if min(self.viscous, self.coulomb, self.payload) < 0:
+        for name in ("viscous", "coulomb", "eps"):
+            object.__setattr__(self, name, _per_joint(getattr(self, name)))
+        if min(np.min(self.viscous), np.min(self.coulomb), self.payload) < 0:
             raise UsageError(f"manipulator: friction coefficients and payload mass must be >= 0, got {self}")
-        if not self.eps > 0:
+        if not np.min(self.eps) > 0:
             raise UsageError(f"manipulator: the Coulomb smoothing ε must be positive, got {self.eps}")
+
+    def arrays(self, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(F_v, F_c, ε)`` as arrays of the arm's ``m`` joints (a single number repeated)."""
+        out = []
+        for name in ("viscous", "coulomb", "eps"):
+            a = np.asarray(getattr(self, name), float)
+            if a.ndim == 0:
+                a = np.full(m, float(a))
+            if a.shape != (m,):
+                raise UsageError(f"manipulator: {name} friction parameter has {a.size} entries for {m} joints")
+            out.append(a)
+        return out[0], out[1], out[2]
 
 
 def residual_torque_expr(arm: Arm, q, dq, p: ResidualParams):
-    """``τ_Δ(q, q̇) = −F_v q̇ − F_c tanh(q̇/ε) + J(q)ᵀ m_p (g − J̇ q̇)`` as a CasADi expression (adam's ``J``).
+    """``τ_Δ(q, q̇) = −F_v q̇ − F_c tanh(q̇/ε) + J(q)ᵀ m_p (g − J̇ q̇)`` as a CasADi expression (adam's ``J``; the
+    friction terms joint by joint).
 
     The true residual is ``Δ_2 = M(q)⁻¹ τ_Δ`` (Definition 1: it reads ``x_1 = q`` and ``x_2 = q̇`` only).
     """
-    tau = -p.viscous * dq - p.coulomb * ca.tanh(dq / p.eps)
+    Fv, Fc, eps = (ca.DM(a) for a in p.arrays(arm.m))
+    tau = -Fv * dq - Fc * ca.tanh(dq / eps)
     if p.payload > 0:
         gvec = ca.DM([0.0, 0.0, -arm.gravity])
         tau = tau + p.payload * ca.mtimes(arm.tool_jacobian(q).T, gvec - arm.tool_bias_acc(q, dq))
@@ -480,7 +514,8 @@ def residual_torque_expr(arm: Arm, q, dq, p: ResidualParams):
 def residual_torque_pin(arm: Arm, data: pin.Data, q: np.ndarray, dq: np.ndarray, p: ResidualParams) -> np.ndarray:
     """``τ_Δ(q, q̇)`` of :func:`residual_torque_expr` (Definition 1's ``Δ_2 = M⁻¹ τ_Δ``), numerically with
     Pinocchio's frame Jacobian and classical acceleration."""
-    tau = -p.viscous * dq - p.coulomb * np.tanh(dq / p.eps)
+    Fv, Fc, eps = p.arrays(arm.m)
+    tau = -Fv * dq - Fc * np.tanh(dq / eps)
     if p.payload > 0:
         fid = arm.tool_frame_id()
         model = arm.model

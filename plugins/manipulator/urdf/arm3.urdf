@@ -14,6 +14,8 @@
   dynamics are stable there, as for an arm working below its shoulder); q2 > 0 and q3 > 0 lower
   the links further (rotation about y).
   Joint limits: positions +-pi, +-2.0, +-2.5 rad; velocities 3 rad/s; torques 40, 60, 30 N m.
+  Joint friction (<dynamics>, read by the true residual only): viscous damping 0.3 N m s/rad and Coulomb
+  friction 0.5 N m on every joint.
 -->
 <robot name="flatres_arm3">
   <link name="base_link">
@@ -30,6 +32,7 @@
     <origin xyz="0 0 0.3" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
     <limit lower="-3.14159" upper="3.14159" effort="40" velocity="3.0"/>
+    <dynamics damping="0.3" friction="0.5"/>
   </joint>
 
   <link name="link1">
@@ -46,6 +49,7 @@
     <origin xyz="0 0 0.1" rpy="0 0.9 0"/>
     <axis xyz="0 1 0"/>
     <limit lower="-2.0" upper="2.0" effort="60" velocity="3.0"/>
+    <dynamics damping="0.3" friction="0.5"/>
   </joint>
 
   <link name="link2">
@@ -62,6 +66,7 @@
     <origin xyz="0.5 0 0" rpy="0 0.3 0"/>
     <axis xyz="0 1 0"/>
     <limit lower="-2.5" upper="2.5" effort="30" velocity="3.0"/>
+    <dynamics damping="0.3" friction="0.5"/>
   </joint>
 
   <link name="link3">
