@@ -161,16 +161,22 @@ def test_cli_check_with_another_urdf(two_link, capsys):
 
 
 def test_default_references_stay_inside_the_data(plugin):
-    """Every default reference's (q, q̇) lies in the data's initial-state box and its torques (true model)
-    in the data's torque box: the learned residual is evaluated where it was trained."""
+    """Every default reference's (q, q̇) lies in the data's initial-state box and its torques (true model),
+    relative to the holding torque the data are sampled around, in the data's torque box: the learned residual
+    is evaluated where it was trained."""
+    from flatres.simulate import holding_input
+
     cfg = plugin.config()
     system = plugin.build(cfg)
     fm = compose(system, plugin.true_residual(cfg))
     d = cfg.data
+    assert d.inputs == "hold"
+    hold = holding_input(system)
     for ref in plugin.references(cfg):
         x, u = fm.state_and_input(ref.jet(np.linspace(0, ref.duration, 401), system.r))
         assert np.all(x >= np.array(d.x0_low)) and np.all(x <= np.array(d.x0_high)), ref.name
-        assert np.all(u >= np.array(d.u_low)) and np.all(u <= np.array(d.u_high)), ref.name
+        du = u - np.asarray(hold.map(x.shape[0])(x.T)).T
+        assert np.all(du >= np.array(d.u_low)) and np.all(du <= np.array(d.u_high)), ref.name
         box = plugin.check_region(cfg)
         for j, name in enumerate(system.state_names):
             assert box[name][0] <= x[:, j].min() and x[:, j].max() <= box[name][1]

@@ -163,7 +163,11 @@ class NMPC:
             stage = ca.Function("stage", [xk, uk, rk, theta], [xn, cost], jit_opts)
         # without second derivatives the dynamics and the cost are separate Functions: only the dynamics (and
         # its Jacobian, for the constraints) is large, the cost residuals are cheap and need no compilation
-        dyn = None if exact else ca.Function("dyn", [xk, uk, theta], [xn], jit_opts)
+        dyn = None
+        if not exact:
+            dyn = ca.Function("nmpc_dyn", [xk, uk, theta], [xn])
+            if jit_opts:  # the step and its Jacobian as one C library, cached on disk by content
+                dyn = _compiled_with_jacobian(dyn, self._jit_level)
         res_fn = None if exact else ca.Function("stage_r", [xk, uk, rk], [r_stage])
         S = nx + nu
         w = ca.MX.sym("w", N * S + nx)
@@ -349,6 +353,40 @@ class NMPC:
         u0 = prev[nx : nx + self.nu].copy()
         self._w0 = np.concatenate([prev[S:], prev[-S:]])
         return np.clip(u0, *self.system.plant_input_bounds)
+
+
+def _compiled_with_jacobian(f: ca.Function, level: int) -> ca.Function:
+    """``f`` and its Jacobian ``jac_<name>`` generated into one C file, compiled with ``-O{level}`` and loaded as
+    an external Function whose derivative is that Jacobian (CasADi finds ``jac_<name>`` in the library); the
+    shared object is cached under :func:`flatres.control.fast.cache_dir` by the hash of both Functions, the
+    flags and the CasADi version, so a second build of the same architecture compiles nothing."""
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    from .fast import _compiler, cache_dir
+
+    jac = f.jacobian()
+    cc = _compiler()
+    key = hashlib.sha256((f.serialize() + jac.serialize() + ca.__version__ + f"{cc} -O{level}").encode()
+                         ).hexdigest()[:20]
+    d = cache_dir() / "nmpc"
+    so = d / f"{f.name()}_{key}.so"
+    if not so.is_file():
+        d.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=d) as tmp:
+            cname = f"{f.name()}_{key}.c"
+            cg = ca.CodeGenerator(cname, {"with_header": False, "casadi_real": "double"})
+            cg.add(f)
+            cg.add(jac)
+            cg.generate(tmp + os.sep)
+            tmp_so = Path(tmp) / "out.so"
+            proc = subprocess.run([cc, f"-O{level}", "-fPIC", "-shared", str(Path(tmp) / cname), "-o", str(tmp_so),
+                                   "-lm"], capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise RuntimeError(f"NMPC: the C build of {f.name()} failed: {proc.stderr.strip()[:300]}")
+            os.replace(tmp_so, so)
+    return ca.external(f.name(), str(so))
 
 
 def _has_compiler() -> bool:

@@ -319,7 +319,8 @@ class ManipulatorConfig(ExperimentConfig):
         sections = {}
         for name in ("data", "closed_loop"):
             sec = data.get(name)
-            sections[name] = sec.model_dump() if isinstance(sec, BaseModel) else (dict(sec) if sec is not None else None)
+            sections[name] = sec.model_dump() if isinstance(sec, BaseModel) else (
+                dict(sec) if sec is not None else None)
         cl = sections["closed_loop"]
         nm = None
         if cl is not None:
@@ -330,7 +331,8 @@ class ManipulatorConfig(ExperimentConfig):
         want: dict[tuple[str, str], Any] = {
             ("data", "x0_low"): np.r_[R.center - R.half, -R.dq].tolist(),
             ("data", "x0_high"): np.r_[R.center + R.half, R.dq].tolist(),
-            ("data", "u_low"): (-R.du if hold else R.u_low).tolist(), ("data", "u_high"): (R.du if hold else R.u_high).tolist(),
+            ("data", "u_low"): (-R.du if hold else R.u_low).tolist(),
+            ("data", "u_high"): (R.du if hold else R.u_high).tolist(),
         }
         if cl is not None:
             dt = float(cl.get("dt", 0.01))
