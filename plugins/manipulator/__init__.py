@@ -283,7 +283,7 @@ def _fmt_list(v) -> str:
 def _same(a, b) -> bool:
     """Whether a field's value equals its recorded generated value (both numbers or lists of numbers)."""
     try:
-        return np.array_equal(np.asarray(a, float), np.asarray(b, float))
+        return np.array_equal(np.asarray(a, float).ravel(), np.asarray(b, float).ravel())
     except (TypeError, ValueError):
         return False
 
