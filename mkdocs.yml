@@ -14,21 +14,31 @@ nav:
   - Home: index.md
   - The math, mapped to code: math.md
   - Closed-loop control: control.md
+  - Planning with a learned model: planning.md
   - Writing a system plugin: plugins.md
   - Built-in systems: systems.md
   - Command line: cli.md
+  - What flatres refuses, and how: refusals.md
+  - Testing your system: testing.md
   - API reference:
       - api/index.md
+      - flatres.api: api/api.md
+      - flatres.planning: api/planning.md
+      - flatres.interop.control: api/interop.control.md
       - flatres.system: api/system.md
       - flatres.residual: api/residual.md
       - flatres.flatmap: api/flatmap.md
       - flatres.regularity: api/regularity.md
       - flatres.reference: api/reference.md
       - flatres.simulate: api/simulate.md
+      - flatres.data: api/data.md
       - flatres.train: api/train.md
       - flatres.plugins: api/plugins.md
       - flatres.config: api/config.md
       - flatres.errors: api/errors.md
+      - flatres.admission: api/admission.md
+      - flatres.angles: api/angles.md
+      - flatres.files: api/files.md
       - flatres.control.flat: api/control.flat.md
       - flatres.control.nmpc: api/control.nmpc.md
       - flatres.control.linear: api/control.linear.md

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import _parse_value, with_overrides
+from .config import _parse_value
 from .errors import (
     EXIT_CHECK,
     EXIT_NONFINITE,
@@ -32,6 +32,7 @@ from .errors import (
     NonFiniteError,
     UsageError,
 )
+from .files import write_atomic
 
 #: default memory budget of one command, GiB (``--memory-budget``)
 MEMORY_BUDGET_GB = 8.0
@@ -71,51 +72,48 @@ class _Parser(argparse.ArgumentParser):
 
 # --------------------------------------------------------------------------- configuration
 def _system_and_config(name: str, config: str | None, overrides: argparse.Namespace):
+    """The plugin and the resolved configuration of a command: ``--config`` or ``--config-file``, then the
+    shorthand options (aliases of dotted keys), then every ``--set KEY=VALUE``, validated together."""
+    from .api import resolve_config
     from .plugins import get_system
 
     try:
         plugin = get_system(name)
-        cfg = plugin.config(config)
     except KeyError as e:
         raise UsageError(e.args[0] if e.args else str(e)) from None
-    upd_data, upd_train = {}, {}
-    if getattr(overrides, "n_trajectories", None) is not None:
-        upd_data["n_trajectories"] = overrides.n_trajectories
-    if getattr(overrides, "epochs", None) is not None:
-        upd_train["epochs"] = overrides.epochs
-    if getattr(overrides, "targets", None) is not None:
-        upd_train["targets"] = overrides.targets
-    if getattr(overrides, "loss", None) is not None:
-        upd_train["loss"] = overrides.loss
-    if upd_data or upd_train:
-        cfg = cfg.model_validate({**cfg.model_dump(), "data": {**cfg.data.model_dump(), **upd_data},
-                                  "train": {**cfg.train.model_dump(), **upd_train}})
+    sets: dict = {}
+    for opt, key in (("n_trajectories", "data.n_trajectories"), ("epochs", "train.epochs"),
+                     ("targets", "train.targets"), ("loss", "train.loss")):
+        if getattr(overrides, opt, None) is not None:
+            sets[key] = getattr(overrides, opt)
     if getattr(overrides, "urdf", None) is not None:
-        if "urdf" not in cfg.params:
-            raise UsageError(f"system {name} takes no URDF (--urdf is for systems built from one)")
         path = Path(overrides.urdf)
         if not path.is_file():
             raise UsageError(f"--urdf {overrides.urdf}: no such file")
-        cfg = cfg.model_validate({**cfg.model_dump(), "params": {**cfg.params, "urdf": str(path.resolve())}})
-    if getattr(overrides, "duration", None) is not None:
-        refs = [{**rc.model_dump(), "duration": overrides.duration} for rc in cfg.references]
-        cfg = cfg.model_validate({**cfg.model_dump(), "references": refs})
-    sets = {}
+        sets["params.urdf"] = str(path.resolve())
     for item in getattr(overrides, "set", None) or []:
         key, sep, value = item.partition("=")
         if not sep or not key:
             raise UsageError(f"--set expects KEY=VALUE with a dotted KEY (for example train.lr=1e-3), got {item!r}")
-        if key in sets:
+        if key in sets and key not in _ALIASED:
             raise UsageError(f"--set gives {key} twice")
         sets[key] = _parse_value(value)
+    base = resolve_config(plugin, config, config_file=getattr(overrides, "config_file", None))
+    if "params.urdf" in sets and "urdf" not in base.params:
+        raise UsageError(f"system {name} takes no URDF (--urdf is for systems built from one)")
+    if getattr(overrides, "duration", None) is not None and getattr(overrides, "fn", None) is not cmd_plan:
+        for i in range(len(base.references)):
+            sets.setdefault(f"references.{i}.duration", overrides.duration)
+    cfg = base
     if sets:
-        try:
-            cfg = with_overrides(cfg, sets)
-        except ValueError as e:
-            if type(e) is ValueError:
-                raise UsageError(str(e)) from None
-            raise
+        from .api import _apply, validate_params
+
+        cfg = validate_params(plugin, _apply(base, sets))
     return plugin, cfg
+
+
+#: keys that a shorthand option sets and a --set may replace
+_ALIASED = {"data.n_trajectories", "train.epochs", "train.targets", "train.loss", "params.urdf"}
 
 
 # --------------------------------------------------------------------------- memory estimates
@@ -190,8 +188,9 @@ def _parse_box(items: list[str]) -> dict[str, tuple[float, float]]:
 
 
 def cmd_check(args) -> int:
-    """``flatres check``: Assumption 2 (regularity) and Assumption 3 (consistency of h_k) over a box, and with
-    ``--references`` the admission of every reference (regularity, consistency, branch jumps, input bounds)."""
+    """``flatres check``: Assumption 2 (regularity) and Assumption 3 (consistency of h_k) over a box, with
+    ``--references`` the admission of every reference (regularity, consistency, branch jumps, input bounds), and
+    with ``--properties`` the property suite of :mod:`flatres.testing` (exit code 3 when a property fails)."""
     from .regularity import check_model, sample_region
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
@@ -205,6 +204,26 @@ def cmd_check(args) -> int:
     _require_budget(f"--points {args.points}", 8.0 * (args.points + n_special) * (system.n + system.m)
                     * (4 + 2 * system.r * system.m), args, "use fewer --points")
     box.update(extra)
+    if args.examples is not None and not args.properties:
+        raise UsageError(f"--examples {args.examples} is the number of examples of each property; give it with "
+                         "--properties")
+    if args.properties:  # the property suite of flatres.testing, on check_region with the --box overrides
+        if args.references:
+            raise UsageError("give --references or --properties, not both")
+        try:
+            from .testing import run_suite
+            from .testing.properties import PropertyReport
+        except ModuleNotFoundError as e:
+            raise UsageError(f"--properties needs {e.name} (install flatres with its dev extra: "
+                             "pip install 'flatres[dev]')") from None
+
+        def progress(r: PropertyReport) -> None:
+            if sys.stderr.isatty():
+                print(f"flatres: {r.property}: {r.status} ({r.examples} examples, {r.seconds:.1f} s)", file=sys.stderr)
+
+        rep = run_suite(plugin, cfg, examples=args.examples, seed=args.seed, box=extra, progress=progress)
+        print(rep.model_dump_json(indent=2) if args.json else rep.table())
+        return EXIT_OK if rep.ok else EXIT_CHECK
     if args.references:
         return _check_references(plugin, cfg, system, args)
     pts = sample_region(system, box, args.points, seed=args.seed)
@@ -246,7 +265,9 @@ def _check_references(plugin, cfg, system, args) -> int:
 
     maps = {"nominal": compose(system, None)}
     true = _true_residual_or_none(plugin, cfg)
-    if true is not None:
+    from .flatmap import is_lower_triangular
+
+    if true is not None and is_lower_triangular(true):
         maps["true"] = compose(system, true)
     reports = [check_reference(fm, ref, model=label) for ref in plugin.references(cfg) for label, fm in maps.items()]
     if args.json:
@@ -273,39 +294,102 @@ def _prepare_out(path: str, what: str = "--out") -> Path:
         raise UsageError(str(e).replace("--out", what, 1)) from None
 
 
+def _estimate_files(paths: list[str]) -> float:
+    """Bytes of reading recorded data files: Python cells of a ``.csv`` (about 16 per byte of text), the
+    arrays of an ``.npz`` (their uncompressed size, twice)."""
+    import zipfile
+
+    total = 0.0
+    for p in paths:
+        f = Path(p)
+        if not f.is_file():
+            raise UsageError(f"--data {p}: no such file" if not f.exists() else f"--data {p}: not a regular file")
+        if f.suffix.lower() == ".npz":
+            try:
+                with zipfile.ZipFile(f) as z:
+                    total += 2.0 * sum(i.file_size for i in z.infolist())
+            except (zipfile.BadZipFile, OSError) as e:
+                raise UsageError(f"{p}: not a readable .npz file ({e})") from None
+        else:
+            total += 16.0 * f.stat().st_size
+    return total
+
+
+def _file_record(path: str, data) -> dict:
+    """Where a checkpoint's training data came from: path, SHA-256, trajectories and transitions."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return {"path": str(Path(path).resolve()), "sha256": h.hexdigest(), "trajectories": data.n_trajectories,
+            "transitions": data.n_transitions}
+
+
 def cmd_train(args) -> int:
-    """``flatres train``: sample plant data and fit Δ̂_Θ (Section 5, eq. loss-fn); writes a checkpoint."""
+    """``flatres train``: fit Δ̂_Θ (Section 5, eq. loss-fn) and write a checkpoint, on plant data sampled from
+    the simulated real system, or with ``--data FILE …`` on recorded files (no simulation happens)."""
     import torch
 
     from .admission import admit_model
+    from .data import Dataset
     from .experiments.reproduce import sample_data
-    from .train import save_checkpoint, train_residual
+    from .train import min_samples, save_checkpoint, train_residual
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
+    if args.smoothing is not None:
+        from .api import _apply
+
+        cfg = _apply(cfg, {"train.smoothing.method": args.smoothing})
     system = plugin.build(cfg)
     out = Path(args.out) if args.out else Path("results") / f"{system.name}-{cfg.name}-seed{args.seed}.pt"
     if out.is_dir():
         raise UsageError(f"--out {out} is a folder; give the checkpoint's file name")
+    if args.data and args.n_trajectories is not None:
+        raise UsageError("--n-trajectories sets the size of the simulated data; with --data nothing is simulated")
+    if not args.gap_factor > 1:
+        raise UsageError(f"--gap-factor must be above 1 (a multiple of the median step), got {args.gap_factor:g}")
     _prepare_out(str(out.parent), "--out (its folder)")
-    _require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
-                    "steps)", _estimate_data(system, cfg), args, "use fewer --n-trajectories")
+    if args.data:
+        _require_budget(f"reading --data {' '.join(args.data)}", _estimate_files(args.data), args,
+                        "split the files")
+    else:
+        _require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
+                        "steps)", _estimate_data(system, cfg), args, "use fewer --n-trajectories")
+    parts = [Dataset.load(p, system, nonfinite=args.nonfinite, gap_factor=args.gap_factor,
+                          min_samples=min_samples(cfg.train)) for p in args.data or []]
     admit_model(plugin, cfg)
     if args.threads:
         torch.set_num_threads(args.threads)
-    data = sample_data(plugin, cfg, args.seed)
-    print(f"{system.name} ({cfg.name}): {data.n_transitions} transitions, {cfg.train.epochs} epochs, "
+    config = cfg.model_dump(mode="json")
+    if args.data:
+        data = Dataset.concatenate(parts)
+        config["data"] = {"recorded": [_file_record(p, d) for p, d in zip(args.data, parts)],
+                          "nonfinite": args.nonfinite, "gap_factor": args.gap_factor}
+        source = f"{data.n_trajectories} recorded trajectories from {', '.join(args.data)}"
+    else:
+        data = sample_data(plugin, cfg, args.seed)
+        source = f"{data.n_trajectories} simulated trajectories"
+    smoothing = cfg.train.smoothing.method
+    print(f"{system.name} ({cfg.name}): {data.n_transitions} transitions ({source}), targets {cfg.train.targets}"
+          + (f" smoothed ({smoothing})" if smoothing != "none" else "") + f", {cfg.train.epochs} epochs, "
           f"seed {args.seed}", file=sys.stderr)
     res, rep = train_residual(system, data, plugin.residual_structure(cfg), cfg.train, args.seed,
                               progress=None if not args.quiet else False)
-    save_checkpoint(out, res, system=system.name, config=cfg.model_dump(mode="json"), report=rep)
+    save_checkpoint(out, res, system=system.name, config=config, report=rep)
     print(json.dumps({"checkpoint": str(out), "wall_time_s": round(rep.wall_time_s, 2),
                       "train_loss": rep.train_loss[-1], "val_loss": rep.val_loss[-1],
-                      "n_train": rep.n_train, "n_val": rep.n_val}, indent=2))
+                      "objective": rep.objective[-1],
+                      "n_train": rep.n_train, "n_val": rep.n_val,
+                      "data": list(args.data) if args.data else "simulated", "targets": rep.targets,
+                      "smoothing": rep.smoothing}, indent=2))
     return EXIT_OK
 
 
 #: result families a part writes (``NAME.json``, ``NAME.md``, ``NAME.png``)
-PART_FILES = {"open-loop": ["open_loop"], "closed-loop": ["closed_loop"], "all": ["open_loop", "closed_loop"]}
+PART_FILES = {"open-loop": ["open_loop"], "closed-loop": ["closed_loop"], "all": ["open_loop", "closed_loop"],
+              "planning": ["planning"]}
 
 
 def cmd_reproduce(args) -> int:
@@ -320,6 +404,15 @@ def cmd_reproduce(args) -> int:
     if args.part in ("closed-loop", "all") and cfg.closed_loop is None:
         raise UsageError(f"configuration {cfg.name} of {plugin.name} has no closed_loop settings; "
                          "use --part open-loop")
+    steps = {"open_loop.dt": cfg.open_loop.dt}
+    if args.part in ("closed-loop", "all"):
+        steps["closed_loop.dt"] = cfg.closed_loop.dt
+    for rc in cfg.references:
+        T = rc.duration if rc.duration is not None else rc.period
+        for key, dt in steps.items():
+            if abs(round(T / dt) * dt - T) > 1e-9 * max(1.0, T) or round(T / dt) < 1:
+                raise UsageError(f"reference {rc.name}: duration {T:g} s is not a whole number of steps of "
+                                 f"{key} = {dt:g} s; choose a --duration that is")
     system = plugin.build(cfg)
     _require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
                     "steps)", _estimate_data(system, cfg) * min(args.jobs, args.seeds), args,
@@ -351,6 +444,12 @@ def cmd_reproduce(args) -> int:
             print((out / "closed_loop.md").read_text())
             print(f"wrote {out / 'closed_loop.json'}, {out / 'closed_loop.md'}, {out / 'closed_loop.png'}")
             bad += [f"closed loop {r.reference}/{r.controller}" for r in res.rows if not np.isfinite(r.error_mean)]
+        if args.part == "planning":
+            from .experiments.planning import run_planning
+
+            res = run_planning(plugin.name, cfg, args.seeds, out, jobs=args.jobs, command=command)
+            print((out / "planning.md").read_text())
+            print(f"wrote {out / 'planning.json'}, {out / 'planning.md'}, {out / 'planning.png'}")
     if failures:
         raise AdmissionError("; ".join(failures))
     if bad:
@@ -358,9 +457,192 @@ def cmd_reproduce(args) -> int:
     return EXIT_OK
 
 
+def cmd_export(args) -> int:
+    """``flatres export``: the flatness controller of Section 6 (eq. ``flat-controller-gain``) with a trained
+    ``Δ̂_Θ`` (Theorem 3) as one standalone C file and header, a harness ``main.c``, a Makefile and README.txt."""
+    from .control.export import c_prefix, checkpoint_provenance, export_controller
+    from .control.flat import FlatnessController
+    from .experiments.closed_loop import flat_design
+    from .train import load_checkpoint
+
+    plugin, cfg = _system_and_config(args.system, args.config, args)
+    try:
+        prefix = c_prefix(args.prefix, plugin.name)
+    except UsageError as e:
+        raise UsageError(f"--prefix: {e}") from None
+    cl = cfg.closed_loop
+    if cl is None:
+        raise UsageError(f"configuration {cfg.name} of {plugin.name} has no closed_loop settings (gains, "
+                         "observer, limits); the flatness controller cannot be built from it")
+    res, meta = load_checkpoint(args.checkpoint)
+    if meta.get("system") != plugin.name:
+        raise UsageError(f"--checkpoint {args.checkpoint} is a model of system {meta.get('system')!r}, "
+                         f"not {plugin.name!r}")
+    trained = (meta.get("config") or {}).get("params")
+    if trained is not None and trained != cfg.params:
+        diff = sorted(k for k in set(trained) | set(cfg.params) if trained.get(k) != cfg.params.get(k))
+        raise UsageError(f"--checkpoint {args.checkpoint} was trained on the nominal model with "
+                         + ", ".join(f"{k}={trained.get(k)!r}" for k in diff) + f"; configuration {cfg.name} has "
+                         + ", ".join(f"{k}={cfg.params.get(k)!r}" for k in diff)
+                         + " (choose its --config, or --set params.KEY=VALUE)")
+    out = _prepare_out(args.out)
+    system = plugin.build(cfg)
+    ctrl = FlatnessController(system, res, flat_design(system, cl), cl.flat_state, "function",
+                              on_nonfinite=cl.on_nonfinite)
+    exported = export_controller(ctrl, out, prefix=prefix,
+                                 provenance={"configuration": cfg.name,
+                                             **checkpoint_provenance(args.checkpoint, meta),
+                                             "flat state": cl.flat_state, "on_nonfinite": cl.on_nonfinite})
+    print(json.dumps({"out": str(out), "files": [p.name for p in exported.files],
+                      "compile": " ".join(exported.compile_command()), "prefix": exported.prefix,
+                      "n_meas": exported.n_meas, "n_ref": exported.n_ref, "n_u": exported.n_u,
+                      "n_state": exported.n_state, "on_nonfinite": exported.on_nonfinite}, indent=2))
+    return EXIT_OK
+
+
+def _state_arg(text: str, what: str) -> dict[str, float]:
+    """``NAME=VALUE,NAME=VALUE`` or a JSON/TOML file holding a mapping of coordinate names to values."""
+    p = Path(text)
+    if "=" not in text and p.is_file():
+        import tomllib
+
+        raw = p.read_text(encoding="utf-8")
+        try:
+            data = json.loads(raw) if raw.lstrip().startswith("{") else tomllib.loads(raw)
+        except (ValueError, tomllib.TOMLDecodeError) as e:
+            raise UsageError(f"{what} {text}: not a JSON or TOML mapping ({e})") from None
+    else:
+        data = {}
+        for item in filter(None, (x.strip() for x in text.split(","))):
+            k, sep, v = item.partition("=")
+            if not sep:
+                raise UsageError(f"{what} expects NAME=VALUE,NAME=VALUE (for example px=0,py=0) or a file, "
+                                 f"got {text!r}")
+            data[k.strip()] = v
+    out = {}
+    for k, v in data.items():
+        try:
+            out[k] = float(v)
+        except (TypeError, ValueError):
+            raise UsageError(f"{what}: {k} = {v!r} is not a number") from None
+    return out
+
+
+def cmd_plan(args) -> int:
+    """``flatres plan``: a flat-space plan (``flatres.planning``) for the nominal, true or a learned model."""
+    from .experiments.planning import execute
+    from .experiments.report import plan_figure
+    from .files import RunLock
+    from .flatmap import compose
+    from .planning import PlanRequest, Waypoint, plan
+    from .plugins import real_plant, true_residual_or_none
+    from .train import load_checkpoint
+
+    plugin, cfg = _system_and_config(args.system, args.config, args)
+    system = plugin.build(cfg)
+    if args.checkpoint and args.model not in (None, "learned"):
+        raise UsageError("give --checkpoint (a learned model) or --model nominal|true, not both")
+    via = []
+    for v in args.via or []:
+        point, _, at = v.partition("@")
+        try:
+            t = float(at) if at else None
+        except ValueError:
+            raise UsageError(f"--via {v!r}: the time after @ must be a number of seconds") from None
+        via.append(Waypoint(point=_state_arg(point, "--via"), t=t))
+    bounds = {}
+    for item in args.state_bound or []:
+        name, _, rng = item.partition("=")
+        try:
+            lo, hi = (float(x) for x in rng.split(":"))
+        except ValueError:
+            raise UsageError(f"--state-bound expects NAME=LO:HI, got {item!r}") from None
+        bounds[name] = (lo, hi)
+    try:
+        req = PlanRequest(start=_state_arg(args.start, "--from"), goal=_state_arg(args.goal, "--to"),
+                          duration=args.duration, via=via, free_time=args.free_time, time_weight=args.time_weight,
+                          derivative=args.derivative, segments=args.segments, state_bounds=bounds)
+    except ValueError as e:
+        raise UsageError(f"plan request: {e}") from None
+    if args.checkpoint:
+        residual, meta = load_checkpoint(args.checkpoint)
+        if meta.get("system") != system.name:
+            raise UsageError(f"--checkpoint {args.checkpoint} is a model of {meta.get('system')!r}, "
+                             f"not {system.name!r}")
+        label = "learned"
+    elif args.model == "true":
+        residual = true_residual_or_none(plugin, cfg)
+        if residual is None:
+            raise UsageError(f"{system.name} has no true residual; give --checkpoint or --model nominal")
+        label = "true"
+    else:
+        residual, label = None, "nominal"
+    out = _prepare_out(args.out)
+    command = "flatres " + " ".join(shlex.quote(a) for a in (argv_for_record or sys.argv[1:]))
+    fm = compose(system, residual)
+    with RunLock(out, command):
+        result = plan(fm, req, label)
+        write_atomic(out / "plan.json", result.model_dump_json(indent=2))
+        plan_figure(system, fm, result, out / "plan.png", command)
+        print(f"plan for {system.name} with the {label} model: T = {result.duration:.4g} s, cost {result.cost:.6g}, "
+              f"{result.iterations} IPOPT iterations, {result.solve_time_s * 1e3:.1f} ms; largest bound violation on "
+              f"the fine grid {result.max_relative_violation:.2g} (relative)")
+        for mg in result.margins:
+            print(f"  {mg.name:24s} in [{mg.min:.4g}, {mg.max:.4g}]  bounds [{mg.lower}, {mg.upper}]  "
+                  f"margin {mg.margin:.4g}")
+        print(f"wrote {out / 'plan.json'}, {out / 'plan.png'}")
+        if args.track:
+            if cfg.closed_loop is None:
+                raise UsageError(f"configuration {cfg.name} has no closed_loop settings for --track")
+            run = execute(system, fm, true_residual_or_none(plugin, cfg), real_plant(plugin, cfg, "--track"),
+                          result, cfg, 0, closed_loop=True)
+            _write_track(system, cfg, fm, result, label, out, command)
+            for mode, (f, e, _) in run.items():
+                print(f"  {mode:12s} on the true plant: final error {f:.3g}, mean tracking error {e:.3g}")
+    return EXIT_OK
+
+
+def _write_track(system, cfg, fm, result, label, out: Path, command: str) -> None:
+    """``--track``: the plan closed loop on the true plant with the flatness controller, in the closed-loop schema."""
+    from .experiments.closed_loop import ClosedLoopResults, _row, run_flat
+    from .experiments.report import closed_loop_figure, closed_loop_markdown
+    from .plugins import get_system, real_plant, true_residual_or_none
+
+    plugin = get_system(system.name)
+    ref = result.reference()
+    xp0, _ = system.pf_to_plant()(*fm.flat(ref.jet(0.0, system.r)[0]))
+    run, backend = run_flat(system, fm.residual, true_residual_or_none(plugin, cfg), ref, cfg.closed_loop,
+                            np.asarray(xp0).ravel(), 0, plant=real_plant(plugin, cfg, "--track"))
+    name = f"flat-{label}"
+    cell = (run.error, run.path.tolist(), run.times_ns.tolist(), run.saturations, None, backend, run.nonfinite_events)
+    K = int(round(ref.duration / cfg.closed_loop.dt))
+    res = ClosedLoopResults(system=system.name, config=cfg, seeds=[0], nmpc_seeds=[],
+                            flat_output=list(system.substate_names[0]),
+                            flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]],
+                            rows=[_row("plan", name, [cell], backend)], true_model_rows=[], command=command,
+                            protocol_differences=["a plan, not the configuration's references"])
+    write_atomic(out / "closed_loop.json", json.dumps(res.model_dump(mode="json"), indent=2))
+    write_atomic(out / "closed_loop.md", closed_loop_markdown(res))
+    closed_loop_figure(res, {("plan", name): run.path, ("plan", "reference"): ref.jet(cfg.closed_loop.dt *
+                                                                                      np.arange(K + 1), 0)},
+                       out / "closed_loop.png")
+
+
+def cmd_config(args) -> int:
+    """``flatres config show``: the resolved configuration (named or from a file, with overrides) as TOML."""
+    from .config import config_to_toml
+
+    _, cfg = _system_and_config(args.system, args.config, args)
+    print(config_to_toml(cfg), end="")
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------- parser
-def _add_overrides(p: argparse.ArgumentParser) -> None:
+def _add_overrides(p: argparse.ArgumentParser, duration: bool = True) -> None:
     p.add_argument("--config", default=None, help="named configuration (default: the system's default)")
+    p.add_argument("--config-file", default=None, metavar="FILE",
+                   help="a whole configuration from a TOML (or JSON) file, e.g. the output of `flatres config show` "
+                        "(default: none; not together with --config)")
     p.add_argument("--n-trajectories", type=_count(1), default=None,
                    help="override the number of data trajectories (default: the configuration's)")
     p.add_argument("--epochs", type=_count(1), default=None,
@@ -369,8 +651,9 @@ def _add_overrides(p: argparse.ArgumentParser) -> None:
                    help="residual targets: the paper's Euler finite difference or the RK4 one (default: the "
                         "configuration's)")
     p.add_argument("--urdf", default=None, help="robot description for systems built from a URDF (manipulator)")
-    p.add_argument("--duration", type=_positive_float, default=None,
-                   help="evaluate only the first S seconds of every reference (default: one period)")
+    if duration:
+        p.add_argument("--duration", type=_positive_float, default=None,
+                       help="evaluate only the first S seconds of every reference (default: one period)")
     p.add_argument("--loss", choices=["normalised", "raw"], default=None,
                    help="training loss scale: per-output normalised or raw, as the published code (default: the "
                         "configuration's)")
@@ -390,6 +673,14 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     sub.add_parser("list", help="list registered systems", parents=[common]).set_defaults(fn=cmd_list)
 
+    p = sub.add_parser("config", help="show a resolved configuration", parents=[common])
+    csub = p.add_subparsers(dest="config_cmd", required=True, parser_class=_Parser)
+    q = csub.add_parser("show", help="print the resolved configuration as TOML (reusable with --config-file)",
+                        parents=[common])
+    q.add_argument("system")
+    _add_overrides(q)
+    q.set_defaults(fn=cmd_config)
+
     p = sub.add_parser("check", help="regularity (Assumption 2) and consistency (Assumption 3) of a system, "
                                      "or the admission of its references", parents=[common])
     p.add_argument("system")
@@ -402,22 +693,73 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--references", action="store_true",
                    help="check every reference of the configuration instead: regularity, singular sets, "
                         "consistency, branch jumps and input bounds along (Φ̂, Ψ̂)(jet_ref(t))")
+    p.add_argument("--properties", action="store_true",
+                   help="run the property suite of flatres.testing instead (Assumptions 2-3, Theorems 2-3, "
+                        "Definition 1, the twin, external Functions, the closed loop) on random examples, seeded "
+                        "by --seed; prints one row per property with the shrunk counterexample of a failure")
+    p.add_argument("--examples", type=_count(1), default=None, metavar="N",
+                   help="with --properties: examples of every property (default: per property, from the "
+                        "hypothesis profile 'default')")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(fn=cmd_check)
 
-    p = sub.add_parser("train", help="sample data and train one residual model", parents=[common])
+    p = sub.add_parser("train", help="train one residual model, on sampled plant data or on recorded files (--data)",
+                       parents=[common])
     p.add_argument("system")
     _add_overrides(p)
-    p.add_argument("--seed", type=_count(0), default=0, help="seed of the data and the training (default: %(default)s)")
+    p.add_argument("--data", action="append", metavar="FILE",
+                   help="train on recorded plant data instead of simulating: a .csv or .npz file in long format "
+                        "(columns trajectory, t, the plant's state and input names; repeatable, the files are "
+                        "joined; default: none, sample the configuration's protocol)")
+    p.add_argument("--nonfinite", choices=["refuse", "drop"], default="refuse",
+                   help="--data rows with NaN, inf or empty cells: refuse the file, or drop the rows and split "
+                        "their trajectories there (default: %(default)s)")
+    p.add_argument("--gap-factor", type=_positive_float, default=5.0, metavar="K",
+                   help="--data: a step longer than K times the file's median step splits its trajectory "
+                        "(default: %(default)s)")
+    p.add_argument("--smoothing", choices=["none", "savgol", "spline"], default=None,
+                   help="smooth before differentiating the residual targets, for noisy recorded data: Savitzky-Golay "
+                        "or a smoothing spline; an alias of --set train.smoothing.method=… (default: the "
+                        "configuration's)")
+    p.add_argument("--seed", type=_count(0), default=0,
+                   help="seed of the training, and of the sampled data without --data (default: %(default)s)")
     p.add_argument("--out", default=None, help="checkpoint path (default results/SYSTEM-CONFIG-seedS.pt)")
     p.add_argument("--threads", type=_count(1), default=None, help="torch threads (default: torch's)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or progress lines")
     p.set_defaults(fn=cmd_train)
+
+    p = sub.add_parser("plan", help="plan a trajectory in flat-output space with the nominal, true or a learned model",
+                       parents=[common])
+    p.add_argument("system")
+    p.add_argument("--from", dest="start", required=True, metavar="STATE",
+                   help="start: NAME=VALUE,… (coordinates left out are at rest) or a JSON/TOML file")
+    p.add_argument("--to", dest="goal", required=True, metavar="STATE", help="goal, like --from")
+    p.add_argument("--duration", type=_positive_float, required=True, metavar="T",
+                   help="duration in seconds (the initial guess with --free-time)")
+    p.add_argument("--via", action="append", metavar="POINT[@T]",
+                   help="a waypoint of the flat output, e.g. px=0.5,py=0.8@1.5 (time optional: free) (repeatable)")
+    p.add_argument("--checkpoint", default=None, help="plan with this learned model (flatres train …)")
+    p.add_argument("--model", choices=["nominal", "true"], default=None,
+                   help="plan with the nominal or the true model (default: nominal, or the --checkpoint's)")
+    p.add_argument("--free-time", action="store_true", help="optimise the duration too")
+    p.add_argument("--time-weight", type=float, default=0.0,
+                   help="cost per second of duration with --free-time (default: %(default)s)")
+    p.add_argument("--derivative", type=_count(1), default=None,
+                   help="minimise the integral of the squared K-th derivative of the flat output (default: r)")
+    p.add_argument("--segments", type=_count(1), default=6, help="spline segments (default: %(default)s)")
+    p.add_argument("--state-bound", action="append", metavar="NAME=LO:HI",
+                   help="bound a state coordinate along the plan (repeatable)")
+    p.add_argument("--track", action="store_true",
+                   help="also run the plan closed loop on the true plant with the flatness controller")
+    _add_overrides(p, duration=False)
+    p.add_argument("--out", required=True, help="output folder: plan.json, plan.png (and closed_loop.* with --track)")
+    p.set_defaults(fn=cmd_plan)
 
     p = sub.add_parser("reproduce", help="reproduce the paper's experiment for a system", parents=[common])
     p.add_argument("system")
-    p.add_argument("--part", choices=["open-loop", "closed-loop", "all"], required=True,
-                   help="open-loop (Table 1), closed-loop (Table 2) or both on one set of trained models")
+    p.add_argument("--part", choices=["open-loop", "closed-loop", "all", "planning"], required=True,
+                   help="open-loop (Table 1), closed-loop (Table 2), both on one set of trained models, or planning "
+                        "(plans with each model executed on the true plant)")
     p.add_argument("--seeds", type=_count(1), default=30,
                    help="train and evaluate seeds 0 … N-1 (default: %(default)s)")
     p.add_argument("--nmpc-seeds", type=_count(0), default=None,
@@ -429,6 +771,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-infeasible", action="store_true",
                    help="run references that fail their admission (singular, branch jump, input bounds) anyway")
     p.set_defaults(fn=cmd_reproduce)
+
+    p = sub.add_parser("export", help="the flatness controller with a trained model as standalone C (one .c file, "
+                                      "a header, a harness and a Makefile)", parents=[common])
+    p.add_argument("system")
+    p.add_argument("--checkpoint", required=True, help="the trained residual (flatres train ...)")
+    p.add_argument("--config", default=None, help="named configuration (default: the system's default)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="replace one setting by its dotted key, e.g. --set closed_loop.on_nonfinite=hold "
+                        "(repeatable; VALUE is JSON or a string)")
+    p.add_argument("--prefix", default=None,
+                   help="name of the files and of every C symbol (default: flatres_SYSTEM)")
+    p.add_argument("--out", required=True, help="output folder (created)")
+    p.set_defaults(fn=cmd_export)
     return ap
 
 

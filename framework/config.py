@@ -53,6 +53,29 @@ class DataConfig(_Strict):
         return self
 
 
+class SmoothingConfig(_Strict):
+    """Smoothing of recorded data before the finite difference of the residual targets (Section 5).
+
+    ``method``: ``"none"`` (the paper's finite difference), ``"savgol"`` (Savitzky–Golay: a local
+    least-squares polynomial of degree ``order`` over ``window`` samples, on the actual times) or
+    ``"spline"`` (a cubic smoothing spline, penalty ``lam``, chosen by generalised cross-validation
+    when ``None``).  What is smoothed is in :func:`flatres.train.residual_targets`.
+    """
+
+    method: Literal["none", "savgol", "spline"] = "none"
+    window: int = Field(15, ge=3)
+    order: int = Field(2, ge=1)
+    lam: float | None = Field(None, gt=0)
+
+    @model_validator(mode="after")
+    def _window(self) -> "SmoothingConfig":
+        if self.window % 2 != 1:
+            raise ValueError(f"smoothing window must be odd (a centred window of samples), got {self.window}")
+        if not self.order < self.window:
+            raise ValueError(f"smoothing order {self.order} must be below the window {self.window}")
+        return self
+
+
 class TrainConfig(_Strict):
     """The shared trainer (Section 5, eq. ``loss-fn``): Adam on the squared residual error.
 
@@ -67,6 +90,7 @@ class TrainConfig(_Strict):
     relative error of about 1e-2 (measured on the quadrotor: raw-scale MSE 7.7e-6 vs
     3e-8 with the normalised loss, clean targets, same 20 epochs).  ``loss="raw"`` keeps the
     raw scale, as the published implementation does, to reproduce its figures.
+    ``smoothing`` (:class:`SmoothingConfig`) smooths recorded data before the finite difference.
     """
 
     hidden: list[int] = [32]
@@ -89,6 +113,13 @@ class TrainConfig(_Strict):
     #: least 20) and the largest accepted ratio of the learned to the nominal one-step error on them
     held_out_trajectories: int | None = Field(None, gt=0)
     accept_ratio: float = Field(1.0, gt=0)
+    #: smoothing before differentiating (recorded, noisy data); ``"savgol"`` alone stands for ``{method: savgol}``
+    smoothing: SmoothingConfig = SmoothingConfig()
+
+    @field_validator("smoothing", mode="before")
+    @classmethod
+    def _smoothing_name(cls, v):
+        return {"method": v} if isinstance(v, str) else v
 
     @field_validator("hidden")
     @classmethod
@@ -224,8 +255,34 @@ class PaperFigure(_Strict):
     source: str = "paper, Table 1"
 
 
+class PlanningConfig(_Strict):
+    """The planning experiment (``flatres reproduce SYSTEM --part planning``): ``pairs`` start/goal pairs drawn
+    with ``seed`` — the start uniform in ``start_box`` (flat-output coordinates; empty: the middle half of the
+    plugin's ``check_region``), the goal at a flat-output distance uniform in ``distance`` in a uniform random
+    direction, both inside the region — each planned in ``duration`` s.  ``endpoint_state`` fixes further
+    coordinates at both endpoints (the unicycle's speed), ``align`` names a heading coordinate set to the
+    direction from start to goal; ``request`` overrides fields of the plan request (``flatres.planning``)."""
+
+    pairs: int = Field(10, gt=0)
+    seed: int = Field(0, ge=0)
+    duration: float = Field(3.0, gt=0)
+    distance: tuple[float, float] = (0.5, 1.5)
+    start_box: dict[str, tuple[float, float]] = {}
+    endpoint_state: dict[str, float] = {}
+    align: str | None = None
+    request: dict[str, object] = {}
+
+    @model_validator(mode="after")
+    def _ranges(self) -> "PlanningConfig":
+        a, b = self.distance
+        if not 0 < a <= b:
+            raise ValueError(f"distance must be 0 < low <= high, got {self.distance}")
+        return self
+
+
 class ExperimentConfig(_Strict):
-    """One named configuration of a system's experiment (DESIGN.md §5: ``paper`` and ``paper-text`` for quad2d)."""
+    """One named configuration of a system's experiment (for quad2d: ``paper``, the published implementation's
+    settings, and ``paper-text``, the paper's text)."""
 
     system: str
     name: str
@@ -237,6 +294,7 @@ class ExperimentConfig(_Strict):
     open_loop: OpenLoopConfig = OpenLoopConfig()
     closed_loop: ClosedLoopConfig | None = None
     references: list[ReferenceConfig]
+    planning: PlanningConfig = PlanningConfig()
     paper_figures: list[PaperFigure] = []
 
 
@@ -321,3 +379,81 @@ def with_overrides(config: BaseModel, overrides: dict[str, object]) -> BaseModel
                     raise ValueError(f"--set {key}: {'.'.join(parts[: depth + 1])} is not set in this configuration")
                 node = node[part]
     return cls.model_validate(data)
+
+
+# --------------------------------------------------------------------------- configuration files
+def _strip_none(obj):
+    """TOML has no null: drop ``None`` entries (every such field defaults to ``None``)."""
+    if isinstance(obj, dict):
+        return {k: _strip_none(v) for k, v in obj.items() if v is not None}
+    if isinstance(obj, list):
+        return [_strip_none(v) for v in obj]
+    return obj
+
+
+def config_to_toml(config: BaseModel) -> str:
+    """The resolved configuration as TOML (``flatres config show``); reading it back gives the same configuration."""
+    import tomli_w
+
+    data = _strip_none(config.model_dump(mode="json"))
+    head = (f"# flatres configuration of system {data.get('system')!r}, named {data.get('name')!r}\n"
+            "# use it with: flatres … --config-file FILE.toml (unknown keys are refused)\n")
+    return head + tomli_w.dumps(data)
+
+
+def config_from_text(text: str, model_cls: type[BaseModel], source: str = "<text>") -> BaseModel:
+    """Parse a TOML (or JSON, when it starts with ``{``) configuration and validate it with ``model_cls``."""
+    import json
+    import tomllib
+
+    stripped = text.lstrip()
+    try:
+        data = json.loads(text) if stripped.startswith("{") else tomllib.loads(text)
+    except (ValueError, tomllib.TOMLDecodeError) as e:
+        raise ValueError(f"{source}: not valid TOML or JSON ({e})") from None
+    return model_cls.model_validate(data)
+
+
+# --------------------------------------------------------------------------- comparability with a named protocol
+#: the parts of a configuration that make its results comparable with the figures of its named protocol
+PROTOCOL_KEYS = ("params", "residual", "data", "train", "open_loop", "closed_loop", "references")
+
+
+def _diff(a, b, path: str, out: list[str], limit: int) -> None:
+    if len(out) >= limit:
+        return
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b), key=str):
+            _diff(a.get(k), b.get(k), f"{path}.{k}" if path else str(k), out, limit)
+    elif isinstance(a, list) and isinstance(b, list) and len(a) == len(b) and any(
+            isinstance(x, (dict, list)) for x in a + b):
+        for i, (x, y) in enumerate(zip(a, b)):
+            _diff(x, y, f"{path}.{i}", out, limit)
+    elif a != b:
+        def short(v):
+            t = repr(v)
+            return t if len(t) <= 24 else t[:21] + "…"
+
+        out.append(f"{path} ({short(b)} → {short(a)})")
+
+
+def protocol_differences(config: BaseModel, protocol: BaseModel | None, limit: int = 8) -> list[str]:
+    """The settings (dotted keys, ``protocol value → this value``) in which ``config`` differs from the named
+    ``protocol`` it carries the figures of (its ``paper_figures``); ``["not a named configuration"]`` without one."""
+    if protocol is None:
+        return [f"configuration {getattr(config, 'name', '?')!r} is not one of the system's named configurations"]
+    a = config.model_dump(mode="json")
+    b = protocol.model_dump(mode="json")
+    out: list[str] = []
+    for key in PROTOCOL_KEYS:
+        _diff(a.get(key), b.get(key), key, out, limit)
+    return out
+
+
+def named_protocol(plugin, name: str) -> BaseModel | None:
+    """The plugin's named configuration ``name`` (with its typed parameters), or ``None`` when it has none: the
+    protocol a run's figures are compared with (:func:`protocol_differences`)."""
+    try:
+        return plugin.config(name)
+    except KeyError:
+        return None

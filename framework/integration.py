@@ -235,13 +235,13 @@ _CHOSEN: dict[tuple, int] = {}
 
 
 def _true_map(plugin, config, system):
-    from .flatmap import compose
+    """The flat map along which the true plant moves on a reference: the true residual's (Theorem 3), or the
+    nominal one when the plugin has no true residual or one beyond Definition 1 (no flat map)."""
+    from .flatmap import compose, is_lower_triangular
+    from .plugins import true_residual_or_none
 
-    try:
-        true = plugin.true_residual(config)
-    except NotImplementedError:
-        true = None
-    return compose(system, true)
+    true = true_residual_or_none(plugin, config)
+    return compose(system, true if true is not None and is_lower_triangular(true) else None)
 
 
 def data_substeps(plugin, config, warn: Callable[[str], None] | None = None) -> int:
@@ -258,7 +258,10 @@ def data_substeps(plugin, config, warn: Callable[[str], None] | None = None) -> 
         def describe(k: int) -> str:
             return "in the data box" if k else "at the centre of the data box"
 
-        _CHOSEN[key] = choose_substeps(plugin.true_plant(config), d.dt, X, U, d.plant_substeps,
+        from .plugins import real_plant
+
+        _CHOSEN[key] = choose_substeps(real_plant(plugin, config, "sampling training data"), d.dt, X, U,
+                                       d.plant_substeps,
                                        what=f"{plugin.name} {config.name}: data sampling at dt = {d.dt:g} s",
                                        describe=describe, warn=warn, state_names=names)
     return _CHOSEN[key]
@@ -272,8 +275,10 @@ def reference_substeps(plugin, config, dt: float, setting: int | str, what: str,
     key = ("ref", plugin.name, config.model_dump_json(), float(dt), setting)
     if key not in _CHOSEN:
         system = plugin.build(config)
+        from .plugins import real_plant
+
         fm = _true_map(plugin, config, system)
-        plant = plugin.true_plant(config)
+        plant = real_plant(plugin, config, what)
         names = system.plant_state_names
         Xs, Us, where = [], [], []
         for ref in plugin.references(config):

@@ -7,11 +7,14 @@ systems register exactly like a third-party one.
 
 from __future__ import annotations
 
+import importlib.metadata
+import warnings
 from functools import lru_cache
 
 import pluggy
 
 from .config import ExperimentConfig, ReferenceConfig
+from .errors import UsageError
 from .reference import Reference, circle, lemniscate, polynomial
 from .residual import LowerTriangularResidual, ResidualStructure
 from .system import PureFeedbackSystem
@@ -22,20 +25,30 @@ hookimpl = pluggy.HookimplMarker(PROJECT)
 
 
 class SystemPlugin:
-    """What a system plugin supplies (DESIGN.md §4); subclass and override.
+    """What a system plugin supplies; subclass and override.
 
     ``build`` returns the nominal pure-feedback model (Assumption 1) with its
-    inverse maps (Assumption 3) and plant view; ``true_residual`` the residual
-    used to simulate the real system; ``configs`` the named experiment
-    configurations, ``default_config`` the name used when none is given.
+    inverse maps (Assumption 3) and plant view; ``configs`` the named experiment
+    configurations, ``default_config`` the name used when none is given; ``check_region``
+    the box where Assumptions 2 and 3 should hold.
+
+    The real system is optional: ``true_residual`` (the residual Δ of eq. ``residual-defn``) and
+    ``true_plant`` (the real plant, by default ``f̄ + Δ`` through the plant view) raise
+    ``NotImplementedError`` when the plugin has none.  Without them a plugin still checks
+    (``flatres check``) and learns from recorded data (``flatres train SYSTEM --data FILE``); what
+    simulates the real system (sampled data, the open and closed loops) needs ``true_plant`` or
+    ``true_residual`` and says so (:func:`real_plant`); the ``true`` rows of the experiments need
+    ``true_residual`` and are left out without it.
     """
 
     name: str = ""
     description: str = ""
     default_config: str = "default"
+    #: a pydantic model of the configuration's ``params`` (typed, with defaults); ``None``: free-form
+    params_model: type | None = None
 
     def configs(self) -> dict[str, ExperimentConfig]:
-        """The named experiment configurations of this system (DESIGN.md §5)."""
+        """The named experiment configurations of this system."""
         raise NotImplementedError
 
     def build(self, config: ExperimentConfig) -> PureFeedbackSystem:
@@ -43,14 +56,19 @@ class SystemPlugin:
         raise NotImplementedError
 
     def true_residual(self, config: ExperimentConfig) -> LowerTriangularResidual:
-        """The residual Δ of the real system (eq. residual-defn), lower-triangular (Definition 1)."""
+        """The residual Δ of the real system (eq. residual-defn), lower-triangular (Definition 1).
+
+        Optional: the default raises ``NotImplementedError``, which means "no true residual" (a system
+        known only from recorded data, or one whose real plant is given by :meth:`true_plant` alone).
+        """
         raise NotImplementedError
 
     def true_plant(self, config: ExperimentConfig):
         """The real system simulated in experiments: ``ẋ_p = f_p(x_p, u_p)`` as a CasADi Function.
 
-        Default: the plant view of ``f̄ + Δ`` with :meth:`true_residual`.  A plugin whose real system
-        is simulated by another engine (Pinocchio for the arm) returns that Function instead.
+        Default: the plant view of ``f̄ + Δ`` with :meth:`true_residual` (``NotImplementedError`` when
+        there is none).  A plugin whose real system is simulated by another engine (Pinocchio for the
+        arm) returns that Function instead, with or without a :meth:`true_residual`.
         """
         return self.build(config).plant_dynamics(self.true_residual(config))
 
@@ -60,12 +78,22 @@ class SystemPlugin:
 
     # ------------------------------------------------------------ shared defaults
     def config(self, name: str | None = None) -> ExperimentConfig:
-        """The named configuration, or the default one."""
+        """The named configuration, or the default one, with its ``params`` completed by :attr:`params_model`."""
         cfgs = self.configs()
         name = name or self.default_config
         if name not in cfgs:
             raise KeyError(f"system {self.name} has no configuration {name!r}; choose one of {sorted(cfgs)}")
-        return cfgs[name]
+        return self.typed_params(cfgs[name])
+
+    def typed_params(self, config: ExperimentConfig) -> ExperimentConfig:
+        """The configuration with ``params`` validated and completed by :attr:`params_model` (unchanged without
+        one); raises pydantic's ``ValidationError`` naming the parameter."""
+        if self.params_model is None:
+            return config
+        params = self.params_model.model_validate(dict(config.params)).model_dump(mode="json")
+        if params == dict(config.params):
+            return config
+        return type(config).model_validate({**config.model_dump(), "params": params})
 
     def residual_structure(self, config: ExperimentConfig) -> ResidualStructure:
         """Structure of the learned residual (Definition 1) from the configuration."""
@@ -89,6 +117,31 @@ class SystemPlugin:
         return [self.reference(rc, config) for rc in config.references]
 
 
+def true_residual_or_none(plugin: SystemPlugin, config: ExperimentConfig) -> LowerTriangularResidual | None:
+    """The plugin's true residual Δ (eq. residual-defn), or ``None`` when it gives none."""
+    try:
+        return plugin.true_residual(config)
+    except NotImplementedError:
+        return None
+
+
+def real_plant(plugin: SystemPlugin, config: ExperimentConfig, purpose: str):
+    """The real plant ``ẋ_p = f_p(x_p, u_p)`` that ``purpose`` simulates (:meth:`SystemPlugin.true_plant`).
+
+    A plugin that gives neither ``true_plant`` nor ``true_residual`` is refused with a
+    :class:`~flatres.errors.UsageError` that names ``purpose`` and what it needs.
+    """
+    try:
+        return plugin.true_plant(config)
+    except NotImplementedError:
+        raise UsageError(
+            f"system {plugin.name}: {purpose} simulates the real system, which needs the plugin to give "
+            "`true_plant` (the real plant ẋ_p = f_p(x_p, u_p) as a CasADi Function) or `true_residual` (the "
+            "residual Δ of the real system, from which the plant f̄ + Δ is built); it gives neither. "
+            f"A model can still be learned from recorded data: flatres train {plugin.name} --data FILE"
+        ) from None
+
+
 class FlatresSpec:
     """Hook specifications of flatres."""
 
@@ -97,40 +150,190 @@ class FlatresSpec:
         """Return the system plugins this package provides."""
 
 
+class FlatresPluginWarning(UserWarning):
+    """A plugin of the entry-point group ``flatres`` was skipped (failed to import, to list its systems,
+    or registered a system name that an earlier plugin already uses)."""
+
+
+class _PluginManager(pluggy.PluginManager):
+    """A pluggy manager that remembers where each plugin came from and what went wrong while loading."""
+
+    def __init__(self, project: str):
+        super().__init__(project)
+        self.sources: dict[str, str] = {}  # plugin name -> "entry point 'a = b' (distribution d 1.0)"
+        self.from_entry_point: set[str] = set()
+        self.problems: list[str] = []
+
+    def problem(self, message: str) -> None:
+        """Record a one-line loading problem and emit it as a :class:`FlatresPluginWarning`."""
+        self.problems.append(message)
+        warnings.warn(message, FlatresPluginWarning, stacklevel=3)
+
+
+def _one_line(e: BaseException) -> str:
+    text = " ".join(str(e).split())
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
+
+
+def _entry_point_text(ep) -> str:
+    dist = getattr(ep, "dist", None)
+    dist_text = f"{dist.name} {dist.version}" if dist is not None else "an unknown distribution"
+    return f"entry point '{ep.name} = {ep.value}' (distribution {dist_text})"
+
+
+def _load_entry_points(pm: _PluginManager) -> None:
+    """Import the modules of group ``flatres`` one at a time; one that fails is recorded and skipped."""
+    seen: set[tuple[str, str]] = set()
+    for ep in importlib.metadata.entry_points(group=PROJECT):
+        if (ep.name, ep.value) in seen:  # the same distribution found twice on the path
+            continue
+        seen.add((ep.name, ep.value))
+        where = _entry_point_text(ep)
+        try:
+            obj = ep.load()
+        except (Exception, SystemExit) as e:  # noqa: BLE001 - a broken plugin must not break flatres
+            pm.problem(f"flatres plugin {where} failed to import ({_one_line(e)}); its systems are skipped")
+            continue
+        if pm.is_registered(obj):
+            continue
+        name, k = ep.name, 1
+        while pm.has_plugin(name):
+            k += 1
+            name = f"{ep.name}#{k}"
+        try:
+            pm.register(obj, name=name)
+        except Exception as e:  # noqa: BLE001 - e.g. pluggy's validation of a wrong hook signature
+            pm.problem(f"flatres plugin {where} cannot be registered ({_one_line(e)}); its systems are skipped")
+            continue
+        pm.sources[name] = where
+        pm.from_entry_point.add(name)
+
+
 def plugin_manager(extra: tuple = ()) -> pluggy.PluginManager:
-    """A plugin manager with the ``flatres`` hooks, entry-point plugins loaded, and ``extra`` registered."""
-    pm = pluggy.PluginManager(PROJECT)
+    """A plugin manager with the ``flatres`` hooks, entry-point plugins loaded, and ``extra`` registered.
+
+    Entry points of the group ``flatres`` are imported one at a time: one that raises is reported (a
+    :class:`FlatresPluginWarning`, and a line in :func:`registry_problems` once the registry is built)
+    and skipped, so the other systems still work.
+    """
+    pm = _PluginManager(PROJECT)
     pm.add_hookspecs(FlatresSpec)
-    pm.load_setuptools_entrypoints(PROJECT)
+    _load_entry_points(pm)
     for p in extra:
-        pm.register(p)
+        name = pm.register(p)
+        if name is not None:
+            pm.sources[name] = f"plugin {getattr(p, '__name__', type(p).__name__)} (registered directly)"
     return pm
 
 
 def _collect(pm: pluggy.PluginManager) -> dict[str, SystemPlugin]:
+    """The systems of every plugin, in registration order (entry points first, then ``extra``).
+
+    A plugin from an entry point whose ``flatres_systems()`` raises or returns something other than
+    named :class:`SystemPlugin` instances is reported and skipped; a system name already taken is
+    reported and the first registration kept.  For plugins registered directly (``extra``) these
+    are errors.
+    """
+    sources = getattr(pm, "sources", {})
+    from_ep = getattr(pm, "from_entry_point", set())
+
+    def complain(plugin_name: str, message: str, exc: type[Exception] = ValueError) -> None:
+        if plugin_name in from_ep and isinstance(pm, _PluginManager):
+            pm.problem(message)
+        else:
+            raise exc(message)
+
     out: dict[str, SystemPlugin] = {}
-    for group in pm.hook.flatres_systems():
-        for sp in group:
-            if not isinstance(sp, SystemPlugin):
-                raise TypeError(f"a flatres_systems hook returned {sp!r}, expected SystemPlugin instances")
+    owner: dict[str, str] = {}
+    for impl in pm.hook.flatres_systems.get_hookimpls():
+        if impl.hookwrapper or impl.wrapper:
+            continue
+        pname = impl.plugin_name
+        where = sources.get(pname, f"plugin {pname!r}")
+        try:
+            group = impl.function()
+        except Exception as e:  # noqa: BLE001
+            if pname in from_ep:
+                complain(pname, f"flatres plugin {where}: flatres_systems() failed ({_one_line(e)}); "
+                                "its systems are skipped")
+                continue
+            raise
+        try:
+            items = list(group)
+        except TypeError:
+            complain(pname, f"flatres plugin {where}: flatres_systems() returned {group!r}, expected a list of "
+                            "SystemPlugin instances; its systems are skipped", TypeError)
+            continue
+        bad = [sp for sp in items if not isinstance(sp, SystemPlugin)]
+        if bad:
+            complain(pname, f"flatres plugin {where}: a flatres_systems hook returned {bad[0]!r}, expected "
+                            "SystemPlugin instances; its systems are skipped", TypeError)
+            continue
+        for sp in items:
             if not sp.name:
-                raise ValueError(f"system plugin {type(sp).__name__} has no name")
+                complain(pname, f"flatres plugin {where}: system plugin {type(sp).__name__} has no name; skipped")
+                continue
             if sp.name in out:
-                raise ValueError(f"two plugins register the system name {sp.name!r}")
+                both = f"two plugins register the system name {sp.name!r}: {owner[sp.name]} and {where}"
+                complain(pname, both + ("; the first is kept" if pname in from_ep else ""))
+                continue
             out[sp.name] = sp
+            owner[sp.name] = where
     return out
 
 
+_PROBLEMS: list[str] = []
+#: systems registered in this process with :func:`register` (not packaged)
+_REGISTERED: dict[str, SystemPlugin] = {}
+
+
 @lru_cache(maxsize=1)
+def _entry_point_systems() -> dict[str, SystemPlugin]:
+    pm = plugin_manager()
+    systems = _collect(pm)
+    _PROBLEMS[:] = list(pm.problems)
+    return systems
+
+
 def registry() -> dict[str, SystemPlugin]:
-    """All registered systems by name (entry-point group ``flatres``)."""
-    return _collect(plugin_manager())
+    """All registered systems by name: the entry-point group ``flatres`` and :func:`register`; a broken plugin
+    is skipped with a :class:`FlatresPluginWarning` and a line in :func:`registry_problems`."""
+    return {**_entry_point_systems(), **_REGISTERED}
+
+
+registry.cache_clear = _entry_point_systems.cache_clear  # the entry points are read once per process
+
+
+def register(system: SystemPlugin, replace: bool = False) -> SystemPlugin:
+    """Register a system in this process without packaging it (a notebook, a test): it appears in
+    :func:`registry` and every command run in this process (not in spawned workers: use ``jobs=1`` or
+    an entry point).  A name already taken is refused unless ``replace``."""
+    if not isinstance(system, SystemPlugin) or not system.name:
+        raise TypeError(f"register() takes a named SystemPlugin instance, got {system!r}")
+    if not replace and (system.name in _entry_point_systems() or system.name in _REGISTERED):
+        raise ValueError(f"a system named {system.name!r} is already registered; pass replace=True to replace it")
+    _REGISTERED[system.name] = system
+    return system
+
+
+def unregister(name: str) -> None:
+    """Remove a system registered with :func:`register`."""
+    if name not in _REGISTERED:
+        raise KeyError(f"no system {name!r} was registered with register(); registered: {sorted(_REGISTERED)}")
+    del _REGISTERED[name]
+
+
+def registry_problems() -> list[str]:
+    """One line per plugin problem met while building :func:`registry` (entry point, distribution, exception)."""
+    registry()
+    return list(_PROBLEMS)
 
 
 def get_system(name: str) -> SystemPlugin:
-    """The registered system plugin ``name``; a clear error lists the known ones."""
+    """The registered system plugin ``name``; a clear error lists the known ones (and any skipped plugins)."""
     reg = registry()
     if name not in reg:
+        skipped = f"; skipped plugins: {' | '.join(_PROBLEMS)}" if _PROBLEMS else ""
         raise KeyError(f"no system {name!r} is registered; known systems: {sorted(reg) or 'none'} "
-                       "(plugins register under the entry-point group 'flatres')")
+                       f"(plugins register under the entry-point group 'flatres'){skipped}")
     return reg[name]

@@ -28,14 +28,15 @@ from .. import __version__
 from ..acceptance import Acceptance, accept_model
 from ..admission import admit_experiment
 from ..angles import wrap
-from ..config import ClosedLoopConfig, ExperimentConfig
+from ..config import ClosedLoopConfig, ExperimentConfig, named_protocol, protocol_differences
 from ..control.flat import FlatnessController
 from ..control.linear import ChainDesign
 from ..control.nmpc import NMPC
+from ..domain import aggregate, along_reference
 from ..errors import NonFiniteError
-from ..flatmap import compose
+from ..flatmap import compose, is_lower_triangular
 from ..integration import reference_substeps
-from ..plugins import get_system
+from ..plugins import get_system, real_plant, true_residual_or_none
 from ..reference import Reference
 from ..residual import LowerTriangularResidual
 from ..simulate import rk4_step
@@ -221,6 +222,10 @@ class ClosedLoopRow(BaseModel):
     solver_failures: int | None = None
     backend: str = ""
     nonfinite_events: int = 0
+    #: where the reference leaves the learned model's training data (rows with the learned model)
+    ood_fraction: float | None = None
+    ood_first_t: float | None = None
+    ood_where: str | None = None
     #: NMPC: the solver's build time (s; the longest over the seeds' processes, a solver reused within a
     #: process costs nothing) and how it was built (Hessian, jit)
     build_time_s: float | None = None
@@ -241,6 +246,8 @@ class ClosedLoopResults(BaseModel):
     true_model_rows: list[ClosedLoopRow]
     command: str
     flatres_version: str = __version__
+    #: settings in which this run differs from its named protocol (then no paper figures are printed)
+    protocol_differences: list[str] = []
     #: the true plant's RK4 sub-steps per control period, and the learned models' acceptance (held-out data)
     plant_substeps: int = 1
     acceptance: list[Acceptance] = []
@@ -254,8 +261,8 @@ def _seed_job(args):
     config = ExperimentConfig.model_validate_json(config_json)
     plugin = get_system(system_name)
     system = plugin.build(config)
-    true = plugin.true_residual(config)
-    plant = plugin.true_plant(config)
+    plant = real_plant(plugin, config, "the closed-loop experiment")
+    true = true_residual_or_none(plugin, config)  # without it, no rows with the true model
     cl = config.closed_loop
     res, _, _ = trained_model(system_name, config, seed, Path(models_dir) if models_dir else None)
     acc = accept_model(plugin, config, res, seed)
@@ -270,12 +277,15 @@ def _seed_job(args):
         cell["flat-nominal"], _ = run_flat(system, None, true, ref, cl, x0, seed, plant=plant, substeps=S)
         if run_nmpc_too:
             cell["nmpc"] = run_nmpc(system, res, true, ref, cl, x0, u0, seed, plant=plant, substeps=S)
-            cell["true:nmpc"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed, plant=plant, substeps=S)
-            cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed, plant=plant, substeps=S)
+            if true is not None:
+                cell["true:nmpc"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed, plant=plant, substeps=S)
+                if is_lower_triangular(true):  # beyond Definition 1 the true model has no flatness controller
+                    cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed, plant=plant, substeps=S)
         out[ref.name] = {k: (v.error, v.path.tolist() if seed == 0 else None, v.times_ns.tolist(), v.saturations,
                              v.solver_failures, v.backend, v.nonfinite_events, v.build_info)
                          for k, v in cell.items()}
         out[ref.name]["backend"] = backend
+        out[ref.name]["ood"] = along_reference(res, fm, ref, cl.dt)
     return seed, out, acc
 
 
@@ -287,7 +297,7 @@ def closed_loop_substeps(plugin, config, warn=None) -> int:
                               what=f"{plugin.name} {config.name}: closed loop at dt = {cl.dt:g} s", warn=warn)
 
 
-def _row(ref: str, name: str, cells: list, backend: str) -> ClosedLoopRow:
+def _row(ref: str, name: str, cells: list, backend: str, ood: list | None = None) -> ClosedLoopRow:
     e = np.array([c[0] for c in cells])
     ns = np.concatenate([np.asarray(c[2]) for c in cells])
     fails = [c[4] for c in cells]
@@ -300,7 +310,7 @@ def _row(ref: str, name: str, cells: list, backend: str) -> ClosedLoopRow:
                          solver_failures=None if fails[0] is None else int(sum(fails)), backend=backend,
                          nonfinite_events=int(sum(c[6] for c in cells)),
                          build_time_s=max(b["build_time_s"] for b in fresh) if fresh else None,
-                         build=fresh[0] if fresh else None)
+                         build=fresh[0] if fresh else None, **aggregate(ood or []))
 
 
 def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc_seeds: int, out: Path,
@@ -315,8 +325,6 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
         raise ValueError(f"--seeds must be at least 1, got {seeds}")
     if not 0 <= nmpc_seeds <= seeds:
         raise ValueError(f"--nmpc-seeds must be between 0 and --seeds = {seeds}, got {nmpc_seeds}")
-    if progress is None:
-        progress = sys.stderr.isatty()
     plugin = get_system(system_name)
     if not admitted:
         admit_experiment(plugin, config, allow_infeasible=allow_infeasible,
@@ -335,7 +343,9 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
         for name in CONTROLLERS:
             cells = [r[1][ref.name][name] for r in results if name in r[1][ref.name]]
             if cells:
-                rows.append(_row(ref.name, name, cells, cells[0][5] if name == "nmpc" else backend))
+                learned = name != "flat-nominal"  # the rows that use the learned model
+                ood = [r[1][ref.name].get("ood") for r in results if name in r[1][ref.name]] if learned else None
+                rows.append(_row(ref.name, name, cells, cells[0][5] if name == "nmpc" else backend, ood))
                 if cells[0][1] is not None:
                     paths[(ref.name, name)] = np.asarray(cells[0][1])
         for name in ("true:flat", "true:nmpc"):
@@ -349,8 +359,9 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
         system=system_name, config=config, seeds=list(range(seeds)), nmpc_seeds=list(range(nmpc_seeds)),
         flat_output=list(system.substate_names[0]),
         flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]],
-        rows=rows, true_model_rows=true_rows, command=command, plant_substeps=closed_loop_substeps(plugin, config),
-        acceptance=[r[2] for r in results])
+        rows=rows, true_model_rows=true_rows, command=command,
+        protocol_differences=protocol_differences(config, named_protocol(plugin, config.name)),
+        plant_substeps=closed_loop_substeps(plugin, config), acceptance=[r[2] for r in results])
     for a in res.acceptance:
         if not a.accepted:
             print(f"flatres: warning: {a.message}", file=sys.stderr)

@@ -177,7 +177,6 @@ def open_loop_protocol(plugin, config, warn=None) -> OpenLoopProtocol:
     """The open-loop protocol of ``config.open_loop`` (:class:`~flatres.config.OpenLoopConfig`): sub-steps from
     the true plant's stiffness along the references (:func:`flatres.integration.reference_substeps`), the
     horizon ``"reference"`` (the paper's: the whole duration) or ``"growth"`` (:func:`growth_horizon`)."""
-    from ..flatmap import compose
     from ..integration import reference_substeps
 
     ol = config.open_loop
@@ -186,13 +185,12 @@ def open_loop_protocol(plugin, config, warn=None) -> OpenLoopProtocol:
     refs = plugin.references(config)
     horizon, extra = {}, {}
     if ol.horizon == "growth":
+        from ..integration import _true_map
+        from ..plugins import real_plant
+
         system = plugin.build(config)
-        try:
-            true = plugin.true_residual(config)
-        except NotImplementedError:
-            true = None
-        fm = compose(system, true)
-        plant = plugin.true_plant(config)
+        fm = _true_map(plugin, config, system)
+        plant = real_plant(plugin, config, "the open-loop growth horizon")
         # the data's initial-state box is a box of the plant state: its half-widths scale the deviations
         scale = (np.asarray(config.data.x0_high, float) - np.asarray(config.data.x0_low, float)) / 2
         for ref in refs:

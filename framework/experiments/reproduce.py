@@ -11,29 +11,33 @@ atomically.
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
-import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel
-from tqdm.auto import tqdm
 
 from .. import __version__
 from ..acceptance import Acceptance, accept_model
 from ..admission import admit_experiment
-from ..config import ExperimentConfig
+from ..config import ExperimentConfig, named_protocol, protocol_differences
+from ..domain import aggregate, along_reference
+from ..errors import CheckpointError
+from ..files import write_atomic
 from ..flatmap import compose
 from ..integration import data_substeps
-from ..plugins import get_system
+from ..plugins import get_system, real_plant, true_residual_or_none
+from ..progress import Progress
 from ..simulate import holding_input, sample_dataset
-from ..train import load_checkpoint, save_checkpoint, train_residual
+from ..train import architecture_difference, load_checkpoint, residual_skeleton, save_checkpoint, train_residual
 from .open_loop import evaluate_open_loop, mean_to, open_loop_protocol, path_errors
 
 MODELS = ("nominal", "true", "learned")
+__all__ = ["write_atomic", "trained_model", "sample_data", "run_seed_jobs", "run_open_loop"]  # write_atomic: re-export
 
 
 class OpenLoopRow(BaseModel):
@@ -46,6 +50,11 @@ class OpenLoopRow(BaseModel):
     n_seeds: int
     errors: list[float]
     saturations: int
+    #: where the reference leaves the learned model's training data (learned rows): the largest fraction of the
+    #: time over seeds, the earliest time, and the block input that left first
+    ood_fraction: float | None = None
+    ood_first_t: float | None = None
+    ood_where: str | None = None
     #: the horizon (s) of ``error_mean`` (``OpenLoopConfig.horizon``) and the errors (per seed) at further horizons
     horizon_s: float | None = None
     errors_at: dict[str, list[float]] = {}
@@ -64,6 +73,8 @@ class OpenLoopResults(BaseModel):
     train_time_s: list[float]
     command: str
     flatres_version: str = __version__
+    #: settings in which this run differs from its named protocol (then no paper figures are printed)
+    protocol_differences: list[str] = []
     failures: list[str] = []
     #: how the horizon of the errors was chosen, the true plant's RK4 sub-steps, and the learned models' acceptance
     horizon_rule: str = ""
@@ -71,32 +82,23 @@ class OpenLoopResults(BaseModel):
     acceptance: list[Acceptance] = []
 
 
-def write_atomic(path: Path, data: bytes | str) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data.encode() if isinstance(data, str) else data)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def sample_data(plugin, config: ExperimentConfig, seed: int):
-    """Plant data of the configuration's sampling protocol with ``seed`` (true residual in the plant), with the
-    RK4 sub-steps that the plant's stiffness needs (:func:`flatres.integration.data_substeps`)."""
+    """Plant data of the configuration's sampling protocol with ``seed``, simulated on the real plant
+    (:func:`~flatres.plugins.real_plant`: the plugin's ``true_plant``, by default ``f̄ + Δ`` with its true
+    residual), with the RK4 sub-steps that the plant's stiffness needs (:func:`flatres.integration.data_substeps`);
+    a :class:`~flatres.simulate.Dataset` whose columns carry the plant's names and units."""
     system = plugin.build(config)
     d = config.data
-    return sample_dataset(
-        plugin.true_plant(config),
+    plant = real_plant(plugin, config, "sampling training data")
+    data = sample_dataset(
+        plant,
         n_trajectories=d.n_trajectories, n_steps=d.n_steps, dt=d.dt,
         x0_low=np.array(d.x0_low), x0_high=np.array(d.x0_high),
         u_low=np.array(d.u_low), u_high=np.array(d.u_high), seed=seed,
         u_clip=system.plant_input_bounds, substeps=data_substeps(plugin, config),
         u_hold=holding_input(system) if d.inputs == "hold" else None,
     )
+    return data.label(system.plant_state_names, system.plant_input_names, system.units)
 
 
 def _training_key(cfg: dict) -> dict:
@@ -104,26 +106,77 @@ def _training_key(cfg: dict) -> dict:
     return {k: cfg.get(k) for k in ("system", "params", "residual", "data", "train")}
 
 
+def _first_difference(a, b, where: str = "") -> str | None:
+    """The first place (``data.n_trajectories``) where two JSON values differ, with both values."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b), key=str):
+            sub = f"{where}.{k}" if where else str(k)
+            if k not in a or k not in b:
+                return f"{sub} only in the {'configuration' if k in b else 'checkpoint'}"
+            d = _first_difference(a[k], b[k], sub)
+            if d is not None:
+                return d
+        return None
+    if a != b:
+        return f"{where or 'value'}: {json.dumps(a)} in the checkpoint, {json.dumps(b)} in the configuration"
+    return None
+
+
+def _reuse_difference(res, meta: dict, system_name: str, cfg_dump: dict, expected) -> str | None:
+    """Why the checkpoint ``(res, meta)`` may not stand for the model this configuration trains, or ``None``."""
+    if meta.get("system") != system_name:
+        return f"system {meta.get('system')!r} in the checkpoint, {system_name!r} in the configuration"
+    d = architecture_difference(res, expected)
+    if d is not None:
+        return d
+    if not isinstance(meta.get("config"), dict):
+        return "it records no configuration"
+    d = _first_difference(_training_key(meta["config"]), _training_key(cfg_dump))
+    if d is not None:
+        return f"training setting {d}"
+    wall = (meta.get("report") or {}).get("wall_time_s")
+    if not isinstance(wall, (int, float)) or not math.isfinite(wall):
+        return "it records no training time"
+    return None
+
+
 def trained_model(system_name: str, config: ExperimentConfig, seed: int, models_dir: Path | None,
                   progress: bool = False):
-    """Train (or reload, when a checkpoint of the same configuration and seed exists) the residual of ``seed``."""
+    """Train the residual ``Δ̂_Θ`` of ``seed`` (Section 5), or reload ``models_dir/NAME-seedS.pt``.
+
+    A checkpoint is reused only when its system, training settings (system, params, residual, data,
+    train) and architecture (residual structure of Definition 1, hidden sizes, activation, periodic
+    inputs, normalisation layout) all match the configuration.  Otherwise, or when it cannot be read,
+    one line goes to stderr (``checkpoint PATH unreadable (WHY); retraining`` or ``checkpoint PATH differs
+    from the configuration (WHAT); retraining``) and the model is retrained and the checkpoint
+    overwritten.  Returns ``(residual, training wall time in s, reused?)``.
+    """
     plugin = get_system(system_name)
     cfg_dump = config.model_dump(mode="json")
-    ckpt = models_dir / f"{config.name}-seed{seed}.pt" if models_dir is not None else None
-    if ckpt is not None and ckpt.is_file():
-        res, meta = load_checkpoint(ckpt)
-        if meta["system"] == system_name and _training_key(meta["config"]) == _training_key(cfg_dump):
-            return res, float(meta["report"]["wall_time_s"]), True
     system = plugin.build(config)
+    structure = plugin.residual_structure(config)
+    ckpt = models_dir / f"{config.name}-seed{seed}.pt" if models_dir is not None else None
+    if ckpt is not None and (ckpt.exists() or ckpt.is_symlink()):
+        try:
+            res, meta = load_checkpoint(ckpt)
+        except CheckpointError as e:
+            why = getattr(e, "reason", str(e))
+            print(f"checkpoint {ckpt} unreadable ({why}); retraining", file=sys.stderr)
+        else:
+            diff = _reuse_difference(res, meta, system_name, cfg_dump, residual_skeleton(system, structure,
+                                                                                           config.train))
+            if diff is None:
+                return res, float(meta["report"]["wall_time_s"]), True
+            print(f"checkpoint {ckpt} differs from the configuration ({diff}); retraining", file=sys.stderr)
     data = sample_data(plugin, config, seed)
-    res, report = train_residual(system, data, plugin.residual_structure(config), config.train, seed,
+    res, report = train_residual(system, data, structure, config.train, seed,
                                  progress=progress, desc=f"seed {seed}")
     if ckpt is not None:
         save_checkpoint(ckpt, res, system=system_name, config=cfg_dump, report=report)
     return res, report.wall_time_s, False
 
 
-def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, list], float, Acceptance]:
+def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, list], float, dict, Acceptance]:
     system_name, config_json, seed, models_dir, threads = args
     import torch
 
@@ -134,21 +187,31 @@ def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, li
     res, t_train, _ = trained_model(system_name, config, seed, Path(models_dir) if models_dir else None)
     acc = accept_model(plugin, config, res, seed)
     fm = compose(system, res)
-    true = plugin.true_residual(config)
-    plant = plugin.true_plant(config)
+    true = true_residual_or_none(plugin, config)
+    plant = real_plant(plugin, config, "the open-loop experiment")
     substeps = open_loop_protocol(plugin, config).substeps
-    errs, sats, paths = {}, {}, {}
+    errs, sats, paths, ood = {}, {}, {}, {}
     for ref in plugin.references(config):
         r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt, plant=plant, substeps=substeps)
         errs[ref.name], sats[ref.name], paths[ref.name] = r.error, r.saturations, r.path.tolist()
-    return seed, errs, sats, paths, t_train, acc
+        ood[ref.name] = along_reference(res, fm, ref, config.open_loop.dt)
+    return seed, errs, sats, paths, t_train, ood, acc
+
+
+def _quiet_worker() -> None:
+    """Worker processes do not repeat the parent's plugin-loading warnings."""
+    import warnings
+
+    from ..plugins import FlatresPluginWarning
+
+    warnings.simplefilter("ignore", FlatresPluginWarning)
 
 
 def run_seed_jobs(job, args: list, jobs: int, desc: str, progress: bool) -> list:
     """Run ``job(a)`` for every per-seed argument tuple, in ``jobs`` spawned processes, with a progress bar;
     results sorted by seed (the first element each job returns)."""
     results = []
-    bar = tqdm(total=len(args), desc=desc, unit="seed", disable=not progress)
+    bar = Progress(len(args), desc, "seed", Progress.mode_of(progress))
     if jobs == 1:
         for a in args:
             results.append(job(a))
@@ -156,7 +219,7 @@ def run_seed_jobs(job, args: list, jobs: int, desc: str, progress: bool) -> list
     else:
         import multiprocessing as mp
 
-        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as ex:
+        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"), initializer=_quiet_worker) as ex:
             for r in ex.map(job, args):
                 results.append(r)
                 bar.update(1)
@@ -175,15 +238,16 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
     """
     if seeds < 1:
         raise ValueError(f"--seeds must be at least 1, got {seeds}")
-    if progress is None:
-        progress = sys.stderr.isatty()
     plugin = get_system(system_name)
     if not admitted:
         admit_experiment(plugin, config, allow_infeasible=allow_infeasible,
                          warn=lambda msg: print(msg, file=sys.stderr))
     system = plugin.build(config)
-    true = plugin.true_residual(config)
-    plant = plugin.true_plant(config)
+    plant = real_plant(plugin, config, "the open-loop experiment")
+    true = true_residual_or_none(plugin, config)
+    if true is None:
+        print(f"flatres: system {system.name} gives no true_residual: the open loop's 'true' rows (the flat map "
+              "of f̄ + Δ) are left out", file=sys.stderr)
     refs = plugin.references(config)
     proto = open_loop_protocol(plugin, config, warn=lambda msg: print(f"flatres: warning: {msg}", file=sys.stderr))
     dt = config.open_loop.dt
@@ -198,7 +262,10 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
 
     rows: list[OpenLoopRow] = []
     paths: dict[tuple[str, str], np.ndarray] = {}
-    for label, res in (("nominal", None), ("true", true)):
+    from ..flatmap import is_lower_triangular
+
+    with_true = true is not None and is_lower_triangular(true)  # beyond Definition 1 the true model has no flat map
+    for label, res in (("nominal", None), ("true", true)) if with_true else (("nominal", None),):
         fm = compose(system, res)
         for ref in refs:
             r = evaluate_open_loop(system, fm, true, ref, dt, plant=plant, substeps=proto.substeps)
@@ -219,7 +286,8 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
         rows.append(OpenLoopRow(reference=ref.name, model="learned", error_mean=float(e.mean()),
                                 error_std=float(e.std(ddof=1)) if e.size > 1 else 0.0, n_seeds=e.size,
                                 errors=e.tolist(), saturations=int(sum(r[2][ref.name] for r in results)),
-                                horizon_s=proto.horizon[ref.name], errors_at=at))
+                                horizon_s=proto.horizon[ref.name], errors_at=at,
+                                **aggregate([r[5][ref.name] for r in results])))
         # the representative learned path: the seed with the median error
         med = int(np.argsort(e)[len(e) // 2])
         paths[(ref.name, "learned")] = np.asarray(results[med][3][ref.name])
@@ -232,9 +300,10 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
                               flat_output=list(system.substate_names[0]),
                               flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]], rows=rows,
                               train_time_s=[r[4] for r in results], command=command, failures=failures,
+                              protocol_differences=protocol_differences(config, named_protocol(plugin, config.name)),
                               horizon_rule=proto.rule,
                               plant_substeps={"data": data_substeps(plugin, config), "open_loop": proto.substeps},
-                              acceptance=[r[5] for r in results])
+                              acceptance=[r[6] for r in results])
     for a in out_res.acceptance:
         if not a.accepted:
             print(f"flatres: warning: {a.message}", file=sys.stderr)
