@@ -105,7 +105,8 @@ def flat_output_rows(system: PureFeedbackSystem) -> np.ndarray:
 @dataclass
 class GrowthHorizon:
     """The open-loop horizon of a plant without open-loop stability (:func:`growth_horizon`): ``horizon`` (s),
-    the amplification ``gain[k] = ‖D⁻¹ Φ(kτ, 0) D‖₂`` at each step and the ``limit`` it was compared with."""
+    the amplification ``gain[k] = ‖C D⁻¹ Φ((k+1)τ, 0) D‖₂`` at each step up to the horizon and the ``limit`` it
+    was compared with."""
 
     horizon: float
     gain: np.ndarray
@@ -155,10 +156,11 @@ def growth_horizon(system: PureFeedbackSystem, flat_map: FlatMap, reference: Ref
     for k in range(K):
         Phi = expm(A[k] * dt) @ Phi
         gain[k] = np.linalg.norm((Phi[ny] * D[None, :]) / D[ny, None], 2)
-        if hit is None and gain[k] >= limit:
+        if gain[k] >= limit:
             hit = k
+            break
     horizon = reference.duration if hit is None else (hit + 1) * dt
-    return GrowthHorizon(float(horizon), gain, float(limit), float(dt))
+    return GrowthHorizon(float(horizon), gain[: K if hit is None else hit + 1], float(limit), float(dt))
 
 
 @dataclass
