@@ -21,7 +21,7 @@ import numpy as np
 from pydantic import BaseModel
 
 from .residual import LowerTriangularResidual
-from .simulate import Dataset, rk4_step
+from .simulate import Dataset, rk4_step, rk4_step_dt
 from .system import PureFeedbackSystem
 
 #: held-out trajectories are sampled with seed ``HELD_OUT_SEED + seed``: disjoint from every training seed in use
@@ -42,37 +42,34 @@ class Acceptance(BaseModel):
     message: str = ""
 
 
+def _transitions(system: PureFeedbackSystem, data: Dataset):
+    """Observable sub-states at ``x_k`` and ``x_{k+1}`` of every transition, with its input and step."""
+    xk, uk, xk1, dt = data.transitions()
+    obs = system.observe().map(xk.shape[0])
+    return xk, uk, dt, np.asarray(obs(xk.T, uk.T)).T, np.asarray(obs(xk1.T, uk.T)).T
+
+
 def one_step_errors(system: PureFeedbackSystem, data: Dataset, residual: LowerTriangularResidual | None,
                     scale: np.ndarray | None = None) -> np.ndarray:
-    """``(RK4_model(x_k, u_k) − x_{k+1}) / dt`` on the observable sub-states of every transition of ``data``
-    (rows), divided by ``scale`` per coordinate when given; the model is ``f̄ + residual`` through the plant
-    view (eq. ``augment-dynamics-model``)."""
-    dt_all = np.diff(data.t)
-    if not np.allclose(dt_all, dt_all[0]):
-        raise ValueError("one-step errors need a uniform time grid")
-    dt = float(dt_all[0])
-    N, T = data.u.shape[:2]
-    xk = data.x[:, :-1].reshape(N * T, -1)
-    xk1 = data.x[:, 1:].reshape(N * T, -1)
-    uk = data.u.reshape(N * T, -1)
-    step = rk4_step(system.plant_dynamics(residual), dt).map(N * T)
-    pred = np.asarray(step(xk.T, uk.T)).T
-    obs = system.observe().map(N * T)
-    O1 = np.asarray(obs(xk1.T, uk.T)).T
-    Op = np.asarray(obs(pred.T, uk.T)).T
-    E = (Op - O1) / dt
+    """``(RK4_model(x_k, u_k) − x_{k+1}) / dt_k`` on the observable sub-states of every transition of ``data``
+    (rows; each transition with its own step), divided by ``scale`` per coordinate when given; the model is
+    ``f̄ + residual`` through the plant view (eq. ``augment-dynamics-model``)."""
+    xk, uk, dt, _, O1 = _transitions(system, data)
+    M = xk.shape[0]
+    f = system.plant_dynamics(residual)
+    if np.all(np.abs(dt - dt[0]) <= 1e-9 * dt[0]):
+        pred = np.asarray(rk4_step(f, float(dt[0])).map(M)(xk.T, uk.T)).T
+    else:
+        pred = np.asarray(rk4_step_dt(f).map(M)(xk.T, uk.T, dt[None, :])).T
+    Op = np.asarray(system.observe().map(M)(pred.T, uk.T)).T
+    E = (Op - O1) / dt[:, None]
     return E / scale if scale is not None else E
 
 
 def rate_scale(system: PureFeedbackSystem, data: Dataset) -> np.ndarray:
-    """Standard deviation of the measured rates ``(x_{k+1} − x_k)/dt`` per observable coordinate (1 where it is 0)."""
-    dt = float(np.diff(data.t)[0])
-    N, T = data.u.shape[:2]
-    obs = system.observe().map(N * T)
-    uk = data.u.reshape(N * T, -1)
-    O0 = np.asarray(obs(data.x[:, :-1].reshape(N * T, -1).T, uk.T)).T
-    O1 = np.asarray(obs(data.x[:, 1:].reshape(N * T, -1).T, uk.T)).T
-    s = np.std((O1 - O0) / dt, axis=0)
+    """Standard deviation of the measured rates ``(x_{k+1} − x_k)/dt_k`` per observable coordinate (1 where it is 0)."""
+    _, _, dt, O0, O1 = _transitions(system, data)
+    s = np.std((O1 - O0) / dt[:, None], axis=0)
     return np.where(s > 0, s, 1.0)
 
 
@@ -88,10 +85,11 @@ def assess(system: PureFeedbackSystem, data: Dataset, residual: LowerTriangularR
     else:
         ratio = rl / rn if rn > 0 else (0.0 if rl == 0 else float("inf"))
         ok = ratio < accept_ratio
-    msg = "" if ok else (f"seed {seed}: failed fit: the learned model's one-step error on {data.u.shape[0]} held-out "
-                         f"trajectories is {ratio:.3g} × the nominal model's (accepted below {accept_ratio:g})")
+    msg = "" if ok else (f"seed {seed}: failed fit: the learned model's one-step error on {data.n_trajectories} "
+                         f"held-out trajectories is {ratio:.3g} × the nominal model's (accepted below "
+                         f"{accept_ratio:g})")
     return Acceptance(seed=seed, accepted=ok, ratio=ratio, nominal_rms=rn, learned_rms=rl, accept_ratio=accept_ratio,
-                      n_trajectories=int(data.u.shape[0]), n_transitions=int(data.n_transitions), message=msg)
+                      n_trajectories=int(data.n_trajectories), n_transitions=int(data.n_transitions), message=msg)
 
 
 def held_out_data(plugin, config, seed: int) -> Dataset:
