@@ -25,10 +25,12 @@ through the model (for an arm, ``M(q)⁻¹`` of the rigid-body dynamics and the 
 it to C grows with the expression: for a 6-joint arm gcc ran longer than ten minutes.  The cost is a sum of
 squares, ``J = Σ ‖r_k‖²`` (an angle's periodic square is ``((P/π) sin(π e/P))²``), so a Gauss-Newton Hessian
 ``2 λ_f Σ J_{r_k}ᵀ J_{r_k}`` (first derivatives only, exact at a zero-residual optimum; the constraints' second
-derivatives are left out) or IPOPT's limited-memory quasi-Newton Hessian need no second derivatives.  With
-``jit = "auto"`` the stage Function and the derivatives the chosen Hessian needs are compiled only when their
-SX expressions hold at most ``jit_max_size`` instructions, otherwise interpreted.  The build time (the solver's
-construction, including any C compilation) and the choices made are kept in :attr:`NMPC.build_info`.
+derivatives are left out) or IPOPT's limited-memory quasi-Newton Hessian need no second derivatives; then the
+dynamics step and the cost are separate Functions, and only the step and its Jacobian (for the constraints)
+are compiled, into one C library cached on disk by content (:func:`_compiled_with_jacobian`).  With
+``jit = "auto"`` the expressions the chosen Hessian needs are compiled when they hold at most ``jit_max_size``
+SX instructions (with ``-O0`` above :data:`JIT_FULL_OPT_MAX`), otherwise interpreted.  The build time (the
+solver's construction, including any C compilation) and the choices made are kept in :attr:`NMPC.build_info`.
 """
 
 from __future__ import annotations
