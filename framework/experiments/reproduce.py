@@ -20,17 +20,19 @@ import numpy as np
 from pydantic import BaseModel
 
 from .. import __version__
+from ..acceptance import Acceptance, accept_model
 from ..admission import admit_experiment
 from ..config import ExperimentConfig, named_protocol, protocol_differences
 from ..domain import aggregate, along_reference
 from ..errors import CheckpointError
 from ..files import write_atomic
 from ..flatmap import compose
+from ..integration import data_substeps
 from ..plugins import get_system, real_plant, true_residual_or_none
-from ..simulate import sample_dataset
+from ..simulate import holding_input, sample_dataset
 from ..train import architecture_difference, load_checkpoint, residual_skeleton, save_checkpoint, train_residual
 from .executor import Executor, LocalExecutor, job_threads
-from .open_loop import evaluate_open_loop
+from .open_loop import evaluate_open_loop, mean_to, open_loop_protocol, path_errors
 
 MODELS = ("nominal", "true", "learned")
 __all__ = ["write_atomic", "trained_model", "sample_data", "run_seed_jobs", "run_open_loop"]  # write_atomic: re-export
@@ -51,6 +53,9 @@ class OpenLoopRow(BaseModel):
     ood_fraction: float | None = None
     ood_first_t: float | None = None
     ood_where: str | None = None
+    #: the horizon (s) of ``error_mean`` (``OpenLoopConfig.horizon``) and the errors (per seed) at further horizons
+    horizon_s: float | None = None
+    errors_at: dict[str, list[float]] = {}
 
 
 class OpenLoopResults(BaseModel):
@@ -69,12 +74,17 @@ class OpenLoopResults(BaseModel):
     #: settings in which this run differs from its named protocol (then no paper figures are printed)
     protocol_differences: list[str] = []
     failures: list[str] = []
+    #: how the horizon of the errors was chosen, the true plant's RK4 sub-steps, and the learned models' acceptance
+    horizon_rule: str = ""
+    plant_substeps: dict[str, int] = {}
+    acceptance: list[Acceptance] = []
 
 
 def sample_data(plugin, config: ExperimentConfig, seed: int):
     """Plant data of the configuration's sampling protocol with ``seed``, simulated on the real plant
     (:func:`~flatres.plugins.real_plant`: the plugin's ``true_plant``, by default ``f̄ + Δ`` with its true
-    residual); a :class:`~flatres.simulate.Dataset` whose columns carry the plant's names and units."""
+    residual), with the RK4 sub-steps that the plant's stiffness needs (:func:`flatres.integration.data_substeps`);
+    a :class:`~flatres.simulate.Dataset` whose columns carry the plant's names and units."""
     system = plugin.build(config)
     d = config.data
     plant = real_plant(plugin, config, "sampling training data")
@@ -83,7 +93,8 @@ def sample_data(plugin, config: ExperimentConfig, seed: int):
         n_trajectories=d.n_trajectories, n_steps=d.n_steps, dt=d.dt,
         x0_low=np.array(d.x0_low), x0_high=np.array(d.x0_high),
         u_low=np.array(d.u_low), u_high=np.array(d.u_high), seed=seed,
-        u_clip=system.plant_input_bounds,
+        u_clip=system.plant_input_bounds, substeps=data_substeps(plugin, config),
+        u_hold=holding_input(system) if d.inputs == "hold" else None,
     )
     if d.measurement_noise > 0:  # what a sensor records: the same trajectories with white measurement noise
         rng = np.random.default_rng([seed, 7919])
@@ -206,7 +217,7 @@ def trained_model(system_name: str, config: ExperimentConfig, seed: int, models_
     return res, report.wall_time_s, False
 
 
-def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, list], float]:
+def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, list], float, dict, Acceptance]:
     system_name, config_json, seed, models_dir, threads = args
     import torch
 
@@ -215,15 +226,17 @@ def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, li
     plugin = get_system(system_name)
     system = plugin.build(config)
     res, t_train, _ = trained_model(system_name, config, seed, Path(models_dir) if models_dir else None)
+    acc = accept_model(plugin, config, res, seed)
     fm = compose(system, res)
     true = true_residual_or_none(plugin, config)
     plant = real_plant(plugin, config, "the open-loop experiment")
+    substeps = open_loop_protocol(plugin, config).substeps
     errs, sats, paths, ood = {}, {}, {}, {}
     for ref in plugin.references(config):
-        r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt, plant=plant)
+        r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt, plant=plant, substeps=substeps)
         errs[ref.name], sats[ref.name], paths[ref.name] = r.error, r.saturations, r.path.tolist()
         ood[ref.name] = along_reference(res, fm, ref, config.open_loop.dt)
-    return seed, errs, sats, paths, t_train, ood
+    return seed, errs, sats, paths, t_train, ood, acc
 
 
 def run_seed_jobs(job, args: list, jobs: int, desc: str, progress: bool | None,
@@ -264,6 +277,17 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
         print(f"flatres: system {system.name} gives no true_residual: the open loop's 'true' rows (the flat map "
               "of f̄ + Δ) are left out", file=sys.stderr)
     refs = plugin.references(config)
+    proto = open_loop_protocol(plugin, config, warn=lambda msg: print(f"flatres: warning: {msg}", file=sys.stderr))
+    dt = config.open_loop.dt
+
+    def scored(ref, full: list[float], ps: list) -> tuple[list[float], dict[str, list[float]]]:
+        """Per-seed errors at the protocol's horizon (the whole duration: as evaluated) and at further horizons."""
+        errs = [path_errors(system, p, paths[(ref.name, "reference")]) for p in ps]
+        at = {f"{h:g}": [mean_to(e, h, dt) for e in errs] for h in proto.horizons[ref.name]}
+        if proto.horizon[ref.name] >= ref.duration - 1e-9:
+            return list(full), at
+        return [mean_to(e, proto.horizon[ref.name], dt) for e in errs], at
+
     rows: list[OpenLoopRow] = []
     paths: dict[tuple[str, str], np.ndarray] = {}
     from ..flatmap import is_lower_triangular
@@ -272,21 +296,25 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
     for label, res in (("nominal", None), ("true", true)) if with_true else (("nominal", None),):
         fm = compose(system, res)
         for ref in refs:
-            r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt, plant=plant)
-            rows.append(OpenLoopRow(reference=ref.name, model=label, error_mean=r.error, error_std=0.0, n_seeds=1,
-                                    errors=[r.error], saturations=r.saturations))
+            r = evaluate_open_loop(system, fm, true, ref, dt, plant=plant, substeps=proto.substeps)
             paths[(ref.name, label)] = r.path
             paths[(ref.name, "reference")] = r.reference
+            e, at = scored(ref, [r.error], [r.path])
+            rows.append(OpenLoopRow(reference=ref.name, model=label, error_mean=e[0], error_std=0.0, n_seeds=1,
+                                    errors=e, saturations=r.saturations, horizon_s=proto.horizon[ref.name],
+                                    errors_at=at))
     models_dir = out / "models"
     jobs = max(1, min(jobs, seeds))
     threads = job_threads(threads)
     args = [(system_name, config.model_dump_json(), s, str(models_dir), threads) for s in range(seeds)]
     results = run_seed_jobs(_seed_job, args, jobs, f"{system_name} {config.name}: train + open loop", progress)
     for ref in refs:
-        e = np.array([r[1][ref.name] for r in results])
+        e, at = scored(ref, [r[1][ref.name] for r in results], [r[3][ref.name] for r in results])
+        e = np.array(e)
         rows.append(OpenLoopRow(reference=ref.name, model="learned", error_mean=float(e.mean()),
                                 error_std=float(e.std(ddof=1)) if e.size > 1 else 0.0, n_seeds=e.size,
                                 errors=e.tolist(), saturations=int(sum(r[2][ref.name] for r in results)),
+                                horizon_s=proto.horizon[ref.name], errors_at=at,
                                 **aggregate([r[5][ref.name] for r in results])))
         # the representative learned path: the seed with the median error
         med = int(np.argsort(e)[len(e) // 2])
@@ -300,7 +328,13 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
                               flat_output=list(system.substate_names[0]),
                               flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]], rows=rows,
                               train_time_s=[r[4] for r in results], command=command, failures=failures,
-                              protocol_differences=protocol_differences(config, named_protocol(plugin, config.name)))
+                              protocol_differences=protocol_differences(config, named_protocol(plugin, config.name)),
+                              horizon_rule=proto.rule,
+                              plant_substeps={"data": data_substeps(plugin, config), "open_loop": proto.substeps},
+                              acceptance=[r[6] for r in results])
+    for a in out_res.acceptance:
+        if not a.accepted:
+            print(f"flatres: warning: {a.message}", file=sys.stderr)
     from .report import open_loop_figure, open_loop_markdown
 
     out.mkdir(parents=True, exist_ok=True)
