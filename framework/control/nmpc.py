@@ -156,15 +156,27 @@ class NMPC:
         self.stride = nx + nu
         self.theta_val = theta_val
         # the solver depends on the architecture, not on the weights (they are parameters): reuse it
+        key_opts = {k: v for k, v in jit_opts.items() if k != "jit_options"}
+        key_opts["jit_flags"] = jit_opts.get("jit_options", {}).get("flags")  # not the per-build folder
         key = hashlib.sha256((stage.serialize() + term.serialize() + c.model_dump_json()
-                              + repr(jit_opts)).encode()).hexdigest()
+                              + repr(key_opts)).encode()).hexdigest()
         if key in _SOLVERS:
             self.solver, info = _SOLVERS[key]
             self.build_info = {**info, "reused": True, "setup_time_s": time.perf_counter() - t_start}
+            if getattr(self, "_jit_tmp", None):
+                import shutil
+
+                shutil.rmtree(self._jit_tmp, ignore_errors=True)
             return
         exact = c.hessian == "exact"
+        log = None
         if exact and jit_opts:
-            stage = ca.Function("stage", [xk, uk, rk, theta], [xn, cost], jit_opts)
+            log = os.path.join(self._jit_tmp, "jitcache.log")
+            os.environ["JITCACHE_LOG"] = log  # the wrapper records hits and misses there
+            try:
+                stage = ca.Function("stage", [xk, uk, rk, theta], [xn, cost], jit_opts)
+            finally:
+                os.environ.pop("JITCACHE_LOG", None)
         # without second derivatives the dynamics and the cost are separate Functions: only the dynamics (and
         # its Jacobian, for the constraints) is large, the cost residuals are cheap and need no compilation
         dyn = None
@@ -210,10 +222,26 @@ class NMPC:
             opts["hess_lag"] = ca.Function("nlp_hess_l", [w, p, lam_f, lam_g],
                                            [ca.triu(2 * lam_f * ca.mtimes(Jr.T, Jr))],
                                            ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
-        self.solver = ca.nlpsol("nmpc", "ipopt", {"x": w, "f": J, "g": g, "p": p}, opts)
+        if log is not None:
+            os.environ["JITCACHE_LOG"] = log
+        try:
+            self.solver = ca.nlpsol("nmpc", "ipopt", {"x": w, "f": J, "g": g, "p": p}, opts)
+        finally:
+            os.environ.pop("JITCACHE_LOG", None)
+        cache = _read_cache_log(log)
+        if log is not None:  # the shared objects are loaded; their build folder can go
+            import shutil
+
+            shutil.rmtree(self._jit_tmp, ignore_errors=True)
+
         info = {"hessian": c.hessian, "jit": bool(jit_opts), "jit_reason": jit_reason,
                 "jit_opt_level": self._jit_level if jit_opts else None,
-                "build_time_s": time.perf_counter() - t_start, "reused": False}
+                "build_time_s": time.perf_counter() - t_start, "reused": False, "jit_cache": cache}
+        if cache and cache["hits"] and not cache["misses"]:
+            import sys
+
+            print(f"nmpc: compiled stage from cache ({cache['hits']} objects, {info['build_time_s']:.1f} s to set "
+                  "up)", file=sys.stderr)
         info["setup_time_s"] = info["build_time_s"]
         self.build_info = info
         _SOLVERS[key] = (self.solver, info)
@@ -239,14 +267,23 @@ class NMPC:
         if mode == "auto" and size > JIT_FULL_OPT_MAX:
             level = 0
         self._jit_level = level
-        from .fast import cache_dir
+        import tempfile
+
+        from .fast import _compiler, cache_dir
+        from .jitcache import compiler_command
 
         jit_dir = cache_dir() / "jit"
         jit_dir.mkdir(parents=True, exist_ok=True)
-        # temporary C sources and objects go to the cache folder and are removed once loaded
-        opts = {"jit": True, "compiler": "shell", "jit_cleanup": True, "jit_name": "nmpc_stage",
+        # a fresh folder per build (concurrent processes never share a source file), the same source text in
+        # every process (no random suffix), and a compiler wrapper that reuses the object of a source it has
+        # compiled before (flatres.control.jitcache): a second process with this architecture compiles nothing
+        self._jit_tmp = tempfile.mkdtemp(dir=jit_dir, prefix="build-")
+        # CasADi leaves the build files (jit_cleanup and the shell compiler's cleanup off: derivative Functions
+        # share one source name, and removing it twice warns); the folder is removed once the solver is built
+        opts = {"jit": True, "compiler": "shell", "jit_cleanup": False, "jit_temp_suffix": False,
                 "jit_options": {"flags": [f"-O{level}"], "verbose": os.environ.get("FLATRES_JIT_VERBOSE") == "1",
-                                "directory": str(jit_dir) + os.sep}}
+                                "directory": self._jit_tmp + os.sep, "compiler": compiler_command(_compiler()),
+                                "cleanup": False}}
         return opts, f"jit = {mode}: {size} SX instructions compiled with -O{level}"
 
     def _compiled_size(self, stage: ca.Function, args, xn, cost, r_stage) -> int:
@@ -391,6 +428,14 @@ def _compiled_with_jacobian(f: ca.Function, level: int) -> ca.Function:
                 raise RuntimeError(f"NMPC: the C build of {f.name()} failed: {proc.stderr.strip()[:300]}")
             os.replace(tmp_so, so)
     return ca.external(f.name(), str(so))
+
+
+def _read_cache_log(path: str | None) -> dict | None:
+    """Hits and misses the jit object cache recorded during a build (``None`` without a jit build)."""
+    if path is None or not os.path.isfile(path):
+        return None
+    lines = open(path, encoding="utf-8").read().split()
+    return {"hits": lines[0::3].count("hit"), "misses": lines[0::3].count("miss")}
 
 
 def _has_compiler() -> bool:
