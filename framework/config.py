@@ -186,6 +186,16 @@ class NMPCConfig(_Strict):
     jit: Literal["on", "off", "auto"] = "auto"
     jit_opt_level: int = Field(1, ge=0, le=3)
     jit_max_size: int = Field(1_000_000, gt=0)
+    #: the input cost ``‖u − u_ref‖²_R`` relative to the flat feed-forward ``u_ref = Ψ̂(jet_ref)`` of the model the
+    #: NMPC predicts with (``True``), or on the raw input ``‖u‖²_R`` as the paper's (``False``)
+    input_reference: bool = False
+    #: the first solve starts from the flat feed-forward trajectory ``x_ref = Φ̂(jet)`` (``"flat"``), or from the
+    #: measured state and input held over the horizon (``"hold"``, the paper's)
+    warm_start: Literal["hold", "flat"] = "hold"
+    #: one weight per tracked coordinate (overrides ``track``'s per-sub-state weights), and one per input
+    #: (overrides the scalar ``R``)
+    state_weights: list[float] | None = None
+    input_weights: list[float] | None = None
 
     @field_validator("track")
     @classmethod
@@ -219,6 +229,9 @@ class ClosedLoopConfig(_Strict):
     meas_noise_std: list[float] = []
     input_noise_std: list[float] = []
     nmpc: NMPCConfig = NMPCConfig()
+    #: the strong NMPC baseline (row ``nmpc``; the paper's is ``nmpc-paper``): ``None`` derives it from the system
+    #: in time units (:func:`flatres.control.nmpc.strong_config`)
+    nmpc_strong: NMPCConfig | None = None
     backend: Literal["c", "buffer"] = "c"
     #: a non-finite measurement, reference or input: stop the run ("raise") or hold the last finite input
     on_nonfinite: Literal["raise", "hold"] = "raise"

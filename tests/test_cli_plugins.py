@@ -169,15 +169,18 @@ def test_reproduce_closed_loop_and_all(tmp_path, capsys, monkeypatch):
     res = json.loads((out / "closed_loop.json").read_text())
     assert res["system"] == "quad2d" and res["part"] == "closed-loop" and res["config"]["name"] == "paper"
     rows = {(r["reference"], r["controller"]): r for r in res["rows"]}
-    assert set(rows) == {(ref, c) for ref in ("circle", "lemniscate") for c in ("flat-nominal", "flat-learned", "nmpc")}
+    controllers = ("flat-nominal", "flat-learned", "nmpc-paper", "nmpc")
+    assert set(rows) == {(ref, c) for ref in ("circle", "lemniscate") for c in controllers}
     for (_ref, c), row in rows.items():
-        assert row["n_seeds"] == (1 if c == "nmpc" else 2)
+        assert row["n_seeds"] == (1 if c.startswith("nmpc") else 2)
         t = row["time_per_update_s"]
         assert 0 < t["median"] <= t["p95"] and t["mean"] > 0 and t["std"] >= 0
         assert row["saturations"] >= 0
-        assert (row["solver_failures"] is not None) == (c == "nmpc")
+        assert (row["solver_failures"] is not None) == c.startswith("nmpc")
         assert np.isfinite(row["error_mean"]) and row["error_std"] >= 0
-    assert {r["controller"] for r in res["true_model_rows"]} == {"flat-true", "nmpc-true"}
+    assert {r["controller"] for r in res["true_model_rows"]} == {"flat-true", "nmpc-paper", "nmpc"}
+    strong = res["config"]["closed_loop"]["nmpc_strong"]  # derived in time units, recorded with the results
+    assert strong["input_reference"] and strong["warm_start"] == "flat" and strong["horizon"] * strong["dt"] >= 0.5
     assert (out / "closed_loop.png").read_bytes()[:4] == b"\x89PNG"
     assert (out / "closed_loop.md").read_text().startswith("# Closed-loop tracking error")
     # the models trained for the open loop were reused by the closed loop: one checkpoint per seed

@@ -107,7 +107,8 @@ class NMPC:
         h = c.dt / c.substeps
         xk, uk = sym.sym("x", nx), sym.sym("u", nu)
         n_tr = len(c.track) * m
-        rk = sym.sym("r", n_tr)
+        n_ref = n_tr + (nu if c.input_reference else 0)  # the tracked references, then u_ref
+        rk = sym.sym("r", n_ref)
         xn = xk
         for _ in range(c.substeps):  # RK4 sub-steps with the input held
             k1 = f(xn, uk, theta)
@@ -116,15 +117,22 @@ class NMPC:
             k4 = f(xn + h * k3, uk, theta)
             xn = xn + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         obs = s.observe()
-        W = np.repeat(np.asarray(c.track, float), m)
+        W = np.asarray(c.state_weights, float) if c.state_weights is not None else \
+            np.repeat(np.asarray(c.track, float), m)
+        if W.size != n_tr:
+            raise ValueError(f"NMPC: {W.size} state weights for {n_tr} tracked coordinates")
+        Rv = np.asarray(c.input_weights, float) if c.input_weights is not None else np.full(nu, c.R)
+        if Rv.size != nu:
+            raise ValueError(f"NMPC: {Rv.size} input weights for {nu} plant inputs")
         periods = s.periods(s.state_names[:n_tr])
-        e = obs(xk, uk)[:n_tr] - rk
+        e = obs(xk, uk)[:n_tr] - rk[:n_tr]
+        du = uk - rk[n_tr:] if c.input_reference else uk  # relative to the flat feed-forward u_ref
 
         def sq(err, j):  # e² or, for an angle, its smooth periodic square
             return periodic_square(err, periods[j]) if periods[j] > 0 else err**2
 
-        cost = sum(W[j] * sq(e[j], j) for j in range(n_tr) if W[j] != 0) + c.R * ca.dot(uk, uk)
-        eN = obs(xk, uk)[:m] - rk[:m]
+        cost = sum(W[j] * sq(e[j], j) for j in range(n_tr) if W[j] != 0) + ca.dot(ca.DM(Rv) * du, du)
+        eN = obs(xk, uk)[:m] - rk[:m]  # the flat output at the end of the horizon
         term_cost = sum(sq(eN[j], j) for j in range(m))
 
         def lsq(err, j):  # the least-squares residual whose square is sq(err, j)
@@ -132,7 +140,7 @@ class NMPC:
 
         # the same cost as residuals, ‖r‖² = cost, for the Gauss-Newton Hessian
         r_stage = ca.vertcat(*[np.sqrt(W[j]) * lsq(e[j], j) for j in range(n_tr) if W[j] != 0],
-                             np.sqrt(c.R) * uk if c.R > 0 else sym(0, 1))
+                             ca.DM(np.sqrt(Rv)) * du if np.any(Rv > 0) else sym(0, 1))
         r_term = ca.vertcat(*[np.sqrt(c.terminal) * lsq(eN[j], j) for j in range(m)]) if c.terminal > 0 \
             else sym(0, 1)
         stage = ca.Function("stage", [xk, uk, rk, theta], [xn, cost])
@@ -152,7 +160,7 @@ class NMPC:
         self.lbw = np.concatenate([np.tile(np.r_[xlo, lo], N), xlo])
         self.ubw = np.concatenate([np.tile(np.r_[xhi, hi], N), xhi])
         self.ng = (N + 1) * nx
-        self.nx, self.nu, self.n_tr = nx, nu, n_tr
+        self.nx, self.nu, self.n_tr, self.n_ref = nx, nu, n_tr, n_ref
         self.stride = nx + nu
         self.theta_val = theta_val
         # the solver depends on the architecture, not on the weights (they are parameters): reuse it
@@ -191,7 +199,7 @@ class NMPC:
         X = ca.horzcat(XU[:nx, :], w[N * S :])
         U = XU[nx:, :]
         x0 = ca.MX.sym("x0", nx)
-        R = ca.MX.sym("ref", n_tr, N + 1)
+        R = ca.MX.sym("ref", n_ref, N + 1)
         th = ca.MX.sym("theta", theta.numel())
         if exact:
             Xn, L = stage.map(N)(X[:, :N], U, R[:, :N], ca.repmat(th, 1, N))
@@ -308,18 +316,31 @@ class NMPC:
         return x[:, : self.n_tr]
 
     def reference_windows(self, reference: Reference, t: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
-        """The tracked references over each horizon: ``t`` is ``(K, N+1)`` (row ``k``: ``t_k + j dt_NMPC``);
-        returns ``(K, N+1, n_tracked m)``.  Angles follow the unwrapped track at the window starts ``t[:, 0]``
-        (on the plant's branch of ``start``), so a window never jumps by a period."""
+        """The references over each horizon: ``t`` is ``(K, N+1)`` (row ``k``: ``t_k + j dt_NMPC``); returns
+        ``(K, N+1, n_tracked m + n_u + n_x)``: the tracked sub-states ``Φ̂_j(jet_ref)``, then the flat feed-forward
+        of the plant, its input ``u_ref`` and its state ``x_ref`` (the plant view of ``(Φ̂, Ψ̂)(jet_ref)``), used by
+        the input cost relative to ``u_ref`` and the flat warm start.  Angles follow the unwrapped track at the
+        window starts ``t[:, 0]`` (on the plant's branch of ``start``), so a window never jumps by a period."""
         t = np.asarray(t, float)
+        s = self.system
         base = self.reference_track(reference, t[:, 0], start)
-        x, _ = self.flat_map.state_and_input(reference.jet(t.ravel(), self.system.r))
-        W = x[:, : self.n_tr].reshape(t.shape[0], t.shape[1], -1)
-        periods = self.system.periods(self.system.state_names[: self.n_tr])
+        x, u = self.flat_map.state_and_input(reference.jet(t.ravel(), s.r))
+        xp, up = (np.asarray(a).T for a in s.pf_to_plant().map(x.shape[0])(x.T, u.T))
+        K, N1 = t.shape
+        W = np.concatenate([x[:, : self.n_tr], up, xp], axis=1).reshape(K, N1, -1)
+        names = s.state_names[: self.n_tr] + [""] * up.shape[1] + s.plant_state_names
+        periods = s.periods(names)
         for c in np.flatnonzero(periods > 0):
             P = periods[c]
-            W[:, 0, c] = base[:, c]
-            W[:, 1:, c] = np.unwrap(np.concatenate([base[:, c : c + 1], W[:, 1:, c]], axis=1), period=P, axis=1)[:, 1:]
+            if c < self.n_tr:
+                starts = base[:, c]  # unwrapped along the window starts, on the plant's branch
+            else:
+                starts = np.unwrap(W[:, 0, c], period=P)
+                if start is not None:  # a plant-state angle: onto the measured branch
+                    j = c - self.n_tr - up.shape[1]
+                    starts = starts + P * np.round((np.asarray(start, float)[j] - starts[0]) / P)
+            W[:, 0, c] = starts
+            W[:, :, c] = np.unwrap(np.concatenate([starts[:, None], W[:, :, c]], axis=1), period=P, axis=1)[:, 1:]
         return W
 
     def _pf_start(self, start: np.ndarray | None) -> np.ndarray | None:
@@ -334,10 +355,22 @@ class NMPC:
         x[list(s.plant.state_index)] = xp
         return x
 
-    def reset(self, x0: np.ndarray, u0: np.ndarray) -> None:
-        """Initial guess: the state ``x0`` and input ``u0`` held over the horizon."""
+    def reset(self, x0: np.ndarray, u0: np.ndarray, window: np.ndarray | None = None) -> None:
+        """Initial guess: the state ``x0`` and input ``u0`` held over the horizon (``warm_start = "hold"``), or the
+        flat feed-forward of the first reference ``window`` (``"flat"``: ``x_ref``, ``u_ref`` from
+        :meth:`reference_windows`, starting at the measured ``x0``)."""
         N = self.cfg.horizon
-        self._w0 = np.concatenate([np.concatenate([x0, u0]) for _ in range(N)] + [x0])
+        x0, u0 = np.asarray(x0, float).ravel(), np.asarray(u0, float).ravel()
+        if self.cfg.warm_start == "flat" and window is not None:
+            nu, nx = self.nu, self.nx
+            ur = window[:, self.n_tr : self.n_tr + nu]
+            xr = window[:, self.n_tr + nu : self.n_tr + nu + nx].copy()
+            xr[0] = x0
+            lo, hi = self.system.plant_input_bounds
+            ur = np.clip(ur, lo, hi)
+            self._w0 = np.concatenate([np.concatenate([xr[k], ur[k]]) for k in range(N)] + [xr[N]])
+        else:
+            self._w0 = np.concatenate([np.concatenate([x0, u0]) for _ in range(N)] + [x0])
         self._lam_x = np.zeros_like(self._w0)
         self._lam_g = np.zeros(self.ng)
         self.failures = 0
@@ -365,7 +398,7 @@ class NMPC:
             prev = self._w0
             self._w0 = np.concatenate([prev[S:], prev[-S:]])
             return np.clip(prev[nx : nx + self.nu].copy(), *self.system.plant_input_bounds)
-        p = np.concatenate([meas, ref_window.ravel(), self.theta_val])
+        p = np.concatenate([meas, ref_window[:, : self.n_ref].ravel(), self.theta_val])
         sol = self.solver(x0=self._w0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0.0, ubg=0.0,
                           lam_x0=self._lam_x, lam_g0=self._lam_g)
         st = self.solver.stats()
@@ -380,8 +413,14 @@ class NMPC:
             lo, hi = self.lbw[nx : nx + self.nu], self.ubw[nx : nx + self.nu]
             self.last_clipped = bool(np.any(u0 <= lo + 1e-9) or np.any(u0 >= hi - 1e-9))  # a bound is active
             self.saturations += self.last_clipped
-            # warm start: the plan shifted by one step, the last input and state repeated
+            # warm start: the plan shifted by one step, the last input and state repeated (or, with the flat
+            # warm start, the feed-forward's at the new end of the horizon)
             self._w0 = np.concatenate([w[S:], w[-S:]])
+            if self.cfg.warm_start == "flat" and ref_window.shape[1] >= self.n_tr + self.nu + nx:
+                # layout [… x_N, u_N−1, x_N]: the last input and the terminal state from the feed-forward
+                lo_u, hi_u = self.system.plant_input_bounds
+                self._w0[-(self.nu + nx) : -nx] = np.clip(ref_window[-1, self.n_tr : self.n_tr + self.nu], lo_u, hi_u)
+                self._w0[-nx:] = ref_window[-1, self.n_tr + self.nu : self.n_tr + self.nu + nx]
             lx = np.asarray(sol["lam_x"]).ravel()
             self._lam_x = np.concatenate([lx[S:], lx[-S:]])
             lg = np.asarray(sol["lam_g"]).ravel()
@@ -443,3 +482,65 @@ def _has_compiler() -> bool:
 
     return _compiler() is not None
 
+
+
+def strong_config(system: PureFeedbackSystem, closed_loop, references, residual=None) -> NMPCConfig:
+    """The strong NMPC baseline's settings, derived from quantities that mean something (in time units):
+
+    * **horizon** ``T_h = clip(2 τ, 0.5 s, 2 s)``, ``τ`` the time constant of the slowest pole of the flatness
+      controller's closed loop (Section 6.2) — the time scale the tracking task is asked to settle on;
+      ``N = 20`` steps of ``T_h / N`` rounded up to the control period; RK4 sub-steps from the model's local
+      stiffness along the references' feed-forward (:func:`flatres.integration.auto_substeps`);
+    * **tracking** of the flat output and, when the plant measures it, the next sub-state (``x_1``, ``x_2``), each
+      coordinate weighted by ``1 / s_c²`` with ``s_c`` its scale along the references (half its range, at least
+      1 % of its size), and ten times the flat output's weight at the end of the horizon;
+    * **input cost** relative to the flat feed-forward, ``‖u − Ψ̂(jet_ref)‖²_R`` with ``R_j = 10⁻² / h_j²``, ``h_j``
+      half the range of input ``j`` (its bounds, or its feed-forward range when unbounded) — so the cost no longer
+      pulls the plan off the input the reference needs (the paper's ``‖u‖²`` pulls a quadrotor below hover);
+    * **warm start** from the flat feed-forward trajectory ``x_ref = Φ̂(jet_ref)``.
+
+    ``residual``: the model whose stiffness sets the sub-steps (default: nominal).  The solver options
+    (Hessian, jit) are the configuration's ``closed_loop.nmpc`` ones.
+    """
+    from ..control.linear import ChainDesign
+    from ..integration import auto_substeps, local_stiffness
+
+    cl = closed_loop
+    m, r = system.m, system.r
+    d = ChainDesign.build(m, r, cl.dt, gains=cl.gains, continuous_poles=cl.continuous_poles,
+                          discrete_poles=cl.controller_poles)
+    z = np.linalg.eigvals(d.A - d.B @ d.K).astype(complex)
+    rate = -(np.log(np.where(np.abs(z) > 0, z, 1e-300)) / cl.dt).real
+    tau = 1.0 / max(float(rate.min()), 1e-6)
+    T_h = float(np.clip(2 * tau, 0.5, 2.0))
+    dt_n = float(np.ceil(T_h / 20 / cl.dt - 1e-9) * cl.dt)
+    N = max(5, int(round(T_h / dt_n)))
+    q = min(system.observable_depth, r, 2)
+    fm = compose(system, residual if is_lower_triangular(residual) else None)
+    X, U, XP, UP = [], [], [], []
+    for ref in references:
+        t = np.linspace(0.0, ref.duration, 201)
+        x, u = fm.along(ref, t)
+        xp, up = (np.asarray(a).T for a in system.pf_to_plant().map(t.size)(x.T, u.T))
+        X.append(x)
+        U.append(u)
+        XP.append(xp)
+        UP.append(up)
+    X, XP, UP = np.vstack(X), np.vstack(XP), np.vstack(UP)
+    tracked = X[:, : q * m]
+    span = 0.5 * (tracked.max(0) - tracked.min(0))
+    periods = system.periods(system.state_names[: q * m])
+    span = np.where(periods > 0, np.minimum(span, periods / 2), span)
+    scale = np.maximum(span, 0.01 * (1 + np.abs(tracked).max(0)))
+    w_state = 1.0 / scale**2
+    lo, hi = system.plant_input_bounds
+    half = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (hi - lo),
+                    np.maximum(0.5 * (UP.max(0) - UP.min(0)), 0.01 * (1 + np.abs(UP).max(0))))
+    w_input = 1e-2 / np.maximum(half, 1e-9) ** 2
+    f = system.plant_dynamics(residual if residual is not None else None)
+    substeps = auto_substeps(local_stiffness(f, XP[::10], UP[::10]).rho, dt_n)
+    base = cl.nmpc
+    return base.model_copy(update={
+        "horizon": N, "dt": dt_n, "substeps": int(substeps), "track": [1.0] * q, "state_weights": w_state.tolist(),
+        "input_weights": w_input.tolist(), "R": 0.0, "terminal": float(10 * np.mean(w_state[:m])),
+        "input_reference": True, "warm_start": "flat", "state_bounds": {}})

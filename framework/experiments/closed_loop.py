@@ -43,7 +43,11 @@ from ..system import PureFeedbackSystem
 from .executor import job_threads
 from .reproduce import run_seed_jobs, trained_model, write_atomic
 
-CONTROLLERS = ("flat-nominal", "flat-learned", "nmpc")
+#: the closed-loop controllers: the flatness controller with the nominal and the learned model, the paper's NMPC
+#: and the strong NMPC (both on the learned model)
+CONTROLLERS = ("flat-nominal", "flat-learned", "nmpc-paper", "nmpc")
+#: the same controllers with the true model (``true_model_rows``)
+TRUE_CONTROLLERS = {"true:flat": "flat-true", "true:nmpc-paper": "nmpc-paper", "true:nmpc": "nmpc"}
 
 
 @dataclass
@@ -182,7 +186,7 @@ def run_nmpc(system, residual, true_residual, reference, cl: ClosedLoopConfig, x
     # the reference over each horizon, sampled at the NMPC's prediction step, on the plant's angle branch
     t = np.arange(K)[:, None] * cl.dt + np.arange(N + 1)[None, :] * cl.nmpc.dt
     windows = ctrl.reference_windows(reference, t, start=x0)
-    ctrl.reset(x0, u0)
+    ctrl.reset(x0, u0, windows[0])
     run = simulate_closed_loop(system, true_residual, ctrl, windows, reference, cl.dt, x0,
                                meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed,
                                plant=plant, sensor=sensor or fault_sensor(system, cl), substeps=substeps)
@@ -279,9 +283,16 @@ def _seed_job(args):
         cell["flat-learned"], backend = run_flat(system, res, true, ref, cl, x0, seed, plant=plant, substeps=S)
         cell["flat-nominal"], _ = run_flat(system, None, true, ref, cl, x0, seed, plant=plant, substeps=S)
         if run_nmpc_too:
-            cell["nmpc"] = run_nmpc(system, res, true, ref, cl, x0, u0, seed, plant=plant, substeps=S)
+            strong = cl.model_copy(update={"nmpc": cl.nmpc_strong}) if cl.nmpc_strong is not None else None
+            cell["nmpc-paper"] = run_nmpc(system, res, true, ref, cl, x0, u0, seed, plant=plant, substeps=S)
+            if strong is not None:
+                cell["nmpc"] = run_nmpc(system, res, true, ref, strong, x0, u0, seed, plant=plant, substeps=S)
             if true is not None:
-                cell["true:nmpc"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed, plant=plant, substeps=S)
+                cell["true:nmpc-paper"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed, plant=plant,
+                                                   substeps=S)
+                if strong is not None:
+                    cell["true:nmpc"] = run_nmpc(system, true, true, ref, strong, x0, u0, seed, plant=plant,
+                                                 substeps=S)
                 if is_lower_triangular(true):  # beyond Definition 1 the true model has no flatness controller
                     cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed, plant=plant, substeps=S)
         out[ref.name] = {k: (v.error, v.path.tolist() if seed == 0 else None, v.times_ns.tolist(), v.saturations,
@@ -290,6 +301,18 @@ def _seed_job(args):
         out[ref.name]["backend"] = backend
         out[ref.name]["ood"] = along_reference(res, fm, ref, cl.dt)
     return seed, out, acc
+
+
+def with_strong_nmpc(system, config: ExperimentConfig, references) -> ExperimentConfig:
+    """The configuration with ``closed_loop.nmpc_strong`` filled by :func:`flatres.control.nmpc.strong_config` when
+    it is not set (derived once per experiment, from the nominal model: the same for every seed and model)."""
+    from ..control.nmpc import strong_config
+
+    cl = config.closed_loop
+    if cl is None or cl.nmpc_strong is not None:
+        return config
+    strong = strong_config(system, cl, references)
+    return config.model_copy(update={"closed_loop": cl.model_copy(update={"nmpc_strong": strong})})
 
 
 def closed_loop_substeps(plugin, config, warn=None) -> int:
@@ -334,6 +357,8 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
                          warn=lambda msg: print(msg, file=sys.stderr))
     system = plugin.build(config)
     refs = plugin.references(config)
+    differences = protocol_differences(config, named_protocol(plugin, config.name))
+    config = with_strong_nmpc(system, config, refs)
     models_dir = out / "models"
     jobs = max(1, min(jobs, seeds))
     threads = job_threads(threads)  # torch threads per job (--threads; default 1)
@@ -348,14 +373,13 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
             if cells:
                 learned = name != "flat-nominal"  # the rows that use the learned model
                 ood = [r[1][ref.name].get("ood") for r in results if name in r[1][ref.name]] if learned else None
-                rows.append(_row(ref.name, name, cells, cells[0][5] if name == "nmpc" else backend, ood))
+                rows.append(_row(ref.name, name, cells, cells[0][5] if name.startswith("nmpc") else backend, ood))
                 if cells[0][1] is not None:
                     paths[(ref.name, name)] = np.asarray(cells[0][1])
-        for name in ("true:flat", "true:nmpc"):
+        for name, ctrl_name in TRUE_CONTROLLERS.items():
             cells = [r[1][ref.name][name] for r in results if name in r[1][ref.name]]
             if cells:
-                ctrl_name = "flat-true" if name == "true:flat" else "nmpc-true"
-                true_rows.append(_row(ref.name, ctrl_name, cells, cells[0][5] if name == "true:nmpc" else backend))
+                true_rows.append(_row(ref.name, ctrl_name, cells, cells[0][5] if "nmpc" in name else backend))
         K = int(round(ref.duration / config.closed_loop.dt))
         paths[(ref.name, "reference")] = ref.jet(config.closed_loop.dt * np.arange(K + 1), 0)
     res = ClosedLoopResults(
@@ -363,7 +387,7 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
         flat_output=list(system.substate_names[0]),
         flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]],
         rows=rows, true_model_rows=true_rows, command=command,
-        protocol_differences=protocol_differences(config, named_protocol(plugin, config.name)),
+        protocol_differences=differences,
         plant_substeps=closed_loop_substeps(plugin, config), acceptance=[r[2] for r in results])
     for a in res.acceptance:
         if not a.accepted:

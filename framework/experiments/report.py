@@ -215,20 +215,21 @@ def closed_loop_markdown(res) -> str:
         f"flat controllers over seeds 0…{res.seeds[-1]}, NMPC over seeds "
         f"{'0…' + str(res.nmpc_seeds[-1]) if res.nmpc_seeds else 'none'} (the model of seed s, noise seed s).",
         "",
-        "| reference | controller | flatres error | paper, Table 2 | time per update: median (p95) | "
+        "| reference | controller | model | flatres error | paper, Table 2 | time per update: median (p95) | "
         "saturations | solver failures | non-finite events |",
-        "|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
+    true_ids = {id(r) for r in res.true_model_rows}
     for row in res.rows + res.true_model_rows:
         ours = _fmt(row.error_mean) + (f" ± {_fmt(row.error_std)} (n={row.n_seeds})" if row.n_seeds > 1 else "")
-        pf = figs.get((row.reference, row.controller))
+        pf = figs.get((row.reference, row.controller)) if id(row) not in true_ids else None
+        model = "true" if id(row) in true_ids else ("nominal" if row.controller == "flat-nominal" else "learned")
         paper = (_fmt(pf.mean) + (f" ± {_fmt(pf.std)}" if pf.std is not None else "")) if pf else ""
         t = row.time_per_update_s
         fails = "" if row.solver_failures is None else str(row.solver_failures)
-        lines.append(f"| {row.reference} | {row.controller} | {ours} | {paper} | {_us(t.median)} ({_us(t.p95)}) | "
-                     f"{row.saturations} | {fails} | {row.nonfinite_events} |")
+        lines.append(f"| {row.reference} | {row.controller} | {model} | {ours} | {paper} | {_us(t.median)} "
+                     f"({_us(t.p95)}) | {row.saturations} | {fails} | {row.nonfinite_events} |")
     flat = [r for r in res.rows if r.controller == "flat-learned"]
-    nmpc = [r for r in res.rows if r.controller == "nmpc"]
     lines += _ood_lines([r for r in res.rows if r.controller == "flat-learned"])
     lines += [""]
     built = [r for r in res.rows + res.true_model_rows if r.build_time_s is not None]
@@ -243,11 +244,16 @@ def closed_loop_markdown(res) -> str:
         lines.append(f"Model acceptance (held-out one-step error, learned / nominal): median {np.median(ratios):.3g} "
                      f"(max {ratios.max():.3g}) over {len(acc)} models.")
         lines += [f"**Warning: {a.message}.**" for a in acc if not a.accepted]
-    if flat and nmpc:
+    if flat:
         tf = np.median([r.time_per_update_s.median for r in flat])
-        tn = np.median([r.time_per_update_s.median for r in nmpc])
-        lines.append(f"Median time per update: learned flatness controller {_us(tf)}, NMPC {_us(tn)}; "
-                     f"ratio NMPC / flatness = {tn / tf:.0f}.")
+        parts = []
+        for name in ("nmpc-paper", "nmpc"):
+            rs = [r for r in res.rows if r.controller == name]
+            if rs:
+                tn = np.median([r.time_per_update_s.median for r in rs])
+                parts.append(f"{name} {_us(tn)} (ratio to flatness {tn / tf:.0f})")
+        if parts:
+            lines.append(f"Median time per update: learned flatness controller {_us(tf)}; " + "; ".join(parts) + ".")
     timing = [pf for pf in paper_figures if pf.model.startswith("time:")]
     if timing:
         lines.append("For comparison: " + "; ".join(
@@ -255,8 +261,10 @@ def closed_loop_markdown(res) -> str:
             for pf in timing) + ".")
     lines += _not_comparable(res)[1:]
     lines += [
-        f"Flat controller backend: {flat[0].backend if flat else ''}. Rows `flat-true` and `nmpc-true` use the "
-        "true residual in the controller's model.",
+        f"Flat controller backend: {flat[0].backend if flat else ''}. Rows of model `true` use the true residual in "
+        "the controller's model. `nmpc-paper` is the paper's NMPC (its settings below), `nmpc` the strong one: the "
+        "input cost relative to the flat feed-forward, a flat warm start, a horizon and weights derived in time "
+        "units.",
         "",
         "## Configuration",
         "",
@@ -265,9 +273,14 @@ def closed_loop_markdown(res) -> str:
            else f"discrete controller poles {cl.controller_poles}")
         + (f", observer poles {cl.observer_poles}" if cl.flat_state == "observer" else ""),
         f"* noise std: measurement {cl.meas_noise_std or 'none'}, input {cl.input_noise_std or 'none'}",
-        f"* NMPC: {cl.nmpc.horizon} steps of {cl.nmpc.dt} s ({cl.nmpc.substeps} RK4 steps each), weights "
-        f"{cl.nmpc.track} on x_1… , R = {cl.nmpc.R}, terminal {cl.nmpc.terminal}, IPOPT tol {cl.nmpc.tol}, "
-        f"mu_init {cl.nmpc.mu_init}",
+        f"* nmpc-paper: {cl.nmpc.horizon} steps of {cl.nmpc.dt} s ({cl.nmpc.substeps} RK4 steps each), weights "
+        f"{cl.nmpc.track} on x_1… , R = {cl.nmpc.R} on the raw input, terminal {cl.nmpc.terminal}, IPOPT tol "
+        f"{cl.nmpc.tol}, mu_init {cl.nmpc.mu_init}",
+        *([f"* nmpc: {cl.nmpc_strong.horizon} steps of {cl.nmpc_strong.dt:g} s ({cl.nmpc_strong.substeps} RK4 steps "
+           f"each), state weights {[round(w, 4) for w in cl.nmpc_strong.state_weights or []]}, input weights "
+           f"{[float(f'{w:.3g}') for w in cl.nmpc_strong.input_weights or []]} relative to u_ref = Ψ̂(jet_ref), "
+           f"terminal {cl.nmpc_strong.terminal:.3g}, warm start {cl.nmpc_strong.warm_start}"]
+          if cl.nmpc_strong is not None else []),
         "",
         "Figure: `closed_loop.png`, made by the command above.",
         "",
@@ -284,7 +297,8 @@ def closed_loop_figure(res, paths: dict, path: Path) -> None:
                              gridspec_kw={"height_ratios": [1.4, 1.0]})
     colors = {"flat-nominal": "tab:red", "flat-learned": "tab:blue", "nmpc": "tab:green", "flat-true": "tab:purple",
               "nmpc-paper": "tab:olive", "nmpc-agnostic": "tab:brown"}
-    styles = {"flat-nominal": ":", "flat-learned": "-", "nmpc": "-.", "flat-true": "--"}
+    styles = {"flat-nominal": ":", "flat-learned": "-", "nmpc": "-.", "flat-true": "--",
+              "nmpc-paper": (0, (3, 1, 1, 1))}
     err = {(r.reference, r.controller): r for r in res.rows}
     controllers = [c for c in dict.fromkeys(r.controller for r in res.rows)]
     dt = res.config.closed_loop.dt

@@ -74,18 +74,19 @@ def _paper_figures(config_name: str) -> list[PaperFigure]:
     table2 = [
         PaperFigure(reference="circle", model="flat-nominal", mean=0.0478, source=t2),
         PaperFigure(reference="circle", model="flat-learned", mean=0.0051, std=0.0009, source=t2),
-        PaperFigure(reference="circle", model="nmpc", mean=0.0062, std=0.0001, source=t2),
+        PaperFigure(reference="circle", model="nmpc-paper", mean=0.0062, std=0.0001, source=t2),
         PaperFigure(reference="lemniscate", model="flat-nominal", mean=0.0258, source=t2),
         PaperFigure(reference="lemniscate", model="flat-learned", mean=0.0061, std=0.0008, source=t2),
-        PaperFigure(reference="lemniscate", model="nmpc", mean=0.0063, std=0.0001, source=t2),
+        PaperFigure(reference="lemniscate", model="nmpc-paper", mean=0.0063, std=0.0001, source=t2),
         # time per control update (s): the paper's text, and the published implementation measured here
         PaperFigure(reference="*", model="time:flat-learned", mean=3.3e-3, std=0.3e-3, source="paper, Section 6.2"),
-        PaperFigure(reference="*", model="time:nmpc", mean=85.2e-3, std=1.74e-3, source="paper, Section 6.2"),
+        PaperFigure(reference="*", model="time:nmpc-paper", mean=85.2e-3, std=1.74e-3, source="paper, Section 6.2"),
     ]
     if config_name == "paper":
         table2 += [
             PaperFigure(reference="*", model="time:flat-learned", mean=3.89e-3, source=src + " (median)"),
-            PaperFigure(reference="*", model="time:nmpc", mean=138e-3, source=src + " (median, 20-step horizon)"),
+            PaperFigure(reference="*", model="time:nmpc-paper", mean=138e-3,
+                        source=src + " (median, 20-step horizon)"),
         ]
     return pub + table2 + [
         PaperFigure(reference="circle", model="nominal", mean=0.312, source=t1),
