@@ -15,8 +15,9 @@ rounds: first each model ``Δ̂_Θ`` that the sweep needs and that is not in the
   :func:`~flatres.experiments.reproduce.training_key_hash`, the hash of the training settings), so a
   setting that differs only in its evaluation settings reuses the models of another, and an interrupted
   sweep resumes without retraining;
-* ``OUT/tasks/HASH.json``: each finished evaluation (the hash of its kind, configuration, seed and flatres
-  version), so a finished sweep re-runs in seconds and an interrupted one redoes only what was not done;
+* ``OUT/tasks/HASH.json``: each finished evaluation (the hash of its kind, configuration but for its
+  ``curves`` settings, seed and flatres version), so a finished sweep re-runs in seconds and an interrupted
+  one redoes only what was not done;
 * ``OUT/sweep.json``, ``OUT/sweep.md``: one row per (setting, reference, model or controller);
 * ``OUT/sweep_KEY.png``: for each swept key, the error against the key's value (mean ± std over seeds).
 
@@ -33,6 +34,7 @@ import math
 import sys
 import time
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -50,8 +52,8 @@ from .reproduce import init_hashed_models, model_path, training_key_hash
 
 PARTS = ("open-loop", "closed-loop", "all")
 
-__all__ = ["SweepRow", "SweepModel", "SweepResults", "parse_grid", "grid_settings", "setting_configs", "run_sweep",
-           "sweep_markdown", "sweep_figures", "figure_name"]
+__all__ = ["SweepRow", "SweepModel", "SweepResults", "SettingsRun", "parse_grid", "grid_settings", "setting_configs",
+           "evaluate_settings", "run_sweep", "sweep_markdown", "sweep_figures", "figure_name"]
 
 
 # --------------------------------------------------------------------------- results
@@ -92,6 +94,9 @@ class SweepModel(BaseModel):
     training_key: str
     trained_now: bool
     wall_time_s: float | None = None
+    #: the transitions it was fitted on and validated on (its checkpoint's training report)
+    n_train: int | None = None
+    n_val: int | None = None
 
 
 class SweepResults(BaseModel):
@@ -186,9 +191,10 @@ def setting_text(setting: Mapping[str, Any]) -> str:
     return ", ".join(f"{k}={json.dumps(v)}" for k, v in setting.items())
 
 
-def setting_configs(plugin, base: ExperimentConfig, settings: Sequence[Mapping[str, Any]]) -> list[ExperimentConfig]:
+def setting_configs(plugin, base: ExperimentConfig, settings: Sequence[Mapping[str, Any]],
+                    what: str = "--grid setting") -> list[ExperimentConfig]:
     """The configuration of each setting: ``base`` with the setting's dotted overrides (as ``--set``), validated
-    with the plugin's parameters; a bad key or value is refused naming the setting."""
+    with the plugin's parameters; a bad key or value is refused naming the setting (``what`` starts the message)."""
     from ..api import _apply, validate_params
 
     out = []
@@ -196,7 +202,7 @@ def setting_configs(plugin, base: ExperimentConfig, settings: Sequence[Mapping[s
         try:
             out.append(validate_params(plugin, _apply(base, dict(s))))
         except UsageError as e:
-            raise UsageError(f"--grid setting {setting_text(s)}: {str(e).replace('--set ', '')}") from None
+            raise UsageError(f"{what} {setting_text(s)}: {str(e).replace('--set ', '')}") from None
     return out
 
 
@@ -310,39 +316,49 @@ def _stats(e: np.ndarray) -> tuple[float, float]:
     return float(e.mean()), float(e.std(ddof=1)) if e.size > 1 else 0.0
 
 
-def run_sweep(system_name: str, base: ExperimentConfig, grid: Mapping[str, Sequence[Any]], seeds: int, out: Path, *,
-              part: str = "open-loop", nmpc_seeds: int | None = None, executor: Executor | None = None,
-              threads: int | None = None, command: str = "", progress: bool | None = None,
-              allow_infeasible: bool = False, admitted: bool = False) -> SweepResults:
-    """Run the sweep of ``grid`` over ``base`` with seeds ``0 … seeds−1`` on ``executor`` (default: this process)
-    and write ``sweep.json``, ``sweep.md`` and a figure per swept key into ``out`` (module docstring).
+@dataclass
+class SettingsRun:
+    """What :func:`evaluate_settings` computed: the rows (one per setting, reference, model or controller), the
+    models ``Δ̂_Θ`` they used, the training key hash of each setting, how many evaluations ran and how many were
+    found in ``OUT/tasks``, where they ran, and the settings whose true-residual open loop is off tolerance."""
 
-    ``part``: ``open-loop`` (Section 6.1), ``closed-loop`` (Section 6.2; NMPC on the first ``nmpc_seeds``
-    seeds, default all) or ``all``.  Every setting is admitted first
-    (:func:`flatres.admission.admit_experiment`) unless ``admitted``.  Each job uses ``threads`` torch threads
-    (default :data:`~flatres.experiments.executor.DEFAULT_THREADS`).
-    """
-    t_start = time.perf_counter()
-    if part not in PARTS:
-        raise UsageError(f"part must be one of {', '.join(PARTS)}, got {part!r}")
-    if seeds < 1:
-        raise UsageError(f"--seeds must be at least 1, got {seeds}")
-    nmpc_seeds = seeds if nmpc_seeds is None else nmpc_seeds
-    if not 0 <= nmpc_seeds <= seeds:
-        raise UsageError(f"--nmpc-seeds must be between 0 and --seeds = {seeds}, got {nmpc_seeds}")
+    rows: list[SweepRow]
+    models: list[SweepModel]
+    training_keys: list[str]
+    tasks_run: int
+    tasks_cached: int
+    executor: str
+    threads: int
+    failures: list[str]
+
+
+def _model_sizes(path: Path) -> tuple[int | None, int | None]:
+    """The transitions a cached model was fitted on and validated on (its checkpoint's training report)."""
+    from ..errors import CheckpointError
+    from ..train import load_checkpoint
+
+    try:
+        report = load_checkpoint(path)[1].get("report") or {}
+    except CheckpointError:
+        return None, None
+    n_train, n_val = report.get("n_train"), report.get("n_val")
+    return (n_train if isinstance(n_train, int) else None), (n_val if isinstance(n_val, int) else None)
+
+
+def evaluate_settings(system_name: str, settings: Sequence[Mapping[str, Any]], configs: Sequence[ExperimentConfig],
+                      seeds: int, out: Path, *, parts: Sequence[str] = ("open-loop",), nmpc_seeds: int | None = None,
+                      executor: Executor | None = None, threads: int | None = None, progress: bool | None = None,
+                      label: str = "sweep") -> SettingsRun:
+    """The experiments of Section 6 for every setting (``configs[i]`` is ``settings[i]`` applied to the base) and
+    seed ``0 … seeds−1``, on ``executor`` (default: this process), with the caches of ``out`` (module docstring):
+    round 1 trains each model ``Δ̂_Θ`` that is not in ``OUT/models``, once per training key and seed; round 2
+    runs each evaluation that is not in ``OUT/tasks``.  ``parts``: ``open-loop`` (Section 6.1) and/or
+    ``closed-loop`` (Section 6.2; NMPC on the first ``nmpc_seeds`` seeds, default all).  Writes no result
+    files (:func:`run_sweep` and :func:`flatres.experiments.curves.run_curves` do); ``label`` names the
+    progress bars.  The settings are not admitted here (:func:`admit_settings`)."""
     threads = job_threads(threads)
+    nmpc_seeds = seeds if nmpc_seeds is None else nmpc_seeds
     plugin = get_system(system_name)
-    grid = {k: list(v) for k, v in grid.items()}
-    settings = grid_settings(grid)
-    configs = setting_configs(plugin, base, settings)
-    parts = ("open-loop", "closed-loop") if part == "all" else (part,)
-    if "closed-loop" in parts:
-        for s, c in zip(settings, configs):
-            if c.closed_loop is None:
-                raise UsageError(f"--grid setting {setting_text(s)}: configuration {c.name} has no closed_loop "
-                                 "settings; use --part open-loop")
-    if not admitted:
-        admit_settings(plugin, settings, configs, allow_infeasible)
     out = Path(out).absolute()  # the tasks may run in another working folder (a Ray worker)
     models_dir = init_hashed_models(out / "models")
     tasks_dir = out / "tasks"
@@ -358,9 +374,10 @@ def run_sweep(system_name: str, base: ExperimentConfig, grid: Mapping[str, Seque
         where: dict[tuple, Path] = {}  # (setting index, kind, seed) -> cache file
 
         def add(i: int, kind: str, seed: int | None, args: tuple, nmpc: bool = False) -> None:
-            cfg = cfg_json[i]
-            if kind == "fixed":  # the nominal and true-residual open loops do not read the data or training settings
-                cfg = json.dumps({k: v for k, v in json.loads(cfg).items() if k not in ("data", "train")})
+            # what an evaluation reads: not the curves' settings; the nominal and true-residual open loops
+            # not the data or training settings either
+            drop = ("curves", "data", "train") if kind == "fixed" else ("curves",)
+            cfg = json.dumps({k: v for k, v in json.loads(cfg_json[i]).items() if k not in drop})
             cache = tasks_dir / f"{_task_key(kind, system_name, cfg, seed, nmpc)}.json"
             specs.setdefault(cache, (kind, args))
             where[(i, kind, seed)] = cache
@@ -392,13 +409,13 @@ def run_sweep(system_name: str, base: ExperimentConfig, grid: Mapping[str, Seque
                  if not model_path(models_dir, cfg, s).exists()]
         trained: dict[tuple[str, int], tuple[float, bool]] = {}
         if train:
-            for key, s, wall, reused in executor.map(_train_job, train, f"{system_name} sweep: train", "model",
+            for key, s, wall, reused in executor.map(_train_job, train, f"{system_name} {label}: train", "model",
                                                      progress):
                 trained[(key, s)] = (wall, not reused)
         # ---- round 2: the evaluations
         if todo:
             done = executor.map(_task, [(kind, args, cache) for cache, (kind, args) in todo],
-                                f"{system_name} sweep: evaluate", "task", progress)
+                                f"{system_name} {label}: evaluate", "task", progress)
             for (cache, _), r in zip(todo, done):
                 found[cache] = json.loads(json.dumps(r))  # the form a cached result has
         results = {w: found[cache] for w, cache in where.items()}
@@ -407,8 +424,13 @@ def run_sweep(system_name: str, base: ExperimentConfig, grid: Mapping[str, Seque
             executor.close()
     rows = _rows(plugin, settings, configs, keys, results, parts, seeds)
     used = sorted({(keys[i], s) for i in range(len(settings)) for s in range(seeds)})
-    models = [SweepModel(file=f"{k}-seed{s}.pt", seed=s, training_key=k, trained_now=trained.get((k, s), (0, False))[1],
-                         wall_time_s=trained[(k, s)][0] if (k, s) in trained else None) for k, s in used]
+    models = []
+    for k, s in used:
+        n_train, n_val = _model_sizes(models_dir / f"{k}-seed{s}.pt")
+        models.append(SweepModel(file=f"{k}-seed{s}.pt", seed=s, training_key=k,
+                                 trained_now=trained.get((k, s), (0, False))[1],
+                                 wall_time_s=trained[(k, s)][0] if (k, s) in trained else None,
+                                 n_train=n_train, n_val=n_val))
     tolerance = {json.dumps(st, sort_keys=True): c.open_loop.true_tolerance for st, c in zip(settings, configs)}
     failures = []
     for r in rows:
@@ -417,15 +439,56 @@ def run_sweep(system_name: str, base: ExperimentConfig, grid: Mapping[str, Seque
             failures.append(f"setting {setting_text(r.setting)}: the true residual's open-loop error on {r.reference} "
                             f"is {r.error_mean:.3g}, above open_loop.true_tolerance = {tol:g}: the plugin's model, "
                             "its true plant or the integration step disagree")
+    return SettingsRun(rows=rows, models=models, training_keys=keys, tasks_run=len(todo),
+                       tasks_cached=len(specs) - len(todo), executor=executor.describe(), threads=threads,
+                       failures=failures)
+
+
+def run_sweep(system_name: str, base: ExperimentConfig, grid: Mapping[str, Sequence[Any]], seeds: int, out: Path, *,
+              part: str = "open-loop", nmpc_seeds: int | None = None, executor: Executor | None = None,
+              threads: int | None = None, command: str = "", progress: bool | None = None,
+              allow_infeasible: bool = False, admitted: bool = False) -> SweepResults:
+    """Run the sweep of ``grid`` over ``base`` with seeds ``0 … seeds−1`` on ``executor`` (default: this process)
+    and write ``sweep.json``, ``sweep.md`` and a figure per swept key into ``out`` (module docstring).
+
+    ``part``: ``open-loop`` (Section 6.1), ``closed-loop`` (Section 6.2; NMPC on the first ``nmpc_seeds``
+    seeds, default all) or ``all``.  Every setting is admitted first
+    (:func:`flatres.admission.admit_experiment`) unless ``admitted``.  Each job uses ``threads`` torch threads
+    (default :data:`~flatres.experiments.executor.DEFAULT_THREADS`).  The work is :func:`evaluate_settings`.
+    """
+    t_start = time.perf_counter()
+    if part not in PARTS:
+        raise UsageError(f"part must be one of {', '.join(PARTS)}, got {part!r}")
+    if seeds < 1:
+        raise UsageError(f"--seeds must be at least 1, got {seeds}")
+    nmpc_seeds = seeds if nmpc_seeds is None else nmpc_seeds
+    if not 0 <= nmpc_seeds <= seeds:
+        raise UsageError(f"--nmpc-seeds must be between 0 and --seeds = {seeds}, got {nmpc_seeds}")
+    threads = job_threads(threads)
+    plugin = get_system(system_name)
+    grid = {k: list(v) for k, v in grid.items()}
+    settings = grid_settings(grid)
+    configs = setting_configs(plugin, base, settings)
+    parts = ("open-loop", "closed-loop") if part == "all" else (part,)
+    if "closed-loop" in parts:
+        for s, c in zip(settings, configs):
+            if c.closed_loop is None:
+                raise UsageError(f"--grid setting {setting_text(s)}: configuration {c.name} has no closed_loop "
+                                 "settings; use --part open-loop")
+    if not admitted:
+        admit_settings(plugin, settings, configs, allow_infeasible)
+    out = Path(out).absolute()
+    run = evaluate_settings(system_name, settings, configs, seeds, out, parts=parts, nmpc_seeds=nmpc_seeds,
+                            executor=executor, threads=threads, progress=progress)
     system = plugin.build(base)
     res = SweepResults(
-        system=system_name, part=part, config=base, grid=grid, settings=settings, training_keys=keys,
+        system=system_name, part=part, config=base, grid=grid, settings=settings, training_keys=run.training_keys,
         seeds=list(range(seeds)), nmpc_seeds=list(range(nmpc_seeds)) if "closed-loop" in parts else [],
         flat_output=list(system.substate_names[0]),
         flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]],
-        rows=rows, models=models, executor=executor.describe(), threads=threads, tasks_run=len(todo),
-        tasks_cached=len(specs) - len(todo), wall_time_s=time.perf_counter() - t_start, command=command,
-        failures=failures)
+        rows=run.rows, models=run.models, executor=run.executor, threads=run.threads, tasks_run=run.tasks_run,
+        tasks_cached=run.tasks_cached, wall_time_s=time.perf_counter() - t_start, command=command,
+        failures=run.failures)
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "sweep.json", json.dumps(res.model_dump(mode="json"), indent=2))
     write_atomic(out / "sweep.md", sweep_markdown(res))
