@@ -236,6 +236,32 @@ class PlanningConfig(_Strict):
         return self
 
 
+class CurvesConfig(_Strict):
+    """The data and noise curves (``flatres reproduce SYSTEM --part curves``): the learned model's open-loop error
+    (Section 6.1) over seeds against the number of training trajectories ``n_trajectories`` (the measurement noise
+    and smoothing as configured), and against the measurement noise ``noise`` (``data.measurement_noise``: the std
+    of white noise on every recorded plant state) with each smoothing method of ``smoothing``
+    (``train.smoothing.method``; the configuration's ``data.n_trajectories``)."""
+
+    n_trajectories: list[int] = [100, 300, 1000, 5000]
+    noise: list[float] = [0.0, 1e-4, 1e-3]
+    smoothing: list[Literal["none", "savgol", "spline"]] = ["none", "savgol"]
+
+    @model_validator(mode="after")
+    def _values(self) -> "CurvesConfig":
+        for name, values in (("n_trajectories", self.n_trajectories), ("noise", self.noise),
+                             ("smoothing", self.smoothing)):
+            if not values:
+                raise ValueError(f"curves.{name} needs at least one value")
+            if len(set(values)) != len(values):
+                raise ValueError(f"curves.{name} gives a value twice: {values}")
+        if any(n < 1 for n in self.n_trajectories):
+            raise ValueError(f"curves.n_trajectories must be positive, got {self.n_trajectories}")
+        if any(not (s >= 0 and s != float("inf")) for s in self.noise):
+            raise ValueError(f"curves.noise must be finite and non-negative (standard deviations), got {self.noise}")
+        return self
+
+
 class ExperimentConfig(_Strict):
     """One named configuration of a system's experiment (for quad2d: ``paper``, the published implementation's
     settings, and ``paper-text``, the paper's text)."""
@@ -251,6 +277,7 @@ class ExperimentConfig(_Strict):
     closed_loop: ClosedLoopConfig | None = None
     references: list[ReferenceConfig]
     planning: PlanningConfig = PlanningConfig()
+    curves: CurvesConfig = CurvesConfig()
     paper_figures: list[PaperFigure] = []
 
 
