@@ -409,16 +409,27 @@ def _check_steps(cfg, part: str, where: str = "") -> None:
 
 #: result families a part writes (``NAME.json``, ``NAME.md``, ``NAME.png``)
 PART_FILES = {"open-loop": ["open_loop"], "closed-loop": ["closed_loop"], "all": ["open_loop", "closed_loop"],
-              "planning": ["planning"]}
+              "planning": ["planning"], "curves": ["curves"]}
 
 
 def cmd_reproduce(args) -> int:
-    """``flatres reproduce``: the paper's open-loop (Table 1) and closed-loop (Table 2) experiments."""
+    """``flatres reproduce``: the paper's open-loop (Table 1) and closed-loop (Table 2) experiments, plans, and the
+    data and noise curves of the open loop."""
     from .admission import admit_experiment
+    from .experiments.curves import CURVES_SEEDS, check_curves
+    from .experiments.executor import default_jobs
     from .experiments.reproduce import run_open_loop
     from .files import RunLock, retire_stale
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
+    if args.seeds is None:
+        args.seeds = CURVES_SEEDS if args.part == "curves" else 30
+    if args.part == "curves":
+        check_curves(plugin, cfg, args)
+    elif args.executor != "local" or args.address is not None:
+        raise UsageError(f"--executor and --address are for --part curves; --part {args.part} runs on local "
+                         "processes (--jobs)")
+    jobs = args.jobs or default_jobs()
     if args.nmpc_seeds is not None and args.nmpc_seeds > args.seeds:
         raise UsageError(f"--nmpc-seeds must be between 0 and --seeds = {args.seeds}, got {args.nmpc_seeds}")
     if args.part in ("closed-loop", "all") and cfg.closed_loop is None:
@@ -427,9 +438,9 @@ def cmd_reproduce(args) -> int:
     _check_steps(cfg, args.part)
     system = plugin.build(cfg)
     _require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
-                    "steps)", _estimate_data(system, cfg) * min(args.jobs, args.seeds), args,
+                    "steps)", _estimate_data(system, cfg) * min(jobs, args.seeds), args,
                     "use fewer --n-trajectories or --jobs")
-    _require_budget("the reference evaluations", _estimate_references(system, cfg) * min(args.jobs, args.seeds), args,
+    _require_budget("the reference evaluations", _estimate_references(system, cfg) * min(jobs, args.seeds), args,
                     "use a shorter --duration")
     out = _prepare_out(args.out)
     command = "flatres " + " ".join(shlex.quote(a) for a in (argv_for_record or sys.argv[1:]))
@@ -442,7 +453,7 @@ def cmd_reproduce(args) -> int:
             print(f"flatres: moved {len(moved)} earlier result file(s) into {moved[0].parent} "
                   "(another run's, or about to be rewritten)", file=sys.stderr)
         if args.part in ("open-loop", "all"):
-            res = run_open_loop(plugin.name, cfg, args.seeds, out, jobs=args.jobs, command=command, admitted=True,
+            res = run_open_loop(plugin.name, cfg, args.seeds, out, jobs=jobs, command=command, admitted=True,
                                 threads=args.threads)
             print((out / "open_loop.md").read_text())
             print(f"wrote {out / 'open_loop.json'}, {out / 'open_loop.md'}, {out / 'open_loop.png'}")
@@ -452,7 +463,7 @@ def cmd_reproduce(args) -> int:
             from .experiments.closed_loop import run_closed_loop
 
             nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
-            res = run_closed_loop(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=args.jobs, command=command,
+            res = run_closed_loop(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=jobs, command=command,
                                   admitted=True, threads=args.threads)
             print((out / "closed_loop.md").read_text())
             print(f"wrote {out / 'closed_loop.json'}, {out / 'closed_loop.md'}, {out / 'closed_loop.png'}")
@@ -460,10 +471,16 @@ def cmd_reproduce(args) -> int:
         if args.part == "planning":
             from .experiments.planning import run_planning
 
-            res = run_planning(plugin.name, cfg, args.seeds, out, jobs=args.jobs, command=command,
+            res = run_planning(plugin.name, cfg, args.seeds, out, jobs=jobs, command=command,
                                threads=args.threads)
             print((out / "planning.md").read_text())
             print(f"wrote {out / 'planning.json'}, {out / 'planning.md'}, {out / 'planning.png'}")
+        if args.part == "curves":
+            from .experiments.curves import nonfinite_points, reproduce_curves
+
+            res = reproduce_curves(plugin, cfg, args, out, command)
+            bad += nonfinite_points(res)
+            failures += res.failures
     if failures:
         raise AdmissionError("; ".join(failures))
     if bad:
@@ -860,19 +877,28 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("reproduce", help="reproduce the paper's experiment for a system", parents=[common])
     p.add_argument("system")
-    p.add_argument("--part", choices=["open-loop", "closed-loop", "all", "planning"], required=True,
-                   help="open-loop (Table 1), closed-loop (Table 2), both on one set of trained models, or planning "
-                        "(plans with each model executed on the true plant)")
-    p.add_argument("--seeds", type=_count(1), default=30,
-                   help="train and evaluate seeds 0 … N-1 (default: %(default)s)")
+    p.add_argument("--part", choices=["open-loop", "closed-loop", "all", "planning", "curves"], required=True,
+                   help="open-loop (Table 1), closed-loop (Table 2), both on one set of trained models, planning "
+                        "(plans with each model executed on the true plant), or curves (the learned open-loop error "
+                        "against the number of trajectories and against measurement noise; the configuration's "
+                        "curves settings)")
+    p.add_argument("--seeds", type=_count(1), default=None,
+                   help="train and evaluate seeds 0 … N-1 (default: 30; 5 for --part curves)")
     p.add_argument("--nmpc-seeds", type=_count(0), default=None,
                    help="closed loop: run the NMPC baseline on the first K seeds only (default: all)")
     _add_overrides(p)
     p.add_argument("--out", required=True, help="output folder (created; locked while the run lasts)")
-    p.add_argument("--jobs", type=_count(1), default=min(2, os.cpu_count() or 1),
-                   help="seeds run in parallel processes (default: %(default)s)")
+    p.add_argument("--jobs", type=_count(1), default=None,
+                   help="seeds run in parallel processes (default: 2, or 1 on a one-core machine); --part curves "
+                        "with --executor ray: the CPUs of a local Ray (default: this machine's)")
     p.add_argument("--threads", type=_count(1), default=None,
                    help="torch threads of each parallel job (default: 1)")
+    p.add_argument("--executor", choices=["local", "ray"], default="local",
+                   help="--part curves: where the tasks run, local processes or Ray (pip install 'flatres[ray]') "
+                        "(default: %(default)s)")
+    p.add_argument("--address", default=None,
+                   help="--part curves with --executor ray: the address of an existing Ray cluster (default: start "
+                        "a local Ray)")
     p.add_argument("--allow-infeasible", action="store_true",
                    help="run references that fail their admission (singular, branch jump, input bounds) anyway")
     p.set_defaults(fn=cmd_reproduce)
