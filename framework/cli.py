@@ -478,7 +478,7 @@ def cmd_reproduce(args) -> int:
         if args.part == "curves":
             from .experiments.curves import nonfinite_points, reproduce_curves
 
-            res = reproduce_curves(plugin, cfg, args, out, command)
+            res = reproduce_curves(plugin, cfg, args, out, command, moved)
             bad += nonfinite_points(res)
             failures += res.failures
     if failures:

@@ -95,7 +95,7 @@ def test_the_tables_and_figures_show_the_json(curves):
             assert row[lead:lead + 2] == [str(p.n_trajectories), f"{p.n_transitions} ({p.n_train} / {p.n_val})"]
             assert [c.rstrip(" ⚠") for c in row[-2:]] == [_fmt(q.error_mean) for q in pair]
             if lead:
-                assert row[:2] == [("0" if p.measurement_noise == 0 else f"{p.measurement_noise:.3g}"), p.smoothing]
+                assert row[:2] == [{0: "0", 1e-3: "1e-3"}[p.measurement_noise], p.smoothing]
     for sweep, points in (("data", res.data), ("noise", res.noise)):
         png = curves / f"curves_{sweep}.png"
         assert png.read_bytes()[:8] == PNG
@@ -115,8 +115,9 @@ def test_a_finished_run_reruns_from_its_caches(curves):
     again = _load(curves)
     assert again.tasks_run == 0 and not any(m.trained_now for m in again.models)
     assert again.data == before.data and again.noise == before.noise and again.nominal == before.nominal
-    stale = list((curves / "stale").rglob("*"))  # the earlier results were moved aside, not deleted
-    assert {"curves.json", "curves.md", "curves_data.png", "curves_noise.png"} <= {p.name for p in stale}
+    stale = [p for p in (curves / "stale").iterdir()]  # the earlier results were moved aside, into one folder
+    assert len(stale) == 1
+    assert {p.name for p in stale[0].iterdir()} == {"curves.json", "curves.md", "curves_data.png", "curves_noise.png"}
 
 
 @pytest.mark.parametrize("extra, fragment", [

@@ -205,7 +205,10 @@ def run_curves(system_name: str, config: ExperimentConfig, seeds: int, out: Path
 
 # --------------------------------------------------------------------------- table
 def _sigma(s: float) -> str:
-    return "0" if s == 0 else f"{s:.3g}"
+    """A noise level as written in the tables and figures: ``0``, ``1e-4``, ``2.5e-3``, ``0.05``."""
+    if s == 0:
+        return "0"
+    return np.format_float_scientific(s, precision=3, trim="-", exp_digits=1) if s < 0.01 else f"{s:.3g}"
 
 
 def _cell(p: CurvePoint) -> str:
@@ -344,6 +347,8 @@ def curve_figure(res: CurvesResults, sweep: Literal["data", "noise"]):
             if len(xs) > 1:
                 ax.set_xscale("log")
             ax.set_xticks(xs, [str(v) for v in xs])
+            if len(xs) > 1:  # the end points off the frame
+                ax.set_xlim(xs[0] / 1.4, xs[-1] * 1.4)
             ax.xaxis.set_minor_locator(plt.NullLocator())
             ax.set_xlabel(f"training trajectories ({d.n_steps} transitions each)")
         else:
@@ -354,6 +359,10 @@ def curve_figure(res: CurvesResults, sweep: Literal["data", "noise"]):
             elif len(positive) > 1:
                 ax.set_xscale("log")
             ax.set_xticks(xs, [_sigma(v) for v in xs])
+            if positive and 0 in xs:  # the end points off the frame
+                ax.set_xlim(-0.5 * min(positive), max(positive) * 1.6)
+            elif len(positive) > 1:
+                ax.set_xlim(min(positive) / 1.6, max(positive) * 1.6)
             ax.xaxis.set_minor_locator(plt.NullLocator())
             ax.set_xlabel(f"measurement noise σ ({d.n_trajectories} trajectories)")
         ax.set_ylabel(f"open-loop error e ({unit})" if unit else "open-loop error e")
@@ -379,16 +388,16 @@ def curves_figures(res: CurvesResults, out: Path) -> list[Path]:
 
 
 # --------------------------------------------------------------------------- the command
-def retire_curve_figures(out: Path) -> list[Path]:
+def retire_curve_figures(out: Path, dest: Path | None = None) -> list[Path]:
     """Move the figures of an earlier curves run (``curves_*.png``, which the result family ``curves`` of
-    :func:`flatres.files.retire_stale` does not cover) into a fresh ``OUT/stale/<time>/``; returns their new
-    paths."""
+    :func:`flatres.files.retire_stale` does not cover) into ``dest`` (the folder the rest of the stale results
+    went to) or a fresh ``OUT/stale/<time>/``; returns their new paths."""
     from ..files import _stale_folder
 
     figures = sorted(p for p in Path(out).glob("curves_*.png") if p.is_file())
     if not figures:
         return []
-    dest = _stale_folder(Path(out))
+    dest = Path(dest) if dest is not None else _stale_folder(Path(out))
     moved = []
     for p in figures:
         os.rename(p, dest / p.name)
@@ -432,15 +441,16 @@ def check_curves(plugin, config: ExperimentConfig, args) -> None:
                     "use a shorter --duration")
 
 
-def reproduce_curves(plugin, config: ExperimentConfig, args, out: Path, command: str) -> CurvesResults:
-    """The curves part of ``flatres reproduce`` (inside its lock, after its stale results were moved): move the
-    earlier figures aside, run :func:`run_curves` on ``--executor`` (``--jobs``, ``--address``, ``--threads``),
-    print the table and the files written."""
+def reproduce_curves(plugin, config: ExperimentConfig, args, out: Path, command: str,
+                     moved: list[Path] | None = None) -> CurvesResults:
+    """The curves part of ``flatres reproduce`` (inside its lock, after its stale results were moved, to the
+    folder of ``moved``): move the earlier figures there too, run :func:`run_curves` on ``--executor``
+    (``--jobs``, ``--address``, ``--threads``), print the table and the files written."""
     from .executor import make_executor
 
-    moved = retire_curve_figures(out)
-    if moved:
-        print(f"flatres: moved {len(moved)} earlier figure(s) into {moved[0].parent}", file=sys.stderr)
+    figures = retire_curve_figures(out, moved[0].parent if moved else None)
+    if figures:
+        print(f"flatres: moved {len(figures)} earlier figure(s) into {figures[0].parent}", file=sys.stderr)
     with make_executor(args.executor, jobs=args.jobs, address=args.address, threads=args.threads) as ex:
         res = run_curves(plugin.name, config, args.seeds, out, executor=ex, threads=args.threads, command=command,
                          admitted=True)

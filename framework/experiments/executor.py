@@ -130,7 +130,7 @@ class LocalExecutor(Executor):
         return self._pool
 
     def map(self, job, args, desc="", unit="task", progress=None) -> list:
-        from concurrent.futures import FIRST_EXCEPTION, wait
+        from concurrent.futures import FIRST_COMPLETED, wait
 
         args = list(args)
         bar = Progress(len(args), desc, unit, Progress.mode_of(progress))
@@ -145,7 +145,8 @@ class LocalExecutor(Executor):
             index = {pool.submit(job, a): i for i, a in enumerate(args)}
             pending = set(index)
             while pending:
-                done, pending = wait(pending, return_when=FIRST_EXCEPTION)
+                # each task as it finishes (the progress bar moves), the first failure raised when it happens
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for f in done:
                     if f.exception() is not None:
                         for p in pending:
