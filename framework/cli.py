@@ -732,7 +732,8 @@ def _write_track(system, cfg, fm, result, label, out: Path, command: str) -> Non
     run, backend = run_flat(system, fm.residual, true_residual_or_none(plugin, cfg), ref, cfg.closed_loop,
                             np.asarray(xp0).ravel(), 0, plant=real_plant(plugin, cfg, "--track"))
     name = f"flat-{label}"
-    cell = (run.error, run.path.tolist(), run.times_ns.tolist(), run.saturations, None, backend, run.nonfinite_events)
+    cell = (run.error, run.path.tolist(), run.times_ns.tolist(), run.saturations, None, backend, run.nonfinite_events,
+            getattr(run, "build_info", None))
     K = int(round(ref.duration / cfg.closed_loop.dt))
     res = ClosedLoopResults(system=system.name, config=cfg, seeds=[0], nmpc_seeds=[],
                             flat_output=list(system.substate_names[0]),

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+#: RK4 sub-steps of the true plant per step: a whole number >= 1, or "auto" (from the plant's stiffness)
+Substeps = Annotated[int, Field(ge=1)] | Literal["auto"]
 
 
 class _Strict(BaseModel):
@@ -25,6 +28,12 @@ class DataConfig(_Strict):
     u_low: list[float]
     u_high: list[float]
     measurement_noise: float = Field(0.0, ge=0)
+    #: RK4 steps of the true plant per sampling step: "auto" chooses them from its local stiffness
+    #: (:func:`flatres.integration.choose_substeps`; 1 for a non-stiff plant), a number is checked
+    plant_substeps: Substeps = "auto"
+    #: "box": u ~ U[u_low, u_high]; "hold": u = u_hold(x_k) + U[u_low, u_high] around the nominal input that holds
+    #: the state still (:func:`flatres.simulate.holding_input`; an arm's gravity compensation)
+    inputs: Literal["box", "hold"] = "box"
 
     @property
     def n_steps(self) -> int:
@@ -95,11 +104,18 @@ class TrainConfig(_Strict):
     epochs: int = Field(20, gt=0)
     val_fraction: float = Field(0.2, ge=0, lt=1)
     targets: Literal["euler", "rk4"] = "euler"
+    #: the state a step's target is paired with: "start" (x_k, the paper's) or "midpoint" ((x_k + x_{k+1})/2,
+    #: which removes the O(dt) bias of a finite difference: :func:`flatres.train.residual_targets`)
+    targets_at: Literal["start", "midpoint"] = "start"
     dtype: Literal["float32", "float64"] = "float32"
     normalise: bool = True
     loss: Literal["normalised", "raw"] = "normalised"
     #: angle inputs (``PureFeedbackSystem.periodic``) enter learned blocks as (cos, sin) features
     periodic_features: bool = True
+    #: model acceptance (:mod:`flatres.acceptance`): held-out trajectories (None: a tenth of the data's, at
+    #: least 20) and the largest accepted ratio of the learned to the nominal one-step error on them
+    held_out_trajectories: int | None = Field(None, gt=0)
+    accept_ratio: float = Field(1.0, gt=0)
     #: smoothing before differentiating (recorded, noisy data); ``"savgol"`` alone stands for ``{method: savgol}``
     smoothing: SmoothingConfig = SmoothingConfig()
 
@@ -119,17 +135,42 @@ class TrainConfig(_Strict):
 class OpenLoopConfig(_Strict):
     """Open-loop evaluation (Section 6.1): RK4 step ``dt`` of the rollout on the true dynamics;
     ``true_tolerance``: largest error (flat-output units) accepted for the true residual's map,
-    whose open loop is exact up to the integration error (Theorem 3); above it the run fails."""
+    whose open loop is exact up to the integration error (Theorem 3); above it the run fails.
+
+    ``horizon``: over how long the error ``e`` is averaged: ``"reference"`` (the reference's duration,
+    the paper's protocol) or ``"growth"`` for a plant without open-loop stability — the first time at
+    which the true plant's linearisation along the reference amplifies an initial deviation by
+    ``growth_limit`` (:func:`flatres.experiments.open_loop.growth_horizon`), at most the duration;
+    ``horizons``: further horizons (s) at which the error is reported beside it."""
 
     dt: float = Field(0.01, gt=0)
     true_tolerance: float = Field(1e-6, gt=0)
+    plant_substeps: Substeps = "auto"
+    horizon: Literal["reference", "growth"] = "reference"
+    growth_limit: float = Field(2.0, gt=1)
+    horizons: list[float] = []
+
+    @field_validator("horizons")
+    @classmethod
+    def _horizons(cls, v: list[float]) -> list[float]:
+        if any(not h > 0 for h in v):
+            raise ValueError(f"horizons must be positive times in s, got {v}")
+        return sorted(set(v))
 
 
 class NMPCConfig(_Strict):
     """NMPC baseline (Section 6): ``horizon`` steps of ``dt`` s (each ``substeps`` RK4 steps), weights
     ``track`` on the sub-states ``x_1, x_2, …`` (one weight per tracked sub-state), ``R`` on the raw
     plant input, ``terminal`` on the flat output at the end of the horizon; IPOPT ``tol``, ``max_iter``
-    and initial barrier parameter ``mu_init`` (small, for warm starts)."""
+    and initial barrier parameter ``mu_init`` (small, for warm starts).
+
+    How the solver is built (:class:`flatres.control.nmpc.NMPC`): ``hessian`` — IPOPT's ``"exact"`` Hessian of
+    the Lagrangian (second derivatives through the model and the residual's twin), the ``"gauss-newton"``
+    one of the least-squares cost (first derivatives only), or ``"limited-memory"`` (L-BFGS); ``jit`` — compile
+    the stage Function and its derivatives to C (``"on"``), interpret them (``"off"``), or ``"auto"``: compile
+    when the expressions to compile are at most ``jit_max_size`` SX instructions, with ``-O0`` above
+    :data:`flatres.control.nmpc.JIT_FULL_OPT_MAX` of them, so that the C build stays bounded;
+    ``jit_opt_level``: the C compiler's ``-O`` level (``"on"``, and ``"auto"`` for small expressions)."""
 
     horizon: int = Field(20, gt=0)
     dt: float = Field(0.01, gt=0)
@@ -141,6 +182,10 @@ class NMPCConfig(_Strict):
     tol: float = Field(1e-6, gt=0)
     mu_init: float = Field(1e-6, gt=0)
     state_bounds: dict[str, tuple[float, float]] = {}
+    hessian: Literal["exact", "gauss-newton", "limited-memory"] = "exact"
+    jit: Literal["on", "off", "auto"] = "auto"
+    jit_opt_level: int = Field(1, ge=0, le=3)
+    jit_max_size: int = Field(1_000_000, gt=0)
 
     @field_validator("track")
     @classmethod
@@ -177,6 +222,8 @@ class ClosedLoopConfig(_Strict):
     backend: Literal["c", "buffer"] = "c"
     #: a non-finite measurement, reference or input: stop the run ("raise") or hold the last finite input
     on_nonfinite: Literal["raise", "hold"] = "raise"
+    #: RK4 steps of the true plant per control period ("auto": from its stiffness along the references)
+    plant_substeps: Substeps = "auto"
     sensor_faults: list[SensorFault] = []
 
     @model_validator(mode="after")
