@@ -93,23 +93,28 @@ def main(argv=None) -> int:
             label = c.backend_used
         c.reset(jets[0])
         results[f"flat-learned [{label}]"] = replay(c, jets)
-    nmpc = NMPC(system, res, cl.nmpc)
-    N = cl.nmpc.horizon
-    t = np.arange(K)[:, None] * cl.dt + np.arange(N + 1)[None, :] * cl.nmpc.dt
-    windows = nmpc.reference_windows(ref, t, start=x0)
-    nmpc.reset(x0, u0)
-    results[f"nmpc [{nmpc.backend}]"] = replay(nmpc, windows)
+    from flatres.experiments.closed_loop import with_strong_nmpc
 
+    strong = with_strong_nmpc(system, cfg, [ref]).closed_loop.nmpc_strong
+    failures = {}
+    for label, ncfg in (("nmpc-paper", cl.nmpc), ("nmpc (strong)", strong)):
+        nmpc = NMPC(system, res, ncfg)
+        N = ncfg.horizon
+        t = np.arange(K)[:, None] * cl.dt + np.arange(N + 1)[None, :] * ncfg.dt
+        windows = nmpc.reference_windows(ref, t, start=x0)
+        nmpc.reset(x0, u0, windows[0])
+        results[f"{label} [{N} steps of {ncfg.dt:g} s; {nmpc.backend}]"] = replay(nmpc, windows)
+        failures[label] = nmpc.failures
     base = next(iter(results))
     base_med = np.median(results[base])
     print(f"{args.system} ({cfg.name}), reference {ref.name}, {K} updates on the same state sequence")
-    print(f"{'controller':70s} {'median':>10s} {'p95':>10s} {'ratio':>9s}")
+    print(f"{'controller':100s} {'median':>10s} {'p95':>10s} {'ratio':>9s}")
     table = {}
     for name, ts in results.items():
         st = TimingStats.of(ts)
         table[name] = st.model_dump() | {"ratio_to_flat_c": float(np.median(ts) / base_med)}
-        print(f"{name:70s} {st.median * 1e6:8.2f}µs {st.p95 * 1e6:8.2f}µs {np.median(ts) / base_med:9.1f}")
-    print(f"NMPC solver failures: {nmpc.failures}")
+        print(f"{name:100s} {st.median * 1e6:8.2f}µs {st.p95 * 1e6:8.2f}µs {np.median(ts) / base_med:9.1f}")
+    print("NMPC solver failures: " + ", ".join(f"{k} {v}" for k, v in failures.items()))
     if args.json:
         Path(args.json).write_text(json.dumps({"system": args.system, "config": cfg.name, "updates": K,
                                                "controllers": table}, indent=2))
