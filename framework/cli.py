@@ -397,7 +397,7 @@ def _check_steps(cfg, part: str, where: str = "") -> None:
     """Refuse a reference whose duration is not a whole number of the open loop's (and, for the closed-loop part,
     the control period's) steps; ``where`` starts the message (a sweep names its setting)."""
     steps = {"open_loop.dt": cfg.open_loop.dt}
-    if part in ("closed-loop", "all"):
+    if part in ("closed-loop", "all", "baselines"):
         steps["closed_loop.dt"] = cfg.closed_loop.dt
     for rc in cfg.references:
         T = rc.duration if rc.duration is not None else rc.period
@@ -409,7 +409,7 @@ def _check_steps(cfg, part: str, where: str = "") -> None:
 
 #: result families a part writes (``NAME.json``, ``NAME.md``, ``NAME.png``)
 PART_FILES = {"open-loop": ["open_loop"], "closed-loop": ["closed_loop"], "all": ["open_loop", "closed_loop"],
-              "planning": ["planning"], "curves": ["curves"]}
+              "planning": ["planning"], "curves": ["curves"], "baselines": ["baselines"]}
 
 
 def cmd_reproduce(args) -> int:
@@ -432,7 +432,7 @@ def cmd_reproduce(args) -> int:
     jobs = args.jobs or default_jobs()
     if args.nmpc_seeds is not None and args.nmpc_seeds > args.seeds:
         raise UsageError(f"--nmpc-seeds must be between 0 and --seeds = {args.seeds}, got {args.nmpc_seeds}")
-    if args.part in ("closed-loop", "all") and cfg.closed_loop is None:
+    if args.part in ("closed-loop", "all", "baselines") and cfg.closed_loop is None:
         raise UsageError(f"configuration {cfg.name} of {plugin.name} has no closed_loop settings; "
                          "use --part open-loop")
     _check_steps(cfg, args.part)
@@ -468,6 +468,14 @@ def cmd_reproduce(args) -> int:
             print((out / "closed_loop.md").read_text())
             print(f"wrote {out / 'closed_loop.json'}, {out / 'closed_loop.md'}, {out / 'closed_loop.png'}")
             bad += [f"closed loop {r.reference}/{r.controller}" for r in res.rows if not np.isfinite(r.error_mean)]
+        if args.part == "baselines":
+            from .experiments.baselines import run_baselines
+
+            nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
+            run_baselines(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=jobs, command=command,
+                          threads=args.threads)
+            print((out / "baselines.md").read_text())
+            print(f"wrote {out / 'baselines.json'}, {out / 'baselines.md'}, {out / 'baselines.png'}")
         if args.part == "planning":
             from .experiments.planning import run_planning
 
@@ -878,11 +886,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("reproduce", help="reproduce the paper's experiment for a system", parents=[common])
     p.add_argument("system")
-    p.add_argument("--part", choices=["open-loop", "closed-loop", "all", "planning", "curves"], required=True,
+    p.add_argument("--part", choices=["open-loop", "closed-loop", "all", "planning", "curves", "baselines"],
+                   required=True,
                    help="open-loop (Table 1), closed-loop (Table 2), both on one set of trained models, planning "
-                        "(plans with each model executed on the true plant), or curves (the learned open-loop error "
+                        "(plans with each model executed on the true plant), curves (the learned open-loop error "
                         "against the number of trajectories and against measurement noise; the configuration's "
-                        "curves settings)")
+                        "curves settings), or baselines (the lower-triangular model against a structure-agnostic "
+                        "one: one-step, open- and closed-loop errors, time per update, planning)")
     p.add_argument("--seeds", type=_count(1), default=None,
                    help="train and evaluate seeds 0 … N-1 (default: 30; 5 for --part curves)")
     p.add_argument("--nmpc-seeds", type=_count(0), default=None,

@@ -505,3 +505,107 @@ def plan_figure(system, flat_map, result, path: Path, command: str = "") -> None
                  f"largest bound violation on the fine grid {result.max_relative_violation:.2g} (relative)",
                  fontsize=10)
     _save(fig, path, command)
+
+
+# --------------------------------------------------------------------------- baselines
+def baselines_markdown(res) -> str:
+    """What the lower-triangular restriction costs and what flatness buys: one table per quantity."""
+    units = {u for u in res.flat_output_units if u}
+    unit = f" ({', '.join(sorted(units))})" if units else ""
+    lt = res.true_lower_triangular
+    lines = [
+        f"# Baselines: lower-triangular against structure-agnostic, {res.system}, configuration `{res.config.name}`",
+        "",
+        f"Command: `{res.command}`" if res.command else "",
+        "",
+        "The true residual is "
+        + ("lower-triangular (Definition 1)" if lt else "not lower-triangular" if lt is not None else "unknown")
+        + (": the learned lower-triangular model can represent it." if lt else
+           ": no lower-triangular model can represent it exactly; its flat map still exists, the true model's does not."
+           if lt is not None else "."),
+        f"Both learned models: the same data, network ({res.config.train.hidden}, {res.config.train.activation}) and "
+        f"budget ({res.config.train.epochs} epochs); mean ± std over seeds 0…{res.seeds[-1]}"
+        + (f", NMPCs over seeds 0…{res.nmpc_seeds[-1]}" if res.nmpc_seeds else ", no NMPC") + ".",
+        "",
+    ]
+
+    def fmt(r, time=False):
+        if r.mean is None:
+            return "—"
+        f = _us if time else _fmt
+        return f(r.mean) + (f" ± {f(r.std)}" if r.std else "")
+
+    by_q: dict[str, list] = {}
+    for r in res.rows:
+        by_q.setdefault(r.quantity, []).append(r)
+    if "one-step error" in by_q:
+        lines += ["## One-step model error on held-out data", "",
+                  "| model | error (normalised) |", "|---|---|"]
+        lines += [f"| {r.model} | {fmt(r)} |" for r in by_q["one-step error"]]
+        lines += ["", by_q["one-step error"][0].note + ".", ""]
+    refs = list(dict.fromkeys(r.reference for r in res.rows if r.quantity == "open-loop error"))
+    if refs:
+        lines += ["## Open loop: the lower-triangular model's flat feed-forward", "",
+                  "| reference | on the true plant: error" + unit + " | prediction error" + unit + ": "
+                  + " | ".join(r.model for r in by_q["prediction error"] if r.reference == refs[0]) + " |",
+                  "|---|---|" + "---|" * len([r for r in by_q["prediction error"] if r.reference == refs[0]])]
+        for ref in refs:
+            ol = next(r for r in by_q["open-loop error"] if r.reference == ref)
+            preds = [r for r in by_q["prediction error"] if r.reference == ref]
+            lines.append(f"| {ref} | {fmt(ol)} | " + " | ".join(fmt(p) for p in preds) + " |")
+        lines += ["", "Prediction error: the mean distance between a model's rollout of that feed-forward and the "
+                      "true plant's, from the same start (the agnostic model cannot produce a feed-forward itself).",
+                  ""]
+    if "closed-loop error" in by_q:
+        lines += ["## Closed loop on the true plant", "",
+                  "| reference | controller | model | error" + unit + " | time per update |", "|---|---|---|---|---|"]
+        times = {(r.reference, r.controller, r.model): r for r in by_q.get("time per update", [])}
+        for r in by_q["closed-loop error"]:
+            t = times.get((r.reference, r.controller, r.model))
+            lines.append(f"| {r.reference} | {r.controller} | {r.model} | {fmt(r)} | "
+                         f"{fmt(t, time=True) if t else '—'} |")
+        lines.append("")
+    if "plan time" in by_q:
+        p = by_q["plan time"][0]
+        lines += ["## Planning", "", f"A flat-space plan through the lower-triangular model: {fmt(p, time=True)} per "
+                  "plan; the agnostic model has no flat map, so planning with it would mean an optimisation over its "
+                  "dynamics (an NMPC-like problem over the whole manoeuvre).", ""]
+    lines += _not_comparable(res)[1:]
+    lines += ["", "Figure: `baselines.png`, made by the command above.", ""]
+    return "\n".join(lines)
+
+
+def baselines_figure(res, path: Path) -> None:
+    """Closed-loop error and time per update of every controller and model, and the one-step errors."""
+    rows = [r for r in res.rows if r.quantity == "closed-loop error"]
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.6))
+    colours = {"nominal": "tab:red", "lower-triangular": "tab:blue", "agnostic": "tab:brown", "true": "tab:green"}
+    ax = axes[0]
+    one = [r for r in res.rows if r.quantity == "one-step error"]
+    ax.bar([r.model for r in one], [r.mean or np.nan for r in one], yerr=[r.std or 0 for r in one],
+           color=[colours.get(r.model, "tab:gray") for r in one])
+    ax.set_yscale("log")
+    ax.set_title("one-step error on held-out data (normalised)", fontsize=10)
+    ax.grid(alpha=0.3, which="both", axis="y")
+    refs = list(dict.fromkeys(r.reference for r in rows))
+    labels = list(dict.fromkeys(f"{r.controller}\n{r.model}" for r in rows))
+    x = np.arange(len(labels))
+    w = 0.8 / max(1, len(refs))
+    for ax, q, title in ((axes[1], "closed-loop error", "closed-loop tracking error"),
+                         (axes[2], "time per update", "time per control update (s)")):
+        for i, ref in enumerate(refs):
+            vals = []
+            for lab in labels:
+                ctrl, model = lab.split("\n")
+                hit = [r for r in res.rows if r.quantity == q and r.reference == ref and r.controller == ctrl
+                       and r.model == model]
+                vals.append(hit[0].mean if hit and hit[0].mean is not None else np.nan)
+            ax.bar(x + (i - (len(refs) - 1) / 2) * w, vals, w, label=ref,
+                   color=[colours.get(lab.split("\n")[1], "tab:gray") for lab in labels], alpha=1.0 - 0.35 * i,
+                   edgecolor="k")
+        ax.set_xticks(x, labels, fontsize=7)
+        ax.set_yscale("log")
+        ax.set_title(title + (" (bars per reference: " + ", ".join(refs) + ")" if len(refs) > 1 else ""), fontsize=9)
+        ax.grid(alpha=0.3, which="both", axis="y")
+    fig.suptitle(f"Lower-triangular vs structure-agnostic models, {res.system} ({res.config.name})", fontsize=11)
+    _save(fig, path, res.command)
