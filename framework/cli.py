@@ -9,6 +9,8 @@ what a run would allocate); errors are one line, ``flatres: error: …``, with t
 from __future__ import annotations
 
 import argparse
+import contextlib
+import importlib.util
 import json
 import math
 import os
@@ -426,9 +428,10 @@ def cmd_reproduce(args) -> int:
         args.seeds = CURVES_SEEDS if args.part == "curves" else 30
     if args.part == "curves":
         check_curves(plugin, cfg, args)
-    elif args.executor != "local" or args.address is not None:
-        raise UsageError(f"--executor and --address are for --part curves; --part {args.part} runs on local "
-                         "processes (--jobs)")
+    elif args.address is not None and args.executor != "ray":
+        raise UsageError("--address is the address of a Ray cluster: give it with --executor ray")
+    elif args.executor == "ray" and importlib.util.find_spec("ray") is None:
+        raise UsageError("--executor ray needs Ray: pip install 'flatres[ray]'")
     jobs = args.jobs or default_jobs()
     if args.nmpc_seeds is not None and args.nmpc_seeds > args.seeds:
         raise UsageError(f"--nmpc-seeds must be between 0 and --seeds = {args.seeds}, got {args.nmpc_seeds}")
@@ -452,37 +455,42 @@ def cmd_reproduce(args) -> int:
         if moved:
             print(f"flatres: moved {len(moved)} earlier result file(s) into {moved[0].parent} "
                   "(another run's, or about to be rewritten)", file=sys.stderr)
-        if args.part in ("open-loop", "all"):
-            res = run_open_loop(plugin.name, cfg, args.seeds, out, jobs=jobs, command=command, admitted=True,
-                                threads=args.threads)
-            print((out / "open_loop.md").read_text())
-            print(f"wrote {out / 'open_loop.json'}, {out / 'open_loop.md'}, {out / 'open_loop.png'}")
-            bad += [f"open loop {r.reference}/{r.model}" for r in res.rows if not np.isfinite(r.error_mean)]
-            failures += res.failures
-        if args.part in ("closed-loop", "all"):
-            from .experiments.closed_loop import run_closed_loop
+        from .experiments.executor import make_executor
 
-            nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
-            res = run_closed_loop(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=jobs, command=command,
-                                  admitted=True, threads=args.threads)
-            print((out / "closed_loop.md").read_text())
-            print(f"wrote {out / 'closed_loop.json'}, {out / 'closed_loop.md'}, {out / 'closed_loop.png'}")
-            bad += [f"closed loop {r.reference}/{r.controller}" for r in res.rows if not np.isfinite(r.error_mean)]
-        if args.part == "baselines":
-            from .experiments.baselines import run_baselines
+        ex_ctx = make_executor(args.executor, jobs=jobs, address=args.address, threads=args.threads) \
+            if args.part != "curves" else contextlib.nullcontext(None)
+        with ex_ctx as ex:
+            if args.part in ("open-loop", "all"):
+                res = run_open_loop(plugin.name, cfg, args.seeds, out, jobs=jobs, command=command, admitted=True,
+                                    threads=args.threads, executor=ex)
+                print((out / "open_loop.md").read_text())
+                print(f"wrote {out / 'open_loop.json'}, {out / 'open_loop.md'}, {out / 'open_loop.png'}")
+                bad += [f"open loop {r.reference}/{r.model}" for r in res.rows if not np.isfinite(r.error_mean)]
+                failures += res.failures
+            if args.part in ("closed-loop", "all"):
+                from .experiments.closed_loop import run_closed_loop
 
-            nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
-            run_baselines(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=jobs, command=command,
-                          threads=args.threads)
-            print((out / "baselines.md").read_text())
-            print(f"wrote {out / 'baselines.json'}, {out / 'baselines.md'}, {out / 'baselines.png'}")
-        if args.part == "planning":
-            from .experiments.planning import run_planning
+                nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
+                res = run_closed_loop(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=jobs, command=command,
+                                      admitted=True, threads=args.threads, executor=ex)
+                print((out / "closed_loop.md").read_text())
+                print(f"wrote {out / 'closed_loop.json'}, {out / 'closed_loop.md'}, {out / 'closed_loop.png'}")
+                bad += [f"closed loop {r.reference}/{r.controller}" for r in res.rows if not np.isfinite(r.error_mean)]
+            if args.part == "baselines":
+                from .experiments.baselines import run_baselines
 
-            res = run_planning(plugin.name, cfg, args.seeds, out, jobs=jobs, command=command,
-                               threads=args.threads)
-            print((out / "planning.md").read_text())
-            print(f"wrote {out / 'planning.json'}, {out / 'planning.md'}, {out / 'planning.png'}")
+                nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
+                run_baselines(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=jobs, command=command,
+                              threads=args.threads, executor=ex)
+                print((out / "baselines.md").read_text())
+                print(f"wrote {out / 'baselines.json'}, {out / 'baselines.md'}, {out / 'baselines.png'}")
+            if args.part == "planning":
+                from .experiments.planning import run_planning
+
+                res = run_planning(plugin.name, cfg, args.seeds, out, jobs=jobs, command=command,
+                                   threads=args.threads, executor=ex)
+                print((out / "planning.md").read_text())
+                print(f"wrote {out / 'planning.json'}, {out / 'planning.md'}, {out / 'planning.png'}")
         if args.part == "curves":
             from .experiments.curves import nonfinite_points, reproduce_curves
 

@@ -160,7 +160,7 @@ def _stat(vals) -> tuple[float | None, float | None]:
 
 def run_baselines(system_name: str, config: ExperimentConfig, seeds: int, nmpc_seeds: int, out: Path,
                   jobs: int = 1, command: str = "", progress: bool | None = None,
-                  threads: int | None = None) -> BaselineResults:
+                  threads: int | None = None, executor=None) -> BaselineResults:
     """The baselines experiment (module docstring) over seeds ``0 … seeds−1`` (NMPCs on the first ``nmpc_seeds``)."""
     from .closed_loop import with_strong_nmpc
     from .executor import job_threads
@@ -177,7 +177,7 @@ def run_baselines(system_name: str, config: ExperimentConfig, seeds: int, nmpc_s
     args = [(system_name, config.model_dump_json(), s, s < nmpc_seeds, str(out / "models"), job_threads(threads))
             for s in range(seeds)]
     results = run_seed_jobs(_seed_job, args, max(1, min(jobs, seeds)), f"{system_name} {config.name}: baselines",
-                            progress)
+                            progress, executor=executor)
     rows: list[BaselineRow] = []
     outs = [r[1] for r in results]
     models = [k for k in MODELS if k in outs[0]["one-step"]]

@@ -341,7 +341,7 @@ def _row(ref: str, name: str, cells: list, backend: str, ood: list | None = None
 
 def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc_seeds: int, out: Path,
                     jobs: int = 1, command: str = "", progress: bool | None = None, allow_infeasible: bool = False,
-                    admitted: bool = False, threads: int | None = None) -> ClosedLoopResults:
+                    admitted: bool = False, threads: int | None = None, executor=None) -> ClosedLoopResults:
     """Closed-loop experiment over seeds ``0 … seeds−1`` (NMPC on the first ``nmpc_seeds``); writes
     ``closed_loop.json``, ``closed_loop.md`` and ``closed_loop.png`` into ``out``.  The model and the
     references are admitted first (:func:`flatres.admission.admit_experiment`) unless ``admitted``."""
@@ -364,7 +364,8 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
     threads = job_threads(threads)  # torch threads per job (--threads; default 1)
     args = [(system_name, config.model_dump_json(), s, s < nmpc_seeds, str(models_dir), threads)
             for s in range(seeds)]
-    results = run_seed_jobs(_seed_job, args, jobs, f"{system_name} {config.name}: closed loop", progress)
+    results = run_seed_jobs(_seed_job, args, jobs, f"{system_name} {config.name}: closed loop", progress,
+                            executor=executor)
     rows, true_rows, paths = [], [], {}
     for ref in refs:
         backend = results[0][1][ref.name]["backend"]

@@ -188,7 +188,8 @@ def _timing(ts: list[float]) -> dict[str, float]:
 
 
 def run_planning(system_name: str, config: ExperimentConfig, seeds: int, out: Path, jobs: int = 1,
-                 command: str = "", progress: bool | None = None, threads: int | None = None) -> PlanningResults:
+                 command: str = "", progress: bool | None = None, threads: int | None = None,
+                 executor=None) -> PlanningResults:
     """The planning experiment (module docstring) over seeds ``0 … seeds−1``; writes ``planning.json``,
     ``planning.md`` and ``planning.png`` into ``out``.  Each job uses ``threads`` torch threads (default 1)."""
     from .executor import job_threads
@@ -218,7 +219,8 @@ def run_planning(system_name: str, config: ExperimentConfig, seeds: int, out: Pa
     jobs = max(1, min(jobs, seeds))
     threads = job_threads(threads)
     args = [(system_name, config.model_dump_json(), s, str(models_dir), threads) for s in range(seeds)]
-    results = run_seed_jobs(_seed_job, args, jobs, f"{system_name} {config.name}: planning", progress)
+    results = run_seed_jobs(_seed_job, args, jobs, f"{system_name} {config.name}: planning", progress,
+                            executor=executor)
     learned_runs, learned_times, n_ref = [], [], 0
     for seed, runs, times, refused, plans in results:
         learned_runs += [_unpack(r) for r in runs]

@@ -254,7 +254,8 @@ def run_seed_jobs(job, args: list, jobs: int, desc: str, progress: bool | None,
 
 def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: Path, jobs: int = 1,
                   command: str = "", progress: bool | None = None, allow_infeasible: bool = False,
-                  admitted: bool = False, threads: int | None = None) -> OpenLoopResults:
+                  admitted: bool = False, threads: int | None = None, executor: Executor | None = None
+                  ) -> OpenLoopResults:
     """Run the open-loop experiment over seeds ``0 … seeds−1`` and write the results into ``out``.
 
     ``jobs`` seeds run at once in spawned processes, each with ``threads`` torch threads (default
@@ -307,7 +308,8 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
     jobs = max(1, min(jobs, seeds))
     threads = job_threads(threads)
     args = [(system_name, config.model_dump_json(), s, str(models_dir), threads) for s in range(seeds)]
-    results = run_seed_jobs(_seed_job, args, jobs, f"{system_name} {config.name}: train + open loop", progress)
+    results = run_seed_jobs(_seed_job, args, jobs, f"{system_name} {config.name}: train + open loop", progress,
+                            executor=executor)
     for ref in refs:
         e, at = scored(ref, [r[1][ref.name] for r in results], [r[3][ref.name] for r in results])
         e = np.array(e)
