@@ -101,6 +101,11 @@ def test_defaults_are_derived_from_the_robot_and_shown(plugin, four_link):
     # controllers in time units: the discrete poles follow the control period
     assert np.allclose(cfg.closed_loop.controller_poles, [0.15, 0.2])
     assert cfg.closed_loop.nmpc.horizon == 20 and cfg.closed_loop.nmpc.hessian == "gauss-newton"
+    import flatres_manipulator as mp
+
+    hold = mp.joint_ranges(cfg).hold_max  # the NMPC's input weight follows the robot's holding torque
+    assert 20 < hold < 40 and cfg.closed_loop.nmpc.R == pytest.approx((0.02 / hold) ** 2)
+    assert plugin.config().closed_loop.nmpc.R == pytest.approx(1e-6, rel=0.05)  # the shipped arm's, as tuned
     faster = small(cfg, **{"closed_loop.dt": 0.005, "closed_loop.nmpc.dt": 0.005})
     rates = _numbers(cfg.params["controller_rates"])
     assert np.allclose(faster.closed_loop.controller_poles, np.exp(-np.array(rates) * 0.005))
@@ -122,6 +127,8 @@ def test_a_parameter_the_user_sets_overrides_the_derived_default(plugin, four_li
     assert user.closed_loop.nmpc.horizon == 7 and user.params["derived_nmpc_horizon"] == "set"
     again = user.model_validate({**user.model_dump(), "params": {**user.params, "coulomb_eps": 0.25}})
     assert again.closed_loop.nmpc.horizon == 7 and again.data.u_high == [1.0] * 4
+    quiet = small(cfg, **{"closed_loop.meas_noise_std": [], "closed_loop.input_noise_std": []})
+    assert quiet.closed_loop.meas_noise_std == [] and quiet.closed_loop.input_noise_std == []  # no noise, kept
     # untouched generated fields follow a new URDF (m = 2 there)
     other = with_urdf(plugin, two_link_urdf, tool="")
     assert len(other.data.x0_low) == 4 and len(other.closed_loop.input_noise_std) == 2

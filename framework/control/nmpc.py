@@ -171,7 +171,8 @@ class NMPC:
         if not exact:
             dyn = ca.Function("nmpc_dyn", [xk, uk, theta], [xn])
             if jit_opts:  # the step and its Jacobian as one C library, cached on disk by content
-                dyn = _compiled_with_jacobian(dyn, self._jit_level)
+                dyn, cached = _compiled_with_jacobian(dyn, self._jit_level)
+                jit_reason += " (C library from the disk cache)" if cached else ""
         res_fn = None if exact else ca.Function("stage_r", [xk, uk, rk], [r_stage])
         S = nx + nu
         w = ca.MX.sym("w", N * S + nx)
@@ -359,11 +360,12 @@ class NMPC:
         return np.clip(u0, *self.system.plant_input_bounds)
 
 
-def _compiled_with_jacobian(f: ca.Function, level: int) -> ca.Function:
+def _compiled_with_jacobian(f: ca.Function, level: int) -> tuple[ca.Function, bool]:
     """``f`` and its Jacobian ``jac_<name>`` generated into one C file, compiled with ``-O{level}`` and loaded as
     an external Function whose derivative is that Jacobian (CasADi finds ``jac_<name>`` in the library); the
     shared object is cached under :func:`flatres.control.fast.cache_dir` by the hash of both Functions, the
-    flags and the CasADi version, so a second build of the same architecture compiles nothing."""
+    flags and the CasADi version, so a second build of the same architecture compiles nothing.  Returns the
+    Function and whether the library came from the cache."""
     import subprocess
     import tempfile
     from pathlib import Path
@@ -376,7 +378,8 @@ def _compiled_with_jacobian(f: ca.Function, level: int) -> ca.Function:
                          ).hexdigest()[:20]
     d = cache_dir() / "nmpc"
     so = d / f"{f.name()}_{key}.so"
-    if not so.is_file():
+    cached = so.is_file()
+    if not cached:
         d.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=d) as tmp:
             cname = f"{f.name()}_{key}.c"
@@ -390,7 +393,7 @@ def _compiled_with_jacobian(f: ca.Function, level: int) -> ca.Function:
             if proc.returncode != 0:
                 raise RuntimeError(f"NMPC: the C build of {f.name()} failed: {proc.stderr.strip()[:300]}")
             os.replace(tmp_so, so)
-    return ca.external(f.name(), str(so))
+    return ca.external(f.name(), str(so)), cached
 
 
 def _has_compiler() -> bool:

@@ -108,6 +108,9 @@ DEFAULT_PARAMS: dict[str, float | str] = {
     "controller_rates": "189.71199848858813, 160.94379124341003",  # flat controller: poles exp(−rate·dt)
     "observer_rates": "10.536051565782628, 7.257069283483537",  # Luenberger observer: poles exp(−rate·dt)
     "nmpc_horizon_s": 0.2,  # NMPC prediction horizon, s (steps = horizon / closed_loop.nmpc.dt)
+    # NMPC input weight R = (this / τ_hold)², τ_hold the largest holding torque of any joint over the position box:
+    # holding the heaviest load costs as much as a tracking error of this many rad (m), on any robot
+    "nmpc_input_cost": 0.02,
 }
 
 #: parameters written by the configuration itself (outputs, :class:`ManipulatorConfig`): the derived friction and,
@@ -120,7 +123,7 @@ GENERATED = {("data", "x0_low"): "derived_x0_low", ("data", "x0_high"): "derived
              ("closed_loop", "input_noise_std"): "derived_input_noise_std",
              ("closed_loop", "controller_poles"): "derived_controller_poles",
              ("closed_loop", "observer_poles"): "derived_observer_poles",
-             ("nmpc", "horizon"): "derived_nmpc_horizon"}
+             ("nmpc", "horizon"): "derived_nmpc_horizon", ("nmpc", "R"): "derived_nmpc_R"}
 
 
 def _params(config: ExperimentConfig | dict) -> dict[str, Any]:
@@ -191,6 +194,7 @@ class JointRanges:
     coulomb: np.ndarray
     eps: np.ndarray
     du: np.ndarray
+    hold_max: float = 0.0
 
 
 def joint_ranges(config: ExperimentConfig | dict) -> JointRanges:
@@ -272,8 +276,9 @@ def _joint_ranges(items: tuple, mtime: float) -> JointRanges:
                          f"{Fv.tolist()}, friction_coulomb {Fc.tolist()}, coulomb_eps {eps.tolist()}")
     margin = acc + Fc + Fv * dq
     du = margin + np.abs(gt - gn).max(0)
+    hold_max = float(np.max(np.maximum(np.abs(tmin), np.abs(tmax))))
     return JointRanges(c, w, dq, np.maximum(tmin - margin, -effort), np.minimum(tmax + margin, effort), effort,
-                       Fv, Fc, eps, du)
+                       Fv, Fc, eps, du, hold_max)
 
 
 def _fmt_list(v) -> str:
@@ -348,13 +353,18 @@ class ManipulatorConfig(ExperimentConfig):
             if not hs > 0:
                 raise UsageError(f"manipulator: nmpc_horizon_s = {hs} must be a positive time (s)")
             want[("nmpc", "horizon")] = max(1, int(round(hs / ndt)))
+            ec = float(P["nmpc_input_cost"])
+            if not ec >= 0:
+                raise UsageError(f"manipulator: nmpc_input_cost = {ec} must be >= 0 (rad)")
+            want[("nmpc", "R")] = (ec / R.hold_max) ** 2 if R.hold_max > 0 else 0.0
         for (sec, fld), value in want.items():
             key = GENERATED[(sec, fld)]
             target = nm if sec == "nmpc" else sections[sec]
             current = target.get(fld)
             recorded = raw.get(key)
             # generated unless the user changed it since: no record yet (first validation), or still the record
-            untouched = current is None or (isinstance(current, list) and not current) or recorded is None or (
+            # (an empty list the user sets, no noise for example, differs from the record and is kept)
+            untouched = current is None or recorded is None or (
                 recorded != "set" and _same(current, _numbers(recorded, key)))
             if untouched:
                 if sec == "closed_loop" and fld == "controller_poles":
@@ -366,7 +376,7 @@ class ManipulatorConfig(ExperimentConfig):
                         params[key] = "set"
                     continue
                 target[fld] = value
-                params[key] = str(value) if fld == "horizon" else _fmt_list(value)
+                params[key] = str(value) if fld == "horizon" else _fmt_list(value)  # R: repr, exact
             else:
                 params[key] = "set"  # the user's value, kept
         data["params"] = params
@@ -386,8 +396,11 @@ class ManipulatorConfig(ExperimentConfig):
 #: robot's numbers.  Chosen by a sweep on seed 0 of the shipped arm (faster observers or slower controllers
 #: track worse, faster controllers with fast observers destabilise); the NMPC's weights were swept the same
 #: way and the strongest setting found is the baseline: horizon 0.2 s (``nmpc_horizon_s``), track q
-#: (weight 1) and q̇ (0.001), terminal weight 10 on q, R = 1e-6 on the raw torque (small: it would otherwise
-#: pull the plan away from gravity compensation), IPOPT to 1e-8.
+#: (weight 1) and q̇ (0.001), terminal weight 10 on q, IPOPT to 1e-8, and a small weight R on the raw torque
+#: (it would otherwise pull the plan away from gravity compensation): R = (nmpc_input_cost / τ_hold)², about
+#: 1e-6 on the shipped arm, and in inverse proportion to the squared holding torque on another robot (the UR5's
+#: NMPC with the true model and no noise tracked the first second of sines to 0.013 rad with the shipped
+#: arm's R = 1e-6, and to 1.9e-4 rad with R scaled, 6.9e-8).
 
 
 def _closed_loop() -> ClosedLoopConfig:
