@@ -234,9 +234,9 @@ def closed_loop_markdown(res) -> str:
     built = [r for r in res.rows + res.true_model_rows if r.build_time_s is not None]
     if built:
         lines.append("NMPC solver build (construction, C compilation included): " + "; ".join(
-            f"{r.controller} {r.build_time_s:.1f} s" for r in built if r.reference == built[0].reference)
-            + (f" ({built[0].build.get('hessian', '')} Hessian; {built[0].build.get('jit_reason', '')})"
-               if built[0].build else "") + ".")
+            f"{r.controller} {r.build_time_s:.1f} s"
+            + (f" ({r.build.get('hessian', '')} Hessian; {r.build.get('jit_reason', '')})" if r.build else "")
+            for r in built if r.reference == built[0].reference) + ".")
     acc = getattr(res, "acceptance", [])
     if acc:
         ratios = np.array([a.ratio for a in acc])
