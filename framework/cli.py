@@ -491,7 +491,8 @@ def _add_overrides(p: argparse.ArgumentParser) -> None:
     p.add_argument("--targets", choices=["euler", "rk4"], default=None,
                    help="residual targets: the paper's Euler finite difference or the RK4 one (default: the "
                         "configuration's)")
-    p.add_argument("--urdf", default=None, help="robot description for systems built from a URDF (manipulator)")
+    p.add_argument("--urdf", default=None, help="robot description for systems built from a URDF (manipulator) "
+                                                "(default: the configuration's params.urdf)")
     p.add_argument("--duration", type=_positive_float, default=None,
                    help="evaluate only the first S seconds of every reference (default: one period)")
     p.add_argument("--loss", choices=["normalised", "raw"], default=None,
@@ -499,7 +500,7 @@ def _add_overrides(p: argparse.ArgumentParser) -> None:
                         "configuration's)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="replace one setting by its dotted key, e.g. --set train.lr=1e-3 --set references.0.period=10 "
-                        "(repeatable; VALUE is JSON or a string)")
+                        "(repeatable; VALUE is JSON or a string; applied after the options above; default: none)")
     p.add_argument("--memory-budget", type=_positive_float, default=MEMORY_BUDGET_GB, metavar="GB",
                    help="refuse a run whose data or evaluations would need more memory than this "
                         "(default: %(default)s GiB)")
@@ -517,28 +518,29 @@ def build_parser() -> argparse.ArgumentParser:
     csub = p.add_subparsers(dest="config_cmd", required=True, parser_class=_Parser)
     q = csub.add_parser("show", help="print the resolved configuration as TOML (reusable with --config-file)",
                         parents=[common])
-    q.add_argument("system")
+    q.add_argument("system", help="a registered system, as `flatres list` prints them")
     _add_overrides(q)
     q.set_defaults(fn=cmd_config)
 
     p = sub.add_parser("check", help="regularity (Assumption 2) and consistency (Assumption 3) of a system, "
                                      "or the admission of its references", parents=[common])
-    p.add_argument("system")
+    p.add_argument("system", help="a registered system, as `flatres list` prints them")
     _add_overrides(p)
     p.add_argument("--box", action="append", metavar="NAME=LO:HI",
-                   help="override the range of one coordinate, e.g. --box F=-2:15 (repeatable, each name once)")
+                   help="override the range of one coordinate, e.g. --box F=-2:15 (repeatable, each name once; "
+                        "default: the plugin's check_region)")
     p.add_argument("--points", type=_count(1), default=2000,
                    help="random points in the box, besides those on its faces (default: %(default)s)")
     p.add_argument("--seed", type=_count(0), default=0, help="seed of the random points (default: %(default)s)")
     p.add_argument("--references", action="store_true",
                    help="check every reference of the configuration instead: regularity, singular sets, "
-                        "consistency, branch jumps and input bounds along (Φ̂, Ψ̂)(jet_ref(t))")
+                        "consistency, branch jumps and input bounds along the flat map of the reference's jet")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(fn=cmd_check)
 
     p = sub.add_parser("train", help="train one residual model, on sampled plant data or on recorded files (--data)",
                        parents=[common])
-    p.add_argument("system")
+    p.add_argument("system", help="a registered system, as `flatres list` prints them")
     _add_overrides(p)
     p.add_argument("--data", action="append", metavar="FILE",
                    help="train on recorded plant data instead of simulating: a .csv or .npz file in long format "
@@ -556,35 +558,36 @@ def build_parser() -> argparse.ArgumentParser:
                         "configuration's)")
     p.add_argument("--seed", type=_count(0), default=0,
                    help="seed of the training, and of the sampled data without --data (default: %(default)s)")
-    p.add_argument("--out", default=None, help="checkpoint path (default results/SYSTEM-CONFIG-seedS.pt)")
+    p.add_argument("--out", default=None, help="checkpoint path (default: results/SYSTEM-CONFIG-seedS.pt)")
     p.add_argument("--threads", type=_count(1), default=None, help="torch threads (default: torch's)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or progress lines")
     p.set_defaults(fn=cmd_train)
 
     p = sub.add_parser("reproduce", help="reproduce the paper's experiment for a system", parents=[common])
-    p.add_argument("system")
+    p.add_argument("system", help="a registered system, as `flatres list` prints them")
     p.add_argument("--part", choices=["open-loop", "closed-loop", "all"], required=True,
                    help="open-loop (Table 1), closed-loop (Table 2) or both on one set of trained models")
     p.add_argument("--seeds", type=_count(1), default=30,
                    help="train and evaluate seeds 0 … N-1 (default: %(default)s)")
     p.add_argument("--nmpc-seeds", type=_count(0), default=None,
-                   help="closed loop: run the NMPC baseline on the first K seeds only (default: all)")
+                   help="closed loop: run the NMPC baseline and the true-model rows on the first K seeds only "
+                        "(default: all seeds)")
     _add_overrides(p)
     p.add_argument("--out", required=True, help="output folder (created; locked while the run lasts)")
     p.add_argument("--jobs", type=_count(1), default=min(2, os.cpu_count() or 1),
-                   help="seeds run in parallel processes (default: %(default)s)")
+                   help="seeds run in parallel processes (default: 2, or 1 on a one-core machine)")
     p.add_argument("--allow-infeasible", action="store_true",
                    help="run references that fail their admission (singular, branch jump, input bounds) anyway")
     p.set_defaults(fn=cmd_reproduce)
 
     p = sub.add_parser("export", help="the flatness controller with a trained model as standalone C (one .c file, "
                                       "a header, a harness and a Makefile)", parents=[common])
-    p.add_argument("system")
+    p.add_argument("system", help="a registered system, as `flatres list` prints them")
     p.add_argument("--checkpoint", required=True, help="the trained residual (flatres train ...)")
     p.add_argument("--config", default=None, help="named configuration (default: the system's default)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="replace one setting by its dotted key, e.g. --set closed_loop.on_nonfinite=hold "
-                        "(repeatable; VALUE is JSON or a string)")
+                        "(repeatable; VALUE is JSON or a string; default: none)")
     p.add_argument("--prefix", default=None,
                    help="name of the files and of every C symbol (default: flatres_SYSTEM)")
     p.add_argument("--out", required=True, help="output folder (created)")
