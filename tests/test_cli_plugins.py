@@ -2,9 +2,10 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
-import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,63 +13,28 @@ import pytest
 from flatres.cli import main
 from flatres.plugins import _collect, plugin_manager
 
-DINT = textwrap.dedent('''
-    """A third-party plugin: the double integrator with a drag residual, m = 1, r = 2."""
-    import casadi as ca
-    from flatres.config import DataConfig, ExperimentConfig, ReferenceConfig
-    from flatres.plugins import SystemPlugin, hookimpl
-    from flatres.residual import AnalyticResidual, ResidualStructure
-    from flatres.system import PureFeedbackSystem
+#: the plugin tutorial's package (docs/plugins.md includes its files): the test installs exactly this folder
+DINT_PACKAGE = Path(__file__).resolve().parents[1] / "docs" / "examples" / "flatres-dint"
 
 
-    class DoubleIntegrator(SystemPlugin):
-        name = "dint"
-        description = "double integrator (third-party test plugin)"
-        default_config = "default"
-
-        def configs(self):
-            return {"default": ExperimentConfig(
-                system="dint", name="default", residual={2: [2]},
-                data=DataConfig(n_trajectories=50, duration=0.2, x0_low=[-1, -1], x0_high=[1, 1],
-                                u_low=[-1], u_high=[1]),
-                references=[ReferenceConfig(name="sine", period=6.0)])}
-
-        def build(self, config):
-            return PureFeedbackSystem(
-                name="dint", m=1, r=2,
-                f_bar=(lambda xs: xs[1], lambda xs: 2.0 * xs[2]),
-                h=(lambda xs, xd: xd, lambda xs, xd: xd / 2.0),
-                substate_names=(("q",), ("qd",)), input_names=("a",))
-
-        def true_residual(self, config):
-            return AnalyticResidual(ResidualStructure(r=2, blocks={2: (2,)}), 1, {2: lambda v: -0.3 * v})
-
-        def check_region(self, config):
-            return {"q": (-1, 1), "qd": (-1, 1), "a": (-1, 1)}
-
-        def reference(self, rc, config):
-            from flatres.reference import Reference
-            return Reference("sine", 1, rc.period, lambda t: ca.sin(t))
-
-
-    @hookimpl
-    def flatres_systems():
-        return [DoubleIntegrator()]
-''')
-
-
-@pytest.fixture
-def third_party(tmp_path):
-    (tmp_path / "flatres_dint.py").write_text(DINT)
-    dist = tmp_path / "flatres_dint-0.1.dist-info"
-    dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: flatres-dint\nVersion: 0.1\n")
-    (dist / "entry_points.txt").write_text("[flatres]\ndint = flatres_dint\n")
-    return tmp_path
+@pytest.fixture(scope="module")
+def third_party(tmp_path_factory):
+    """``pip install --no-deps --target DIR`` of the tutorial's package (a copy, so that the build leaves nothing
+    in the repository); DIR goes on ``PYTHONPATH`` of the commands."""
+    tmp = tmp_path_factory.mktemp("dint")
+    src = tmp / "flatres-dint"
+    shutil.copytree(DINT_PACKAGE, src, ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
+    target = tmp / "site"
+    proc = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-build-isolation", "--quiet",
+                           "--target", str(target), str(src)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert (target / "flatres_dint.py").read_text() == (DINT_PACKAGE / "flatres_dint.py").read_text()
+    assert list(target.glob("flatres_dint-*.dist-info/entry_points.txt"))
+    return target
 
 
 def _run(args, extra_path=None):
-    env = dict(os.environ)
+    env = dict(os.environ, FLATRES_NMPC_JIT="0")
     if extra_path:
         env["PYTHONPATH"] = str(extra_path) + os.pathsep + env.get("PYTHONPATH", "")
     return subprocess.run([sys.executable, "-m", "flatres.cli", *args], capture_output=True, text=True, env=env,
@@ -78,17 +44,44 @@ def _run(args, extra_path=None):
 def test_third_party_package_appears_and_runs_through_the_framework(third_party, tmp_path):
     out = _run(["list"], third_party)
     assert out.returncode == 0, out.stderr
-    assert "dint" in out.stdout and "quad2d" in out.stdout
+    assert "dint         m=1 r=2  configs: default (default: default)" in out.stdout and "quad2d" in out.stdout
     chk = _run(["check", "dint", "--points", "200"], third_party)
     assert chk.returncode == 0, chk.stdout + chk.stderr
     assert "all points regular and consistent" in chk.stdout
-    rep = _run(["reproduce", "dint", "--part", "open-loop", "--seeds", "2", "--epochs", "2", "--jobs", "1",
-                "--out", str(tmp_path / "out")], third_party)
+    refs = _run(["check", "dint", "--references"], third_party)
+    assert refs.returncode == 0, refs.stdout + refs.stderr
+    assert len([ln for ln in refs.stdout.splitlines() if ln.split()[:1] == ["sine"] and "admitted" in ln]) == 2
+    rep = _run(["reproduce", "dint", "--part", "all", "--seeds", "2", "--nmpc-seeds", "1", "--epochs", "2",
+                "--duration", "2", "--jobs", "1", "--out", str(tmp_path / "out")], third_party)
     assert rep.returncode == 0, rep.stderr
     res = json.loads((tmp_path / "out" / "open_loop.json").read_text())
     rows = {(r["reference"], r["model"]): r for r in res["rows"]}
     assert rows[("sine", "true")]["error_mean"] < 1e-8
     assert rows[("sine", "learned")]["error_mean"] < rows[("sine", "nominal")]["error_mean"]
+    # --duration reaches the plugin's reference (the tutorial passes rc.duration, not rc.period): 2 s at 0.01 s
+    assert res["config"]["references"][0]["duration"] == 2
+    cl = json.loads((tmp_path / "out" / "closed_loop.json").read_text())
+    ctrl = {r["controller"]: r for r in cl["rows"]}
+    assert set(ctrl) == {"flat-nominal", "flat-learned", "nmpc"}
+    assert all(np.isfinite(r["error_mean"]) for r in ctrl.values())
+    assert {r["controller"] for r in cl["true_model_rows"]} == {"flat-true", "nmpc-true"}
+
+
+def test_the_tutorial_reference_takes_the_duration(third_party, monkeypatch):
+    """The plugin's reference lasts its configured duration (``--duration``), with the curve of its period."""
+    monkeypatch.syspath_prepend(str(third_party))
+    import flatres_dint
+
+    from flatres.config import ReferenceConfig
+
+    plugin = flatres_dint.DoubleIntegrator()
+    cfg = plugin.config()
+    one = plugin.reference(ReferenceConfig(name="sine", period=6.0), cfg)
+    short = plugin.reference(ReferenceConfig(name="sine", period=6.0, duration=1.0), cfg)
+    assert (one.duration, short.duration) == (6.0, 1.0)
+    t = np.array([0.0, 0.7, 1.5])
+    assert np.allclose(one.jet(t, 0)[:, 0], np.sin(2 * np.pi * t / 6.0))
+    assert np.allclose(short.jet(t, 2), one.jet(t, 2))
 
 
 def test_duplicate_system_names_are_refused():
