@@ -1,6 +1,7 @@
 """Per-update latency of the learned flatness controller and of the NMPC, on the same state sequence.
 
     python benchmarks/controller_latency.py [--system quad2d] [--config paper] [--checkpoint PATH] [--steps N]
+                                            [--set KEY=VALUE ...] [--json PATH]
 
 A closed loop of the learned flatness controller on the first reference records the
 sequence of measured states; every controller is then replayed on that same sequence
@@ -8,7 +9,9 @@ sequence of measured states; every controller is then replayed on that same sequ
 is measured with ``time.perf_counter_ns`` around the call.  Prints medians, 95th
 percentiles and the ratio to the flatness controller measured in this same run.
 Without ``--checkpoint`` a model is trained with seed 0 first (the latency does not
-depend on the weights' values, only on the architecture).
+depend on the weights' values, only on the architecture).  ``--set KEY=VALUE`` changes one setting
+of the configuration by its dotted key, as on the command line (``--set closed_loop.nmpc.horizon=50``,
+``--set data.n_trajectories=500`` for a quicker model).
 """
 
 from __future__ import annotations
@@ -24,13 +27,18 @@ import numpy as np
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--system", default="quad2d")
-    ap.add_argument("--config", default=None)
-    ap.add_argument("--checkpoint", default=None, help="a trained residual (flatres train ...)")
+    ap.add_argument("--system", default="quad2d", help="registered system (default: %(default)s)")
+    ap.add_argument("--config", default=None, help="named configuration (default: the system's default)")
+    ap.add_argument("--checkpoint", default=None,
+                    help="a trained residual (flatres train ...; default: train one with seed 0 first)")
     ap.add_argument("--steps", type=int, default=None, help="updates to time (default: the whole reference)")
-    ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="replace one setting by its dotted key (repeatable; default: none)")
+    ap.add_argument("--json", default=None, help="also write the figures to this JSON file (default: none)")
     args = ap.parse_args(argv)
 
+    from flatres.api import resolve_config
+    from flatres.config import _parse_value
     from flatres.control.flat import FlatnessController
     from flatres.control.nmpc import NMPC
     from flatres.experiments.closed_loop import TimingStats, flat_design, simulate_closed_loop
@@ -40,7 +48,13 @@ def main(argv=None) -> int:
     from flatres.train import load_checkpoint, train_residual
 
     plugin = get_system(args.system)
-    cfg = plugin.config(args.config)
+    sets = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            ap.error(f"--set expects KEY=VALUE with a dotted KEY, got {item!r}")
+        sets[key] = _parse_value(value)
+    cfg = resolve_config(plugin, args.config, overrides=sets)
     cl = cfg.closed_loop
     if cl is None:
         raise SystemExit(f"configuration {cfg.name} of {args.system} has no closed-loop settings")
