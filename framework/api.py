@@ -185,7 +185,7 @@ class Experiment:
         """Recorded plant data from ``.csv`` / ``.npz`` files (see :mod:`flatres.data`)."""
         from . import data as _data
 
-        return _data.load_datasets(self.model, [Path(p) for p in paths], **options)
+        return _data.load_datasets([Path(p) for p in paths], self.model, **options)
 
     def fit(self, data, seed: int = 0, progress: bool | None = False):
         """Train ``Δ̂_Θ`` on ``data`` (Section 5, eq. ``loss-fn``); returns the residual and its report."""
