@@ -10,14 +10,27 @@ theme:
     - navigation.sections
     - content.code.copy
 
+# the scripts and the example package beside the pages are not pages (the pages include them by snippets)
+# and the tables docs/make_results.py copies beside the figures are in docs/results.md already
+exclude_docs: |
+  *.py
+  /examples/
+  /results/**/*.md
+
 nav:
   - Home: index.md
+  - Tutorials:
+      - The Python workflow: tutorials/python-workflow.md
+      - Writing a system plugin: plugins.md
+      - Training on recorded data: tutorials/recorded-data.md
+      - Choosing the controller and NMPC settings: tutorials/tuning.md
   - The math, mapped to code: math.md
   - Closed-loop control: control.md
-  - Writing a system plugin: plugins.md
   - Built-in systems: systems.md
   - Command line: cli.md
+  - Results: results.md
   - What flatres refuses, and how: refusals.md
+  - Writing the docs: contributing.md
   - API reference:
       - api/index.md
       - flatres.system: api/system.md
@@ -77,9 +90,13 @@ markdown_extensions:
   - tables
   - toc:
       permalink: true
-  - pymdownx.highlight
+  - pymdownx.highlight:
+      pygments_lang_class: true   # language-NAME on every code block (tests/test_docs.py checks them)
   - pymdownx.inlinehilite
   - pymdownx.superfences
+  - pymdownx.snippets:       # --8<-- "path": a file of the repository in a page (the plugin tutorial's package)
+      base_path: [.]
+      check_paths: true      # a missing file fails the build
   - pymdownx.arithmatex:
       generic: true
 

@@ -215,3 +215,19 @@ def test_license_and_citation_match_the_package():
     assert [a["family-names"] for a in paper["authors"]] == ["Yang", "Welde", "Matni"]
     changelog = (ROOT / "CHANGELOG.md").read_text(encoding="utf-8")
     assert "## Unreleased" in changelog and f"## {project['version']}" in changelog
+
+
+def test_every_code_block_of_a_page_is_one_the_docs_test_sees(site):
+    """The built pages have exactly the code blocks that ``tests/docs_blocks.py`` extracts from their sources, each
+    with its language: an indented code block (which the docs test would not run) or a fence the extractor misses
+    shows up as a block too many."""
+    from .docs_blocks import blocks
+
+    pages = sorted((ROOT / "docs").glob("*.md")) + sorted((ROOT / "docs" / "tutorials").glob("*.md"))
+    assert len(pages) > 8
+    for md in pages:
+        rel = md.relative_to(ROOT / "docs").with_suffix("")
+        html_file = site / ("index.html" if rel.name == "index" and rel.parent == Path(".") else rel / "index.html")
+        html = html_file.read_text(encoding="utf-8")
+        built = re.findall(r'<div class="language-([\w-]+) highlight">', html)
+        assert built == [b.lang for b in blocks(md)], md.name

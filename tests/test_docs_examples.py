@@ -1,9 +1,11 @@
 """Every ``python`` and ``bash`` block of the documentation runs, at small sizes, by the rule of
 ``docs/contributing.md`` (implemented in ``tests/docs_blocks.py``); every other block says what it is."""
 
+import os
 import subprocess
 import sys
 import textwrap
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -48,9 +50,21 @@ def _tail(proc: subprocess.CompletedProcess, n: int = 60) -> str:
     return "\n".join((proc.stdout + "\n" + proc.stderr).splitlines()[-n:])
 
 
+@pytest.fixture(scope="module")
+def page_runs(request, tmp_path_factory):
+    """The selected pages, started together and run two at a time (each in its own scratch folder); a test
+    waits for its page."""
+    selected = [item.callspec.params["page"] for item in request.session.items
+                if item.originalname == "test_page_runs" and hasattr(item, "callspec")]
+    pool = ThreadPoolExecutor(max_workers=max(1, min(2, os.cpu_count() or 1)))
+    futures = {page: pool.submit(run_page, page, tmp_path_factory.mktemp(page.stem)) for page in selected}
+    yield futures
+    pool.shutdown(wait=True, cancel_futures=True)
+
+
 @pytest.mark.parametrize("page", RUNNABLE, ids=[str(p.relative_to(ROOT / "docs")) for p in RUNNABLE])
-def test_page_runs(page, tmp_path):
-    proc = run_page(page, tmp_path)
+def test_page_runs(page, page_runs):
+    proc = page_runs[page].result()
     assert proc.returncode == 0, _tail(proc)
     n = sum(b.lang in RUN for b in blocks(page))
     assert f"{n} blocks ran" in proc.stderr

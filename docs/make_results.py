@@ -1,0 +1,265 @@
+"""Write the results page ``docs/results.md`` from result folders of ``flatres reproduce``.
+
+    .venv/bin/python docs/make_results.py results/paper-30 results/paper-text-30 results/paper-raw-30
+    .venv/bin/python docs/make_results.py            # no folders: the page says that no results are generated
+
+Each RUN_DIR is a folder that ``flatres reproduce … --out RUN_DIR`` wrote: ``open_loop.json`` and/or
+``closed_loop.json`` with their ``.md`` tables and ``.png`` figures.  The script copies every ``*.md`` table and
+``*.png`` figure of each folder into ``docs/results/NAME/`` (``NAME`` is the folder's name; the folder
+``docs/results/`` is the script's and is replaced as a whole) and writes ``docs/results.md``:
+
+* one summary table per part and system, like the README's: a row per (reference, model) or (reference,
+  controller), a column per run, and a column per source of the configuration's ``paper_figures`` (the paper's
+  Table 1 and 2, the published implementation) taken from runs that follow the configuration's protocol
+  (``protocol_differences`` empty) — a run that differs from it is listed with its differences instead;
+* a section per run and part: the command that produced it (as its JSON records it), its table and its figure.
+
+Nothing is computed here: every number comes from the JSON and Markdown files of the runs.  The page is written
+atomically (a temporary file and a rename), and the figures are moved into place only once all are copied.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+DOCS = Path(__file__).resolve().parent
+PARTS = (("open_loop", "Open loop", "model"), ("closed_loop", "Closed loop", "controller"))
+HEADER = "<!-- written by docs/make_results.py; do not edit by hand: rerun it -->"
+
+
+class ResultsError(Exception):
+    """A folder that is not a result folder, or two folders with the same name."""
+
+
+def _fmt(x: float | None) -> str:
+    if x is None:
+        return ""
+    if x == 0:
+        return "0"
+    return f"{x:.4g}" if abs(x) >= 1e-3 else f"{x:.2e}"
+
+
+def _cell(mean: float | None, std: float | None, n: int | None = None) -> str:
+    if mean is None:
+        return ""
+    text = _fmt(mean)
+    if std is not None and (n is None or n > 1):
+        text += f" ± {_fmt(std)}"
+    return text
+
+
+def load_runs(dirs: list[Path]) -> list[dict]:
+    """The runs of the given folders: ``name``, ``dir`` and, per part found, its JSON (``parts[stem]``)."""
+    runs, names = [], {}
+    for d in dirs:
+        d = Path(d)
+        if not d.is_dir():
+            raise ResultsError(f"{d}: not a folder")
+        parts = {}
+        for stem, _, _ in PARTS:
+            f = d / f"{stem}.json"
+            if f.is_file():
+                try:
+                    parts[stem] = json.loads(f.read_text(encoding="utf-8"))
+                except (OSError, json.JSONDecodeError) as e:
+                    raise ResultsError(f"{f}: not a readable results file ({e})") from None
+                for key in ("system", "config", "rows", "command"):
+                    if key not in parts[stem]:
+                        raise ResultsError(f"{f}: no field {key!r}; is it a file of flatres reproduce?")
+        if not parts:
+            raise ResultsError(f"{d}: neither open_loop.json nor closed_loop.json; give folders that "
+                               "flatres reproduce --out wrote")
+        if d.name in names:
+            raise ResultsError(f"{d} and {names[d.name]} have the same name {d.name!r}; the page names runs by "
+                               "their folder")
+        names[d.name] = d
+        runs.append({"name": d.name, "dir": d, "parts": parts})
+    return runs
+
+
+def _label(run: dict, res: dict) -> str:
+    return f"`{run['name']}` ({res['config']['name']})"
+
+
+def summary(runs: list[dict], stem: str, key: str) -> list[str]:
+    """The README-like table of one part: per system, rows (reference, model/controller), a column per run and a
+    column per paper source (from the runs that follow their configuration's protocol)."""
+    out = []
+    systems = list(dict.fromkeys(r["parts"][stem]["system"] for r in runs if stem in r["parts"]))
+    for system in systems:
+        these = [r for r in runs if stem in r["parts"] and r["parts"][stem]["system"] == system]
+        rows: dict[tuple[str, str], dict] = {}
+        for r in these:
+            res = r["parts"][stem]
+            for row in res["rows"] + res.get("true_model_rows", []):
+                rows.setdefault((row["reference"], row[key]), {})[r["name"]] = row
+        sources: dict[str, dict[tuple[str, str], dict]] = {}
+        for r in these:
+            res = r["parts"][stem]
+            if res.get("protocol_differences"):
+                continue
+            for pf in res["config"].get("paper_figures") or []:
+                k = (pf["reference"], pf["model"])
+                if k in rows:
+                    sources.setdefault(pf["source"], {}).setdefault(k, pf)
+        units = ", ".join(u for u in dict.fromkeys(these[0]["parts"][stem].get("flat_output_units") or []) if u)
+        out += [f"### {system}" + (f" (errors in {units})" if units else ""), ""]
+        head = ["reference", key, *(_label(r, r["parts"][stem]) for r in these), *sources]
+        out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for (ref, what), by_run in rows.items():
+            cells = [ref, what]
+            for r in these:
+                row = by_run.get(r["name"])
+                cells.append(_cell(row["error_mean"], row.get("error_std"), row.get("n_seeds")) if row else "")
+            for src in sources.values():
+                pf = src.get((ref, what))
+                cells.append(_cell(pf["mean"], pf.get("std")) if pf else "")
+            out.append("| " + " | ".join(cells) + " |")
+        if stem == "closed_loop":
+            # the median time per update of each row (over every update of its seeds), beside the paper's timing
+            times: dict[str, dict] = {}
+            for r in these:
+                if r["parts"][stem].get("protocol_differences"):
+                    continue
+                for pf in r["parts"][stem]["config"].get("paper_figures") or []:
+                    if pf["model"].startswith("time:") and pf["source"] in sources:
+                        times.setdefault(pf["source"], {}).setdefault(pf["model"][5:], pf)
+            refs = list(dict.fromkeys(ref for ref, _ in rows))
+            for ref in refs:
+                for ctrl in ("flat-learned", "nmpc"):
+                    cells = [ref, f"{ctrl}: time per update (median)"]
+                    found = False
+                    for r in these:
+                        rs = [row for row in r["parts"][stem]["rows"] if row[key] == ctrl and row["reference"] == ref]
+                        found |= bool(rs)
+                        cells.append(_time(rs[0]["time_per_update_s"]["median"]) if rs else "")
+                    for src in sources:
+                        pf = times.get(src, {}).get(ctrl)
+                        cells.append(_time(pf["mean"]) + (f" ± {_time(pf['std'])}" if pf.get("std") else "")
+                                     if pf else "")
+                    if found:
+                        out.append("| " + " | ".join(cells) + " |")
+        out.append("")
+        n_seeds = [f"{_label(r, r['parts'][stem])} {len(r['parts'][stem].get('seeds', []))}" for r in these]
+        out += ["Seeds per run: " + "; ".join(n_seeds) + ".", ""]
+        differ = [r for r in these if r["parts"][stem].get("protocol_differences")]
+        for r in differ:
+            out += [f"{_label(r, r['parts'][stem])} differs from the protocol of its configuration in "
+                    + ", ".join(r["parts"][stem]["protocol_differences"])
+                    + "; it is not comparable with the published figures.", ""]
+        if not sources and any(r["parts"][stem]["config"].get("paper_figures") for r in these):
+            out += ["No run follows its configuration's protocol, so no published figure is shown.", ""]
+    return out
+
+
+def _time(seconds: float) -> str:
+    if seconds < 1e-3:
+        return f"{seconds * 1e6:.3g} µs"
+    if seconds < 1:
+        return f"{seconds * 1e3:.3g} ms"
+    return f"{seconds:.3g} s"
+
+
+def _demote(markdown: str, levels: int = 2) -> str:
+    return re.sub(r"^(#{1,6}) ", lambda m: "#" * min(6, len(m[1]) + levels) + " ", markdown, flags=re.M)
+
+
+def run_section(run: dict, stem: str, title: str) -> list[str]:
+    """One run's part: its command, its table (the run's own Markdown, headings demoted) and its figure."""
+    res = run["parts"][stem]
+    out = [f"### `{run['name']}`: {title.lower()}", "", "Produced by", "", "```text", res["command"], "```", ""]
+    md = run["dir"] / f"{stem}.md"
+    if md.is_file():
+        body = md.read_text(encoding="utf-8")
+        body = re.sub(r"^# .*\n+", "", body, count=1)                  # the title is this section's heading
+        body = re.sub(r"^Command: `.*`\n+", "", body, count=1, flags=re.M)   # shown above
+        out += [_demote(body).rstrip(), ""]
+    png = run["dir"] / f"{stem}.png"
+    if png.is_file():
+        out += [f"![{title} of {run['name']}](results/{run['name']}/{stem}.png)", ""]
+    return out
+
+
+def page(runs: list[dict], argv: list[str]) -> str:
+    """The text of ``docs/results.md``."""
+    out = ["# Results", "", HEADER, ""]
+    if not runs:
+        out += ["**Not yet generated.** No result folder has been turned into this page yet. The results will be",
+                "the tables of the README (the paper's Table 1 and Table 2 beside flatres' figures over 30 seeds)",
+                "and the figures of the runs, written by", "",
+                "```text",
+                "flatres reproduce quad2d --part all --seeds 30 --out results/paper-30",
+                "python docs/make_results.py results/paper-30 …",
+                "```", "",
+                "(`docs/make_results.py` takes any number of folders that `flatres reproduce --out` wrote).", ""]
+        return "\n".join(out)
+    versions = sorted({res.get("flatres_version", "?") for r in runs for res in r["parts"].values()})
+    out += ["Written by", "", "```text", "python docs/make_results.py " + " ".join(argv), "```", "",
+            f"from {len(runs)} result folder(s) of flatres {', '.join(versions)}. Every number below is in a "
+            "run's JSON file, and the command that produced each run is given with it. Errors are "
+            "$e = \\operatorname{mean}_k \\lVert y(k\\tau) - y_{\\mathrm{ref}}(k\\tau) \\rVert$ in flat-output units; "
+            "a learned model's entry is the mean ± standard deviation over its seeds.", ""]
+    for stem, title, key in PARTS:
+        if any(stem in r["parts"] for r in runs):
+            out += [f"## {title}: summary", ""] + summary(runs, stem, key)
+    out += ["## The runs", ""]
+    for r in runs:
+        for stem, title, _ in PARTS:
+            if stem in r["parts"]:
+                out += run_section(r, stem, title)
+    return "\n".join(out).rstrip() + "\n"
+
+
+def write(runs: list[dict], argv: list[str], docs: Path = DOCS) -> Path:
+    """Copy the tables and figures into ``docs/results/`` and write ``docs/results.md``; returns the page."""
+    docs.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".results-", dir=docs))
+    staging.chmod(0o755)
+    try:
+        for r in runs:
+            dest = staging / r["name"]
+            dest.mkdir()
+            for f in sorted(r["dir"].glob("*.md")) + sorted(r["dir"].glob("*.png")):
+                shutil.copy2(f, dest / f.name)
+        text = page(runs, argv)
+        target = docs / "results"
+        old = docs / f".results-old-{staging.name}"
+        if target.exists():
+            target.rename(old)
+        staging.rename(target)
+        shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    md = docs / "results.md"
+    tmp = md.with_name(md.name + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(md)
+    return md
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="*", metavar="RUN_DIR", help="result folders of flatres reproduce (default: none)")
+    ap.add_argument("--docs", default=str(DOCS), metavar="DIR",
+                    help="the docs folder to write results.md and results/ into (default: this script's folder)")
+    args = ap.parse_args(argv)
+    try:
+        runs = load_runs([Path(d) for d in args.runs])
+    except ResultsError as e:
+        print(f"make_results: error: {e}", file=sys.stderr)
+        return 2
+    md = write(runs, list(args.runs), Path(args.docs))
+    print(f"wrote {md} and {Path(args.docs) / 'results'}/ from {len(runs)} folder(s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,123 @@
+"""``docs/make_results.py`` turns result folders of ``flatres reproduce`` into the results page: the tables and
+figures copied into ``docs/results/``, a summary like the README's with the published figures only beside runs
+that follow the protocol, each run's command, and a page that ``mkdocs build --strict`` accepts."""
+
+import importlib.util
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from flatres.cli import main
+
+from .docs_blocks import ROOT
+
+
+def _make_results():
+    spec = importlib.util.spec_from_file_location("make_results", ROOT / "docs" / "make_results.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A real ``reproduce --part all`` at the smallest sizes (its numbers mean nothing; the files are real)."""
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    mp = pytest.MonkeyPatch()
+    mp.setenv("FLATRES_NMPC_JIT", "0")
+    try:
+        assert main(["reproduce", "quad2d", "--part", "all", "--seeds", "1", "--nmpc-seeds", "1", "--n-trajectories",
+                     "50", "--epochs", "1", "--duration", "0.2", "--jobs", "1", "--out", str(out)]) == 0
+    finally:
+        mp.undo()
+    return out
+
+
+def test_the_committed_page_is_the_scripts_output():
+    """docs/results.md is written by the script: either its "not yet generated" page, or a page whose figures are
+    all in docs/results/."""
+    mr = _make_results()
+    text = (ROOT / "docs" / "results.md").read_text(encoding="utf-8")
+    assert mr.HEADER in text
+    if "**Not yet generated.**" in text:
+        assert text == mr.page([], [])
+    else:
+        for img in __import__("re").findall(r"\]\((results/[^)]+\.png)\)", text):
+            assert (ROOT / "docs" / img).is_file(), img
+
+
+def test_page_from_a_tiny_run(tiny_run, tmp_path, capsys):
+    mr = _make_results()
+    docs = tmp_path / "docs"
+    assert mr.main([str(tiny_run), "--docs", str(docs)]) == 0
+    text = (docs / "results.md").read_text(encoding="utf-8")
+    ol = json.loads((tiny_run / "open_loop.json").read_text())
+    cl = json.loads((tiny_run / "closed_loop.json").read_text())
+    # each run's recorded command, its tables and figures
+    assert ol["command"] in text and cl["command"] in text
+    for name in ("open_loop.md", "open_loop.png", "closed_loop.md", "closed_loop.png"):
+        assert (docs / "results" / "tiny" / name).read_bytes() == (tiny_run / name).read_bytes()
+    assert "![Open loop of tiny](results/tiny/open_loop.png)" in text
+    assert "| circle | nominal |" in text and "| lemniscate | nmpc |" in text
+    # a run at other sizes than the protocol's gets no published figure, and says why
+    assert "paper, Table 1" not in text.split("## Closed loop: summary")[0]
+    assert "not comparable with the published figures" in text
+    assert ol["protocol_differences"][0] in text
+    # the summary's numbers are the JSON's
+    row = next(r for r in ol["rows"] if (r["reference"], r["model"]) == ("circle", "true"))
+    assert f"| circle | true | {mr._fmt(row['error_mean'])} |" in text
+    # a second run replaces the page and the figures; a folder that is not a run is refused, naming it
+    assert mr.main(["--docs", str(docs)]) == 0
+    assert not (docs / "results" / "tiny").exists()
+    assert "**Not yet generated.**" in (docs / "results.md").read_text(encoding="utf-8")
+    assert mr.main([str(tmp_path), "--docs", str(docs)]) == 2
+    assert f"{tmp_path}: neither open_loop.json nor closed_loop.json" in capsys.readouterr().err
+
+
+def test_published_figures_only_beside_comparable_runs(tiny_run, tmp_path):
+    """Two runs: the tiny one, and its copy marked as following the protocol; the paper's columns come from the
+    second only, with the values of its configuration's paper_figures."""
+    mr = _make_results()
+    other = tmp_path / "protocol"
+    shutil.copytree(tiny_run, other, ignore=shutil.ignore_patterns("models", ".flatres.lock"))
+    for stem in ("open_loop", "closed_loop"):
+        f = other / f"{stem}.json"
+        res = json.loads(f.read_text())
+        res["protocol_differences"] = []
+        f.write_text(json.dumps(res))
+    runs = mr.load_runs([tiny_run, other])
+    text = "\n".join(mr.summary(runs, "open_loop", "model"))
+    header = next(ln for ln in text.splitlines() if ln.startswith("| reference |"))
+    assert "`tiny` (paper)" in header and "`protocol` (paper)" in header and "paper, Table 1" in header
+    figs = json.loads((other / "open_loop.json").read_text())["config"]["paper_figures"]
+    t1 = next(p for p in figs if p["source"] == "paper, Table 1" and (p["reference"], p["model"]) == ("circle",
+                                                                                                    "learned"))
+    assert f"{mr._fmt(t1['mean'])} ± {mr._fmt(t1['std'])}" in next(
+        ln for ln in text.splitlines() if ln.startswith("| circle | learned |"))
+    closed = "\n".join(mr.summary(runs, "closed_loop", "controller"))
+    assert "paper, Table 2" in closed and "flat-learned: time per update (median)" in closed
+    with pytest.raises(mr.ResultsError, match="same name"):
+        mr.load_runs([tiny_run, tiny_run])
+
+
+def test_generated_page_builds_strictly(tiny_run, tmp_path):
+    pytest.importorskip("material")
+    site_src = tmp_path / "src"
+    site_src.mkdir()
+    shutil.copy2(ROOT / "mkdocs.yml", site_src / "mkdocs.yml")
+    shutil.copytree(ROOT / "docs", site_src / "docs", symlinks=True)
+    (site_src / "framework").symlink_to(ROOT / "framework")
+    mr = _make_results()
+    assert mr.main([str(tiny_run), "--docs", str(site_src / "docs")]) == 0
+    mkdocs = Path(sys.executable).parent / "mkdocs"
+    proc = subprocess.run([str(mkdocs), "build", "--strict", "--site-dir", str(tmp_path / "site")], cwd=site_src,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    html = (tmp_path / "site" / "results" / "index.html").read_text(encoding="utf-8")
+    assert 'src="../results/tiny/open_loop.png"' in html or 'src="tiny/open_loop.png"' in html, html[:2000]
+    assert (tmp_path / "site" / "results" / "tiny" / "open_loop.png").is_file()
+    assert not (tmp_path / "site" / "results" / "tiny" / "open_loop").exists()   # the copied tables are no pages
