@@ -33,6 +33,7 @@ nav:
   - Writing the docs: contributing.md
   - API reference:
       - api/index.md
+      - flatres.api: api/api.md
       - flatres.system: api/system.md
       - flatres.residual: api/residual.md
       - flatres.flatmap: api/flatmap.md

@@ -17,6 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: module -> page of the API reference (docs/api/<page>.md)
 API_PAGES = {
+    "flatres.api": "api",
     "flatres.system": "system",
     "flatres.residual": "residual",
     "flatres.flatmap": "flatmap",
