@@ -26,14 +26,18 @@ nav:
       - Choosing the controller and NMPC settings: tutorials/tuning.md
   - The math, mapped to code: math.md
   - Closed-loop control: control.md
+  - Planning with a learned model: planning.md
   - Built-in systems: systems.md
   - Command line: cli.md
   - Results: results.md
   - What flatres refuses, and how: refusals.md
+  - Testing your system: testing.md
   - Writing the docs: contributing.md
   - API reference:
       - api/index.md
       - flatres.api: api/api.md
+      - flatres.planning: api/planning.md
+      - flatres.interop.control: api/interop.control.md
       - flatres.system: api/system.md
       - flatres.residual: api/residual.md
       - flatres.flatmap: api/flatmap.md

@@ -183,11 +183,20 @@ def train_residual(system: PureFeedbackSystem, data: Dataset, structure: Residua
     network is returned in float64 so its CasADi twin agrees to rounding.
     """
     t0 = time.perf_counter()
-    dtype = torch.float32 if config.dtype == "float32" else torch.float64
     targets = residual_targets(system, data, structure, config.targets, config.smoothing)
-    gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     res = residual_skeleton(system, structure, config)
+    return fit_residual(res, targets, config, seed, progress, desc, t0)
+
+
+def fit_residual(res, targets: dict[int, tuple[np.ndarray, np.ndarray]], config: TrainConfig, seed: int,
+                 progress: bool | None = None, desc: str = "training",
+                 t0: float | None = None) -> tuple[NeuralResidual, TrainReport]:
+    """Fit the blocks of ``res`` (a module dict of :class:`~flatres.residual.BlockMLP` s) to per-block inputs and
+    targets ``{i: (z, y)}`` by Adam on eq. ``loss-fn`` (Section 5): the shared loop of every learned model."""
+    t0 = time.perf_counter() if t0 is None else t0
+    dtype = torch.float32 if config.dtype == "float32" else torch.float64
+    gen = torch.Generator().manual_seed(seed)
     res.module.to(dtype)
     M = next(iter(targets.values()))[0].shape[0]
     perm = torch.randperm(M, generator=gen)
@@ -240,6 +249,9 @@ def train_residual(system: PureFeedbackSystem, data: Dataset, structure: Residua
     bar.close()
     res.module.eval()
     res.module.double()
+    from .domain import training_domain
+
+    res.domain = training_domain(res, {i: z[tr_idx.numpy()] for i, (z, _) in targets.items()}, seed)
     report = TrainReport(seed=seed, n_train=n_tr, n_val=n_val, epochs=config.epochs, train_loss=train_hist,
                          val_loss=val_hist, objective=obj_hist, wall_time_s=time.perf_counter() - t0,
                          targets=config.targets,
@@ -355,7 +367,9 @@ def save_checkpoint(path: str | Path, residual: NeuralResidual, *, system: str, 
     and shapes of the state entries), ``config``, ``report`` and the flatres version.
     """
     path = Path(path)
+    dom = getattr(residual, "domain", None)
     meta = {"system": str(system), **residual_architecture(residual), "config": config,
+            "domain": dom.model_dump(mode="json") if dom is not None else None,
             "report": report.model_dump(mode="json") if report is not None else None,
             "flatres_version": __version__}
     try:
@@ -502,4 +516,11 @@ def load_checkpoint(path: str | Path) -> tuple[NeuralResidual, dict]:
         raise _ckpt_error(path, f"its state_dict does not fit the declared architecture ({_first_sentence(e)})"
                           ) from None
     res.module.eval()
+    if meta.get("domain") is not None:
+        from .domain import TrainingDomain
+
+        try:
+            res.domain = TrainingDomain.model_validate(meta["domain"])
+        except ValueError as e:
+            raise _ckpt_error(path, f"its training domain is malformed ({_first_sentence(e)})") from None
     return res, meta

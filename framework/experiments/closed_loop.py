@@ -27,12 +27,13 @@ from pydantic import BaseModel
 from .. import __version__
 from ..admission import admit_experiment
 from ..angles import wrap
-from ..config import ClosedLoopConfig, ExperimentConfig, protocol_differences
+from ..config import ClosedLoopConfig, ExperimentConfig, named_protocol, protocol_differences
 from ..control.flat import FlatnessController
 from ..control.linear import ChainDesign
 from ..control.nmpc import NMPC
+from ..domain import aggregate, along_reference
 from ..errors import NonFiniteError
-from ..flatmap import compose
+from ..flatmap import compose, is_lower_triangular
 from ..plugins import get_system, real_plant, true_residual_or_none
 from ..reference import Reference
 from ..residual import LowerTriangularResidual
@@ -214,6 +215,10 @@ class ClosedLoopRow(BaseModel):
     solver_failures: int | None = None
     backend: str = ""
     nonfinite_events: int = 0
+    #: where the reference leaves the learned model's training data (rows with the learned model)
+    ood_fraction: float | None = None
+    ood_first_t: float | None = None
+    ood_where: str | None = None
 
 
 class ClosedLoopResults(BaseModel):
@@ -258,14 +263,16 @@ def _seed_job(args):
             cell["nmpc"] = run_nmpc(system, res, true, ref, cl, x0, u0, seed, plant=plant)
             if true is not None:
                 cell["true:nmpc"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed, plant=plant)
-                cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed, plant=plant)
+                if is_lower_triangular(true):  # beyond Definition 1 the true model has no flatness controller
+                    cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed, plant=plant)
         out[ref.name] = {k: (v.error, v.path.tolist() if seed == 0 else None, v.times_ns.tolist(), v.saturations,
                              v.solver_failures, v.backend, v.nonfinite_events) for k, v in cell.items()}
         out[ref.name]["backend"] = backend
+        out[ref.name]["ood"] = along_reference(res, fm, ref, cl.dt)
     return seed, out
 
 
-def _row(ref: str, name: str, cells: list, backend: str) -> ClosedLoopRow:
+def _row(ref: str, name: str, cells: list, backend: str, ood: list | None = None) -> ClosedLoopRow:
     e = np.array([c[0] for c in cells])
     ns = np.concatenate([np.asarray(c[2]) for c in cells])
     fails = [c[4] for c in cells]
@@ -274,7 +281,7 @@ def _row(ref: str, name: str, cells: list, backend: str) -> ClosedLoopRow:
                          errors=e.tolist(), time_per_update_s=TimingStats.of(ns),
                          saturations=int(sum(c[3] for c in cells)),
                          solver_failures=None if fails[0] is None else int(sum(fails)), backend=backend,
-                         nonfinite_events=int(sum(c[6] for c in cells)))
+                         nonfinite_events=int(sum(c[6] for c in cells)), **aggregate(ood or []))
 
 
 def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc_seeds: int, out: Path,
@@ -307,7 +314,9 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
         for name in CONTROLLERS:
             cells = [r[1][ref.name][name] for r in results if name in r[1][ref.name]]
             if cells:
-                rows.append(_row(ref.name, name, cells, cells[0][5] if name == "nmpc" else backend))
+                learned = name != "flat-nominal"  # the rows that use the learned model
+                ood = [r[1][ref.name].get("ood") for r in results if name in r[1][ref.name]] if learned else None
+                rows.append(_row(ref.name, name, cells, cells[0][5] if name == "nmpc" else backend, ood))
                 if cells[0][1] is not None:
                     paths[(ref.name, name)] = np.asarray(cells[0][1])
         for name in ("true:flat", "true:nmpc"):
@@ -322,7 +331,7 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
         flat_output=list(system.substate_names[0]),
         flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]],
         rows=rows, true_model_rows=true_rows, command=command,
-        protocol_differences=protocol_differences(config, plugin.configs().get(config.name)))
+        protocol_differences=protocol_differences(config, named_protocol(plugin, config.name)))
     from .report import closed_loop_figure, closed_loop_markdown
 
     out.mkdir(parents=True, exist_ok=True)
