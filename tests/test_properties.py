@@ -23,7 +23,7 @@ from flatres.residual import AnalyticResidual, BlockMLP, ResidualStructure
 from flatres.testing import PropertyFailure, run_property, run_suite
 
 from .systems.testbike import TestBike
-from .test_cli_plugins import DINT
+from .test_cli_plugins import third_party  # noqa: F401 - the fixture: the docs' plugin package, pip-installed
 
 
 def test_property(flatres_case):
@@ -200,25 +200,21 @@ def test_suite_report_counts_and_skips():
     assert by["twin"].status == "passed" and by["twin"].examples == 3 and rep.ok
 
 
-def test_pytest_plugin_runs_the_suite_on_the_docs_tutorial_plugin(tmp_path):
-    """``pytest -p flatres.testing --flatres-system dint`` on the plugin of the docs' tutorial, installed as a
-    separate package: every property runs, those it has nothing for are skipped with the reason."""
-    (tmp_path / "flatres_dint.py").write_text(DINT)
-    dist = tmp_path / "flatres_dint-0.1.dist-info"
-    dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: flatres-dint\nVersion: 0.1\n")
-    (dist / "entry_points.txt").write_text("[flatres]\ndint = flatres_dint\n")
+def test_pytest_plugin_runs_the_suite_on_the_docs_tutorial_plugin(third_party, tmp_path):  # noqa: F811
+    """``pytest -p flatres.testing --flatres-system dint`` on the plugin of the docs' tutorial
+    (``docs/examples/flatres-dint``), installed as a separate package: every property runs, those it has nothing
+    for are skipped with the reason."""
     env = dict(os.environ)
-    env["PYTHONPATH"] = str(tmp_path) + os.pathsep + env.get("PYTHONPATH", "")
+    env["PYTHONPATH"] = str(third_party) + os.pathsep + env.get("PYTHONPATH", "")
     proc = subprocess.run([sys.executable, "-m", "pytest", "-p", "flatres.testing", "--flatres-system", "dint",
                            "--flatres-examples", "3", "-p", "no:cacheprovider", "-rs"],
                           capture_output=True, text=True, env=env, cwd=tmp_path, timeout=600)
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, out
-    assert "7 passed, 2 skipped" in out
+    assert "8 passed, 1 skipped" in out                             # its closed_loop settings: that one runs
     assert "collected 9 items" in out                                # only the suite: 9 properties of dint
     assert "system dint (default), hypothesis profile default" in out  # the table at the end
-    assert "declares no singular sets" in out and "has no closed_loop settings" in out
+    assert "declares no singular sets" in out
 
 
 def test_plugin_case_ids_and_failure():
