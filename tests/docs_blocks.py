@@ -9,7 +9,11 @@ This file is three things, and imports only the standard library so that each is
   block of the page in order, in ``DIR``; exit code 1 naming ``PAGE:LINE`` at the first failure;
 * the shims, ``python tests/docs_blocks.py shim TOOL ARGS…``: the ``flatres``, ``python``, ``pip`` and
   ``mkdocs`` commands of the scratch folder's ``.venv/bin``, which apply the rule and then run the real
-  program (``os.execv``).
+  program (``os.execv``);
+* the warm server of a page, ``python tests/docs_blocks.py serve SOCKET``: it imports flatres once and runs
+  each ``flatres`` command of the page in a fork of itself, with the command's stdin, stdout, stderr, folder
+  and environment, which saves the seconds of importing torch per command (``FLATRES_DOCS_FORK=0``: every
+  command in a fresh process).
 
 The rule in short (the page says it in full): ``python`` blocks run in order in one interpreter,
 sharing their names; ``bash`` blocks are lists of commands, one a line (``\\`` continues a line),
@@ -171,6 +175,12 @@ def _shim(tool: str, args: list[str]) -> None:
     real = os.environ["FLATRES_DOCS_PYTHON"]
     scratch = Path(os.environ["FLATRES_DOCS_SCRATCH"])
     new = small_args(tool, args, scratch)
+    if tool in ("python", "python3") and new[:2] == ["-m", "flatres.cli"]:
+        tool, new = "flatres", new[2:]
+    if tool == "flatres" and os.environ.get("FLATRES_DOCS_SERVER"):
+        if new != args:
+            print(f"docs: running {shlex.join(['flatres', *new])}", file=sys.stderr, flush=True)
+        sys.exit(_through_server(os.environ["FLATRES_DOCS_SERVER"], new))
     if tool == "flatres":
         argv = [real, "-m", "flatres.cli", *new]
     elif tool in ("pip", "pip3"):
@@ -182,6 +192,115 @@ def _shim(tool: str, args: list[str]) -> None:
     if new != args:
         print(f"docs: running {shlex.join([tool, *new])}", file=sys.stderr, flush=True)
     os.execv(real, argv)
+
+
+# --------------------------------------------------------------------------- the warm flatres process
+#: imported once by the server, so that a forked command starts with them loaded (what a command would import)
+WARM = ("flatres.cli", "flatres.api", "flatres.plugins", "flatres.train", "flatres.data", "flatres.admission",
+        "flatres.experiments.reproduce", "flatres.experiments.closed_loop", "flatres.experiments.report",
+        "flatres.control.flat", "flatres.control.nmpc", "matplotlib.pyplot")
+
+
+def _through_server(sock_path: str, argv: list[str]) -> int:
+    """Run ``flatres ARGV`` in a fork of the warm server: this process's stdin, stdout and stderr, working folder
+    and environment are handed over; returns the command's exit code."""
+    import json
+    import socket
+    import struct
+
+    payload = json.dumps({"argv": argv, "cwd": os.getcwd(), "env": dict(os.environ)}).encode()
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+        sock.connect(sock_path)
+        socket.send_fds(sock, [struct.pack("!I", len(payload))], [0, 1, 2])
+        sock.sendall(payload)
+        reply = b""
+        while len(reply) < 4:
+            chunk = sock.recv(4 - len(reply))
+            if not chunk:
+                print("docs: the flatres server closed the connection without an exit code", file=sys.stderr)
+                return 1
+            reply += chunk
+    return struct.unpack("!i", reply)[0]
+
+
+def _serve_one(conn) -> int:
+    import json
+    import socket
+    import struct
+
+    head, fds, _, _ = socket.recv_fds(conn, 4, 3)
+    n = struct.unpack("!I", head)[0]
+    data = b""
+    while len(data) < n:
+        data += conn.recv(n - len(data))
+    msg = json.loads(data)
+    for i, fd in enumerate(fds):
+        os.dup2(fd, i)
+        os.close(fd)
+    os.chdir(msg["cwd"])
+    os.environ.clear()
+    os.environ.update(msg["env"])
+    for entry in reversed([e for e in msg["env"].get("PYTHONPATH", "").split(os.pathsep) if e]):
+        if entry not in sys.path:
+            sys.path.insert(0, entry)
+    sys.argv = ["flatres", *msg["argv"]]
+    from flatres.cli import main
+
+    try:
+        code = main(msg["argv"])
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    return int(code or 0)
+
+
+def serve(sock_path: str) -> None:
+    """The warm server of a page: import flatres once, then run every ``flatres`` command of the page in a fork
+    (``fork`` before any torch or CasADi work has started threads); one line ``ready`` on stdout when listening."""
+    import importlib
+    import signal
+    import socket
+    import struct
+
+    for mod in WARM:
+        importlib.import_module(mod)
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    srv.bind(sock_path)
+    srv.listen(16)
+    signal.signal(signal.SIGCHLD, signal.SIG_IGN)            # the children reap themselves
+    print("ready", flush=True)
+    while True:
+        conn, _ = srv.accept()
+        if os.fork() == 0:
+            srv.close()
+            code = 1
+            try:
+                signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+                code = _serve_one(conn)
+            except BaseException:  # noqa: BLE001 - whatever happens, the client gets an exit code
+                traceback.print_exc()
+            finally:
+                try:
+                    conn.sendall(struct.pack("!i", code))
+                finally:
+                    os._exit(code)
+        conn.close()
+
+
+def start_server(scratch: Path, env: dict[str, str]) -> subprocess.Popen | None:
+    """Start the warm server of a page (``FLATRES_DOCS_FORK=0``: none, every command is a fresh process)."""
+    if env.get("FLATRES_DOCS_FORK", "1") == "0" or not hasattr(os, "fork"):
+        return None
+    sock = scratch / ".flatres-docs.sock"
+    proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "serve", str(sock)], cwd=scratch, env=env,
+                            stdout=subprocess.PIPE, text=True)
+    if proc.stdout.readline().strip() != "ready":
+        proc.kill()
+        proc.wait()
+        print("docs: the warm flatres server did not start; every command runs in a fresh process", file=sys.stderr)
+        return None
+    env["FLATRES_DOCS_SERVER"] = str(sock)
+    return proc
 
 
 # --------------------------------------------------------------------------- the scratch folder
@@ -280,12 +399,22 @@ def run_page(page: Path, scratch: Path, base: Path = ROOT) -> int:
     """Run every ``python`` and ``bash`` block of ``page`` in order inside ``scratch`` (made by
     :func:`make_scratch`); 0 when all pass, 1 at the first failure (named ``PAGE:LINE``)."""
     env = page_env(scratch)
+    todo = [b for b in blocks(page, base) if b.lang in RUN]
+    server = start_server(scratch, env) if any(b.lang == "bash" for b in todo) else None
+    try:
+        return _run_blocks(page, scratch, env, todo)
+    finally:
+        if server is not None:
+            server.terminate()
+            server.wait()
+
+
+def _run_blocks(page: Path, scratch: Path, env: dict[str, str], todo: list[Block]) -> int:
     os.environ.clear()
     os.environ.update(env)
     os.chdir(scratch)
     sys.path[:0] = [str(scratch / "site-packages")]
     namespace: dict = {"__name__": "__main__"}
-    todo = [b for b in blocks(page, base) if b.lang in RUN]
     for b in todo:
         print(f"docs: {b.where}: {b.lang} block", file=sys.stderr, flush=True)
         if b.lang == "python":
@@ -310,6 +439,9 @@ def main(argv: list[str]) -> int:
     if argv[:1] == ["shim"]:
         _shim(argv[1], argv[2:])
         return 0  # not reached: execv
+    if argv[:1] == ["serve"] and len(argv) == 2:
+        serve(argv[1])
+        return 0
     if argv[:1] == ["run"] and len(argv) == 4 and argv[2] == "--scratch":
         return run_page(Path(argv[1]).resolve(), Path(argv[3]).resolve())
     print("usage: docs_blocks.py run PAGE.md --scratch DIR | shim TOOL ARGS...", file=sys.stderr)

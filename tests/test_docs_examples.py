@@ -53,10 +53,11 @@ def _param(page: Path):
     return pytest.param(page, marks=marks, id=str(page.relative_to(ROOT / "docs")))
 
 
-def run_page(page: Path, tmp_path: Path, timeout: float = 600) -> subprocess.CompletedProcess:
+def run_page(page: Path, tmp_path: Path, timeout: float = 600, fork: bool = True) -> subprocess.CompletedProcess:
     scratch = make_scratch(tmp_path / "scratch")
+    env = dict(os.environ, FLATRES_DOCS_FORK="1" if fork else "0")
     return subprocess.run([sys.executable, str(DRIVER), "run", str(page), "--scratch", str(scratch)],
-                          capture_output=True, text=True, timeout=timeout)
+                          capture_output=True, text=True, timeout=timeout, env=env)
 
 
 def _tail(proc: subprocess.CompletedProcess, n: int = 60) -> str:
@@ -174,12 +175,36 @@ def _fake_page(tmp_path, text: str) -> Path:
     ("```bash\nbash -c 'exit 3'   # (exit code 3)\n```\n```bash\nbash -c 'exit 2'   # (exit code 3)\n```\n",
      "page.md:5: exit code 2, expected 3"),
     ("```bash\nfalse | cat\n```\n", "page.md:2: exit code 1, expected 0"),
-    ("```python\nimport os\n```\n```bash\nflatres check nosuch\n```\n", "page.md:5: exit code 2, expected 0"),
 ])
 def test_a_broken_page_fails_naming_its_line(tmp_path, body, message):
-    proc = run_page(_fake_page(tmp_path, body), tmp_path, timeout=120)
+    proc = run_page(_fake_page(tmp_path, body), tmp_path, timeout=120, fork=False)
     assert proc.returncode == 1, _tail(proc)
     assert message in proc.stderr, _tail(proc)
+
+
+@pytest.mark.parametrize("fork", [True, False], ids=["warm-server", "fresh-process"])
+def test_flatres_commands_keep_their_exit_codes_streams_and_folder(tmp_path, fork):
+    """A flatres command of a page (in a fork of the warm server, or in a fresh process) gets its stdin, stdout,
+    folder and environment, and its exit code decides."""
+    page = _fake_page(tmp_path, """\
+        ```bash
+        flatres config show quad2d --set train.epochs=3 > results/q.toml
+        flatres config show quad2d | flatres config show quad2d --config-file /dev/stdin --set train.lr=0.002 > results/r.toml
+        flatres check nosuch   # unknown system (exit code 2)
+        ```
+        ```python
+        import tomllib
+        assert tomllib.loads(open("results/q.toml").read())["train"]["epochs"] == 3
+        assert tomllib.loads(open("results/r.toml").read())["train"]["lr"] == 0.002
+        ```
+        ```bash
+        flatres list --no-such-option
+        ```
+        """)
+    proc = run_page(page, tmp_path, timeout=300, fork=fork)
+    assert proc.returncode == 1, _tail(proc)
+    assert "page.md:12: exit code 2, expected 0: flatres list --no-such-option" in proc.stderr, _tail(proc)
+    assert "unknown system" in proc.stderr or "known systems" in proc.stderr, _tail(proc)
 
 
 def test_a_page_shares_names_and_sees_the_shims(tmp_path):
