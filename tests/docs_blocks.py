@@ -19,7 +19,8 @@ The rule in short (the page says it in full): ``python`` blocks run in order in 
 sharing their names; ``bash`` blocks are lists of commands, one a line (``\\`` continues a line),
 each of which must exit with 0 or with the code its comment names (``# … (exit code 3)``);
 ``flatres reproduce`` gets ``--seeds 1 --nmpc-seeds 1 --n-trajectories 50 --epochs 1 --duration 0.2
---jobs 1``, ``flatres train`` without ``--data`` gets ``--n-trajectories 50 --epochs 1``,
+--jobs 1``, ``flatres sweep`` the same (without the sizes its grid sweeps), ``flatres train`` without
+``--data`` gets ``--n-trajectories 50 --epochs 1``,
 ``flatres check`` gets ``--points 200``, ``benchmarks/controller_latency.py`` gets ``--steps 20 --set
 data.n_trajectories=50 --set train.epochs=1``; ``pip install`` installs into the scratch folder
 (``--no-deps --no-build-isolation --upgrade --target DIR/site-packages``, on ``PYTHONPATH``);
@@ -49,6 +50,8 @@ SHOWN = ("text", "toml", "json", "csv", "c")
 #: appended to every ``flatres reproduce`` (``./run demo`` included)
 SMALL_REPRODUCE = ["--seeds", "1", "--nmpc-seeds", "1", "--n-trajectories", "50", "--epochs", "1",
                    "--duration", "0.2", "--jobs", "1"]
+#: appended to every ``flatres sweep``; and --n-trajectories 50 / --epochs 1 unless a --grid sweeps that key
+SMALL_SWEEP = ["--seeds", "1", "--nmpc-seeds", "1", "--duration", "0.2", "--jobs", "1"]
 #: appended to ``flatres train`` without ``--data`` (with it the command runs as written)
 SMALL_TRAIN = ["--n-trajectories", "50", "--epochs", "1"]
 #: appended to ``flatres check``
@@ -150,6 +153,12 @@ def small_args(tool: str, args: list[str], scratch: Path | None = None) -> list[
         cmd = next((a for a in args if not a.startswith("-")), None)
         if cmd == "reproduce":
             return args + SMALL_REPRODUCE
+        if cmd == "sweep":
+            grids = [args[i + 1].split("=", 1)[0] for i, a in enumerate(args[:-1]) if a == "--grid"]
+            grids += [a.split("=", 1)[1].split("=", 1)[0] for a in args if a.startswith("--grid=")]
+            extra = [] if "data.n_trajectories" in grids else ["--n-trajectories", "50"]
+            extra += [] if "train.epochs" in grids else ["--epochs", "1"]
+            return args + SMALL_SWEEP + extra
         if cmd == "train":
             return args if "--data" in args else args + SMALL_TRAIN
         if cmd == "check":

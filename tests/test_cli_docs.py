@@ -65,7 +65,10 @@ def test_the_prose_names_only_real_options():
         known |= {s for a in p._actions for s in a.option_strings}
     prose = _prose(PAGE.read_text(encoding="utf-8"))
     named = set(re.findall(r"(?<![\w-])--[a-z][a-z-]*", prose))
-    assert named - known == set(), sorted(named - known)
+    # the page also describes the benchmark scripts; their options are theirs
+    scripts = {o for f in (ROOT / "benchmarks").glob("*.py")
+               for o in re.findall(r"add_argument\(\s*\"(--[a-z][a-z-]*)\"", f.read_text(encoding="utf-8"))}
+    assert named - known - scripts == set(), sorted(named - known - scripts)
     # and the prose describes every option at least once (the generated reference is not the only mention)
     assert {o for o in known - named if o.startswith("--")} - {"--help"} == set()
 

@@ -17,6 +17,7 @@ from .docs_blocks import (
     SMALL_CHECK,
     SMALL_LATENCY,
     SMALL_REPRODUCE,
+    SMALL_SWEEP,
     SMALL_TRAIN,
     blocks,
     commands,
@@ -114,6 +115,10 @@ def test_small_size_options_follow_the_rule(tmp_path):
     assert small_args("flatres", ["train", "quad2d", "--data", "f.csv"]) == ["train", "quad2d", "--data", "f.csv"]
     assert small_args("flatres", ["check", "quad2d"]) == ["check", "quad2d", *SMALL_CHECK]
     assert small_args("flatres", ["list"]) == ["list"]
+    sweep = small_args("flatres", ["sweep", "quad2d", "--grid", "train.epochs=5,10", "--seeds", "5", "--part", "all"])
+    assert sweep[-len(SMALL_SWEEP) - 2:] == [*SMALL_SWEEP, "--n-trajectories", "50"] and "--epochs" not in sweep
+    sweep = small_args("flatres", ["sweep", "q", "--grid=data.n_trajectories=5,10", "--grid", "train.lr=1,2"])
+    assert sweep[-len(SMALL_SWEEP) - 2:] == [*SMALL_SWEEP, "--epochs", "1"] and "--n-trajectories" not in sweep
     assert small_args("python", ["-m", "flatres.cli", "reproduce", "x"])[-len(SMALL_REPRODUCE):] == SMALL_REPRODUCE
     assert small_args("python", ["benchmarks/controller_latency.py", "--json", "j"])[-len(SMALL_LATENCY):] == \
         SMALL_LATENCY
@@ -189,7 +194,8 @@ def test_flatres_commands_keep_their_exit_codes_streams_and_folder(tmp_path, for
     page = _fake_page(tmp_path, """\
         ```bash
         flatres config show quad2d --set train.epochs=3 > results/q.toml
-        flatres config show quad2d | flatres config show quad2d --config-file /dev/stdin --set train.lr=0.002 > results/r.toml
+        flatres config show quad2d | flatres config show quad2d --config-file /dev/stdin --set train.lr=2e-3 \\
+            > results/r.toml
         flatres check nosuch   # unknown system (exit code 2)
         ```
         ```python
@@ -203,7 +209,7 @@ def test_flatres_commands_keep_their_exit_codes_streams_and_folder(tmp_path, for
         """)
     proc = run_page(page, tmp_path, timeout=300, fork=fork)
     assert proc.returncode == 1, _tail(proc)
-    assert "page.md:12: exit code 2, expected 0: flatres list --no-such-option" in proc.stderr, _tail(proc)
+    assert "page.md:13: exit code 2, expected 0: flatres list --no-such-option" in proc.stderr, _tail(proc)
     assert "unknown system" in proc.stderr or "known systems" in proc.stderr, _tail(proc)
 
 
