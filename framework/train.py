@@ -74,7 +74,7 @@ def _smooth(t: np.ndarray, g: np.ndarray, sm: SmoothingConfig) -> np.ndarray:
 
 
 def residual_targets(system: PureFeedbackSystem, data: Dataset, structure: ResidualStructure,
-                     method: str = "euler", smoothing: SmoothingConfig | None = None
+                     method: str = "euler", smoothing: SmoothingConfig | None = None, at: str = "start"
                      ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """Inputs ``z = (x_j)_{j ∈ deps(i)}`` and finite-difference targets of ``Δ_i`` per learned block ``i``.
 
@@ -106,6 +106,11 @@ def residual_targets(system: PureFeedbackSystem, data: Dataset, structure: Resid
     and the arguments of ``f̄`` stay the measured states.  Without smoothing the targets are
     computed directly by the formulas above.
 
+    ``at="start"`` pairs the target of step ``k`` with the inputs ``z`` at ``x_k`` (the paper's ``Δ(τ_k)``);
+    ``at="midpoint"`` with ``(x_k + x_{k+1})/2``: a finite difference over a step is the step's mean of
+    ``Δ``, which equals ``Δ`` at the start up to ``(dt/2) dΔ/dt`` and at the midpoint up to ``O(dt²)`` (on a
+    stiff residual, friction on a light link, the first is a bias of several percent).
+
     A block whose targets need sub-states that the plant does not expose is refused; a trajectory
     shorter than :func:`min_samples` or with a step ``dt_k ≤ 0`` is refused, naming its file, row and
     column when it came from one (:class:`~flatres.errors.UsageError`).
@@ -113,6 +118,8 @@ def residual_targets(system: PureFeedbackSystem, data: Dataset, structure: Resid
     sm = smoothing if smoothing is not None else SmoothingConfig()
     if method not in ("euler", "rk4"):
         raise ValueError(f"unknown target method {method!r}; expected 'euler' or 'rk4'")
+    if at not in ("start", "midpoint"):
+        raise ValueError(f"unknown target point {at!r}; expected 'start' or 'midpoint'")
     q = system.observable_depth
     m = system.m
     need_rows = min_samples(smoothing=sm)
@@ -169,7 +176,8 @@ def residual_targets(system: PureFeedbackSystem, data: Dataset, structure: Resid
                 a = b - (tr.n_samples - 1)
                 g = Ok[a, sl] + np.vstack([np.zeros((1, m)), np.cumsum(steps[a:b], axis=0)])
                 target[a:b] = np.diff(_smooth(tr.t, g, sm), axis=0) / dt[a:b]
-        z = np.concatenate([Ok[:, (j - 1) * m : j * m] for j in deps], axis=1)
+        Oz = Ok if at == "start" else 0.5 * (Ok + Ok1)
+        z = np.concatenate([Oz[:, (j - 1) * m : j * m] for j in deps], axis=1)
         out[i] = (z, target)
     return out
 
@@ -183,7 +191,8 @@ def train_residual(system: PureFeedbackSystem, data: Dataset, structure: Residua
     network is returned in float64 so its CasADi twin agrees to rounding.
     """
     t0 = time.perf_counter()
-    targets = residual_targets(system, data, structure, config.targets, config.smoothing)
+    targets = residual_targets(system, data, structure, config.targets, config.smoothing,
+                               config.targets_at)
     torch.manual_seed(seed)
     res = residual_skeleton(system, structure, config)
     return fit_residual(res, targets, config, seed, progress, desc, t0)

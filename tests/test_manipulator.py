@@ -161,16 +161,22 @@ def test_cli_check_with_another_urdf(two_link, capsys):
 
 
 def test_default_references_stay_inside_the_data(plugin):
-    """Every default reference's (q, q̇) lies in the data's initial-state box and its torques (true model)
-    in the data's torque box: the learned residual is evaluated where it was trained."""
+    """Every default reference's (q, q̇) lies in the data's initial-state box and its torques (true model),
+    relative to the holding torque the data are sampled around, in the data's torque box: the learned residual
+    is evaluated where it was trained."""
+    from flatres.simulate import holding_input
+
     cfg = plugin.config()
     system = plugin.build(cfg)
     fm = compose(system, plugin.true_residual(cfg))
     d = cfg.data
+    assert d.inputs == "hold"
+    hold = holding_input(system)
     for ref in plugin.references(cfg):
         x, u = fm.state_and_input(ref.jet(np.linspace(0, ref.duration, 401), system.r))
         assert np.all(x >= np.array(d.x0_low)) and np.all(x <= np.array(d.x0_high)), ref.name
-        assert np.all(u >= np.array(d.u_low)) and np.all(u <= np.array(d.u_high)), ref.name
+        du = u - np.asarray(hold.map(x.shape[0])(x.T)).T
+        assert np.all(du >= np.array(d.u_low)) and np.all(du <= np.array(d.u_high)), ref.name
         box = plugin.check_region(cfg)
         for j, name in enumerate(system.state_names):
             assert box[name][0] <= x[:, j].min() and x[:, j].max() <= box[name][1]
@@ -194,7 +200,7 @@ def test_true_residual_is_physical(plugin):
     cfg = plugin.config()
     arm = mp.arm_of(cfg)
     rp = mp.residual_params(cfg)
-    assert rp.viscous > 0 and rp.coulomb > 0 and rp.payload > 0
+    assert min(rp.viscous) > 0 and min(rp.coulomb) > 0 and rp.payload > 0
     data = arm.model.createData()
     friction_only = rp.__class__(rp.viscous, rp.coulomb, rp.eps, 0.0)
     payload_only = rp.__class__(0.0, 0.0, rp.eps, rp.payload)

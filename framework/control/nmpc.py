@@ -5,7 +5,7 @@ Given the measured plant state ``ξ``, solve
     min  Σ_{k<N} Σ_j w_j ‖x_{j,k} − x_{j,ref}(t_k)‖² + ‖u_k‖²_R  +  w_T ‖y_N − y_ref(t_N)‖²
     s.t. x_{k+1} = RK4(f_p, x_k, u_k),  x_0 = ξ,  u_lb ≤ u_k ≤ u_ub
 
-by multiple shooting with IPOPT (exact Hessian of an SX graph, which contains the
+by multiple shooting with IPOPT (by default the exact Hessian of an SX graph, which contains the
 residual's exact CasADi twin), warm-started from the previous solution shifted
 by one step.  ``f_p`` is the plant's vector field with the model's residual
 (``PureFeedbackSystem.plant_dynamics``); the tracked sub-states ``x_j`` are read
@@ -19,12 +19,25 @@ references are unwrapped along time onto the plant's branch, so that neither a `
 ``atan2`` nor a wound-up heading costs anything.  A non-finite measurement raises
 :class:`~flatres.errors.NonFiniteError` (``on_nonfinite="raise"``) or applies the previous plan
 shifted by one step and counts the event (``"hold"``).
+
+**Bounded build time** (``NMPCConfig.hessian``, ``jit``): the exact Hessian differentiates the RK4 steps twice
+through the model (for an arm, ``M(q)⁻¹`` of the rigid-body dynamics and the learned network), and compiling
+it to C grows with the expression: for a 6-joint arm gcc ran longer than ten minutes.  The cost is a sum of
+squares, ``J = Σ ‖r_k‖²`` (an angle's periodic square is ``((P/π) sin(π e/P))²``), so a Gauss-Newton Hessian
+``2 λ_f Σ J_{r_k}ᵀ J_{r_k}`` (first derivatives only, exact at a zero-residual optimum; the constraints' second
+derivatives are left out) or IPOPT's limited-memory quasi-Newton Hessian need no second derivatives; then the
+dynamics step and the cost are separate Functions, and only the step and its Jacobian (for the constraints)
+are compiled, into one C library cached on disk by content (:func:`_compiled_with_jacobian`).  With
+``jit = "auto"`` the expressions the chosen Hessian needs are compiled when they hold at most ``jit_max_size``
+SX instructions (with ``-O0`` above :data:`JIT_FULL_OPT_MAX`), otherwise interpreted.  The build time (the
+solver's construction, including any C compilation) and the choices made are kept in :attr:`NMPC.build_info`.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+import time
 
 import casadi as ca
 import numpy as np
@@ -37,8 +50,15 @@ from ..reference import Reference
 from ..residual import LowerTriangularResidual
 from ..system import PureFeedbackSystem
 
-#: solvers built in this process, by architecture (the weights of a learned residual are parameters)
-_SOLVERS: dict[str, ca.Function] = {}
+#: ``jit = "auto"``: the stage is compiled with ``-O{jit_opt_level}`` up to this many SX instructions and with
+#: ``-O0`` above it (up to ``NMPCConfig.jit_max_size``).  Measured on the 2-core machine of the benchmarks, idle:
+#: gcc compiles a stage Jacobian at about 3,000 SX instructions per second with -O1 and 13,000 with -O0 (a
+#: 6-joint arm's: 286,000 instructions, 96 s and 21 s), and the -O0 code runs about 1.6 times slower.
+JIT_FULL_OPT_MAX = 200_000
+
+#: solvers built in this process, by architecture (the weights of a learned residual are parameters), with
+#: their build information
+_SOLVERS: dict[str, tuple[ca.Function, dict]] = {}
 
 
 class NMPC:
@@ -46,8 +66,8 @@ class NMPC:
 
     def __init__(self, system: PureFeedbackSystem, residual: LowerTriangularResidual | None, config: NMPCConfig,
                  jit: bool | None = None, on_nonfinite: str = "raise"):
-        if jit is None:  # FLATRES_NMPC_JIT=0 skips the C build of the stage Function (quick tests)
-            jit = os.environ.get("FLATRES_NMPC_JIT", "1") != "0"
+        if jit is None and os.environ.get("FLATRES_NMPC_JIT", "1") == "0":
+            jit = False  # FLATRES_NMPC_JIT=0 skips the C build of the stage Function (quick tests)
         if on_nonfinite not in ("raise", "hold"):
             raise ValueError(f"unknown non-finite policy {on_nonfinite!r}; expected 'raise' or 'hold'")
         self.system, self.residual, self.cfg, self.jit = system, residual, config, jit
@@ -70,6 +90,7 @@ class NMPC:
         self._lam_g = None
 
     def _build(self) -> None:
+        t_start = time.perf_counter()
         s, c = self.system, self.cfg
         m, N = s.m, c.horizon
         sym = s.symbolic
@@ -86,7 +107,8 @@ class NMPC:
         h = c.dt / c.substeps
         xk, uk = sym.sym("x", nx), sym.sym("u", nu)
         n_tr = len(c.track) * m
-        rk = sym.sym("r", n_tr)
+        n_ref = n_tr + (nu if c.input_reference else 0)  # the tracked references, then u_ref
+        rk = sym.sym("r", n_ref)
         xn = xk
         for _ in range(c.substeps):  # RK4 sub-steps with the input held
             k1 = f(xn, uk, theta)
@@ -95,29 +117,37 @@ class NMPC:
             k4 = f(xn + h * k3, uk, theta)
             xn = xn + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         obs = s.observe()
-        W = np.repeat(np.asarray(c.track, float), m)
+        W = np.asarray(c.state_weights, float) if c.state_weights is not None else \
+            np.repeat(np.asarray(c.track, float), m)
+        if W.size != n_tr:
+            raise ValueError(f"NMPC: {W.size} state weights for {n_tr} tracked coordinates")
+        Rv = np.asarray(c.input_weights, float) if c.input_weights is not None else np.full(nu, c.R)
+        if Rv.size != nu:
+            raise ValueError(f"NMPC: {Rv.size} input weights for {nu} plant inputs")
         periods = s.periods(s.state_names[:n_tr])
-        e = obs(xk, uk)[:n_tr] - rk
+        e = obs(xk, uk)[:n_tr] - rk[:n_tr]
+        du = uk - rk[n_tr:] if c.input_reference else uk  # relative to the flat feed-forward u_ref
 
         def sq(err, j):  # e² or, for an angle, its smooth periodic square
             return periodic_square(err, periods[j]) if periods[j] > 0 else err**2
 
-        cost = sum(W[j] * sq(e[j], j) for j in range(n_tr) if W[j] != 0) + c.R * ca.dot(uk, uk)
-        eN = obs(xk, uk)[:m] - rk[:m]
+        cost = sum(W[j] * sq(e[j], j) for j in range(n_tr) if W[j] != 0) + ca.dot(ca.DM(Rv) * du, du)
+        eN = obs(xk, uk)[:m] - rk[:m]  # the flat output at the end of the horizon
         term_cost = sum(sq(eN[j], j) for j in range(m))
-        jit_opts = {}
-        if sym is ca.SX and self.jit and _has_compiler():
-            from .fast import cache_dir
 
-            jit_dir = cache_dir() / "jit"
-            jit_dir.mkdir(parents=True, exist_ok=True)
-            # temporary C sources and objects go to the cache folder and are removed once loaded
-            jit_opts = {"jit": True, "compiler": "shell", "jit_cleanup": True, "jit_name": "nmpc_stage",
-                        "jit_options": {"flags": ["-O1"], "verbose": False, "directory": str(jit_dir) + os.sep}}
-        self.backend = "IPOPT, multiple shooting, exact Hessian, " + (
-            "stage Function compiled to C (jit)" if jit_opts else "interpreted")
+        def lsq(err, j):  # the least-squares residual whose square is sq(err, j)
+            return (periods[j] / np.pi) * ca.sin(np.pi * err / periods[j]) if periods[j] > 0 else err
+
+        # the same cost as residuals, ‖r‖² = cost, for the Gauss-Newton Hessian
+        r_stage = ca.vertcat(*[np.sqrt(W[j]) * lsq(e[j], j) for j in range(n_tr) if W[j] != 0],
+                             ca.DM(np.sqrt(Rv)) * du if np.any(Rv > 0) else sym(0, 1))
+        r_term = ca.vertcat(*[np.sqrt(c.terminal) * lsq(eN[j], j) for j in range(m)]) if c.terminal > 0 \
+            else sym(0, 1)
         stage = ca.Function("stage", [xk, uk, rk, theta], [xn, cost])
         term = ca.Function("term", [xk, uk, rk], [c.terminal * term_cost])
+        jit_opts, jit_reason = self._jit_choice(stage, (xk, uk, rk, theta), xn, cost, r_stage)
+        self.backend = f"IPOPT, multiple shooting, {c.hessian} Hessian, " + (
+            f"stage Function compiled to C (jit, -O{self._jit_level})" if jit_opts else "interpreted")
         lo, hi = s.plant_input_bounds
         xlo, xhi = np.full(nx, -np.inf), np.full(nx, np.inf)
         names = s.plant_state_names
@@ -130,27 +160,55 @@ class NMPC:
         self.lbw = np.concatenate([np.tile(np.r_[xlo, lo], N), xlo])
         self.ubw = np.concatenate([np.tile(np.r_[xhi, hi], N), xhi])
         self.ng = (N + 1) * nx
-        self.nx, self.nu, self.n_tr = nx, nu, n_tr
+        self.nx, self.nu, self.n_tr, self.n_ref = nx, nu, n_tr, n_ref
         self.stride = nx + nu
         self.theta_val = theta_val
         # the solver depends on the architecture, not on the weights (they are parameters): reuse it
+        key_opts = {k: v for k, v in jit_opts.items() if k != "jit_options"}
+        key_opts["jit_flags"] = jit_opts.get("jit_options", {}).get("flags")  # not the per-build folder
         key = hashlib.sha256((stage.serialize() + term.serialize() + c.model_dump_json()
-                              + repr(jit_opts)).encode()).hexdigest()
+                              + repr(key_opts)).encode()).hexdigest()
         if key in _SOLVERS:
-            self.solver = _SOLVERS[key]
+            self.solver, info = _SOLVERS[key]
+            self.build_info = {**info, "reused": True, "setup_time_s": time.perf_counter() - t_start}
+            if getattr(self, "_jit_tmp", None):
+                import shutil
+
+                shutil.rmtree(self._jit_tmp, ignore_errors=True)
             return
-        if jit_opts:
-            stage = ca.Function("stage", [xk, uk, rk, theta], [xn, cost], jit_opts)
+        exact = c.hessian == "exact"
+        log = None
+        if exact and jit_opts:
+            log = os.path.join(self._jit_tmp, "jitcache.log")
+            os.environ["JITCACHE_LOG"] = log  # the wrapper records hits and misses there
+            try:
+                stage = ca.Function("stage", [xk, uk, rk, theta], [xn, cost], jit_opts)
+            finally:
+                os.environ.pop("JITCACHE_LOG", None)
+        # without second derivatives the dynamics and the cost are separate Functions: only the dynamics (and
+        # its Jacobian, for the constraints) is large, the cost residuals are cheap and need no compilation
+        dyn = None
+        if not exact:
+            dyn = ca.Function("nmpc_dyn", [xk, uk, theta], [xn])
+            if jit_opts:  # the step and its Jacobian as one C library, cached on disk by content
+                dyn = _compiled_with_jacobian(dyn, self._jit_level)
+        res_fn = None if exact else ca.Function("stage_r", [xk, uk, rk], [r_stage])
         S = nx + nu
         w = ca.MX.sym("w", N * S + nx)
         XU = ca.reshape(w[: N * S], S, N)
         X = ca.horzcat(XU[:nx, :], w[N * S :])
         U = XU[nx:, :]
         x0 = ca.MX.sym("x0", nx)
-        R = ca.MX.sym("ref", n_tr, N + 1)
+        R = ca.MX.sym("ref", n_ref, N + 1)
         th = ca.MX.sym("theta", theta.numel())
-        Xn, L = stage.map(N)(X[:, :N], U, R[:, :N], ca.repmat(th, 1, N))
-        J = ca.sum2(L) + term(X[:, N], U[:, N - 1], R[:, N])
+        if exact:
+            Xn, L = stage.map(N)(X[:, :N], U, R[:, :N], ca.repmat(th, 1, N))
+            J = ca.sum2(L) + term(X[:, N], U[:, N - 1], R[:, N])
+        else:
+            Xn = dyn.map(N)(X[:, :N], U, ca.repmat(th, 1, N))
+            term_r = ca.Function("term_r", [xk, uk, rk], [r_term])
+            rv = ca.vertcat(ca.vec(res_fn.map(N)(X[:, :N], U, R[:, :N])), term_r(X[:, N], U[:, N - 1], R[:, N]))
+            J = ca.sumsqr(rv)
         g = ca.vertcat(X[:, 0] - x0, ca.vec(X[:, 1:] - Xn))
         p = ca.vertcat(x0, ca.vec(R), th)
         opts = {
@@ -161,11 +219,94 @@ class NMPC:
                 # IPOPT near the previous solution (3 iterations per solve instead of 17 on quad2d)
                 "warm_start_init_point": "yes", "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9,
                 "bound_push": 1e-9, "bound_frac": 1e-9, "mu_init": c.mu_init,
-                "linear_solver": "mumps", "hessian_approximation": "exact",
+                "linear_solver": "mumps",
+                "hessian_approximation": "limited-memory" if c.hessian == "limited-memory" else "exact",
             },
         }
-        self.solver = ca.nlpsol("nmpc", "ipopt", {"x": w, "f": J, "g": g, "p": p}, opts)
-        _SOLVERS[key] = self.solver
+        if c.hessian == "gauss-newton":
+            # Gauss-Newton: the Hessian of the Lagrangian is 2 λ_f J_rᵀ J_r of the stacked cost residuals
+            Jr = ca.jacobian(rv, w)
+            lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", g.numel())
+            opts["hess_lag"] = ca.Function("nlp_hess_l", [w, p, lam_f, lam_g],
+                                           [ca.triu(2 * lam_f * ca.mtimes(Jr.T, Jr))],
+                                           ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+        if log is not None:
+            os.environ["JITCACHE_LOG"] = log
+        try:
+            self.solver = ca.nlpsol("nmpc", "ipopt", {"x": w, "f": J, "g": g, "p": p}, opts)
+        finally:
+            os.environ.pop("JITCACHE_LOG", None)
+        cache = _read_cache_log(log)
+        if log is not None:  # the shared objects are loaded; their build folder can go
+            import shutil
+
+            shutil.rmtree(self._jit_tmp, ignore_errors=True)
+
+        info = {"hessian": c.hessian, "jit": bool(jit_opts), "jit_reason": jit_reason,
+                "jit_opt_level": self._jit_level if jit_opts else None,
+                "build_time_s": time.perf_counter() - t_start, "reused": False, "jit_cache": cache}
+        if cache and cache["hits"] and not cache["misses"]:
+            import sys
+
+            print(f"nmpc: compiled stage from cache ({cache['hits']} objects, {info['build_time_s']:.1f} s to set "
+                  "up)", file=sys.stderr)
+        info["setup_time_s"] = info["build_time_s"]
+        self.build_info = info
+        _SOLVERS[key] = (self.solver, info)
+
+    def _jit_choice(self, stage: ca.Function, args, xn, cost, r_stage) -> tuple[dict, str]:
+        """The jit options of the stage Function and why (``NMPCConfig.jit``; the module docstring)."""
+        c, sym = self.cfg, self.system.symbolic
+        self._jit_level = None
+        if self.jit is False:
+            return {}, "jit turned off (FLATRES_NMPC_JIT=0 or jit=False)"
+        mode = "on" if self.jit is True else c.jit
+        if mode == "off":
+            return {}, "jit = off"
+        if sym is not ca.SX:
+            return {}, "the model calls external Functions (MX graph): interpreted"
+        if not _has_compiler():
+            return {}, "no C compiler found: interpreted"
+        size = self._compiled_size(stage, args, xn, cost, r_stage)
+        level = c.jit_opt_level
+        if mode == "auto" and size > c.jit_max_size:
+            return {}, (f"jit = auto: the expressions to compile hold {size} SX instructions, above jit_max_size = "
+                        f"{c.jit_max_size}: interpreted")
+        if mode == "auto" and size > JIT_FULL_OPT_MAX:
+            level = 0
+        self._jit_level = level
+        import tempfile
+
+        from .fast import _compiler, cache_dir
+        from .jitcache import compiler_command
+
+        jit_dir = cache_dir() / "jit"
+        jit_dir.mkdir(parents=True, exist_ok=True)
+        # a fresh folder per build (concurrent processes never share a source file), the same source text in
+        # every process (no random suffix), and a compiler wrapper that reuses the object of a source it has
+        # compiled before (flatres.control.jitcache): a second process with this architecture compiles nothing
+        self._jit_tmp = tempfile.mkdtemp(dir=jit_dir, prefix="build-")
+        # CasADi leaves the build files (jit_cleanup and the shell compiler's cleanup off: derivative Functions
+        # share one source name, and removing it twice warns); the folder is removed once the solver is built
+        opts = {"jit": True, "compiler": "shell", "jit_cleanup": False, "jit_temp_suffix": False,
+                "jit_options": {"flags": [f"-O{level}"], "verbose": os.environ.get("FLATRES_JIT_VERBOSE") == "1",
+                                "directory": self._jit_tmp + os.sep, "compiler": compiler_command(_compiler()),
+                                "cleanup": False}}
+        return opts, f"jit = {mode}: {size} SX instructions compiled with -O{level}"
+
+    def _compiled_size(self, stage: ca.Function, args, xn, cost, r_stage) -> int:
+        """SX instructions of what the chosen Hessian compiles: the stage, its Jacobian and, for the exact
+        Hessian, the Hessian of a stage's Lagrangian ``ℓ + λᵀ x_{k+1}`` in ``(x_k, u_k)``."""
+        xk, uk = args[0], args[1]
+        z = ca.vertcat(xk, uk)
+        size = stage.n_instructions()
+        out = ca.vertcat(xn, r_stage if self.cfg.hessian == "gauss-newton" else cost)
+        size += ca.Function("stage_jac", list(args), [ca.jacobian(out, z)]).n_instructions()
+        if self.cfg.hessian == "exact":
+            lam = ca.SX.sym("lam", xn.numel())
+            H, _ = ca.hessian(cost + ca.dot(lam, xn), z)
+            size += ca.Function("stage_hess", [*args, lam], [H]).n_instructions()
+        return int(size)
 
     # ------------------------------------------------------------------ references
     def reference_track(self, reference: Reference, t: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
@@ -175,18 +316,31 @@ class NMPC:
         return x[:, : self.n_tr]
 
     def reference_windows(self, reference: Reference, t: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
-        """The tracked references over each horizon: ``t`` is ``(K, N+1)`` (row ``k``: ``t_k + j dt_NMPC``);
-        returns ``(K, N+1, n_tracked m)``.  Angles follow the unwrapped track at the window starts ``t[:, 0]``
-        (on the plant's branch of ``start``), so a window never jumps by a period."""
+        """The references over each horizon: ``t`` is ``(K, N+1)`` (row ``k``: ``t_k + j dt_NMPC``); returns
+        ``(K, N+1, n_tracked m + n_u + n_x)``: the tracked sub-states ``Φ̂_j(jet_ref)``, then the flat feed-forward
+        of the plant, its input ``u_ref`` and its state ``x_ref`` (the plant view of ``(Φ̂, Ψ̂)(jet_ref)``), used by
+        the input cost relative to ``u_ref`` and the flat warm start.  Angles follow the unwrapped track at the
+        window starts ``t[:, 0]`` (on the plant's branch of ``start``), so a window never jumps by a period."""
         t = np.asarray(t, float)
+        s = self.system
         base = self.reference_track(reference, t[:, 0], start)
-        x, _ = self.flat_map.state_and_input(reference.jet(t.ravel(), self.system.r))
-        W = x[:, : self.n_tr].reshape(t.shape[0], t.shape[1], -1)
-        periods = self.system.periods(self.system.state_names[: self.n_tr])
+        x, u = self.flat_map.state_and_input(reference.jet(t.ravel(), s.r))
+        xp, up = (np.asarray(a).T for a in s.pf_to_plant().map(x.shape[0])(x.T, u.T))
+        K, N1 = t.shape
+        W = np.concatenate([x[:, : self.n_tr], up, xp], axis=1).reshape(K, N1, -1)
+        names = s.state_names[: self.n_tr] + [""] * up.shape[1] + s.plant_state_names
+        periods = s.periods(names)
         for c in np.flatnonzero(periods > 0):
             P = periods[c]
-            W[:, 0, c] = base[:, c]
-            W[:, 1:, c] = np.unwrap(np.concatenate([base[:, c : c + 1], W[:, 1:, c]], axis=1), period=P, axis=1)[:, 1:]
+            if c < self.n_tr:
+                starts = base[:, c]  # unwrapped along the window starts, on the plant's branch
+            else:
+                starts = np.unwrap(W[:, 0, c], period=P)
+                if start is not None:  # a plant-state angle: onto the measured branch
+                    j = c - self.n_tr - up.shape[1]
+                    starts = starts + P * np.round((np.asarray(start, float)[j] - starts[0]) / P)
+            W[:, 0, c] = starts
+            W[:, :, c] = np.unwrap(np.concatenate([starts[:, None], W[:, :, c]], axis=1), period=P, axis=1)[:, 1:]
         return W
 
     def _pf_start(self, start: np.ndarray | None) -> np.ndarray | None:
@@ -201,10 +355,22 @@ class NMPC:
         x[list(s.plant.state_index)] = xp
         return x
 
-    def reset(self, x0: np.ndarray, u0: np.ndarray) -> None:
-        """Initial guess: the state ``x0`` and input ``u0`` held over the horizon."""
+    def reset(self, x0: np.ndarray, u0: np.ndarray, window: np.ndarray | None = None) -> None:
+        """Initial guess: the state ``x0`` and input ``u0`` held over the horizon (``warm_start = "hold"``), or the
+        flat feed-forward of the first reference ``window`` (``"flat"``: ``x_ref``, ``u_ref`` from
+        :meth:`reference_windows`, starting at the measured ``x0``)."""
         N = self.cfg.horizon
-        self._w0 = np.concatenate([np.concatenate([x0, u0]) for _ in range(N)] + [x0])
+        x0, u0 = np.asarray(x0, float).ravel(), np.asarray(u0, float).ravel()
+        if self.cfg.warm_start == "flat" and window is not None:
+            nu, nx = self.nu, self.nx
+            ur = window[:, self.n_tr : self.n_tr + nu]
+            xr = window[:, self.n_tr + nu : self.n_tr + nu + nx].copy()
+            xr[0] = x0
+            lo, hi = self.system.plant_input_bounds
+            ur = np.clip(ur, lo, hi)
+            self._w0 = np.concatenate([np.concatenate([xr[k], ur[k]]) for k in range(N)] + [xr[N]])
+        else:
+            self._w0 = np.concatenate([np.concatenate([x0, u0]) for _ in range(N)] + [x0])
         self._lam_x = np.zeros_like(self._w0)
         self._lam_g = np.zeros(self.ng)
         self.failures = 0
@@ -232,7 +398,7 @@ class NMPC:
             prev = self._w0
             self._w0 = np.concatenate([prev[S:], prev[-S:]])
             return np.clip(prev[nx : nx + self.nu].copy(), *self.system.plant_input_bounds)
-        p = np.concatenate([meas, ref_window.ravel(), self.theta_val])
+        p = np.concatenate([meas, ref_window[:, : self.n_ref].ravel(), self.theta_val])
         sol = self.solver(x0=self._w0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0.0, ubg=0.0,
                           lam_x0=self._lam_x, lam_g0=self._lam_g)
         st = self.solver.stats()
@@ -247,8 +413,14 @@ class NMPC:
             lo, hi = self.lbw[nx : nx + self.nu], self.ubw[nx : nx + self.nu]
             self.last_clipped = bool(np.any(u0 <= lo + 1e-9) or np.any(u0 >= hi - 1e-9))  # a bound is active
             self.saturations += self.last_clipped
-            # warm start: the plan shifted by one step, the last input and state repeated
+            # warm start: the plan shifted by one step, the last input and state repeated (or, with the flat
+            # warm start, the feed-forward's at the new end of the horizon)
             self._w0 = np.concatenate([w[S:], w[-S:]])
+            if self.cfg.warm_start == "flat" and ref_window.shape[1] >= self.n_tr + self.nu + nx:
+                # layout [… x_N, u_N−1, x_N]: the last input and the terminal state from the feed-forward
+                lo_u, hi_u = self.system.plant_input_bounds
+                self._w0[-(self.nu + nx) : -nx] = np.clip(ref_window[-1, self.n_tr : self.n_tr + self.nu], lo_u, hi_u)
+                self._w0[-nx:] = ref_window[-1, self.n_tr + self.nu : self.n_tr + self.nu + nx]
             lx = np.asarray(sol["lam_x"]).ravel()
             self._lam_x = np.concatenate([lx[S:], lx[-S:]])
             lg = np.asarray(sol["lam_g"]).ravel()
@@ -263,8 +435,112 @@ class NMPC:
         return np.clip(u0, *self.system.plant_input_bounds)
 
 
+def _compiled_with_jacobian(f: ca.Function, level: int) -> ca.Function:
+    """``f`` and its Jacobian ``jac_<name>`` generated into one C file, compiled with ``-O{level}`` and loaded as
+    an external Function whose derivative is that Jacobian (CasADi finds ``jac_<name>`` in the library); the
+    shared object is cached under :func:`flatres.control.fast.cache_dir` by the hash of both Functions, the
+    flags and the CasADi version, so a second build of the same architecture compiles nothing."""
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    from .fast import _compiler, cache_dir
+
+    jac = f.jacobian()
+    cc = _compiler()
+    key = hashlib.sha256((f.serialize() + jac.serialize() + ca.__version__ + f"{cc} -O{level}").encode()
+                         ).hexdigest()[:20]
+    d = cache_dir() / "nmpc"
+    so = d / f"{f.name()}_{key}.so"
+    if not so.is_file():
+        d.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=d) as tmp:
+            cname = f"{f.name()}_{key}.c"
+            cg = ca.CodeGenerator(cname, {"with_header": False, "casadi_real": "double"})
+            cg.add(f)
+            cg.add(jac)
+            cg.generate(tmp + os.sep)
+            tmp_so = Path(tmp) / "out.so"
+            proc = subprocess.run([cc, f"-O{level}", "-fPIC", "-shared", str(Path(tmp) / cname), "-o", str(tmp_so),
+                                   "-lm"], capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise RuntimeError(f"NMPC: the C build of {f.name()} failed: {proc.stderr.strip()[:300]}")
+            os.replace(tmp_so, so)
+    return ca.external(f.name(), str(so))
+
+
+def _read_cache_log(path: str | None) -> dict | None:
+    """Hits and misses the jit object cache recorded during a build (``None`` without a jit build)."""
+    if path is None or not os.path.isfile(path):
+        return None
+    lines = open(path, encoding="utf-8").read().split()
+    return {"hits": lines[0::3].count("hit"), "misses": lines[0::3].count("miss")}
+
+
 def _has_compiler() -> bool:
     from .fast import _compiler
 
     return _compiler() is not None
 
+
+
+def strong_config(system: PureFeedbackSystem, closed_loop, references, residual=None) -> NMPCConfig:
+    """The strong NMPC baseline's settings, derived from quantities that mean something (in time units):
+
+    * **horizon** ``T_h = clip(2 τ, 0.5 s, 2 s)``, ``τ`` the time constant of the slowest pole of the flatness
+      controller's closed loop (Section 6.2) — the time scale the tracking task is asked to settle on;
+      ``N = 20`` steps of ``T_h / N`` rounded up to the control period; RK4 sub-steps from the model's local
+      stiffness along the references' feed-forward (:func:`flatres.integration.auto_substeps`);
+    * **tracking** of the flat output and, when the plant measures it, the next sub-state (``x_1``, ``x_2``), each
+      coordinate weighted by ``1 / s_c²`` with ``s_c`` its scale along the references (half its range, at least
+      1 % of its size), and ten times the flat output's weight at the end of the horizon;
+    * **input cost** relative to the flat feed-forward, ``‖u − Ψ̂(jet_ref)‖²_R`` with ``R_j = 10⁻² / h_j²``, ``h_j``
+      half the range of input ``j`` (its bounds, or its feed-forward range when unbounded) — so the cost no longer
+      pulls the plan off the input the reference needs (the paper's ``‖u‖²`` pulls a quadrotor below hover);
+    * **warm start** from the flat feed-forward trajectory ``x_ref = Φ̂(jet_ref)``.
+
+    ``residual``: the model whose stiffness sets the sub-steps (default: nominal).  The solver options
+    (Hessian, jit) are the configuration's ``closed_loop.nmpc`` ones.
+    """
+    from ..control.linear import ChainDesign
+    from ..integration import auto_substeps, local_stiffness
+
+    cl = closed_loop
+    m, r = system.m, system.r
+    d = ChainDesign.build(m, r, cl.dt, gains=cl.gains, continuous_poles=cl.continuous_poles,
+                          discrete_poles=cl.controller_poles)
+    z = np.linalg.eigvals(d.A - d.B @ d.K).astype(complex)
+    rate = -(np.log(np.where(np.abs(z) > 0, z, 1e-300)) / cl.dt).real
+    tau = 1.0 / max(float(rate.min()), 1e-6)
+    T_h = float(np.clip(2 * tau, 0.5, 2.0))
+    dt_n = float(np.ceil(T_h / 20 / cl.dt - 1e-9) * cl.dt)
+    N = max(5, int(round(T_h / dt_n)))
+    q = min(system.observable_depth, r, 2)
+    fm = compose(system, residual if is_lower_triangular(residual) else None)
+    X, U, XP, UP = [], [], [], []
+    for ref in references:
+        t = np.linspace(0.0, ref.duration, 201)
+        x, u = fm.along(ref, t)
+        xp, up = (np.asarray(a).T for a in system.pf_to_plant().map(t.size)(x.T, u.T))
+        X.append(x)
+        U.append(u)
+        XP.append(xp)
+        UP.append(up)
+    X, XP, UP = np.vstack(X), np.vstack(XP), np.vstack(UP)
+    tracked = X[:, : q * m]
+    span = 0.5 * (tracked.max(0) - tracked.min(0))
+    periods = system.periods(system.state_names[: q * m])
+    span = np.where(periods > 0, np.minimum(span, periods / 2), span)
+    scale = np.maximum(span, 0.01 * (1 + np.abs(tracked).max(0)))
+    w_state = 1.0 / scale**2
+    lo, hi = system.plant_input_bounds
+    half = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (hi - lo),
+                    np.maximum(0.5 * (UP.max(0) - UP.min(0)), 0.01 * (1 + np.abs(UP).max(0))))
+    w_input = 1e-2 / np.maximum(half, 1e-9) ** 2
+    f = system.plant_dynamics(residual if residual is not None else None)
+    substeps = auto_substeps(local_stiffness(f, XP[::10], UP[::10]).rho, dt_n)
+    base = cl.nmpc
+    return base.model_copy(update={
+        "horizon": N, "dt": dt_n, "substeps": int(substeps), "track": [1.0] * q, "state_weights": w_state.tolist(),
+        "input_weights": w_input.tolist(), "R": 0.0, "terminal": float(10 * np.mean(w_state[:m])),
+        "input_reference": True, "warm_start": "flat", "state_bounds": {}})
