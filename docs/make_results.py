@@ -97,8 +97,11 @@ def summary(runs: list[dict], stem: str, key: str) -> list[str]:
         rows: dict[tuple[str, str], dict] = {}
         for r in these:
             res = r["parts"][stem]
-            for row in res["rows"] + res.get("true_model_rows", []):
+            for row in res["rows"]:
                 rows.setdefault((row["reference"], row[key]), {})[r["name"]] = row
+            for row in res.get("true_model_rows", []):       # the same controllers with the true model
+                name = row[key] if row[key].endswith("-true") else f"{row[key]}, true model"
+                rows.setdefault((row["reference"], name), {})[r["name"]] = row
         sources: dict[str, dict[tuple[str, str], dict]] = {}
         for r in these:
             res = r["parts"][stem]
@@ -131,8 +134,10 @@ def summary(runs: list[dict], stem: str, key: str) -> list[str]:
                     if pf["model"].startswith("time:") and pf["source"] in sources:
                         times.setdefault(pf["source"], {}).setdefault(pf["model"][5:], pf)
             refs = list(dict.fromkeys(ref for ref, _ in rows))
+            timed = list(dict.fromkeys(row[key] for r in these for row in r["parts"][stem]["rows"]
+                                       if row[key] == "flat-learned" or row[key].startswith("nmpc")))
             for ref in refs:
-                for ctrl in ("flat-learned", "nmpc"):
+                for ctrl in timed:
                     cells = [ref, f"{ctrl}: time per update (median)"]
                     found = False
                     for r in these:

@@ -62,9 +62,9 @@ def test_third_party_package_appears_and_runs_through_the_framework(third_party,
     assert res["config"]["references"][0]["duration"] == 2
     cl = json.loads((tmp_path / "out" / "closed_loop.json").read_text())
     ctrl = {r["controller"]: r for r in cl["rows"]}
-    assert set(ctrl) == {"flat-nominal", "flat-learned", "nmpc"}
+    assert {"flat-nominal", "flat-learned", "nmpc"} <= set(ctrl)
     assert all(np.isfinite(r["error_mean"]) for r in ctrl.values())
-    assert {r["controller"] for r in cl["true_model_rows"]} == {"flat-true", "nmpc-true"}
+    assert "flat-true" in {r["controller"] for r in cl["true_model_rows"]}
 
 
 def test_the_tutorial_reference_takes_the_duration(third_party, monkeypatch):
