@@ -9,6 +9,8 @@ what a run would allocate); errors are one line, ``flatres: error: …``, with t
 from __future__ import annotations
 
 import argparse
+import contextlib
+import importlib.util
 import json
 import math
 import os
@@ -397,7 +399,7 @@ def _check_steps(cfg, part: str, where: str = "") -> None:
     """Refuse a reference whose duration is not a whole number of the open loop's (and, for the closed-loop part,
     the control period's) steps; ``where`` starts the message (a sweep names its setting)."""
     steps = {"open_loop.dt": cfg.open_loop.dt}
-    if part in ("closed-loop", "all"):
+    if part in ("closed-loop", "all", "baselines"):
         steps["closed_loop.dt"] = cfg.closed_loop.dt
     for rc in cfg.references:
         T = rc.duration if rc.duration is not None else rc.period
@@ -409,7 +411,7 @@ def _check_steps(cfg, part: str, where: str = "") -> None:
 
 #: result families a part writes (``NAME.json``, ``NAME.md``, ``NAME.png``)
 PART_FILES = {"open-loop": ["open_loop"], "closed-loop": ["closed_loop"], "all": ["open_loop", "closed_loop"],
-              "planning": ["planning"], "curves": ["curves"]}
+              "planning": ["planning"], "curves": ["curves"], "baselines": ["baselines"]}
 
 
 def cmd_reproduce(args) -> int:
@@ -426,13 +428,14 @@ def cmd_reproduce(args) -> int:
         args.seeds = CURVES_SEEDS if args.part == "curves" else 30
     if args.part == "curves":
         check_curves(plugin, cfg, args)
-    elif args.executor != "local" or args.address is not None:
-        raise UsageError(f"--executor and --address are for --part curves; --part {args.part} runs on local "
-                         "processes (--jobs)")
+    elif args.address is not None and args.executor != "ray":
+        raise UsageError("--address is the address of a Ray cluster: give it with --executor ray")
+    elif args.executor == "ray" and importlib.util.find_spec("ray") is None:
+        raise UsageError("--executor ray needs Ray: pip install 'flatres[ray]'")
     jobs = args.jobs or default_jobs()
     if args.nmpc_seeds is not None and args.nmpc_seeds > args.seeds:
         raise UsageError(f"--nmpc-seeds must be between 0 and --seeds = {args.seeds}, got {args.nmpc_seeds}")
-    if args.part in ("closed-loop", "all") and cfg.closed_loop is None:
+    if args.part in ("closed-loop", "all", "baselines") and cfg.closed_loop is None:
         raise UsageError(f"configuration {cfg.name} of {plugin.name} has no closed_loop settings; "
                          "use --part open-loop")
     _check_steps(cfg, args.part)
@@ -452,29 +455,42 @@ def cmd_reproduce(args) -> int:
         if moved:
             print(f"flatres: moved {len(moved)} earlier result file(s) into {moved[0].parent} "
                   "(another run's, or about to be rewritten)", file=sys.stderr)
-        if args.part in ("open-loop", "all"):
-            res = run_open_loop(plugin.name, cfg, args.seeds, out, jobs=jobs, command=command, admitted=True,
-                                threads=args.threads)
-            print((out / "open_loop.md").read_text())
-            print(f"wrote {out / 'open_loop.json'}, {out / 'open_loop.md'}, {out / 'open_loop.png'}")
-            bad += [f"open loop {r.reference}/{r.model}" for r in res.rows if not np.isfinite(r.error_mean)]
-            failures += res.failures
-        if args.part in ("closed-loop", "all"):
-            from .experiments.closed_loop import run_closed_loop
+        from .experiments.executor import make_executor
 
-            nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
-            res = run_closed_loop(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=jobs, command=command,
-                                  admitted=True, threads=args.threads)
-            print((out / "closed_loop.md").read_text())
-            print(f"wrote {out / 'closed_loop.json'}, {out / 'closed_loop.md'}, {out / 'closed_loop.png'}")
-            bad += [f"closed loop {r.reference}/{r.controller}" for r in res.rows if not np.isfinite(r.error_mean)]
-        if args.part == "planning":
-            from .experiments.planning import run_planning
+        ex_ctx = make_executor(args.executor, jobs=jobs, address=args.address, threads=args.threads) \
+            if args.part != "curves" else contextlib.nullcontext(None)
+        with ex_ctx as ex:
+            if args.part in ("open-loop", "all"):
+                res = run_open_loop(plugin.name, cfg, args.seeds, out, jobs=jobs, command=command, admitted=True,
+                                    threads=args.threads, executor=ex)
+                print((out / "open_loop.md").read_text())
+                print(f"wrote {out / 'open_loop.json'}, {out / 'open_loop.md'}, {out / 'open_loop.png'}")
+                bad += [f"open loop {r.reference}/{r.model}" for r in res.rows if not np.isfinite(r.error_mean)]
+                failures += res.failures
+            if args.part in ("closed-loop", "all"):
+                from .experiments.closed_loop import run_closed_loop
 
-            res = run_planning(plugin.name, cfg, args.seeds, out, jobs=jobs, command=command,
-                               threads=args.threads)
-            print((out / "planning.md").read_text())
-            print(f"wrote {out / 'planning.json'}, {out / 'planning.md'}, {out / 'planning.png'}")
+                nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
+                res = run_closed_loop(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=jobs, command=command,
+                                      admitted=True, threads=args.threads, executor=ex)
+                print((out / "closed_loop.md").read_text())
+                print(f"wrote {out / 'closed_loop.json'}, {out / 'closed_loop.md'}, {out / 'closed_loop.png'}")
+                bad += [f"closed loop {r.reference}/{r.controller}" for r in res.rows if not np.isfinite(r.error_mean)]
+            if args.part == "baselines":
+                from .experiments.baselines import run_baselines
+
+                nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
+                run_baselines(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=jobs, command=command,
+                              threads=args.threads, executor=ex)
+                print((out / "baselines.md").read_text())
+                print(f"wrote {out / 'baselines.json'}, {out / 'baselines.md'}, {out / 'baselines.png'}")
+            if args.part == "planning":
+                from .experiments.planning import run_planning
+
+                res = run_planning(plugin.name, cfg, args.seeds, out, jobs=jobs, command=command,
+                                   threads=args.threads, executor=ex)
+                print((out / "planning.md").read_text())
+                print(f"wrote {out / 'planning.json'}, {out / 'planning.md'}, {out / 'planning.png'}")
         if args.part == "curves":
             from .experiments.curves import nonfinite_points, reproduce_curves
 
@@ -882,11 +898,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("reproduce", help="reproduce the paper's experiment for a system", parents=[common])
     p.add_argument("system", help="a registered system, as `flatres list` prints them")
-    p.add_argument("--part", choices=["open-loop", "closed-loop", "all", "planning", "curves"], required=True,
+    p.add_argument("--part", choices=["open-loop", "closed-loop", "all", "planning", "curves", "baselines"],
+                   required=True,
                    help="open-loop (Table 1), closed-loop (Table 2), both on one set of trained models, planning "
-                        "(plans with each model executed on the true plant), or curves (the learned open-loop error "
+                        "(plans with each model executed on the true plant), curves (the learned open-loop error "
                         "against the number of trajectories and against measurement noise; the configuration's "
-                        "curves settings)")
+                        "curves settings), or baselines (the lower-triangular model against a structure-agnostic "
+                        "one: one-step, open- and closed-loop errors, time per update, planning)")
     p.add_argument("--seeds", type=_count(1), default=None,
                    help="train and evaluate seeds 0 … N-1 (default: 30; 5 for --part curves)")
     p.add_argument("--nmpc-seeds", type=_count(0), default=None,

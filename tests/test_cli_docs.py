@@ -73,6 +73,18 @@ def test_the_prose_names_only_real_options():
     assert {o for o in known - named if o.startswith("--")} - {"--help"} == set()
 
 
+def test_the_prose_names_every_choice():
+    """Each value an option accepts (``--part``'s parts, ``--smoothing``'s methods, …) is described by the prose."""
+    gen = _gen_cli()
+    prose = _prose(PAGE.read_text(encoding="utf-8"))
+    def named(value) -> bool:
+        return re.search(rf"(?<![\w-]){re.escape(str(value))}(?![\w-])", prose) is not None
+
+    missing = {f"{a.option_strings[-1]} {c}" for _, p in gen.commands(build_parser()) for a in p._actions
+               if a.option_strings and a.choices for c in a.choices if not named(c)}
+    assert not missing, sorted(missing)
+
+
 def test_documented_list_output_is_what_list_prints(capsys):
     assert main(["list"]) == 0
     printed = capsys.readouterr().out.splitlines()
