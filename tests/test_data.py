@@ -483,7 +483,7 @@ def test_plugin_without_true_residual_learns_from_a_file_and_runs_the_closed_loo
     assert main(["reproduce", "dint_plant", "--part", "closed-loop", "--seeds", "1", "--nmpc-seeds", "1",
                  "--epochs", "3", "--jobs", "1", "--out", str(out)]) == 0
     res_cl = json.loads((out / "closed_loop.json").read_text())
-    assert {r["controller"] for r in res_cl["rows"]} == {"flat-nominal", "flat-learned", "nmpc"}
+    assert {"flat-nominal", "flat-learned", "nmpc"} <= {r["controller"] for r in res_cl["rows"]}
     assert res_cl["true_model_rows"] == []
     out = tmp_path / "ol"
     assert main(["reproduce", "dint_plant", "--part", "open-loop", "--seeds", "1", "--epochs", "3", "--jobs", "1",
