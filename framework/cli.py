@@ -785,7 +785,8 @@ def _add_overrides(p: argparse.ArgumentParser, duration: bool = True) -> None:
     p.add_argument("--targets", choices=["euler", "rk4"], default=None,
                    help="residual targets: the paper's Euler finite difference or the RK4 one (default: the "
                         "configuration's)")
-    p.add_argument("--urdf", default=None, help="robot description for systems built from a URDF (manipulator)")
+    p.add_argument("--urdf", default=None, help="robot description for systems built from a URDF (manipulator) "
+                                                "(default: the configuration's params.urdf)")
     if duration:
         p.add_argument("--duration", type=_positive_float, default=None,
                        help="evaluate only the first S seconds of every reference (default: one period)")
@@ -794,7 +795,7 @@ def _add_overrides(p: argparse.ArgumentParser, duration: bool = True) -> None:
                         "configuration's)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="replace one setting by its dotted key, e.g. --set train.lr=1e-3 --set references.0.period=10 "
-                        "(repeatable; VALUE is JSON or a string)")
+                        "(repeatable; VALUE is JSON or a string; applied after the options above; default: none)")
     p.add_argument("--memory-budget", type=_positive_float, default=MEMORY_BUDGET_GB, metavar="GB",
                    help="refuse a run whose data or evaluations would need more memory than this "
                         "(default: %(default)s GiB)")
@@ -812,22 +813,23 @@ def build_parser() -> argparse.ArgumentParser:
     csub = p.add_subparsers(dest="config_cmd", required=True, parser_class=_Parser)
     q = csub.add_parser("show", help="print the resolved configuration as TOML (reusable with --config-file)",
                         parents=[common])
-    q.add_argument("system")
+    q.add_argument("system", help="a registered system, as `flatres list` prints them")
     _add_overrides(q)
     q.set_defaults(fn=cmd_config)
 
     p = sub.add_parser("check", help="regularity (Assumption 2) and consistency (Assumption 3) of a system, "
                                      "or the admission of its references", parents=[common])
-    p.add_argument("system")
+    p.add_argument("system", help="a registered system, as `flatres list` prints them")
     _add_overrides(p)
     p.add_argument("--box", action="append", metavar="NAME=LO:HI",
-                   help="override the range of one coordinate, e.g. --box F=-2:15 (repeatable, each name once)")
+                   help="override the range of one coordinate, e.g. --box F=-2:15 (repeatable, each name once; "
+                        "default: the plugin's check_region)")
     p.add_argument("--points", type=_count(1), default=2000,
                    help="random points in the box, besides those on its faces (default: %(default)s)")
     p.add_argument("--seed", type=_count(0), default=0, help="seed of the random points (default: %(default)s)")
     p.add_argument("--references", action="store_true",
                    help="check every reference of the configuration instead: regularity, singular sets, "
-                        "consistency, branch jumps and input bounds along (Φ̂, Ψ̂)(jet_ref(t))")
+                        "consistency, branch jumps and input bounds along the flat map of the reference's jet")
     p.add_argument("--properties", action="store_true",
                    help="run the property suite of flatres.testing instead (Assumptions 2-3, Theorems 2-3, "
                         "Definition 1, the twin, external Functions, the closed loop) on random examples, seeded "
@@ -840,7 +842,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train one residual model, on sampled plant data or on recorded files (--data)",
                        parents=[common])
-    p.add_argument("system")
+    p.add_argument("system", help="a registered system, as `flatres list` prints them")
     _add_overrides(p)
     p.add_argument("--data", action="append", metavar="FILE",
                    help="train on recorded plant data instead of simulating: a .csv or .npz file in long format "
@@ -858,7 +860,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "configuration's)")
     p.add_argument("--seed", type=_count(0), default=0,
                    help="seed of the training, and of the sampled data without --data (default: %(default)s)")
-    p.add_argument("--out", default=None, help="checkpoint path (default results/SYSTEM-CONFIG-seedS.pt)")
+    p.add_argument("--out", default=None, help="checkpoint path (default: results/SYSTEM-CONFIG-seedS.pt)")
     p.add_argument("--threads", type=_count(1), default=None,
                    help="torch threads of the training (default: 1, the fastest on a shared machine; see "
                         "benchmarks/threads.py)")
@@ -867,15 +869,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("plan", help="plan a trajectory in flat-output space with the nominal, true or a learned model",
                        parents=[common])
-    p.add_argument("system")
+    p.add_argument("system", help="a registered system, as `flatres list` prints them")
     p.add_argument("--from", dest="start", required=True, metavar="STATE",
                    help="start: NAME=VALUE,… (coordinates left out are at rest) or a JSON/TOML file")
     p.add_argument("--to", dest="goal", required=True, metavar="STATE", help="goal, like --from")
     p.add_argument("--duration", type=_positive_float, required=True, metavar="T",
                    help="duration in seconds (the initial guess with --free-time)")
     p.add_argument("--via", action="append", metavar="POINT[@T]",
-                   help="a waypoint of the flat output, e.g. px=0.5,py=0.8@1.5 (time optional: free) (repeatable)")
-    p.add_argument("--checkpoint", default=None, help="plan with this learned model (flatres train …)")
+                   help="a waypoint of the flat output, e.g. px=0.5,py=0.8@1.5 (time optional: free) (repeatable; "
+                        "default: none)")
+    p.add_argument("--checkpoint", default=None,
+                   help="plan with this learned model (flatres train …; default: none, see --model)")
     p.add_argument("--model", choices=["nominal", "true"], default=None,
                    help="plan with the nominal or the true model (default: nominal, or the --checkpoint's)")
     p.add_argument("--free-time", action="store_true", help="optimise the duration too")
@@ -885,7 +889,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="minimise the integral of the squared K-th derivative of the flat output (default: r)")
     p.add_argument("--segments", type=_count(1), default=6, help="spline segments (default: %(default)s)")
     p.add_argument("--state-bound", action="append", metavar="NAME=LO:HI",
-                   help="bound a state coordinate along the plan (repeatable)")
+                   help="bound a state coordinate along the plan (repeatable; default: none)")
     p.add_argument("--track", action="store_true",
                    help="also run the plan closed loop on the true plant with the flatness controller")
     _add_overrides(p, duration=False)
@@ -893,7 +897,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_plan)
 
     p = sub.add_parser("reproduce", help="reproduce the paper's experiment for a system", parents=[common])
-    p.add_argument("system")
+    p.add_argument("system", help="a registered system, as `flatres list` prints them")
     p.add_argument("--part", choices=["open-loop", "closed-loop", "all", "planning", "curves", "baselines"],
                    required=True,
                    help="open-loop (Table 1), closed-loop (Table 2), both on one set of trained models, planning "
@@ -904,7 +908,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=_count(1), default=None,
                    help="train and evaluate seeds 0 … N-1 (default: 30; 5 for --part curves)")
     p.add_argument("--nmpc-seeds", type=_count(0), default=None,
-                   help="closed loop: run the NMPC baseline on the first K seeds only (default: all)")
+                   help="closed loop: run the NMPC baseline and the true-model rows on the first K seeds only "
+                        "(default: all seeds)")
     _add_overrides(p)
     p.add_argument("--out", required=True, help="output folder (created; locked while the run lasts)")
     p.add_argument("--jobs", type=_count(1), default=None,
@@ -924,7 +929,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sweep", help="the experiments over a grid of settings × seeds, on local processes or Ray",
                        parents=[common])
-    p.add_argument("system")
+    p.add_argument("system", help="a registered system, as `flatres list` prints them")
     p.add_argument("--grid", action="append", required=True, metavar="KEY=V1,V2,…",
                    help="sweep one setting by its dotted key (as --set) over the values, e.g. "
                         "--grid train.epochs=5,10,20 or --grid train.hidden=[16],[32,32] (repeatable: the product "
@@ -953,12 +958,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("export", help="the flatness controller with a trained model as standalone C (one .c file, "
                                       "a header, a harness and a Makefile)", parents=[common])
-    p.add_argument("system")
+    p.add_argument("system", help="a registered system, as `flatres list` prints them")
     p.add_argument("--checkpoint", required=True, help="the trained residual (flatres train ...)")
     p.add_argument("--config", default=None, help="named configuration (default: the system's default)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="replace one setting by its dotted key, e.g. --set closed_loop.on_nonfinite=hold "
-                        "(repeatable; VALUE is JSON or a string)")
+                        "(repeatable; VALUE is JSON or a string; default: none)")
     p.add_argument("--prefix", default=None,
                    help="name of the files and of every C symbol (default: flatres_SYSTEM)")
     p.add_argument("--out", required=True, help="output folder (created)")
