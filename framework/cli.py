@@ -913,16 +913,15 @@ def build_parser() -> argparse.ArgumentParser:
     _add_overrides(p)
     p.add_argument("--out", required=True, help="output folder (created; locked while the run lasts)")
     p.add_argument("--jobs", type=_count(1), default=None,
-                   help="seeds run in parallel processes (default: 2, or 1 on a one-core machine); --part curves "
-                        "with --executor ray: the CPUs of a local Ray (default: this machine's)")
+                   help="seeds run in parallel processes (default: 2, or 1 on a one-core machine); with --executor "
+                        "ray: the CPUs of a local Ray (default: this machine's)")
     p.add_argument("--threads", type=_count(1), default=None,
                    help="torch threads of each parallel job (default: 1)")
     p.add_argument("--executor", choices=["local", "ray"], default="local",
-                   help="--part curves: where the tasks run, local processes or Ray (pip install 'flatres[ray]') "
+                   help="where the per-seed tasks run, local processes or Ray (pip install 'flatres[ray]') "
                         "(default: %(default)s)")
     p.add_argument("--address", default=None,
-                   help="--part curves with --executor ray: the address of an existing Ray cluster (default: start "
-                        "a local Ray)")
+                   help="--executor ray: the address of an existing Ray cluster (default: start a local Ray)")
     p.add_argument("--allow-infeasible", action="store_true",
                    help="run references that fail their admission (singular, branch jump, input bounds) anyway")
     p.set_defaults(fn=cmd_reproduce)

@@ -134,11 +134,6 @@ def test_the_command_refuses_before_any_work(tmp_path, capsys, extra, fragment):
     assert not out.exists()
 
 
-def test_the_executor_options_are_for_the_curves(tmp_path, capsys):
-    code = main(["reproduce", "quad2d", "--part", "open-loop", "--executor", "ray", "--out", str(tmp_path / "o")])
-    assert code == 2 and "--executor and --address are for --part curves" in capsys.readouterr().err
-
-
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install 'flatres[ray]')")
 def test_ray_gives_the_local_curves(curves, tmp_path):
     import shutil

@@ -493,7 +493,8 @@ def strong_config(system: PureFeedbackSystem, closed_loop, references, residual=
     * **horizon** ``T_h = clip(2 τ, 0.5 s, 2 s)``, ``τ`` the time constant of the slowest pole of the flatness
       controller's closed loop (Section 6.2) — the time scale the tracking task is asked to settle on;
       ``N = 20`` steps of ``T_h / N`` rounded up to the control period; RK4 sub-steps from the model's local
-      stiffness along the references' feed-forward (:func:`flatres.integration.auto_substeps`);
+      stiffness along the references' feed-forward (:func:`flatres.integration.auto_substeps`), raised per
+      model by :func:`with_model_substeps` when a learned model is stiffer;
     * **tracking** of the flat output and, when the plant measures it, the next sub-state (``x_1``, ``x_2``), each
       coordinate weighted by ``1 / s_c²`` with ``s_c`` its scale along the references (half its range, at least
       1 % of its size), and ten times the flat output's weight at the end of the horizon;
@@ -506,7 +507,6 @@ def strong_config(system: PureFeedbackSystem, closed_loop, references, residual=
     (Hessian, jit) are the configuration's ``closed_loop.nmpc`` ones.
     """
     from ..control.linear import ChainDesign
-    from ..integration import auto_substeps, local_stiffness
 
     cl = closed_loop
     m, r = system.m, system.r
@@ -540,10 +540,45 @@ def strong_config(system: PureFeedbackSystem, closed_loop, references, residual=
     half = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (hi - lo),
                     np.maximum(0.5 * (UP.max(0) - UP.min(0)), 0.01 * (1 + np.abs(UP).max(0))))
     w_input = 1e-2 / np.maximum(half, 1e-9) ** 2
-    f = system.plant_dynamics(residual if residual is not None else None)
-    substeps = auto_substeps(local_stiffness(f, XP[::10], UP[::10]).rho, dt_n)
+    substeps = _substeps_along(system, residual, XP, UP, dt_n)
     base = cl.nmpc
     return base.model_copy(update={
         "horizon": N, "dt": dt_n, "substeps": int(substeps), "track": [1.0] * q, "state_weights": w_state.tolist(),
         "input_weights": w_input.tolist(), "R": 0.0, "terminal": float(10 * np.mean(w_state[:m])),
         "input_reference": True, "warm_start": "flat", "state_bounds": {}})
+
+
+def _feed_forward(system: PureFeedbackSystem, references, residual=None, n: int = 201):
+    """The plant states and inputs of the flat feed-forward ``(Φ̂, Ψ̂)(jet_ref(t))`` (Definition 1) of the model
+    (``residual``, or nominal when it is ``None`` or not lower-triangular) on ``n`` instants of each reference."""
+    fm = compose(system, residual if is_lower_triangular(residual) else None)
+    XP, UP = [], []
+    for ref in references:
+        t = np.linspace(0.0, ref.duration, n)
+        x, u = fm.along(ref, t)
+        xp, up = (np.asarray(a).T for a in system.pf_to_plant().map(t.size)(x.T, u.T))
+        XP.append(xp)
+        UP.append(up)
+    return np.vstack(XP), np.vstack(UP)
+
+
+def _substeps_along(system: PureFeedbackSystem, residual, XP: np.ndarray, UP: np.ndarray, dt: float) -> int:
+    """RK4 sub-steps per NMPC step ``dt`` for the model ``f̄ + Δ̂`` from its local stiffness at the plant states
+    ``XP`` and inputs ``UP`` (:func:`flatres.integration.auto_substeps`)."""
+    from ..integration import auto_substeps, local_stiffness
+
+    f = system.plant_dynamics(residual)
+    return int(auto_substeps(local_stiffness(f, XP, UP).rho, dt))
+
+
+def with_model_substeps(system: PureFeedbackSystem, cfg: NMPCConfig, references, residual) -> NMPCConfig:
+    """``cfg`` with its RK4 sub-steps raised, where needed, to what the model the NMPC predicts with
+    (``f̄ + Δ̂`` of ``residual``) needs along the references' feed-forward.
+
+    :func:`strong_config` is derived once per experiment from the nominal model; a learned residual can be
+    stiffer than the nominal dynamics (an arm's learned Coulomb friction ``F_c tanh(q̇/ε)``), and its prediction
+    over the strong NMPC's longer steps is then inaccurate enough that IPOPT runs out of iterations.  Only the
+    sub-steps change (the problem's horizon, weights and time grid stay those of the experiment)."""
+    XP, UP = _feed_forward(system, references, residual)
+    S = max(int(cfg.substeps), _substeps_along(system, residual, XP, UP, cfg.dt))
+    return cfg if S == cfg.substeps else cfg.model_copy(update={"substeps": S})

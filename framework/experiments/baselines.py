@@ -89,6 +89,7 @@ def _seed_job(args):
 
     from ..acceptance import held_out_data, one_step_errors, rate_scale
     from ..baselines import train_agnostic
+    from ..control.nmpc import with_model_substeps
     from ..planning import PlanRequest, plan
     from .closed_loop import run_flat, run_nmpc
     from .planning import planning_pairs
@@ -129,7 +130,9 @@ def _seed_job(args):
             if run_nmpc_too and strong is not None:
                 for k in ("lower-triangular", "agnostic", "true"):
                     if k in models:
-                        runs[f"nmpc/{k}"] = run_nmpc(system, models[k], true, ref, strong, x0, u0, seed, plant=plant)
+                        own = strong.model_copy(update={"nmpc": with_model_substeps(system, strong.nmpc, [ref],
+                                                                                     models[k])})
+                        runs[f"nmpc/{k}"] = run_nmpc(system, models[k], true, ref, own, x0, u0, seed, plant=plant)
             cell["closed-loop"] = {k: (v.error, float(np.median(v.times_ns)) * 1e-9, v.solver_failures)
                                    for k, v in runs.items()}
         out[ref.name] = cell

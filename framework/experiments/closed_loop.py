@@ -30,7 +30,7 @@ from ..angles import wrap
 from ..config import ClosedLoopConfig, ExperimentConfig, named_protocol, protocol_differences
 from ..control.flat import FlatnessController
 from ..control.linear import ChainDesign
-from ..control.nmpc import NMPC
+from ..control.nmpc import NMPC, with_model_substeps
 from ..domain import aggregate, along_reference
 from ..errors import NonFiniteError
 from ..flatmap import compose, is_lower_triangular
@@ -283,15 +283,21 @@ def _seed_job(args):
         cell["flat-learned"], backend = run_flat(system, res, true, ref, cl, x0, seed, plant=plant, substeps=S)
         cell["flat-nominal"], _ = run_flat(system, None, true, ref, cl, x0, seed, plant=plant, substeps=S)
         if run_nmpc_too:
-            strong = cl.model_copy(update={"nmpc": cl.nmpc_strong}) if cl.nmpc_strong is not None else None
+            def strong_for(model, ref=ref):  # the strong NMPC, with the sub-steps the model it predicts with needs
+                if cl.nmpc_strong is None:
+                    return None
+                return cl.model_copy(update={"nmpc": with_model_substeps(system, cl.nmpc_strong, [ref], model)})
+
+            strong = strong_for(res)
             cell["nmpc-paper"] = run_nmpc(system, res, true, ref, cl, x0, u0, seed, plant=plant, substeps=S)
             if strong is not None:
                 cell["nmpc"] = run_nmpc(system, res, true, ref, strong, x0, u0, seed, plant=plant, substeps=S)
             if true is not None:
                 cell["true:nmpc-paper"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed, plant=plant,
                                                    substeps=S)
-                if strong is not None:
-                    cell["true:nmpc"] = run_nmpc(system, true, true, ref, strong, x0, u0, seed, plant=plant,
+                strong_true = strong_for(true)
+                if strong_true is not None:
+                    cell["true:nmpc"] = run_nmpc(system, true, true, ref, strong_true, x0, u0, seed, plant=plant,
                                                  substeps=S)
                 if is_lower_triangular(true):  # beyond Definition 1 the true model has no flatness controller
                     cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed, plant=plant, substeps=S)
