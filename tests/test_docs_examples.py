@@ -42,10 +42,7 @@ RUNNABLE = [p for p in doc_pages() if _runnable(p)]
 
 #: pages whose blocks do not follow the rule yet, with the reason; each is reported as an expected failure (not
 #: run) until its blocks are fixed and it is taken off this list
-NOT_YET = {
-    "testing.md": "its bash and python blocks name a hypothetical system and package (mybike, my_package); "
-                  "they should be text blocks, or use a registered system",
-}
+NOT_YET: dict[str, str] = {}
 
 
 def _param(page: Path):
