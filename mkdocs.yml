@@ -44,10 +44,12 @@ nav:
       - flatres.regularity: api/regularity.md
       - flatres.reference: api/reference.md
       - flatres.simulate: api/simulate.md
+      - flatres.sampling: api/sampling.md
       - flatres.data: api/data.md
       - flatres.train: api/train.md
       - flatres.plugins: api/plugins.md
       - flatres.config: api/config.md
+      - flatres.resolve: api/resolve.md
       - flatres.errors: api/errors.md
       - flatres.admission: api/admission.md
       - flatres.angles: api/angles.md

@@ -17,6 +17,7 @@ See :mod:`flatres.api` for the workflow and the docs' API reference for every ob
 from __future__ import annotations
 
 import importlib
+import types
 
 __version__ = "0.1.0"
 
@@ -59,9 +60,22 @@ def __getattr__(name: str):
     module = _EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module 'flatres' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    if name == "system":  # the module of Assumption 1, callable as the workflow (CallableSystemModule)
+        value = importlib.import_module(".system", __name__)
+    else:
+        value = getattr(importlib.import_module(f".{module}", __name__), name)
     globals()[name] = value
     return value
+
+
+class CallableSystemModule(types.ModuleType):
+    """``flatres.system`` is the module of Assumption 1 (:mod:`flatres.system`) *and* the entry point of the Python
+    workflow: ``flatres.system("quad2d", config="paper", overrides={...})`` is :func:`flatres.api.system`.  The
+    package attribute ``system`` names the module once it is imported, so the module's class forwards calls; the
+    workflow is loaded on the first call, as every export of the package is."""
+
+    def __call__(self, *args, **kwargs):
+        return importlib.import_module(".api", __name__).system(*args, **kwargs)
 
 
 def __dir__():

@@ -21,6 +21,7 @@ import numpy as np
 from pydantic import BaseModel
 
 from .residual import LowerTriangularResidual
+from .sampling import sample_data
 from .simulate import Dataset, rk4_step, rk4_step_dt
 from .system import PureFeedbackSystem
 
@@ -95,8 +96,6 @@ def assess(system: PureFeedbackSystem, data: Dataset, residual: LowerTriangularR
 def held_out_data(plugin, config, seed: int) -> Dataset:
     """Held-out trajectories of the configuration's data protocol: ``TrainConfig.held_out_trajectories`` of them
     (default a tenth of the training data's, at least 20), seed ``HELD_OUT_SEED + seed``."""
-    from .experiments.reproduce import sample_data
-
     n = config.train.held_out_trajectories
     if n is None:
         n = max(20, config.data.n_trajectories // 10)

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .budget import MEMORY_BUDGET_GB, estimate_data, estimate_references, require_budget
 from .config import _parse_value
 from .errors import (
     EXIT_CHECK,
@@ -35,9 +36,6 @@ from .errors import (
     UsageError,
 )
 from .files import write_atomic
-
-#: default memory budget of one command, GiB (``--memory-budget``)
-MEMORY_BUDGET_GB = 8.0
 
 
 # --------------------------------------------------------------------------- argument types
@@ -76,8 +74,8 @@ class _Parser(argparse.ArgumentParser):
 def _system_and_config(name: str, config: str | None, overrides: argparse.Namespace):
     """The plugin and the resolved configuration of a command: ``--config`` or ``--config-file``, then the
     shorthand options (aliases of dotted keys), then every ``--set KEY=VALUE``, validated together."""
-    from .api import resolve_config
     from .plugins import get_system
+    from .resolve import resolve_config
 
     try:
         plugin = get_system(name)
@@ -108,7 +106,7 @@ def _system_and_config(name: str, config: str | None, overrides: argparse.Namesp
             sets.setdefault(f"references.{i}.duration", overrides.duration)
     cfg = base
     if sets:
-        from .api import _apply, validate_params
+        from .resolve import _apply, validate_params
 
         cfg = validate_params(plugin, _apply(base, sets))
     return plugin, cfg
@@ -116,43 +114,6 @@ def _system_and_config(name: str, config: str | None, overrides: argparse.Namesp
 
 #: keys that a shorthand option sets and a --set may replace
 _ALIASED = {"data.n_trajectories", "train.epochs", "train.targets", "train.loss", "params.urdf"}
-
-
-# --------------------------------------------------------------------------- memory estimates
-def _gib(nbytes: float) -> str:
-    return f"{nbytes / 2**30:.3g} GiB"
-
-
-def _require_budget(what: str, nbytes: float, args, how: str) -> None:
-    budget = getattr(args, "memory_budget", None) or MEMORY_BUDGET_GB
-    if nbytes > budget * 2**30:
-        raise UsageError(f"{what} needs about {_gib(nbytes)} of memory, above the budget of {budget:g} GiB; "
-                         f"{how}, or raise --memory-budget")
-
-
-def _estimate_data(system, cfg) -> float:
-    """Bytes of a training run: the trajectories, the observed sub-states and targets, torch copies."""
-    d = cfg.data
-    nx = system.plant.n_x if system.plant else system.n
-    nu = system.plant.n_u if system.plant else system.m
-    per_step = (nx + nu) + 4 * (system.r + 1) * system.m
-    return 8.0 * d.n_trajectories * (d.n_steps + 1) * per_step * 3
-
-
-def _estimate_references(system, cfg) -> float:
-    """Bytes of the evaluations: jets, states and inputs at the RK4 stage times, NMPC reference windows."""
-    worst = 0.0
-    dt = cfg.open_loop.dt
-    for rc in cfg.references:
-        T = rc.duration if rc.duration is not None else rc.period
-        K = T / dt
-        per = (system.r + 3) * system.m + system.n + system.m
-        b = 8.0 * 3 * K * per * 4
-        if cfg.closed_loop is not None:
-            Kc = T / cfg.closed_loop.dt
-            b += 8.0 * Kc * (cfg.closed_loop.nmpc.horizon + 1) * (system.n + system.m) * 2
-        worst = max(worst, b)
-    return worst
 
 
 # --------------------------------------------------------------------------- commands
@@ -209,7 +170,7 @@ def cmd_check(args) -> int:
     if unknown:
         raise UsageError(f"--box names {unknown}; coordinates of {system.name} are {system.coordinate_names}")
     n_special = 4 * (2 * len(system.coordinate_names) + len(system.singular_sets) + 1)
-    _require_budget(f"--points {args.points}", 8.0 * (args.points + n_special) * (system.n + system.m)
+    require_budget(f"--points {args.points}", 8.0 * (args.points + n_special) * (system.n + system.m)
                     * (4 + 2 * system.r * system.m), args, "use fewer --points")
     box.update(extra)
     if args.examples is not None and not args.properties:
@@ -343,12 +304,12 @@ def cmd_train(args) -> int:
     from .admission import admit_model
     from .data import Dataset
     from .experiments.executor import job_threads
-    from .experiments.reproduce import sample_data
+    from .sampling import sample_data
     from .train import min_samples, save_checkpoint, train_residual
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
     if args.smoothing is not None:
-        from .api import _apply
+        from .resolve import _apply
 
         cfg = _apply(cfg, {"train.smoothing.method": args.smoothing})
     system = plugin.build(cfg)
@@ -361,11 +322,11 @@ def cmd_train(args) -> int:
         raise UsageError(f"--gap-factor must be above 1 (a multiple of the median step), got {args.gap_factor:g}")
     _prepare_out(str(out.parent), "--out (its folder)")
     if args.data:
-        _require_budget(f"reading --data {' '.join(args.data)}", _estimate_files(args.data), args,
+        require_budget(f"reading --data {' '.join(args.data)}", _estimate_files(args.data), args,
                         "split the files")
     else:
-        _require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
-                        "steps)", _estimate_data(system, cfg), args, "use fewer --n-trajectories")
+        require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
+                        "steps)", estimate_data(system, cfg), args, "use fewer --n-trajectories")
     parts = [Dataset.load(p, system, nonfinite=args.nonfinite, gap_factor=args.gap_factor,
                           min_samples=min_samples(cfg.train)) for p in args.data or []]
     admit_model(plugin, cfg)
@@ -440,10 +401,10 @@ def cmd_reproduce(args) -> int:
                          "use --part open-loop")
     _check_steps(cfg, args.part)
     system = plugin.build(cfg)
-    _require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
-                    "steps)", _estimate_data(system, cfg) * min(jobs, args.seeds), args,
+    require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
+                    "steps)", estimate_data(system, cfg) * min(jobs, args.seeds), args,
                     "use fewer --n-trajectories or --jobs")
-    _require_budget("the reference evaluations", _estimate_references(system, cfg) * min(jobs, args.seeds), args,
+    require_budget("the reference evaluations", estimate_references(system, cfg) * min(jobs, args.seeds), args,
                     "use a shorter --duration")
     out = _prepare_out(args.out)
     command = "flatres " + " ".join(shlex.quote(a) for a in (argv_for_record or sys.argv[1:]))
@@ -561,10 +522,10 @@ def cmd_sweep(args) -> int:
     for st, c in zip(settings, configs):
         system = plugin.build(c)
         where = f" (--grid setting {setting_text(st)})" if len(settings) > 1 else ""
-        _require_budget(f"the data of {system.name} ({c.data.n_trajectories} trajectories of {c.data.n_steps} "
-                        f"steps){where}", _estimate_data(system, c) * at_once, args,
+        require_budget(f"the data of {system.name} ({c.data.n_trajectories} trajectories of {c.data.n_steps} "
+                        f"steps){where}", estimate_data(system, c) * at_once, args,
                         "use fewer --n-trajectories or --jobs")
-        _require_budget(f"the reference evaluations{where}", _estimate_references(system, c) * at_once, args,
+        require_budget(f"the reference evaluations{where}", estimate_references(system, c) * at_once, args,
                         "use a shorter --duration")
     out = _prepare_out(args.out)
     command = "flatres " + " ".join(shlex.quote(a) for a in (argv_for_record or sys.argv[1:]))

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 import sys
-import types
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -343,15 +342,6 @@ class PureFeedbackSystem:
         return list(self.plant.input_names) if self.plant else list(self.input_names)
 
 
-class _CallableModule(types.ModuleType):
-    """``flatres.system`` is this module *and* the entry point of the Python workflow: ``flatres.system("quad2d",
-    config="paper", overrides={...})`` is :func:`flatres.api.system` (the package attribute ``system`` names this
-    module once it is imported, so the module forwards calls)."""
+from . import CallableSystemModule  # noqa: E402 - the package facade forwards flatres.system(...) to the workflow
 
-    def __call__(self, *args, **kwargs):
-        from .api import system
-
-        return system(*args, **kwargs)
-
-
-sys.modules[__name__].__class__ = _CallableModule
+sys.modules[__name__].__class__ = CallableSystemModule

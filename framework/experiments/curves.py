@@ -412,7 +412,7 @@ def check_curves(plugin, config: ExperimentConfig, args) -> None:
     the memory budget (the largest setting, times the tasks that run at once)."""
     import importlib.util
 
-    from ..cli import _estimate_data, _estimate_references, _require_budget
+    from ..budget import estimate_data, estimate_references, require_budget
 
     if args.nmpc_seeds is not None:
         raise UsageError("--nmpc-seeds is the closed loop's; --part curves runs the open loop only")
@@ -434,10 +434,10 @@ def check_curves(plugin, config: ExperimentConfig, args) -> None:
     at_once = min(at_once, args.seeds * len(configs))
     big = max(configs, key=lambda c: c.data.n_trajectories * c.data.n_steps)
     system = plugin.build(big)
-    _require_budget(f"the data of {system.name} ({big.data.n_trajectories} trajectories of {big.data.n_steps} "
-                    "steps, the largest curves setting)", _estimate_data(system, big) * at_once, args,
+    require_budget(f"the data of {system.name} ({big.data.n_trajectories} trajectories of {big.data.n_steps} "
+                    "steps, the largest curves setting)", estimate_data(system, big) * at_once, args,
                     "use smaller curves.n_trajectories or fewer --jobs")
-    _require_budget("the reference evaluations", _estimate_references(system, big) * at_once, args,
+    require_budget("the reference evaluations", estimate_references(system, big) * at_once, args,
                     "use a shorter --duration")
 
 

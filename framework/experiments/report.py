@@ -11,7 +11,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .reproduce import OpenLoopResults, write_atomic  # noqa: E402
+from ..files import write_atomic  # noqa: E402
+from .results import OpenLoopResults  # noqa: E402
 
 
 def _fmt(x: float) -> str:

@@ -14,12 +14,9 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel
 
-from .. import __version__
 from ..acceptance import Acceptance, accept_model
 from ..admission import admit_experiment
 from ..config import ExperimentConfig, named_protocol, protocol_differences
@@ -29,78 +26,15 @@ from ..files import write_atomic
 from ..flatmap import compose
 from ..integration import data_substeps
 from ..plugins import get_system, real_plant, true_residual_or_none
-from ..simulate import holding_input, sample_dataset
+from ..sampling import sample_data
 from ..train import architecture_difference, load_checkpoint, residual_skeleton, save_checkpoint, train_residual
 from .executor import Executor, LocalExecutor, job_threads
 from .open_loop import evaluate_open_loop, mean_to, open_loop_protocol, path_errors
+from .results import OpenLoopResults, OpenLoopRow
 
 MODELS = ("nominal", "true", "learned")
-__all__ = ["write_atomic", "trained_model", "sample_data", "run_seed_jobs", "run_open_loop"]  # write_atomic: re-export
-
-
-class OpenLoopRow(BaseModel):
-    """One (reference, model) cell of Table 1: error ``e`` in flat-output units (metres for quad2d)."""
-
-    reference: str
-    model: Literal["nominal", "true", "learned"]
-    error_mean: float
-    error_std: float
-    n_seeds: int
-    errors: list[float]
-    saturations: int
-    #: where the reference leaves the learned model's training data (learned rows): the largest fraction of the
-    #: time over seeds, the earliest time, and the block input that left first
-    ood_fraction: float | None = None
-    ood_first_t: float | None = None
-    ood_where: str | None = None
-    #: the horizon (s) of ``error_mean`` (``OpenLoopConfig.horizon``) and the errors (per seed) at further horizons
-    horizon_s: float | None = None
-    errors_at: dict[str, list[float]] = {}
-
-
-class OpenLoopResults(BaseModel):
-    """Contents of ``open_loop.json``."""
-
-    system: str
-    part: Literal["open-loop"] = "open-loop"
-    config: ExperimentConfig
-    seeds: list[int]
-    flat_output: list[str]
-    flat_output_units: list[str]
-    rows: list[OpenLoopRow]
-    train_time_s: list[float]
-    command: str
-    flatres_version: str = __version__
-    #: settings in which this run differs from its named protocol (then no paper figures are printed)
-    protocol_differences: list[str] = []
-    failures: list[str] = []
-    #: how the horizon of the errors was chosen, the true plant's RK4 sub-steps, and the learned models' acceptance
-    horizon_rule: str = ""
-    plant_substeps: dict[str, int] = {}
-    acceptance: list[Acceptance] = []
-
-
-def sample_data(plugin, config: ExperimentConfig, seed: int):
-    """Plant data of the configuration's sampling protocol with ``seed``, simulated on the real plant
-    (:func:`~flatres.plugins.real_plant`: the plugin's ``true_plant``, by default ``f̄ + Δ`` with its true
-    residual), with the RK4 sub-steps that the plant's stiffness needs (:func:`flatres.integration.data_substeps`);
-    a :class:`~flatres.simulate.Dataset` whose columns carry the plant's names and units."""
-    system = plugin.build(config)
-    d = config.data
-    plant = real_plant(plugin, config, "sampling training data")
-    data = sample_dataset(
-        plant,
-        n_trajectories=d.n_trajectories, n_steps=d.n_steps, dt=d.dt,
-        x0_low=np.array(d.x0_low), x0_high=np.array(d.x0_high),
-        u_low=np.array(d.u_low), u_high=np.array(d.u_high), seed=seed,
-        u_clip=system.plant_input_bounds, substeps=data_substeps(plugin, config),
-        u_hold=holding_input(system) if d.inputs == "hold" else None,
-    )
-    if d.measurement_noise > 0:  # what a sensor records: the same trajectories with white measurement noise
-        rng = np.random.default_rng([seed, 7919])
-        data = type(data)(data.t, data.x + d.measurement_noise * rng.standard_normal(data.x.shape), data.u,
-                          dict(data.meta))
-    return data.label(system.plant_state_names, system.plant_input_names, system.units)
+__all__ = ["write_atomic", "trained_model", "sample_data", "run_seed_jobs", "run_open_loop", "OpenLoopResults",
+           "OpenLoopRow"]  # write_atomic, sample_data and the result models: re-exports
 
 
 def _training_key(cfg: dict) -> dict:

@@ -195,7 +195,7 @@ def setting_configs(plugin, base: ExperimentConfig, settings: Sequence[Mapping[s
                     what: str = "--grid setting") -> list[ExperimentConfig]:
     """The configuration of each setting: ``base`` with the setting's dotted overrides (as ``--set``), validated
     with the plugin's parameters; a bad key or value is refused naming the setting (``what`` starts the message)."""
-    from ..api import _apply, validate_params
+    from ..resolve import _apply, validate_params
 
     out = []
     for s in settings:

@@ -1,0 +1,48 @@
+"""Memory estimates of a run, checked against ``--memory-budget`` before any work starts (every command that
+simulates, trains or evaluates, and ``--part curves`` for its largest setting)."""
+
+from __future__ import annotations
+
+from .errors import UsageError
+
+#: default memory budget of one command, GiB (``--memory-budget``)
+MEMORY_BUDGET_GB = 8.0
+
+
+def gib(nbytes: float) -> str:
+    """``nbytes`` in GiB, three significant digits."""
+    return f"{nbytes / 2**30:.3g} GiB"
+
+
+def require_budget(what: str, nbytes: float, args, how: str) -> None:
+    """Refuse (:class:`~flatres.errors.UsageError`) ``what`` when its estimate ``nbytes`` is above
+    ``args.memory_budget`` GiB (default :data:`MEMORY_BUDGET_GB`); ``how`` says how to make it smaller."""
+    budget = getattr(args, "memory_budget", None) or MEMORY_BUDGET_GB
+    if nbytes > budget * 2**30:
+        raise UsageError(f"{what} needs about {gib(nbytes)} of memory, above the budget of {budget:g} GiB; "
+                         f"{how}, or raise --memory-budget")
+
+
+def estimate_data(system, cfg) -> float:
+    """Bytes of a training run: the trajectories, the observed sub-states and targets, torch copies."""
+    d = cfg.data
+    nx = system.plant.n_x if system.plant else system.n
+    nu = system.plant.n_u if system.plant else system.m
+    per_step = (nx + nu) + 4 * (system.r + 1) * system.m
+    return 8.0 * d.n_trajectories * (d.n_steps + 1) * per_step * 3
+
+
+def estimate_references(system, cfg) -> float:
+    """Bytes of the evaluations: jets, states and inputs at the RK4 stage times, NMPC reference windows."""
+    worst = 0.0
+    dt = cfg.open_loop.dt
+    for rc in cfg.references:
+        T = rc.duration if rc.duration is not None else rc.period
+        K = T / dt
+        per = (system.r + 3) * system.m + system.n + system.m
+        b = 8.0 * 3 * K * per * 4
+        if cfg.closed_loop is not None:
+            Kc = T / cfg.closed_loop.dt
+            b += 8.0 * Kc * (cfg.closed_loop.nmpc.horizon + 1) * (system.n + system.m) * 2
+        worst = max(worst, b)
+    return worst
