@@ -182,3 +182,14 @@ def test_closed_loop_tracks_a_heading_through_pi_with_a_learned_block_reading_it
     th = system.plant_state_names.index("theta")
     assert run.states[:, th].max() - run.states[:, th].min() > 2 * np.pi - 0.1  # a full turn, through π
     assert run.error < 1e-4 and run.saturations == 0
+
+
+def test_open_loop_table_counts_rollouts_that_diverged_before_a_horizon():
+    """A non-finite e(T) (the rollout diverged before T) is counted in the table, never printed as nan."""
+    from flatres.experiments.report import _horizon_cell
+
+    assert _horizon_cell(np.array([np.nan])) == "diverged"
+    assert _horizon_cell(np.array([np.nan, np.inf])) == "diverged (2 of 2)"
+    cell = _horizon_cell(np.array([1.0, 3.0, np.nan]))
+    assert cell.startswith("2 ± ") and cell.endswith("(1 of 3 diverged)") and "nan" not in cell
+    assert _horizon_cell(np.array([])) == ""

@@ -21,6 +21,19 @@ def _fmt(x: float) -> str:
     return f"{x:.4g}" if (abs(x) >= 1e-3) else f"{x:.2e}"
 
 
+def _horizon_cell(v: np.ndarray) -> str:
+    """A cell ``e(T)`` of the open-loop table over the seeds' errors ``v``: mean ± std of the finite ones; a rollout
+    that diverged before ``T`` (a non-finite error, ``null`` in the JSON) is counted, never averaged as NaN."""
+    if v.size == 0:
+        return ""
+    ok = np.isfinite(v)
+    if not ok.any():
+        return "diverged" if v.size == 1 else f"diverged ({v.size} of {v.size})"
+    f = v[ok]
+    text = _fmt(float(f.mean())) + (f" ± {_fmt(float(f.std(ddof=1)))}" if f.size > 1 else "")
+    return text if ok.all() else f"{text} ({int((~ok).sum())} of {v.size} diverged)"
+
+
 def open_loop_markdown(res: OpenLoopResults) -> str:
     """Table 1 of the paper beside flatres' figures, with the configuration written next to it."""
     cfg = res.config
@@ -55,9 +68,7 @@ def open_loop_markdown(res: OpenLoopResults) -> str:
         if row.model == "learned" and failed:
             ours += f" ⚠ {len(failed)} failed fit{'s' if len(failed) > 1 else ''}"
         for h in extra:
-            v = np.asarray(row.errors_at.get(h, []), float)
-            ours += " | " + ("" if v.size == 0 else _fmt(float(v.mean())) + (f" ± {_fmt(float(v.std(ddof=1)))}"
-                                                                              if v.size > 1 else ""))
+            ours += " | " + _horizon_cell(np.asarray(row.errors_at.get(h, []), dtype=float))
         cells = []
         for src in sources:
             hit = [pf for pf in figs.get((row.reference, row.model), []) if pf.source == src]
