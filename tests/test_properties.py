@@ -10,6 +10,7 @@ expects the named property to fail with a counterexample that shows the bug.
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 
@@ -213,7 +214,8 @@ def test_pytest_plugin_runs_the_suite_on_the_docs_tutorial_plugin(third_party, t
     assert proc.returncode == 0, out
     assert "8 passed, 1 skipped" in out                             # its closed_loop settings: that one runs
     assert "collected 9 items" in out                                # only the suite: 9 properties of dint
-    assert "system dint (default), hypothesis profile default" in out  # the table at the end
+    # the table at the end; the profile is hypothesis's own choice (it loads ``ci`` by itself under CI=true)
+    assert re.search(r"system dint \(default\), hypothesis profile (default|ci)\b", out), out
     assert "declares no singular sets" in out
 
 
