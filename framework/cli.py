@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.util
 import json
 import math
 import os
@@ -380,7 +379,7 @@ def cmd_reproduce(args) -> int:
     data and noise curves of the open loop."""
     from .admission import admit_experiment
     from .experiments.curves import CURVES_SEEDS, check_curves
-    from .experiments.executor import default_jobs
+    from .experiments.executor import check_executor_options, default_jobs
     from .experiments.reproduce import run_open_loop
     from .files import RunLock, retire_stale
 
@@ -389,10 +388,8 @@ def cmd_reproduce(args) -> int:
         args.seeds = CURVES_SEEDS if args.part == "curves" else 30
     if args.part == "curves":
         check_curves(plugin, cfg, args)
-    elif args.address is not None and args.executor != "ray":
-        raise UsageError("--address is the address of a Ray cluster: give it with --executor ray")
-    elif args.executor == "ray" and importlib.util.find_spec("ray") is None:
-        raise UsageError("--executor ray needs Ray: pip install 'flatres[ray]'")
+    else:
+        check_executor_options(args.executor, args.address, args.jobs)
     jobs = args.jobs or default_jobs()
     if args.nmpc_seeds is not None and args.nmpc_seeds > args.seeds:
         raise UsageError(f"--nmpc-seeds must be between 0 and --seeds = {args.seeds}, got {args.nmpc_seeds}")
@@ -473,9 +470,7 @@ _SHORTHAND_KEYS = {"n_trajectories": "data.n_trajectories", "epochs": "train.epo
 def cmd_sweep(args) -> int:
     """``flatres sweep``: the open-loop (Table 1) and closed-loop (Table 2) experiments over the product of a grid
     of configuration overrides × seeds, on local processes or a Ray cluster; one table and a figure per key."""
-    import importlib.util
-
-    from .experiments.executor import default_jobs, make_executor
+    from .experiments.executor import check_executor_options, default_jobs, make_executor
     from .experiments.sweep import (
         admit_settings,
         grid_settings,
@@ -487,14 +482,7 @@ def cmd_sweep(args) -> int:
     )
     from .files import RunLock
 
-    if args.executor == "ray" and importlib.util.find_spec("ray") is None:
-        raise UsageError("--executor ray needs Ray, which is not installed: pip install 'flatres[ray]' "
-                         "(or pip install ray)")
-    if args.address is not None and args.executor != "ray":
-        raise UsageError("--address is the address of a Ray cluster; it needs --executor ray")
-    if args.address is not None and args.jobs is not None:
-        raise UsageError("--address connects to an existing Ray cluster, whose CPUs are its own; give --jobs only "
-                         "for local processes or a local Ray")
+    check_executor_options(args.executor, args.address, args.jobs)
     grid = parse_grid(args.grid)
     given = {item.partition("=")[0] for item in args.set or []}
     for key in grid:

@@ -11,7 +11,13 @@ import torch
 
 from flatres.cli import main
 from flatres.errors import UsageError
-from flatres.experiments.executor import DEFAULT_THREADS, LocalExecutor, job_threads, make_executor
+from flatres.experiments.executor import (
+    DEFAULT_THREADS,
+    LocalExecutor,
+    check_executor_options,
+    job_threads,
+    make_executor,
+)
 from flatres.experiments.reproduce import (
     HASHED_MODELS_MARKER,
     init_hashed_models,
@@ -195,6 +201,21 @@ def test_threads_and_executor_choices_are_checked():
         make_executor("local", address="127.0.0.1:6379")
     with pytest.raises(UsageError, match="--executor must be one of local, ray"):
         make_executor("dask")
+    # one check for every command that runs per-seed jobs (reproduce, its curves, sweep)
+    with pytest.raises(UsageError, match="--executor must be one of local, ray, got 'dask'"):
+        check_executor_options("dask")
+    with pytest.raises(UsageError, match="needs --executor ray"):
+        check_executor_options("local", address="127.0.0.1:6379")
+    check_executor_options("local", jobs=2)
+
+
+@pytest.mark.parametrize("part", ["open-loop", "closed-loop", "curves"])
+def test_reproduce_refuses_an_address_without_ray_before_any_work(tmp_path, capsys, part):
+    out = tmp_path / "out"
+    code = main(["reproduce", "quad2d", "--part", part, "--seeds", "1", "--address", "127.0.0.1:6379",
+                 "--out", str(out)])
+    assert code == 2 and "needs --executor ray" in capsys.readouterr().err
+    assert not out.exists()
 
 
 # --------------------------------------------------------------------------- the grid and its refusals

@@ -410,20 +410,13 @@ def check_curves(plugin, config: ExperimentConfig, args) -> None:
     curves are open loop), ``--executor ray`` without Ray, ``--address`` without it or with ``--jobs``, a curves
     setting that does not validate or whose smoothing needs longer trajectories, and data or evaluations above
     the memory budget (the largest setting, times the tasks that run at once)."""
-    import importlib.util
-
     from ..budget import estimate_data, estimate_references, require_budget
 
     if args.nmpc_seeds is not None:
         raise UsageError("--nmpc-seeds is the closed loop's; --part curves runs the open loop only")
-    if args.executor == "ray" and importlib.util.find_spec("ray") is None:
-        raise UsageError("--executor ray needs Ray, which is not installed: pip install 'flatres[ray]' "
-                         "(or pip install ray)")
-    if args.address is not None and args.executor != "ray":
-        raise UsageError("--address is the address of a Ray cluster; it needs --executor ray")
-    if args.address is not None and args.jobs is not None:
-        raise UsageError("--address connects to an existing Ray cluster, whose CPUs are its own; give --jobs only "
-                         "for local processes or a local Ray")
+    from .executor import check_executor_options
+
+    check_executor_options(args.executor, args.address, args.jobs)
     _, configs, _ = _configs(plugin, config)
     if args.executor == "local":
         from .executor import default_jobs

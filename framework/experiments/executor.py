@@ -33,7 +33,26 @@ DEFAULT_THREADS = 1
 EXECUTORS = ("local", "ray")
 
 __all__ = ["DEFAULT_THREADS", "EXECUTORS", "Executor", "LocalExecutor", "RayExecutor", "make_executor",
-           "job_threads", "default_jobs"]
+           "job_threads", "default_jobs", "check_executor_options"]
+
+
+def check_executor_options(executor: str, address: str | None = None, jobs: int | None = None) -> None:
+    """Refuse an inconsistent choice of where the per-seed jobs of Section 6's experiments run, before any work:
+    ``executor`` not one of :data:`EXECUTORS`, ``ray`` without Ray installed, an ``address`` without ``ray``, or an
+    ``address`` together with ``jobs`` (a cluster's CPUs are its own).  Raises :class:`UsageError` naming the
+    option."""
+    import importlib.util
+
+    if executor not in EXECUTORS:
+        raise UsageError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if executor == "ray" and importlib.util.find_spec("ray") is None:
+        raise UsageError("--executor ray needs Ray, which is not installed: pip install 'flatres[ray]' "
+                         "(or pip install ray)")
+    if address is not None and executor != "ray":
+        raise UsageError("--address is the address of a Ray cluster; it needs --executor ray")
+    if address is not None and jobs is not None:
+        raise UsageError("--address connects to an existing Ray cluster, whose CPUs are its own; give --jobs only "
+                         "for local processes or a local Ray")
 
 
 def job_threads(threads: int | None = None) -> int:
