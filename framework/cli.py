@@ -15,6 +15,7 @@ import math
 import os
 import shlex
 import sys
+import time
 import traceback
 import warnings
 from pathlib import Path
@@ -374,6 +375,29 @@ PART_FILES = {"open-loop": ["open_loop"], "closed-loop": ["closed_loop"], "all":
               "planning": ["planning"], "curves": ["curves"], "baselines": ["baselines"]}
 
 
+def _write_timing(out: Path, part: str, ex, wall_s: float, command: str) -> None:
+    """``DIR/timing.json``, the entry of ``part``: the per-task times of the run and the wall time projected for
+    more workers (:func:`flatres.experiments.executor.timing_record`); one line of it on stderr."""
+    from .experiments.executor import timing_record
+    from .files import write_atomic
+
+    rec = timing_record(ex, wall_s, command)
+    path = out / "timing.json"
+    try:
+        previous = json.loads(path.read_text()) if path.exists() else {}
+        if not isinstance(previous, dict):
+            previous = {}
+    except (OSError, ValueError):
+        previous = {}
+    previous[part] = rec
+    write_atomic(path, json.dumps(previous, indent=2) + "\n")
+    proj = rec["projected_wall_s"]
+    print(f"flatres: {sum(p['tasks'] for p in rec['phases'])} tasks, {rec['task_s_total']:.0f} s of task time, "
+          f"{wall_s:.0f} s wall on {rec['executor']}; projected wall "
+          + ", ".join(f"{proj[k]:.0f} s on {k}" for k in ("1", "2", "8", "32"))
+          + f" workers (wrote {path})", file=sys.stderr)
+
+
 def cmd_reproduce(args) -> int:
     """``flatres reproduce``: the paper's open-loop (Table 1) and closed-loop (Table 2) experiments, plans, and the
     data and noise curves of the open loop."""
@@ -417,6 +441,7 @@ def cmd_reproduce(args) -> int:
 
         ex_ctx = make_executor(args.executor, jobs=jobs, address=args.address, threads=args.threads) \
             if args.part != "curves" else contextlib.nullcontext(None)
+        t_run = time.perf_counter()
         with ex_ctx as ex:
             if args.part in ("open-loop", "all"):
                 res = run_open_loop(plugin.name, cfg, args.seeds, out, jobs=jobs, command=command, admitted=True,
@@ -449,6 +474,8 @@ def cmd_reproduce(args) -> int:
                                    threads=args.threads, executor=ex)
                 print((out / "planning.md").read_text())
                 print(f"wrote {out / 'planning.json'}, {out / 'planning.md'}, {out / 'planning.png'}")
+            if ex is not None and ex.phases:
+                _write_timing(out, args.part, ex, time.perf_counter() - t_run, command)
         if args.part == "curves":
             from .experiments.curves import nonfinite_points, reproduce_curves
 

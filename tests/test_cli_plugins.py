@@ -130,8 +130,10 @@ def test_reproduce_writes_the_contracted_files(tmp_path, capsys):
     rc = main(["reproduce", "quad2d", "--part", "open-loop", "--seeds", "2", "--n-trajectories", "80",
                "--epochs", "2", "--jobs", "1", "--out", str(out)])
     assert rc == 0
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
     assert "| circle | nominal |" in printed
+    assert "projected wall" in captured.err and "timing.json" in captured.err
     res = json.loads((out / "open_loop.json").read_text())
     assert res["system"] == "quad2d" and res["part"] == "open-loop"
     assert res["config"]["name"] == "paper" and res["config"]["data"]["n_trajectories"] == 80
@@ -144,6 +146,12 @@ def test_reproduce_writes_the_contracted_files(tmp_path, capsys):
     assert (out / "open_loop.md").read_text().startswith("# Open-loop error")
     assert (out / "open_loop.png").read_bytes()[:4] == b"\x89PNG"
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+    # where the time went: one task per seed, timed where it ran, and the projection for more workers
+    timing = json.loads((out / "timing.json").read_text())["open-loop"]
+    tasks = [t for ph in timing["phases"] for t in ph["task_s"]]
+    assert sum(ph["tasks"] for ph in timing["phases"]) == len(tasks) >= 2 and min(tasks) > 0
+    proj = timing["projected_wall_s"]
+    assert proj["1"] >= proj["2"] >= proj["32"] >= timing["serial_s"] and timing["wall_s"] >= sum(tasks) * 0.99
     # a second run reuses the trained models
     before = sorted(p.stat().st_mtime_ns for p in (out / "models").iterdir())
     assert main(["reproduce", "quad2d", "--part", "open-loop", "--seeds", "2", "--n-trajectories", "80",

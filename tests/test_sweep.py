@@ -17,6 +17,7 @@ from flatres.experiments.executor import (
     check_executor_options,
     job_threads,
     make_executor,
+    projected_makespan,
 )
 from flatres.experiments.reproduce import (
     HASHED_MODELS_MARKER,
@@ -207,6 +208,23 @@ def test_threads_and_executor_choices_are_checked():
     with pytest.raises(UsageError, match="needs --executor ray"):
         check_executor_options("local", address="127.0.0.1:6379")
     check_executor_options("local", jobs=2)
+
+
+def test_projected_makespan_schedules_longest_first():
+    assert projected_makespan([3, 3, 2, 2, 2], 1) == 12
+    assert projected_makespan([3, 3, 2, 2, 2], 2) == 7     # LPT: 3+2+2 and 3+2 (the best order gives 6)
+    assert projected_makespan([3, 3, 2, 2, 2], 8) == 3
+    assert projected_makespan([], 4) == 0.0
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        projected_makespan([1.0], 0)
+
+
+def test_every_executor_records_its_task_times():
+    with LocalExecutor(1) as ex:
+        assert ex.map(abs, [-1, -2]) == [1, 2]
+        assert ex.map(abs, [-3]) == [3]
+    assert [p["tasks"] for p in ex.phases] == [2, 1]
+    assert all(t >= 0 for p in ex.phases for t in p["task_s"])
 
 
 @pytest.mark.parametrize("part", ["open-loop", "closed-loop", "curves"])

@@ -21,6 +21,7 @@ Threads: every job sets its own torch thread count (``torch.set_num_threads``). 
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -33,7 +34,7 @@ DEFAULT_THREADS = 1
 EXECUTORS = ("local", "ray")
 
 __all__ = ["DEFAULT_THREADS", "EXECUTORS", "Executor", "LocalExecutor", "RayExecutor", "make_executor",
-           "job_threads", "default_jobs", "check_executor_options"]
+           "job_threads", "default_jobs", "check_executor_options", "projected_makespan", "timing_record"]
 
 
 def check_executor_options(executor: str, address: str | None = None, jobs: int | None = None) -> None:
@@ -78,16 +79,35 @@ def _quiet_worker() -> None:
     warnings.simplefilter("ignore", FlatresPluginWarning)
 
 
-def _in_process(job: Callable[[Any], Any], a: Any) -> Any:
-    """``job(a)`` in this process, leaving this process's torch thread count as it was."""
+def _timed(job: Callable[[Any], Any], a: Any) -> tuple[Any, float]:
+    """``(job(a), seconds it took)``, timed where the task runs (a worker process or a Ray worker)."""
+    t0 = time.perf_counter()
+    result = job(a)
+    return result, time.perf_counter() - t0
+
+
+def _in_process(job: Callable[[Any], Any], a: Any) -> tuple[Any, float]:
+    """``_timed(job, a)`` in this process, leaving this process's torch thread count as it was."""
     import torch
 
     before = torch.get_num_threads()
     try:
-        return job(a)
+        return _timed(job, a)
     finally:
         if torch.get_num_threads() != before:
             torch.set_num_threads(before)
+
+
+def projected_makespan(task_s: Sequence[float], workers: int) -> float:
+    """The wall time of tasks of the measured durations ``task_s`` on ``workers`` workers, each task started as
+    soon as a worker is free, longest first (the LPT rule of list scheduling; within 4/3 of the best order)."""
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers!r}")
+    loads = [0.0] * workers
+    for t in sorted(task_s, reverse=True):
+        i = loads.index(min(loads))
+        loads[i] += t
+    return max(loads) if task_s else 0.0
 
 
 class Executor:
@@ -99,6 +119,18 @@ class Executor:
 
     name = ""
     workers = 1
+
+    @property
+    def phases(self) -> list[dict]:
+        """One entry per :meth:`map` so far: its ``desc``, the seconds each task took where it ran (``task_s``, in
+        the order of the arguments) and the seconds the whole map took here (``wall_s``)."""
+        if "_phases" not in self.__dict__:
+            self._phases = []
+        return self._phases
+
+    def _record(self, desc: str, task_s: list, wall_s: float) -> None:
+        self.phases.append({"desc": desc, "tasks": len(task_s), "task_s": [float(t) for t in task_s],
+                            "wall_s": float(wall_s)})
 
     def map(self, job: Callable[[Any], Any], args: Sequence[Any], desc: str = "", unit: str = "task",
             progress: bool | str | None = None) -> list:
@@ -154,14 +186,17 @@ class LocalExecutor(Executor):
         args = list(args)
         bar = Progress(len(args), desc, unit, Progress.mode_of(progress))
         results: list = [None] * len(args)
+        times: list = [0.0] * len(args)
+        t0 = time.perf_counter()
         try:
             if self.workers == 1 or len(args) <= 1 and self._pool is None:
                 for i, a in enumerate(args):
-                    results[i] = _in_process(job, a)
+                    results[i], times[i] = _in_process(job, a)
                     bar.update(1)
+                self._record(desc, times, time.perf_counter() - t0)
                 return results
             pool = self._get_pool()
-            index = {pool.submit(job, a): i for i, a in enumerate(args)}
+            index = {pool.submit(_timed, job, a): i for i, a in enumerate(args)}
             pending = set(index)
             while pending:
                 # each task as it finishes (the progress bar moves), the first failure raised when it happens
@@ -171,8 +206,9 @@ class LocalExecutor(Executor):
                         for p in pending:
                             p.cancel()
                         raise f.exception()
-                    results[index[f]] = f.result()
+                    results[index[f]], times[index[f]] = f.result()
                     bar.update(1)
+            self._record(desc, times, time.perf_counter() - t0)
             return results
         finally:
             bar.close()
@@ -184,10 +220,10 @@ class LocalExecutor(Executor):
 
 
 def _ray_task(job, a, quiet: bool = True):
-    """One task on a Ray worker: the job, with the plugin warnings silenced as in a local worker."""
+    """One task on a Ray worker: the job, timed, with the plugin warnings silenced as in a local worker."""
     if quiet:
         _quiet_worker()
-    return job(a)
+    return _timed(job, a)
 
 
 class RayExecutor(Executor):
@@ -252,16 +288,18 @@ class RayExecutor(Executor):
         ray = self._ray
         args = list(args)
         bar = Progress(len(args), desc, unit, Progress.mode_of(progress))
+        t0 = time.perf_counter()
         refs = [self._remote.remote(job, a) for a in args]
         index = {r: i for i, r in enumerate(refs)}
         results: list = [None] * len(args)
+        times: list = [0.0] * len(args)
         pending = list(refs)
         try:
             while pending:
                 done, pending = ray.wait(pending, num_returns=1)
                 for r in done:
                     try:
-                        results[index[r]] = ray.get(r)
+                        results[index[r]], times[index[r]] = ray.get(r)
                     except ray.exceptions.RayTaskError as e:
                         for p in pending:
                             ray.cancel(p)
@@ -270,6 +308,7 @@ class RayExecutor(Executor):
                             raise cause from None
                         raise
                     bar.update(1)
+            self._record(desc, times, time.perf_counter() - t0)
             return results
         finally:
             bar.close()
@@ -294,3 +333,31 @@ def make_executor(kind: str = "local", *, jobs: int | None = None, address: str 
     if kind == "ray":
         return RayExecutor(address=address, num_cpus=jobs, cpus_per_task=job_threads(threads))
     raise UsageError(f"--executor must be one of {', '.join(EXECUTORS)}, got {kind!r}")
+
+
+#: worker counts of the projection in :func:`timing_record`
+PROJECTED_WORKERS = (1, 2, 4, 8, 16, 32)
+
+
+def timing_record(executor: Executor, wall_s: float, command: str = "") -> dict:
+    """Where the time of a run went, from the per-task times its executor measured (:attr:`Executor.phases`):
+    the tasks of every phase, their total, the run's wall time ``wall_s`` and what of it ran outside the tasks
+    (``serial_s``: loading, the reports), and the wall time projected for 1, 2, 4 … 32 workers as ``serial_s`` plus
+    each phase's :func:`projected_makespan`.  Task times measured on a shared machine include its contention, so
+    the projection for more workers than there were is an estimate, and says so (``note``)."""
+    phases = executor.phases
+    in_phases = sum(p["wall_s"] for p in phases)
+    serial = max(0.0, wall_s - in_phases)
+    return {
+        "command": command,
+        "executor": executor.describe(),
+        "workers": executor.workers,
+        "wall_s": float(wall_s),
+        "serial_s": serial,
+        "task_s_total": float(sum(sum(p["task_s"]) for p in phases)),
+        "phases": phases,
+        "projected_wall_s": {str(n): serial + sum(projected_makespan(p["task_s"], n) for p in phases)
+                             for n in PROJECTED_WORKERS},
+        "note": "projection: the measured task times scheduled longest first on N workers, plus the serial part; "
+                "it assumes tasks take as long on N workers as they took here",
+    }
