@@ -53,7 +53,19 @@ def robot_config(robot: str, out: Path):
     raise SystemExit(f"unknown robot {robot!r}; choose four-link, arm3, ur5 or panda")
 
 
-def _fmt(x: float) -> str:
+def _num(x) -> float:
+    """A number of the results' JSON, where a diverged error is ``null``: NaN for it."""
+    return float("nan") if x is None else float(x)
+
+
+def _mean(v: list) -> float:
+    return float(np.mean([_num(x) for x in v])) if v else float("nan")
+
+
+def _fmt(x) -> str:
+    x = _num(x)
+    if not np.isfinite(x):
+        return "diverged"
     return f"{x:.3g}" if abs(x) >= 1e-3 else f"{x:.2e}"
 
 
@@ -70,9 +82,9 @@ def summary(out: Path) -> list[str]:
             n, t, lr = row["nominal"], row["true"], row["learned"]
             parts.append(f"open loop over {n['horizon_s']:.2f} s: nominal {_fmt(n['error_mean'])}, true "
                          f"{_fmt(t['error_mean'])}, learned {_fmt(lr['error_mean'])} ± {_fmt(lr['error_std'])} "
-                         f"(n={lr['n_seeds']}; nominal/learned {n['error_mean'] / lr['error_mean']:.1f}x)")
+                         f"(n={lr['n_seeds']}; nominal/learned {_num(n['error_mean']) / _num(lr['error_mean']):.1f}x)")
             for h, v in sorted(lr["errors_at"].items(), key=lambda kv: float(kv[0])):
-                parts.append(f"e({h} s) nominal {_fmt(np.mean(n['errors_at'][h]))} learned {_fmt(np.mean(v))}")
+                parts.append(f"e({h} s) nominal {_fmt(_mean(n['errors_at'][h]))} learned {_fmt(_mean(v))}")
             failed = [a for a in ol["acceptance"] if not a["accepted"]]
             parts.append(f"acceptance ratio median {np.median([a['ratio'] for a in ol['acceptance']]):.3g}, "
                          f"{len(failed)} failed")
@@ -82,7 +94,8 @@ def summary(out: Path) -> list[str]:
             txt = "closed loop: " + ", ".join(f"{k} {_fmt(v['error_mean'])}" for k, v in rows.items())
             txt += "".join(f", {k} {_fmt(v['error_mean'])}" for k, v in trows.items())
             if "nmpc" in rows and "flat-learned" in rows:
-                txt += f" (flat-learned / NMPC {rows['flat-learned']['error_mean'] / rows['nmpc']['error_mean']:.2f})"
+                txt += (f" (flat-learned / NMPC "
+                        f"{_num(rows['flat-learned']['error_mean']) / _num(rows['nmpc']['error_mean']):.2f})")
                 b = rows["nmpc"]
                 txt += (f"; NMPC build {b['build_time_s']:.1f} s ({b['build']['hessian']}, {b['build']['jit_reason']}),"
                         f" update median {b['time_per_update_s']['median'] * 1e3:.1f} ms; flat update median "

@@ -119,7 +119,8 @@ def summary(runs: list[dict], stem: str, key: str) -> list[str]:
             cells = [ref, what]
             for r in these:
                 row = by_run.get(r["name"])
-                cells.append(_cell(row["error_mean"], row.get("error_std"), row.get("n_seeds")) if row else "")
+                cells.append(("diverged" if row["error_mean"] is None else
+                              _cell(row["error_mean"], row.get("error_std"), row.get("n_seeds"))) if row else "")
             for src in sources.values():
                 pf = src.get((ref, what))
                 cells.append(_cell(pf["mean"], pf.get("std")) if pf else "")

@@ -193,3 +193,23 @@ def test_open_loop_table_counts_rollouts_that_diverged_before_a_horizon():
     cell = _horizon_cell(np.array([1.0, 3.0, np.nan]))
     assert cell.startswith("2 ± ") and cell.endswith("(1 of 3 diverged)") and "nan" not in cell
     assert _horizon_cell(np.array([])) == ""
+
+
+def test_a_diverged_error_is_null_in_the_results_json_and_nan_when_read_back():
+    """The results' JSON has no NaN literal (which strict JSON readers refuse): a diverged error is ``null``."""
+    import json
+
+    from flatres.experiments.closed_loop import ClosedLoopRow, TimingStats
+    from flatres.experiments.results import OpenLoopRow
+
+    row = OpenLoopRow(reference="sines", model="learned", error_mean=np.nan, error_std=0.1, n_seeds=2,
+                      errors=[1.0, np.inf], saturations=0, errors_at={"2": [np.nan, 3.0]})
+    text = json.dumps(row.model_dump(mode="json"), allow_nan=False)   # raises if a NaN were left
+    assert json.loads(text)["errors_at"] == {"2": [None, 3.0]} and json.loads(text)["error_mean"] is None
+    back = OpenLoopRow.model_validate_json(text)
+    assert np.isnan(back.error_mean) and back.errors[0] == 1.0 and np.isnan(back.errors[1])
+    assert np.isnan(back.errors_at["2"][0]) and back.errors_at["2"][1] == 3.0
+    t = TimingStats(median=1e-6, p95=2e-6, mean=1e-6, std=0.0)
+    cl = ClosedLoopRow(reference="circle", controller="nmpc", error_mean=np.nan, error_std=np.nan, n_seeds=1,
+                       errors=[np.nan], time_per_update_s=t, saturations=0)
+    assert json.loads(json.dumps(cl.model_dump(mode="json"), allow_nan=False))["errors"] == [None]

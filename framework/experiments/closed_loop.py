@@ -42,6 +42,7 @@ from ..simulate import rk4_step
 from ..system import PureFeedbackSystem
 from .executor import job_threads
 from .reproduce import run_seed_jobs, trained_model, write_atomic
+from .results import Measure
 
 #: the closed-loop controllers: the flatness controller with the nominal and the learned model, the paper's NMPC
 #: and the strong NMPC (both on the learned model)
@@ -217,10 +218,10 @@ class ClosedLoopRow(BaseModel):
 
     reference: str
     controller: str
-    error_mean: float
-    error_std: float
+    error_mean: Measure
+    error_std: Measure
     n_seeds: int
-    errors: list[float]
+    errors: list[Measure]
     time_per_update_s: TimingStats
     saturations: int
     solver_failures: int | None = None

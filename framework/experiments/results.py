@@ -4,13 +4,27 @@ writes them (:mod:`flatres.experiments.reproduce`) and the reports that read the
 
 from __future__ import annotations
 
-from typing import Literal
+import math
+from typing import Annotated, Literal
 
-from pydantic import BaseModel
+from pydantic import BaseModel, BeforeValidator, PlainSerializer
 
 from .. import __version__
 from ..acceptance import Acceptance
 from ..config import ExperimentConfig
+
+
+def _nan_from_null(v):
+    return math.nan if v is None else v
+
+
+def _null_from_nonfinite(v: float):
+    return v if math.isfinite(v) else None
+
+
+#: an error of Section 6 that may be non-finite (a rollout that diverged): a float in Python, ``null`` in the
+#: results' JSON (which has no NaN), read back as NaN
+Measure = Annotated[float, BeforeValidator(_nan_from_null), PlainSerializer(_null_from_nonfinite, when_used="json")]
 
 
 class OpenLoopRow(BaseModel):
@@ -18,10 +32,10 @@ class OpenLoopRow(BaseModel):
 
     reference: str
     model: Literal["nominal", "true", "learned"]
-    error_mean: float
-    error_std: float
+    error_mean: Measure
+    error_std: Measure
     n_seeds: int
-    errors: list[float]
+    errors: list[Measure]
     saturations: int
     #: where the reference leaves the learned model's training data (learned rows): the largest fraction of the
     #: time over seeds, the earliest time, and the block input that left first
@@ -30,7 +44,7 @@ class OpenLoopRow(BaseModel):
     ood_where: str | None = None
     #: the horizon (s) of ``error_mean`` (``OpenLoopConfig.horizon``) and the errors (per seed) at further horizons
     horizon_s: float | None = None
-    errors_at: dict[str, list[float]] = {}
+    errors_at: dict[str, list[Measure]] = {}
 
 
 class OpenLoopResults(BaseModel):

@@ -49,6 +49,7 @@ from ..plugins import get_system
 from .closed_loop import CONTROLLERS, TimingStats
 from .executor import Executor, LocalExecutor, job_threads
 from .reproduce import init_hashed_models, model_path, training_key_hash
+from .results import Measure
 
 PARTS = ("open-loop", "closed-loop", "all")
 
@@ -68,10 +69,10 @@ class SweepRow(BaseModel):
     #: open loop: ``nominal``, ``true``, ``learned``; closed loop: ``flat-nominal``, ``flat-learned``, ``nmpc``,
     #: and with the true residual ``flat-true``, ``nmpc-true``
     name: str
-    error_mean: float
-    error_std: float
+    error_mean: Measure
+    error_std: Measure
     n_seeds: int
-    errors: list[float]
+    errors: list[Measure]
     saturations: int
     #: the checkpoints (``HASH-seedS``) of the learned model of each seed, in seed order
     models: list[str] = []
