@@ -176,6 +176,21 @@ def _demote(markdown: str, levels: int = 2) -> str:
     return re.sub(r"^(#{1,6}) ", lambda m: "#" * min(6, len(m[1]) + levels) + " ", markdown, flags=re.M)
 
 
+#: LaTeX for the letters that the runs' tables put a combining accent on (plain text there, math on the site)
+_GREEK = {"Φ": "\\Phi", "Ψ": "\\Psi", "Δ": "\\Delta", "θ": "\\theta", "φ": "\\phi"}
+_ACCENTS = {"\u0302": "\\hat", "\u0303": "\\tilde", "\u0304": "\\bar", "\u0307": "\\dot"}
+
+
+def _math_accents(markdown: str) -> str:
+    """The tables' plain-text accents (``Ψ̂``: a letter and a combining circumflex) as inline math
+    (``$\\hat{\\Psi}$``), which KaTeX draws on the right letter; code spans are left as the program printed them."""
+    def one(m: re.Match) -> str:
+        return f"${_ACCENTS[m[2]]}{{{_GREEK.get(m[1], m[1])}}}$"
+
+    parts = re.split(r"(`[^`\n]*`)", markdown)
+    return "".join(p if p.startswith("`") else re.sub(r"(\w)([\u0302\u0303\u0304\u0307])", one, p) for p in parts)
+
+
 def run_section(run: dict, stem: str, title: str) -> list[str]:
     """One run's part: its command, its table (the run's own Markdown, headings demoted) and its figure."""
     res = run["parts"][stem]
@@ -185,7 +200,7 @@ def run_section(run: dict, stem: str, title: str) -> list[str]:
         body = md.read_text(encoding="utf-8")
         body = re.sub(r"^# .*\n+", "", body, count=1)                  # the title is this section's heading
         body = re.sub(r"^Command: `.*`\n+", "", body, count=1, flags=re.M)   # shown above
-        out += [_demote(body).rstrip(), ""]
+        out += [_math_accents(_demote(body)).rstrip(), ""]
     png = run["dir"] / f"{stem}.png"
     if png.is_file():
         out += [f"![{title} of {run['name']}](results/{run['name']}/{stem}.png)", ""]

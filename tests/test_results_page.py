@@ -121,3 +121,12 @@ def test_generated_page_builds_strictly(tiny_run, tmp_path):
     assert 'src="../results/tiny/open_loop.png"' in html or 'src="tiny/open_loop.png"' in html, html[:2000]
     assert (tmp_path / "site" / "results" / "tiny" / "open_loop.png").is_file()
     assert not (tmp_path / "site" / "results" / "tiny" / "open_loop").exists()   # the copied tables are no pages
+
+
+def test_the_tables_accents_become_math_on_the_page():
+    """A run's table writes ``Ψ̂`` (a combining circumflex, which the site draws on the wrong letter); the page has
+    ``$\\hat{\\Psi}$`` for KaTeX instead, and code spans keep what the program printed."""
+    mr = _make_results()
+    text = mr._math_accents("relative to u_ref = Ψ̂(jet_ref), `Φ̂(jet)` and x̂")
+    assert text == "relative to u_ref = $\\hat{\\Psi}$(jet_ref), `Φ̂(jet)` and $\\hat{x}$"
+    assert mr._math_accents("no accents here") == "no accents here"
