@@ -281,6 +281,34 @@ def test_jit_auto_compiles_small_stages_and_interprets_large_ones(plugin):
     assert NMPC(system, None, nc.model_copy(update={"jit": "off"})).backend.endswith("interpreted")
 
 
+def test_with_substeps_only_one_substep_is_compiled_and_the_plan_is_the_interpreted_one(plugin):
+    """Gauss-Newton with RK4 sub-steps: one sub-step (and its Jacobian) is compiled and called ``substeps`` times;
+    the C code is that of one sub-step, and the plan equals the interpreted NMPC's (all sub-steps inlined)."""
+    cfg = plugin.config()
+    one = cfg.model_validate({**cfg.model_dump(), "params": {**cfg.params, "joints": "joint1"}})
+    system, true = plugin.build(one), plugin.true_residual(one)
+    ref = plugin.references(one)[0]
+    base = one.closed_loop.nmpc.model_copy(update={"horizon": 4, "hessian": "gauss-newton", "jit_opt_level": 0})
+    x, u = compose(system, true).flat(ref.jet(0.0, system.r)[0])
+    x0, u0 = np.asarray(x).ravel(), np.asarray(u).ravel()
+    plans, sizes = {}, {}
+    for name, upd in (("compiled", {"substeps": 3, "jit": "on"}), ("interpreted", {"substeps": 3, "jit": "off"}),
+                      ("one substep", {"substeps": 1, "jit": "on"})):
+        nc = base.model_copy(update=upd)
+        ctrl = NMPC(system, true, nc)
+        if nc.jit == "on":
+            sizes[name] = int(ctrl.build_info["jit_reason"].split(" SX instructions")[0].split()[-1])
+        t = np.arange(1)[:, None] * 0.01 + np.arange(nc.horizon + 1)[None, :] * nc.dt
+        ctrl.reset(x0, u0)
+        plans[name] = ctrl(x0 + 1e-3, ctrl.reference_windows(ref, t, start=x0)[0])
+        assert ctrl.statuses == ["Solve_Succeeded"], name
+    assert "one RK4 sub-step of 3, called 3 times per step" in NMPC(
+        system, true, base.model_copy(update={"substeps": 3, "jit": "on"})).build_info["jit_reason"]
+    # the compiled code is one sub-step's: a third of the inlined step's, about the size of a 1-sub-step NMPC's
+    assert sizes["compiled"] <= 1.2 * sizes["one substep"]
+    assert np.allclose(plans["compiled"], plans["interpreted"], rtol=1e-8, atol=1e-10)
+
+
 # --------------------------------------------------------------------------- end to end, small sizes
 def test_four_link_end_to_end(plugin, four_link, tmp_path, capsys, monkeypatch):
     """check, train (+ acceptance), open loop, closed loop with the flatness controller, NMPC at a short horizon,

@@ -27,7 +27,10 @@ squares, ``J = Σ ‖r_k‖²`` (an angle's periodic square is ``((P/π) sin(π 
 ``2 λ_f Σ J_{r_k}ᵀ J_{r_k}`` (first derivatives only, exact at a zero-residual optimum; the constraints' second
 derivatives are left out) or IPOPT's limited-memory quasi-Newton Hessian need no second derivatives; then the
 dynamics step and the cost are separate Functions, and only the step and its Jacobian (for the constraints)
-are compiled, into one C library cached on disk by content (:func:`_compiled_with_jacobian`).  With
+are compiled, into one C library cached on disk by content (:func:`_compiled_with_jacobian`).  With RK4
+sub-steps (``NMPCConfig.substeps`` > 1, a stiff model) only one sub-step is compiled and the step calls it
+``substeps`` times, so the C code does not grow with the sub-steps (a 7-joint arm's strong NMPC with 6
+sub-steps: 5.1 million SX instructions inlined, interpreted at about 5 s per update).  With
 ``jit = "auto"`` the expressions the chosen Hessian needs are compiled when they hold at most ``jit_max_size``
 SX instructions (with ``-O0`` above :data:`JIT_FULL_OPT_MAX`), otherwise interpreted.  The build time (the
 solver's construction, including any C compilation) and the choices made are kept in :attr:`NMPC.build_info`.
@@ -109,13 +112,18 @@ class NMPC:
         n_tr = len(c.track) * m
         n_ref = n_tr + (nu if c.input_reference else 0)  # the tracked references, then u_ref
         rk = sym.sym("r", n_ref)
-        xn = xk
-        for _ in range(c.substeps):  # RK4 sub-steps with the input held
-            k1 = f(xn, uk, theta)
-            k2 = f(xn + h / 2 * k1, uk, theta)
-            k3 = f(xn + h / 2 * k2, uk, theta)
-            k4 = f(xn + h * k3, uk, theta)
-            xn = xn + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+        def rk4(x):  # one RK4 sub-step with the input held
+            k1 = f(x, uk, theta)
+            k2 = f(x + h / 2 * k1, uk, theta)
+            k3 = f(x + h / 2 * k2, uk, theta)
+            k4 = f(x + h * k3, uk, theta)
+            return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+        x1 = rk4(xk)  # one sub-step: what the Hessians without second derivatives compile (module docstring)
+        xn = x1
+        for _ in range(c.substeps - 1):
+            xn = rk4(xn)
         obs = s.observe()
         W = np.asarray(c.state_weights, float) if c.state_weights is not None else \
             np.repeat(np.asarray(c.track, float), m)
@@ -145,7 +153,14 @@ class NMPC:
             else sym(0, 1)
         stage = ca.Function("stage", [xk, uk, rk, theta], [xn, cost])
         term = ca.Function("term", [xk, uk, rk], [c.terminal * term_cost])
-        jit_opts, jit_reason = self._jit_choice(stage, (xk, uk, rk, theta), xn, cost, r_stage)
+        # without second derivatives only the dynamics step is compiled, and with sub-steps only one of them: the
+        # C code (and its build time) does not grow with the sub-steps, which are calls of the compiled sub-step
+        per_substep = c.hessian != "exact" and c.substeps > 1
+        sized = ca.Function("stage1", [xk, uk, rk, theta], [x1, cost]) if per_substep else stage
+        jit_opts, jit_reason = self._jit_choice(sized, (xk, uk, rk, theta), x1 if per_substep else xn, cost,
+                                                r_stage)
+        if jit_opts and per_substep:
+            jit_reason += f" (one RK4 sub-step of {c.substeps}, called {c.substeps} times per step)"
         self.backend = f"IPOPT, multiple shooting, {c.hessian} Hessian, " + (
             f"stage Function compiled to C (jit, -O{self._jit_level})" if jit_opts else "interpreted")
         lo, hi = s.plant_input_bounds
@@ -190,7 +205,16 @@ class NMPC:
         dyn = None
         if not exact:
             dyn = ca.Function("nmpc_dyn", [xk, uk, theta], [xn])
-            if jit_opts:  # the step and its Jacobian as one C library, cached on disk by content
+            if jit_opts and per_substep:  # one sub-step and its Jacobian compiled; the step composes its calls
+                one, cached = _compiled_with_jacobian(ca.Function("nmpc_substep", [xk, uk, theta], [x1]),
+                                                      self._jit_level)
+                xm, um, tm = ca.MX.sym("x", nx), ca.MX.sym("u", nu), ca.MX.sym("theta", theta.numel())
+                xx = xm
+                for _ in range(c.substeps):
+                    xx = one(xx, um, tm)
+                dyn = ca.Function("nmpc_dyn", [xm, um, tm], [xx])
+                jit_reason += " (C library from the disk cache)" if cached else ""
+            elif jit_opts:  # the step and its Jacobian as one C library, cached on disk by content
                 dyn, cached = _compiled_with_jacobian(dyn, self._jit_level)
                 jit_reason += " (C library from the disk cache)" if cached else ""
         res_fn = None if exact else ca.Function("stage_r", [xk, uk, rk], [r_stage])
