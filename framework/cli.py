@@ -458,7 +458,9 @@ def cmd_reproduce(args) -> int:
                                       admitted=True, threads=args.threads, executor=ex)
                 print((out / "closed_loop.md").read_text())
                 print(f"wrote {out / 'closed_loop.json'}, {out / 'closed_loop.md'}, {out / 'closed_loop.png'}")
-                bad += [f"closed loop {r.reference}/{r.controller}" for r in res.rows if not np.isfinite(r.error_mean)]
+                bad += [f"closed loop {r.reference}/{r.controller}"
+                        + (f" (diverged on {r.diverged} of {r.n_seeds} seeds)" if r.diverged else "")
+                        for r in res.rows + res.true_model_rows if not np.isfinite(r.error_mean)]
             if args.part == "baselines":
                 from .experiments.baselines import run_baselines
 

@@ -53,5 +53,15 @@ class NonFiniteError(FlatresError, FloatingPointError):
     exit_code = EXIT_NONFINITE
 
 
+class DivergedError(NonFiniteError):
+    """A simulated plant state became non-finite: the closed loop diverged at time ``t`` (exit code 4).  ``run``
+    holds what was simulated up to then (a partial :class:`flatres.experiments.closed_loop.ClosedLoopRun`), so that
+    an experiment can report the divergence in its row and go on with the other controllers."""
+
+    def __init__(self, message: str, t: float | None = None, run=None):
+        super().__init__(message)
+        self.t, self.run = t, run
+
+
 class CheckpointError(UsageError):
     """A checkpoint file that cannot be read safely, or does not match what it is used for (exit code 2)."""

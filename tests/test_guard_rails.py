@@ -213,3 +213,40 @@ def test_a_diverged_error_is_null_in_the_results_json_and_nan_when_read_back():
     cl = ClosedLoopRow(reference="circle", controller="nmpc", error_mean=np.nan, error_std=np.nan, n_seeds=1,
                        errors=[np.nan], time_per_update_s=t, saturations=0)
     assert json.loads(json.dumps(cl.model_dump(mode="json"), allow_nan=False))["errors"] == [None]
+
+
+def test_a_diverging_closed_loop_is_reported_in_its_row_and_the_others_go_on():
+    """A plant state that becomes non-finite raises :class:`DivergedError` with what was simulated up to then; the
+    experiment keeps it as the seed's run (error null in the JSON, the time in ``diverged_at_s``), and the table
+    counts it instead of printing nan."""
+    import casadi as ca
+
+    from flatres.errors import DivergedError
+    from flatres.experiments.closed_loop import ClosedLoopResults, _row, simulate_closed_loop
+    from flatres.experiments.report import closed_loop_markdown
+    from flatres.plugins import get_system
+
+    plugin = get_system("quad2d")
+    cfg = plugin.config()
+    system = plugin.build(cfg)
+    ref = plugin.references(cfg)[0]
+    x, u = ca.SX.sym("x", 6), ca.SX.sym("u", 2)
+    blow_up = ca.Function("blow_up", [x, u], [1e3 * x**2 + 0 * ca.sum1(u)])   # ẋ = 1000 x²: finite escape time
+    hover = np.array([9.81 * 0.5, 0.0])
+    with pytest.raises(DivergedError) as e:
+        simulate_closed_loop(system, None, lambda meas, arg: hover, [None] * 1400, ref, 0.01, np.ones(6),
+                             plant=blow_up)
+    run = e.value.run
+    assert e.value.t is not None and 0 < e.value.t < 1 and run.diverged_at == e.value.t
+    assert np.isnan(run.error) and np.all(np.isfinite(run.path)) and run.path.shape[1] == 2
+    ok = (0.002, np.zeros((3, 2)).tolist(), [1000, 1200], 0, None, "", 0, None, None)
+    gone = (run.error, None, run.times_ns.tolist(), run.saturations, None, "", 0, None, run.diverged_at)
+    row = _row("circle", "flat-nominal", [ok, gone], "buffer")
+    assert row.diverged == 1 and row.diverged_at_s == [e.value.t] and np.isnan(row.error_mean)
+    res = ClosedLoopResults(system="quad2d", config=cfg, seeds=[0, 1], nmpc_seeds=[], flat_output=["px", "py"],
+                            flat_output_units=["m", "m"], rows=[row], true_model_rows=[], command="test")
+    md = closed_loop_markdown(res)
+    line = [ln for ln in md.splitlines() if ln.startswith("| circle | flat-nominal")][0]
+    assert "(1 of 2 diverged)" in line and "nan" not in line
+    assert f"circle/flat-nominal: 1 of 2 seeds, at t = {e.value.t:.2f} s" in md
+    assert json.loads(json.dumps(res.model_dump(mode="json"), allow_nan=False))["rows"][0]["errors"][1] is None

@@ -32,7 +32,7 @@ from ..control.flat import FlatnessController
 from ..control.linear import ChainDesign
 from ..control.nmpc import NMPC, with_model_substeps
 from ..domain import aggregate, along_reference
-from ..errors import NonFiniteError
+from ..errors import DivergedError, NonFiniteError
 from ..flatmap import compose, is_lower_triangular
 from ..integration import reference_substeps
 from ..plugins import get_system, real_plant, true_residual_or_none
@@ -65,6 +65,8 @@ class ClosedLoopRun:
     nonfinite_events: int = 0
     states: np.ndarray | None = None
     build_info: dict | None = None
+    #: the time (s) at which the plant state became non-finite (``error`` is then NaN), or None
+    diverged_at: float | None = None
 
 
 def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangularResidual | None,
@@ -125,8 +127,13 @@ def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangu
         x = step(x, u)[0].copy()
         X[k + 1] = x
         if not np.all(np.isfinite(x)):
-            raise NonFiniteError(f"closed loop on {reference.name} diverged at step {k} (t = {(k + 1) * dt:.4f} s): "
-                                 "non-finite plant state")
+            # what was simulated up to the last finite state, for the experiment to report beside the others
+            Yp = np.asarray(system.observe().map(k + 1)(X[: k + 1].T, U[: k + 1].T)).T[:, : system.m]
+            part = ClosedLoopRun(float("nan"), Yp, U[: k + 1].copy(), T[: k + 1].copy(), sats,
+                                 nonfinite_events=int(getattr(controller, "nonfinite_events", 0)),
+                                 states=X[: k + 1].copy(), diverged_at=(k + 1) * dt)
+            raise DivergedError(f"closed loop on {reference.name} diverged at step {k} (t = {(k + 1) * dt:.4f} s): "
+                                "non-finite plant state", t=(k + 1) * dt, run=part)
     obs = system.observe().map(K + 1)
     Y = np.asarray(obs(X.T, np.vstack([U, U[-1:]]).T)).T[:, : system.m]
     Yref = reference.jet(dt * np.arange(K + 1), 0)
@@ -188,9 +195,14 @@ def run_nmpc(system, residual, true_residual, reference, cl: ClosedLoopConfig, x
     t = np.arange(K)[:, None] * cl.dt + np.arange(N + 1)[None, :] * cl.nmpc.dt
     windows = ctrl.reference_windows(reference, t, start=x0)
     ctrl.reset(x0, u0, windows[0])
-    run = simulate_closed_loop(system, true_residual, ctrl, windows, reference, cl.dt, x0,
-                               meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed,
-                               plant=plant, sensor=sensor or fault_sensor(system, cl), substeps=substeps)
+    try:
+        run = simulate_closed_loop(system, true_residual, ctrl, windows, reference, cl.dt, x0,
+                                   meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed,
+                                   plant=plant, sensor=sensor or fault_sensor(system, cl), substeps=substeps)
+    except DivergedError as e:  # the part simulated up to the divergence carries the solver's record too
+        if e.run is not None:
+            e.run.solver_failures, e.run.backend, e.run.build_info = ctrl.failures, ctrl.backend, dict(ctrl.build_info)
+        raise
     run.solver_failures = ctrl.failures
     run.backend = ctrl.backend
     run.build_info = dict(ctrl.build_info)
@@ -235,6 +247,9 @@ class ClosedLoopRow(BaseModel):
     #: process costs nothing) and how it was built (Hessian, jit)
     build_time_s: float | None = None
     build: dict | None = None
+    #: the seeds whose plant state became non-finite (their ``errors`` are null) and when, in seconds
+    diverged: int = 0
+    diverged_at_s: list[float] = []
 
 
 class ClosedLoopResults(BaseModel):
@@ -277,12 +292,23 @@ def _seed_job(args):
     # model's flat map), or the nominal one's when the true residual is unknown or not lower-triangular
     start_map = compose(system, true) if true is not None and is_lower_triangular(true) else compose(system, None)
     out = {}
+
+    def kept(run_fn, *a, **kw):
+        """The run, or, when its plant diverged, what was simulated up to then (its row reports the divergence)."""
+        try:
+            return run_fn(*a, **kw)
+        except DivergedError as e:
+            if e.run is None:
+                raise
+            print(f"flatres: warning: seed {seed}: {e}", file=sys.stderr)
+            return (e.run, "") if run_fn is run_flat else e.run
+
     for ref in plugin.references(config):
         xp0, up0 = system.pf_to_plant()(*start_map.flat(ref.jet(0.0, system.r)[0]))
         x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
         cell = {}
-        cell["flat-learned"], backend = run_flat(system, res, true, ref, cl, x0, seed, plant=plant, substeps=S)
-        cell["flat-nominal"], _ = run_flat(system, None, true, ref, cl, x0, seed, plant=plant, substeps=S)
+        cell["flat-learned"], backend = kept(run_flat, system, res, true, ref, cl, x0, seed, plant=plant, substeps=S)
+        cell["flat-nominal"], _ = kept(run_flat, system, None, true, ref, cl, x0, seed, plant=plant, substeps=S)
         if run_nmpc_too:
             def strong_for(model, ref=ref):  # the strong NMPC, with the sub-steps the model it predicts with needs
                 if cl.nmpc_strong is None:
@@ -290,20 +316,21 @@ def _seed_job(args):
                 return cl.model_copy(update={"nmpc": with_model_substeps(system, cl.nmpc_strong, [ref], model)})
 
             strong = strong_for(res)
-            cell["nmpc-paper"] = run_nmpc(system, res, true, ref, cl, x0, u0, seed, plant=plant, substeps=S)
+            cell["nmpc-paper"] = kept(run_nmpc, system, res, true, ref, cl, x0, u0, seed, plant=plant, substeps=S)
             if strong is not None:
-                cell["nmpc"] = run_nmpc(system, res, true, ref, strong, x0, u0, seed, plant=plant, substeps=S)
+                cell["nmpc"] = kept(run_nmpc, system, res, true, ref, strong, x0, u0, seed, plant=plant, substeps=S)
             if true is not None:
-                cell["true:nmpc-paper"] = run_nmpc(system, true, true, ref, cl, x0, u0, seed, plant=plant,
-                                                   substeps=S)
+                cell["true:nmpc-paper"] = kept(run_nmpc, system, true, true, ref, cl, x0, u0, seed, plant=plant,
+                                               substeps=S)
                 strong_true = strong_for(true)
                 if strong_true is not None:
-                    cell["true:nmpc"] = run_nmpc(system, true, true, ref, strong_true, x0, u0, seed, plant=plant,
-                                                 substeps=S)
+                    cell["true:nmpc"] = kept(run_nmpc, system, true, true, ref, strong_true, x0, u0, seed,
+                                             plant=plant, substeps=S)
                 if is_lower_triangular(true):  # beyond Definition 1 the true model has no flatness controller
-                    cell["true:flat"], _ = run_flat(system, true, true, ref, cl, x0, seed, plant=plant, substeps=S)
+                    cell["true:flat"], _ = kept(run_flat, system, true, true, ref, cl, x0, seed, plant=plant,
+                                                substeps=S)
         out[ref.name] = {k: (v.error, v.path.tolist() if seed == 0 else None, v.times_ns.tolist(), v.saturations,
-                             v.solver_failures, v.backend, v.nonfinite_events, v.build_info)
+                             v.solver_failures, v.backend, v.nonfinite_events, v.build_info, v.diverged_at)
                          for k, v in cell.items()}
         out[ref.name]["backend"] = backend
         out[ref.name]["ood"] = along_reference(res, fm, ref, cl.dt)
@@ -335,6 +362,7 @@ def _row(ref: str, name: str, cells: list, backend: str, ood: list | None = None
     ns = np.concatenate([np.asarray(c[2]) for c in cells])
     fails = [c[4] for c in cells]
     builds = [c[7] for c in cells if c[7]]
+    gone = [float(c[8]) for c in cells if len(c) > 8 and c[8] is not None]
     fresh = [b for b in builds if not b.get("reused")] or builds
     return ClosedLoopRow(reference=ref, controller=name, error_mean=float(e.mean()),
                          error_std=float(e.std(ddof=1)) if e.size > 1 else 0.0, n_seeds=int(e.size),
@@ -343,7 +371,8 @@ def _row(ref: str, name: str, cells: list, backend: str, ood: list | None = None
                          solver_failures=None if fails[0] is None else int(sum(fails)), backend=backend,
                          nonfinite_events=int(sum(c[6] for c in cells)),
                          build_time_s=max(b["build_time_s"] for b in fresh) if fresh else None,
-                         build=fresh[0] if fresh else None, **aggregate(ood or []))
+                         build=fresh[0] if fresh else None, diverged=len(gone), diverged_at_s=gone,
+                         **aggregate(ood or []))
 
 
 def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc_seeds: int, out: Path,

@@ -233,7 +233,10 @@ def closed_loop_markdown(res) -> str:
     ]
     true_ids = {id(r) for r in res.true_model_rows}
     for row in res.rows + res.true_model_rows:
-        ours = _fmt(row.error_mean) + (f" ± {_fmt(row.error_std)} (n={row.n_seeds})" if row.n_seeds > 1 else "")
+        if getattr(row, "diverged", 0) or not np.isfinite(row.error_mean):  # counted, never printed as nan
+            ours = _horizon_cell(np.asarray(row.errors, float)) + (f" (n={row.n_seeds})" if row.n_seeds > 1 else "")
+        else:
+            ours = _fmt(row.error_mean) + (f" ± {_fmt(row.error_std)} (n={row.n_seeds})" if row.n_seeds > 1 else "")
         pf = figs.get((row.reference, row.controller)) if id(row) not in true_ids else None
         model = "true" if id(row) in true_ids else ("nominal" if row.controller == "flat-nominal" else "learned")
         paper = (_fmt(pf.mean) + (f" ± {_fmt(pf.std)}" if pf.std is not None else "")) if pf else ""
@@ -242,6 +245,13 @@ def closed_loop_markdown(res) -> str:
         lines.append(f"| {row.reference} | {row.controller} | {model} | {ours} | {paper} | {_us(t.median)} "
                      f"({_us(t.p95)}) | {row.saturations} | {fails} | {row.nonfinite_events} |")
     flat = [r for r in res.rows if r.controller == "flat-learned"]
+    gone = [r for r in res.rows + res.true_model_rows if getattr(r, "diverged", 0)]
+    if gone:
+        which = "; ".join(f"{r.reference}/{r.controller}{' (true model)' if id(r) in true_ids else ''}: "
+                          f"{r.diverged} of {r.n_seeds} seeds, at t = "
+                          f"{', '.join(f'{t:.2f}' for t in r.diverged_at_s)} s" for r in gone)
+        lines += ["", "**Diverged** (the plant state became non-finite; the seed's error is null in the JSON): "
+                  f"{which}."]
     lines += _ood_lines([r for r in res.rows if r.controller == "flat-learned"])
     lines += [""]
     built = [r for r in res.rows + res.true_model_rows if r.build_time_s is not None]
@@ -323,10 +333,17 @@ def closed_loop_figure(res, paths: dict, path: Path) -> None:
         for c in controllers:
             if (ref, c) in paths:
                 y = paths[(ref, c)]
-                curves.append((f"{c} (e = {_fmt(err[(ref, c)].errors[0])})", y,
-                               dict(color=colors.get(c, "tab:gray"), lw=1.2, ls=styles.get(c, "-"))))
-                t = dt * np.arange(y.shape[0])
                 e = np.linalg.norm(wrap(y - yr[: y.shape[0]], periods), axis=1)
+                e0 = err[(ref, c)].errors[0]
+                if np.isfinite(e0):
+                    label = f"{c} (e = {_fmt(e0)})"
+                else:  # a diverged run: drawn until it leaves the reference's extent, so the others stay visible
+                    span = max(float(np.ptp(yr, axis=0).max()), 1e-9)
+                    far = np.flatnonzero(~(e <= span))
+                    y, e = (y[: far[0]], e[: far[0]]) if far.size else (y, e)
+                    label = f"{c} (diverged at t = {dt * len(paths[(ref, c)]):.2f} s)"
+                curves.append((label, y, dict(color=colors.get(c, "tab:gray"), lw=1.2, ls=styles.get(c, "-"))))
+                t = dt * np.arange(y.shape[0])
                 eax.semilogy(t[1:], np.maximum(e[1:], 1e-12), color=colors.get(c, "tab:gray"), lw=1.0, label=c)
         _draw(ax, curves, res, dt)
         ax.set_title(f"{ref} (seed 0)")
