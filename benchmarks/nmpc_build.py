@@ -1,6 +1,7 @@
 """The NMPC of an arm from a URDF: how it is built (Hessian, what is compiled, how large) and its time per update.
 
     python benchmarks/nmpc_build.py ROBOT --models DIR [--seed S] [--updates K] [--which paper,strong]
+                                    [--set KEY=VALUE ...]
 
 ``ROBOT`` as in ``benchmarks/arms.py`` (``four-link``, ``arm3``, ``ur5``, ``panda``).  The learned model of seed
 ``S`` is loaded from ``DIR`` (``DIR/models`` of an ``arms.py`` run), or trained there when missing.  For the
@@ -9,6 +10,8 @@ learned model needs along the first reference, :func:`flatres.control.nmpc.with_
 horizon, step, sub-steps, the build information (:attr:`flatres.control.nmpc.NMPC.build_info`: Hessian, jit
 reason with the number of SX instructions compiled, build time) and the median wall time of ``K`` updates along
 the first reference, started from its state under the true model and 1e-3 off it (Section 6's NMPC baseline).
+``--set`` overrides the configuration as in ``flatres`` (for example ``--set train.hidden=[32,32]`` for a
+two-layer residual; give it a DIR of its own, since a model that differs from the stored one is retrained over it).
 """
 
 from __future__ import annotations
@@ -30,10 +33,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--updates", type=int, default=5)
     ap.add_argument("--which", default="paper,strong", help="comma-separated: paper, strong")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="dotted override (as flatres)")
     args = ap.parse_args(argv)
 
     import arms
 
+    from flatres.config import _parse_value, with_overrides
     from flatres.control.nmpc import NMPC, with_model_substeps
     from flatres.experiments.closed_loop import with_strong_nmpc
     from flatres.experiments.reproduce import trained_model
@@ -42,11 +47,16 @@ def main(argv: list[str] | None = None) -> int:
 
     out = Path(args.models)
     plugin, cfg = arms.robot_config(args.robot, out)
+    if args.set:
+        cfg = with_overrides(cfg, {k: _parse_value(v) for k, _, v in (item.partition("=") for item in args.set)})
     system = plugin.build(cfg)
     refs = plugin.references(cfg)
     cfg = with_strong_nmpc(system, cfg, refs)
     cl = cfg.closed_loop
+    t0 = time.perf_counter()
     res, _, _ = trained_model("manipulator", cfg, args.seed, out / "models")
+    print(f"{args.robot}: model of seed {args.seed} ({cfg.train.hidden} hidden, {cfg.train.activation}) ready in "
+          f"{time.perf_counter() - t0:.1f} s", flush=True)
     ref = refs[0]
     true = true_residual_or_none(plugin, cfg)
     xp0, up0 = system.pf_to_plant()(*compose(system, true).flat(ref.jet(0.0, system.r)[0]))
