@@ -247,6 +247,6 @@ def test_a_diverging_closed_loop_is_reported_in_its_row_and_the_others_go_on():
                             flat_output_units=["m", "m"], rows=[row], true_model_rows=[], command="test")
     md = closed_loop_markdown(res)
     line = [ln for ln in md.splitlines() if ln.startswith("| circle | flat-nominal")][0]
-    assert "(1 of 2 diverged)" in line and "nan" not in line
+    assert "0.002 (1 of 2 diverged)" in line and "nan" not in line
     assert f"circle/flat-nominal: 1 of 2 seeds, at t = {e.value.t:.2f} s" in md
     assert json.loads(json.dumps(res.model_dump(mode="json"), allow_nan=False))["rows"][0]["errors"][1] is None

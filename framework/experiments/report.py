@@ -234,7 +234,7 @@ def closed_loop_markdown(res) -> str:
     true_ids = {id(r) for r in res.true_model_rows}
     for row in res.rows + res.true_model_rows:
         if getattr(row, "diverged", 0) or not np.isfinite(row.error_mean):  # counted, never printed as nan
-            ours = _horizon_cell(np.asarray(row.errors, float)) + (f" (n={row.n_seeds})" if row.n_seeds > 1 else "")
+            ours = _horizon_cell(np.asarray(row.errors, float))  # "… (k of n diverged)" names n
         else:
             ours = _fmt(row.error_mean) + (f" ± {_fmt(row.error_std)} (n={row.n_seeds})" if row.n_seeds > 1 else "")
         pf = figs.get((row.reference, row.controller)) if id(row) not in true_ids else None
