@@ -1,7 +1,7 @@
 """The NMPC of an arm from a URDF: how it is built (Hessian, what is compiled, how large) and its time per update.
 
     python benchmarks/nmpc_build.py ROBOT --models DIR [--seed S] [--updates K] [--which paper,strong]
-                                    [--set KEY=VALUE ...]
+                                    [--model learned|true] [--set KEY=VALUE ...]
 
 ``ROBOT`` as in ``benchmarks/arms.py`` (``four-link``, ``arm3``, ``ur5``, ``panda``).  The learned model of seed
 ``S`` is loaded from ``DIR`` (``DIR/models`` of an ``arms.py`` run), or trained there when missing.  For the
@@ -10,6 +10,8 @@ learned model needs along the first reference, :func:`flatres.control.nmpc.with_
 horizon, step, sub-steps, the build information (:attr:`flatres.control.nmpc.NMPC.build_info`: Hessian, jit
 reason with the number of SX instructions compiled, build time) and the median wall time of ``K`` updates along
 the first reference, started from its state under the true model and 1e-3 off it (Section 6's NMPC baseline).
+``--model true`` builds both with the true residual instead (the closed loop's ``true:nmpc-paper`` and
+``true:nmpc`` rows, whose analytic residual has no weights to pass as parameters, so its expressions are larger).
 ``--set`` overrides the configuration as in ``flatres`` (for example ``--set train.hidden=[32,32]`` for a
 two-layer residual; give it a DIR of its own, since a model that differs from the stored one is retrained over it).
 """
@@ -33,6 +35,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--updates", type=int, default=5)
     ap.add_argument("--which", default="paper,strong", help="comma-separated: paper, strong")
+    ap.add_argument("--model", choices=["learned", "true"], default="learned",
+                    help="the residual the NMPC predicts with: the learned one of seed S, or the true one")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="dotted override (as flatres)")
     args = ap.parse_args(argv)
 
@@ -61,9 +65,12 @@ def main(argv: list[str] | None = None) -> int:
     true = true_residual_or_none(plugin, cfg)
     xp0, up0 = system.pf_to_plant()(*compose(system, true).flat(ref.jet(0.0, system.r)[0]))
     x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
+    model = true if args.model == "true" else res
+    if model is None:
+        raise SystemExit(f"{args.robot}: the plugin declares no true residual; use --model learned")
     for name in args.which.split(","):
-        c = cl.nmpc if name == "paper" else with_model_substeps(system, cl.nmpc_strong, [ref], res)
-        ctrl = NMPC(system, res, c)
+        c = cl.nmpc if name == "paper" else with_model_substeps(system, cl.nmpc_strong, [ref], model)
+        ctrl = NMPC(system, model, c)
         b = ctrl.build_info
         K = args.updates
         t = np.arange(K)[:, None] * cl.dt + np.arange(c.horizon + 1)[None, :] * c.dt
@@ -74,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             ctrl(x0 + 1e-3, win[k])
             times.append(time.perf_counter() - t0)
-        print(f"{args.robot} nmpc-{name}: {c.horizon} steps of {c.dt:g} s, {c.substeps} RK4 sub-steps, "
+        print(f"{args.robot} {'true:' if args.model == 'true' else ''}nmpc-{name}: {c.horizon} steps of {c.dt:g} s, {c.substeps} RK4 sub-steps, "
               f"{b['hessian']} Hessian; {b['jit_reason']}; build {b['build_time_s']:.1f} s; "
               f"update median {np.median(times) * 1e3:.0f} ms over {K} ({ctrl.failures} solver failures)", flush=True)
     return 0

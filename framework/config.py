@@ -185,7 +185,7 @@ class NMPCConfig(_Strict):
     hessian: Literal["exact", "gauss-newton", "limited-memory"] = "exact"
     jit: Literal["on", "off", "auto"] = "auto"
     jit_opt_level: int = Field(1, ge=0, le=3)
-    jit_max_size: int = Field(1_000_000, gt=0)
+    jit_max_size: int = Field(2_000_000, gt=0)
     #: the input cost ``‖u − u_ref‖²_R`` relative to the flat feed-forward ``u_ref = Ψ̂(jet_ref)`` of the model the
     #: NMPC predicts with (``True``), or on the raw input ``‖u‖²_R`` as the paper's (``False``)
     input_reference: bool = False

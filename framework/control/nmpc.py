@@ -56,7 +56,10 @@ from ..system import PureFeedbackSystem
 #: ``jit = "auto"``: the stage is compiled with ``-O{jit_opt_level}`` up to this many SX instructions and with
 #: ``-O0`` above it (up to ``NMPCConfig.jit_max_size``).  Measured on the 2-core machine of the benchmarks, idle:
 #: gcc compiles a stage Jacobian at about 3,000 SX instructions per second with -O1 and 13,000 with -O0 (a
-#: 6-joint arm's: 286,000 instructions, 96 s and 21 s), and the -O0 code runs about 1.6 times slower.
+#: 6-joint arm's: 286,000 instructions, 96 s and 21 s), and the -O0 code runs about 1.6 times slower.  The
+#: default ``jit_max_size`` of 2 million bounds the -O0 build at about 2.5 minutes at that rate (the Panda's
+#: true-model step and Jacobian, 1.19 million instructions: 43 s and 4.8 GB, cold, with updates 2.4 times
+#: faster than interpreted).
 JIT_FULL_OPT_MAX = 200_000
 
 #: solvers built in this process, by architecture (the weights of a learned residual are parameters), with
