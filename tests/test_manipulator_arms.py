@@ -344,6 +344,41 @@ def test_four_link_end_to_end(plugin, four_link, tmp_path, capsys, monkeypatch):
     assert "NMPC solver build" in md and "Model acceptance" in md
 
 
+def test_the_strong_nmpc_step_resolves_the_arms_fast_poles(plugin, four_link):
+    """strong_config: the prediction step is at most the flatness loop's fastest time constant (rounded up to the
+    control period). On the 4-link arm (poles of about 6 ms) that is the control period, over 50 steps; the
+    quadrotor's step (poles of 0.45 s and more) stays 0.1 s.  With the true model on 1 s of sines, the strong
+    NMPC at the control period tracks at least twice as well as with the previous rule's 30 ms step (measured
+    over 3 s: 0.0023 against 0.0090 rad)."""
+    from flatres.control.nmpc import STRONG_MAX_STEPS, with_model_substeps
+    from flatres.experiments.closed_loop import closed_loop_substeps, run_nmpc, with_strong_nmpc
+    from flatres.plugins import real_plant, true_residual_or_none
+
+    quad = get_system("quad2d")
+    qc = quad.config("paper")
+    qs = with_strong_nmpc(quad.build(qc), qc, quad.references(qc)).closed_loop.nmpc_strong
+    assert (qs.horizon, qs.dt) == (20, pytest.approx(0.1))
+    cfg = small(with_urdf(plugin, four_link), references=[cfg_ref("sines", 1.0)])
+    system = plugin.build(cfg)
+    refs = plugin.references(cfg)
+    cfg = with_strong_nmpc(system, cfg, refs)
+    cl = cfg.closed_loop
+    assert cl.nmpc_strong.dt == pytest.approx(cl.dt) and cl.nmpc_strong.horizon == STRONG_MAX_STEPS
+    true = true_residual_or_none(plugin, cfg)
+    plant, S, ref = real_plant(plugin, cfg, "x"), closed_loop_substeps(plugin, cfg), refs[0]
+    xp0, up0 = system.pf_to_plant()(*compose(system, true).flat(ref.jet(0.0, system.r)[0]))
+    x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
+    errors = {}
+    for name, c in (("control period", cl.nmpc_strong),
+                    ("30 ms", cl.nmpc_strong.model_copy(update={"dt": 3 * cl.dt, "horizon": 17}))):
+        c = with_model_substeps(system, c, [ref], true)
+        run = run_nmpc(system, true, true, ref, cl.model_copy(update={"nmpc": c}), x0, u0, 0, plant=plant,
+                       substeps=S)
+        assert run.solver_failures == 0, name
+        errors[name] = run.error
+    assert errors["control period"] < errors["30 ms"] / 2, errors
+
+
 def cfg_ref(name: str, duration: float) -> dict:
     return {"name": name, "period": 8.0, "duration": duration, "params": {"amplitude": 0.8}}
 

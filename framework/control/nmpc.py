@@ -62,6 +62,10 @@ from ..system import PureFeedbackSystem
 #: faster than interpreted).
 JIT_FULL_OPT_MAX = 200_000
 
+#: the strong NMPC's largest number of shooting steps (:func:`strong_config`): a step of the control period over
+#: an arm's 0.5 s horizon
+STRONG_MAX_STEPS = 50
+
 #: solvers built in this process, by architecture (the weights of a learned residual are parameters), with
 #: their build information
 _SOLVERS: dict[str, tuple[ca.Function, dict]] = {}
@@ -518,10 +522,14 @@ def strong_config(system: PureFeedbackSystem, closed_loop, references, residual=
     """The strong NMPC baseline's settings, derived from quantities that mean something (in time units):
 
     * **horizon** ``T_h = clip(2 τ, 0.5 s, 2 s)``, ``τ`` the time constant of the slowest pole of the flatness
-      controller's closed loop (Section 6.2) — the time scale the tracking task is asked to settle on;
-      ``N = 20`` steps of ``T_h / N`` rounded up to the control period; RK4 sub-steps from the model's local
-      stiffness along the references' feed-forward (:func:`flatres.integration.auto_substeps`), raised per
-      model by :func:`with_model_substeps` when a learned model is stiffer;
+      controller's closed loop (Section 6.2) — the time scale the tracking task is asked to settle on; a step
+      ``min(T_h / 20, τ_fast)`` rounded up to the control period, ``τ_fast`` the time constant of that loop's
+      fastest pole (a step longer than the loop's fastest mode holds each planned input over a time in which the
+      plant, under that loop, would have moved on: on an arm, whose poles are a few milliseconds, a 30 ms step
+      tracked about 4 times worse than one of the control period), and at most :data:`STRONG_MAX_STEPS` steps;
+      RK4 sub-steps from the model's local stiffness along the references' feed-forward
+      (:func:`flatres.integration.auto_substeps`), raised per model by :func:`with_model_substeps` when a
+      learned model is stiffer;
     * **tracking** of the flat output and, when the plant measures it, the next sub-state (``x_1``, ``x_2``), each
       coordinate weighted by ``1 / s_c²`` with ``s_c`` its scale along the references (half its range, at least
       1 % of its size), and ten times the flat output's weight at the end of the horizon;
@@ -542,8 +550,11 @@ def strong_config(system: PureFeedbackSystem, closed_loop, references, residual=
     z = np.linalg.eigvals(d.A - d.B @ d.K).astype(complex)
     rate = -(np.log(np.where(np.abs(z) > 0, z, 1e-300)) / cl.dt).real
     tau = 1.0 / max(float(rate.min()), 1e-6)
+    tau_fast = 1.0 / max(float(rate.max()), 1e-6)
     T_h = float(np.clip(2 * tau, 0.5, 2.0))
-    dt_n = float(np.ceil(T_h / 20 / cl.dt - 1e-9) * cl.dt)
+    dt_n = float(np.ceil(min(T_h / 20, tau_fast) / cl.dt - 1e-9) * cl.dt)
+    if T_h / dt_n > STRONG_MAX_STEPS + 1e-9:  # the step resolves the fastest pole only up to the step budget
+        dt_n = float(np.ceil(T_h / STRONG_MAX_STEPS / cl.dt - 1e-9) * cl.dt)
     N = max(5, int(round(T_h / dt_n)))
     q = min(system.observable_depth, r, 2)
     fm = compose(system, residual if is_lower_triangular(residual) else None)
