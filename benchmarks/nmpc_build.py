@@ -81,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             ctrl(x0 + 1e-3, win[k])
             times.append(time.perf_counter() - t0)
-        print(f"{args.robot} {'true:' if args.model == 'true' else ''}nmpc-{name}: {c.horizon} steps of {c.dt:g} s, {c.substeps} RK4 sub-steps, "
+        tag = "true:" if args.model == "true" else ""
+        print(f"{args.robot} {tag}nmpc-{name}: {c.horizon} steps of {c.dt:g} s, {c.substeps} RK4 sub-steps, "
               f"{b['hessian']} Hessian; {b['jit_reason']}; build {b['build_time_s']:.1f} s; "
               f"update median {np.median(times) * 1e3:.0f} ms over {K} ({ctrl.failures} solver failures)", flush=True)
     return 0
