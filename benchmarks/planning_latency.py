@@ -1,13 +1,16 @@
 """Planning time of a rest-to-rest quad2d manoeuvre with input constraints, beside python-control, in one run.
 
-    python benchmarks/planning_latency.py [--system quad2d] [--plans 20] [--json FILE]
+    python benchmarks/planning_latency.py [--system quad2d] [--plans 20] [--checkpoint PT] [--json FILE]
 
 flatres plans ``--plans`` rest-to-rest manoeuvres (random goals 0.5–1.5 m away, 3 s, within the plant's thrust and
 torque bounds) with the nominal model; the first plan builds the solver and is reported apart, the median and 95th
 percentile are over the others.  python-control's ``point_to_point`` runs on the same nominal flat system (the
 adapter ``flatres.interop.control``) for the same endpoints: unconstrained with the minimal polynomial basis (its
 default, a linear solve), and with the same input bounds as ``trajectory_constraints`` and a cost on the inputs
-(scipy's SLSQP).  Prints medians and the ratios to flatres's median, measured in this same run.
+(scipy's SLSQP).  With ``--checkpoint`` the same manoeuvres are also planned with that learned model, twice:
+with the planner's default (``hessian="auto"``: IPOPT's limited-memory Hessian, the per-point constraints and their
+Jacobian compiled to C) and with the exact Hessian of the expanded NLP; each first plan (the solver's build) is
+reported apart.  Prints medians and the ratios to flatres's nominal median, measured in this same run.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--system", default="quad2d")
     ap.add_argument("--plans", type=int, default=20)
+    ap.add_argument("--checkpoint", default=None, help="a learned model's checkpoint to plan with too")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
@@ -56,6 +60,21 @@ def main(argv=None) -> int:
             first = dt
         else:
             times["flatres"].append(dt)
+    firsts = {"flatres": first}
+    if args.checkpoint:
+        fl = ex.compose(args.checkpoint)
+        for name, hess in (("flatres-learned", "auto"), ("flatres-learned-exact", "exact")):
+            times[name] = []
+            for i, g in enumerate(goals):
+                goal = {n: float(v) for n, v in zip(ys, g)}
+                t0 = time.perf_counter()
+                res = plan(fl, PlanRequest(start={}, goal=goal, duration=3.0, hessian=hess), "learned")
+                dt = time.perf_counter() - t0
+                if i:
+                    times[name].append(dt)
+                else:
+                    firsts[name] = dt
+            print(f"{name}: {res.backend}", flush=True)
     sysc = flat_system(fm)
     lo, hi = s.plant_input_bounds
     r = s.r
@@ -84,12 +103,14 @@ def main(argv=None) -> int:
         failures += not getattr(traj, "success", True)
     base = float(np.median(times["flatres"]))
     print(f"{args.system}: {args.plans} rest-to-rest plans of 3 s with input bounds, nominal model")
-    print(f"flatres: first plan (builds the solver) {first * 1e3:.0f} ms")
-    out = {"system": args.system, "plans": args.plans, "first_plan_s": first, "methods": {}}
+    for name, v in firsts.items():
+        print(f"{name}: first plan (builds the solver) {v * 1e3:.0f} ms")
+    out = {"system": args.system, "plans": args.plans, "first_plan_s": first, "first_plans_s": firsts,
+           "methods": {}}
     for name, ts in times.items():
         med, p95 = float(np.median(ts)), float(np.percentile(ts, 95))
         out["methods"][name] = {"median_s": med, "p95_s": p95, "ratio_to_flatres": med / base}
-        print(f"  {name:18s} median {med * 1e3:8.2f} ms  p95 {p95 * 1e3:8.2f} ms  ratio {med / base:7.2f}")
+        print(f"  {name:22s} median {med * 1e3:8.2f} ms  p95 {p95 * 1e3:8.2f} ms  ratio {med / base:7.2f}")
     print(f"python-control constrained solves reported unsuccessful: {failures} of {args.plans}")
     out["pc_constrained_failures"] = failures
     if args.json:

@@ -193,7 +193,14 @@ class PlanRequest(BaseModel):
     refinements: int = Field(8, ge=0)
     refinement_points: int = Field(6, ge=0)
     max_iter: int = Field(300, gt=0)
-    hessian: Literal["exact", "limited-memory"] = "exact"
+    #: IPOPT's Hessian: ``"exact"`` (second derivatives of the whole NLP, expanded to SX and interpreted),
+    #: ``"limited-memory"`` (L-BFGS: first derivatives only), or ``"auto"``: exact for a flat map without a learned
+    #: (parametric) residual, limited-memory for a learned one, whose exact Hessian over every collocation point
+    #: is millions of SX instructions (quad2d: 4.7 million)
+    hessian: Literal["auto", "exact", "limited-memory"] = "auto"
+    #: with the limited-memory Hessian, compile the per-point constraint function ``(jet, θ) ↦ g`` and its
+    #: Jacobian to C (cached on disk by content) and call them at every point, instead of expanding the NLP
+    compiled: bool = True
 
 
 class ConstraintMargin(BaseModel):
@@ -231,6 +238,8 @@ class PlanResult(BaseModel):
     start_jet: list[float]
     goal_jet: list[float]
     waypoint_times: list[float] = []
+    #: how the NLP was solved: the Hessian used and whether the per-point constraints ran as compiled C
+    backend: str = ""
 
     def spline(self) -> Spline:
         """The plan's spline."""
@@ -447,7 +456,9 @@ def plan(flat_map: FlatMap, request: PlanRequest, model: str = "") -> PlanResult
         if any(c not in ys for c in w.point):
             raise UsageError(f"waypoint {i}: waypoints constrain the flat output {ys}; got {sorted(w.point)}")
 
-    solver, layout = _build(s, req, basis, k, gfun, len(gnames), theta_val.size)
+    hessian = req.hessian if req.hessian != "auto" else ("limited-memory" if theta_val.size else "exact")
+    solver, layout = _build(s, req, basis, k, gfun, len(gnames), theta_val.size, hessian)
+    gfun = layout["gfun"]  # the compiled one when the NLP calls it
     n_c = basis.n
     # initial guess: the unconstrained minimum of the cost with the boundary conditions (a QP, exact)
     C0 = _unconstrained(basis, k, req.duration, jet0, jetT, m, r)
@@ -555,7 +566,7 @@ def plan(flat_map: FlatMap, request: PlanRequest, model: str = "") -> PlanResult
         knots=basis.knots.tolist(), coefficients=C.tolist(), duration=T, cost=cost, solve_time_s=solve_time,
         iterations=iters, status=status, refinements=refine, fine_grid_points=int(fine_s.size),
         max_relative_violation=float(viol), margins=margins, start_jet=jet0.tolist(), goal_jet=jetT.tolist(),
-        waypoint_times=wp_times)
+        waypoint_times=wp_times, backend=layout["backend"])
 
 
 def _fine_excess(spline: Spline, gfun, theta_val, glo, ghi, fine_s, r) -> np.ndarray:
@@ -629,10 +640,13 @@ def _unconstrained(basis: SplineBasis, k: int, T: float, jet0, jetT, m: int, r: 
     return C
 
 
-def _build(s: PureFeedbackSystem, req: PlanRequest, basis: SplineBasis, k: int, gfun, n_g: int, n_theta: int):
+def _build(s: PureFeedbackSystem, req: PlanRequest, basis: SplineBasis, k: int, gfun, n_g: int, n_theta: int,
+           hessian: str):
     """The NLP, cached by its structure (the per-point function's expression, the spline, the options):
     decision variables ``vec(C)``, and ``T`` and the waypoint times when free; boundary jets, waypoints,
-    bounds and the residual's weights are parameters."""
+    bounds and the residual's weights are parameters.  With the limited-memory Hessian and
+    ``PlanRequest.compiled`` the per-point function and its Jacobian are C (:func:`flatres.ccode.with_jacobian`)
+    and the NLP, an MX graph, calls them at every point; otherwise the NLP is expanded to SX."""
     m, r = s.m, s.r
     n_coll = req.segments * req.collocation_per_segment + 1
     n_wp = len(req.via)
@@ -640,7 +654,7 @@ def _build(s: PureFeedbackSystem, req: PlanRequest, basis: SplineBasis, k: int, 
     fixed_t = tuple(w.t for w in req.via) if not free_wp else ()
     key_src = repr((s.name, m, r, gfun.serialize(), n_theta, basis.degree, basis.segments, k, req.free_time,
                     n_coll, n_wp, free_wp, fixed_t, req.duration if n_wp and not free_wp else 0.0, n_g,
-                    req.time_weight, req.max_iter, req.hessian, req.refinement_points))
+                    req.time_weight, req.max_iter, hessian, req.refinement_points, req.compiled))
     key = hashlib.sha256(key_src.encode()).hexdigest()
     n_c = basis.n
     lbx = np.r_[np.full(m * n_c, -np.inf), [1e-3 * req.duration] if req.free_time else [],
@@ -659,7 +673,17 @@ def _build(s: PureFeedbackSystem, req: PlanRequest, basis: SplineBasis, k: int, 
 
     layout = {"lbx": lbx, "ubx": ubx, "bounds": bounds, "n_coll": n_coll, "free_wp": free_wp, "n_extra": n_extra}
     if key in _SOLVERS:
-        return _SOLVERS[key], layout
+        solver, layout["gfun"], layout["backend"] = _SOLVERS[key]
+        return solver, layout
+    gcall, backend = gfun, f"IPOPT, {hessian} Hessian, NLP expanded to SX"
+    if hessian == "limited-memory" and req.compiled and n_g:
+        from .ccode import BuildError, with_jacobian
+
+        try:
+            gcall, _ = with_jacobian(gfun, 1, "plan")
+            backend = f"IPOPT, {hessian} Hessian, per-point constraints and their Jacobian compiled to C"
+        except BuildError as e:
+            backend += f" (per-point constraints interpreted: {e})"
     c = ca.MX.sym("z", m * n_c)
     # the decision variables are whitened control points, z = Lᵀ c with L Lᵀ = G_k + ε G_0: the cost is ‖z‖²
     # (up to the time scaling) and the k-th derivatives, which the inputs are made of, are of order one per unit z
@@ -690,7 +714,7 @@ def _build(s: PureFeedbackSystem, req: PlanRequest, basis: SplineBasis, k: int, 
         B = ca.reshape(se, n_c * (r + 1), n_extra)  # rows: b^(0)(s) … b^(r)(s) stacked, one column per point
         jets_e = ca.vertcat(*[ca.mtimes(C, B[j * n_c : (j + 1) * n_c, :]) / Tv**j for j in range(r + 1)])
         jets = ca.horzcat(jets, jets_e)
-    G = ca.vec(gfun.map(n_pts)(jets, ca.repmat(theta, 1, n_pts))) if n_g else ca.MX.zeros(0)
+    G = ca.vec(gcall.map(n_pts)(jets, ca.repmat(theta, 1, n_pts))) if n_g else ca.MX.zeros(0)
     Gk = ca.DM(basis.gram(k))
     cost = Tv ** (1 - 2 * k) * ca.sum1(ca.sum2(ca.mtimes(C, Gk) * C))
     if req.time_weight:
@@ -699,12 +723,13 @@ def _build(s: PureFeedbackSystem, req: PlanRequest, basis: SplineBasis, k: int, 
     g = ca.vertcat(*bc, *wp, G, *order)
     x = ca.vertcat(c, *([T] if T is not None else []), *([tw] if free_wp else []))
     p = ca.vertcat(jet0, jetT, theta, wv, wmask, Tpar, se)
-    opts = {"print_time": False, "expand": True,
+    opts = {"print_time": False, "expand": gcall is gfun,
             "ipopt": {"print_level": 0, "sb": "yes", "max_iter": req.max_iter, "tol": 1e-9,
-                                           "constr_viol_tol": 1e-10, "hessian_approximation": req.hessian,
+                                           "constr_viol_tol": 1e-10, "hessian_approximation": hessian,
                                            "linear_solver": "mumps"}}
     solver = ca.nlpsol("plan", "ipopt", {"x": x, "p": p, "f": cost, "g": g}, opts)
-    _SOLVERS[key] = solver
+    _SOLVERS[key] = (solver, gcall, backend)
+    layout["gfun"], layout["backend"] = gcall, backend
     return solver, layout
 
 

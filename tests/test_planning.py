@@ -226,3 +226,32 @@ def test_planning_experiment_at_a_small_size(tmp_path, capsys):
     assert rows[("learned", "open-loop")]["final_error_mean"] < rows[("nominal", "open-loop")]["final_error_mean"]
     assert {"nominal", "true", "learned"} == set(res["plan_time_s"])
     assert (out / "planning.png").read_bytes()[:4] == b"\x89PNG" and "# Planning" in (out / "planning.md").read_text()
+
+
+def test_a_learned_model_plans_with_compiled_constraints_and_reaches_the_exact_hessians_plan(quad, tmp_path,
+                                                                                            monkeypatch):
+    """hessian="auto" with a learned (parametric) residual: IPOPT's limited-memory Hessian, with the per-point
+    constraints and their Jacobian as C (cached on disk: a second build compiles nothing).  The plan is the one
+    of the exact Hessian (cost to 1e-6 relative, the spline to 1e-4) and meets the bounds; compiled=False
+    expands the NLP instead."""
+    import flatres.planning as planning
+
+    monkeypatch.setenv("FLATRES_CACHE", str(tmp_path))
+    monkeypatch.setattr(planning, "_SOLVERS", {})  # this process's solvers of the architecture are not reused
+    fm = quad.compose(random_residual(quad.model, seed=7, scale=0.3))
+    req = PlanRequest(start={"px": 0.0, "py": 0.0}, goal={"px": 1.0, "py": -0.5}, duration=2.5)
+    auto = plan(fm, req, "random")
+    assert "limited-memory Hessian, per-point constraints and their Jacobian compiled to C" in auto.backend
+    assert list((tmp_path / "plan").glob("plan_g_*.so"))
+    exact = plan(fm, req.model_copy(update={"hessian": "exact"}), "random")
+    assert exact.backend == "IPOPT, exact Hessian, NLP expanded to SX"
+    assert abs(auto.cost - exact.cost) <= 1e-6 * abs(exact.cost)
+    t = np.linspace(0.0, 2.5, 201)
+    assert np.max(np.abs(auto.spline().jet(t, 0) - exact.spline().jet(t, 0))) <= 1e-4
+    assert auto.max_relative_violation <= 1e-6 and _fine_violation(fm, auto, auto.fine_grid_points) <= 1e-6
+    plain = plan(fm, req.model_copy(update={"compiled": False}), "random")
+    assert plain.backend == "IPOPT, limited-memory Hessian, NLP expanded to SX"
+    planning._SOLVERS.clear()  # a fresh build of the same architecture takes the library from the cache
+    libs = sorted((tmp_path / "plan").glob("*.so"))
+    again = plan(fm, req, "random")
+    assert sorted((tmp_path / "plan").glob("*.so")) == libs and abs(again.cost - auto.cost) <= 1e-9 * auto.cost

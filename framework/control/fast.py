@@ -10,55 +10,29 @@ used, and :attr:`CompiledFunction.backend` says so.
 
 from __future__ import annotations
 
-import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
-from pathlib import Path
-
 import casadi as ca
 import numpy as np
 
+from ..ccode import BuildError, cache_dir, compiler, shared_library
 
-def cache_dir() -> Path:
-    """``$FLATRES_CACHE``, else ``~/.cache/flatres``: where generated code and shared objects are kept."""
-    return Path(os.environ.get("FLATRES_CACHE", Path.home() / ".cache" / "flatres"))
+__all__ = ["BufferCall", "cache_dir", "compile_c", "fast_function"]
 
 
 def _compiler() -> str | None:
-    cc = os.environ.get("CC") or "cc"
-    return shutil.which(cc) or shutil.which("gcc")
+    return compiler()
 
 
 def compile_c(f: ca.Function) -> tuple[ca.Function, str]:
-    """``f`` as generated C code built into a shared object (cached by the Function's serialisation).
+    """``f`` as generated C code built into a shared object (cached by the Function's serialisation,
+    :func:`flatres.ccode.shared_library`).
 
     Returns the loaded external Function and a description of the backend; falls back to
     ``f`` itself (``"interpreted: <reason>"``) when no compiler is found or the build fails.
     """
-    cc = _compiler()
-    if cc is None:
-        return f, "interpreted: no C compiler found (set CC)"
-    key = hashlib.sha256(f.serialize().encode() + ca.__version__.encode() + cc.encode()).hexdigest()[:20]
-    d = cache_dir()
-    so = d / f"{f.name()}_{key}.so"
-    if not so.is_file():
-        d.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=d) as tmp:
-            cname = f"{f.name()}_{key}.c"
-            cg = ca.CodeGenerator(cname, {"with_header": False, "casadi_real": "double"})
-            try:
-                cg.add(f)
-                cg.generate(tmp + os.sep)
-            except RuntimeError as e:  # e.g. a Callback around numeric code has no C form
-                return f, f"interpreted: no C code for this Function ({str(e).splitlines()[-1][:120]})"
-            tmp_so = Path(tmp) / "out.so"
-            cmd = [cc, "-O2", "-fPIC", "-shared", str(Path(tmp) / cname), "-o", str(tmp_so), "-lm"]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            if proc.returncode != 0:
-                return f, f"interpreted: the C build failed ({proc.stderr.strip()[:200]})"
-            os.replace(tmp_so, so)
+    try:
+        so, _ = shared_library([f], 2)
+    except BuildError as e:
+        return f, f"interpreted: {e}"
     return ca.external(f.name(), str(so)), f"generated C ({so.name})"
 
 

@@ -27,7 +27,7 @@ squares, ``J = Σ ‖r_k‖²`` (an angle's periodic square is ``((P/π) sin(π 
 ``2 λ_f Σ J_{r_k}ᵀ J_{r_k}`` (first derivatives only, exact at a zero-residual optimum; the constraints' second
 derivatives are left out) or IPOPT's limited-memory quasi-Newton Hessian need no second derivatives; then the
 dynamics step and the cost are separate Functions, and only the step and its Jacobian (for the constraints)
-are compiled, into one C library cached on disk by content (:func:`_compiled_with_jacobian`).  With RK4
+are compiled, into one C library cached on disk by content (:func:`flatres.ccode.with_jacobian`).  With RK4
 sub-steps (``NMPCConfig.substeps`` > 1, a stiff model) only one sub-step is compiled and the step calls it
 ``substeps`` times, so the C code does not grow with the sub-steps (a 7-joint arm's strong NMPC with 6
 sub-steps: 5.1 million SX instructions inlined, interpreted at about 5 s per update).  With
@@ -46,6 +46,7 @@ import casadi as ca
 import numpy as np
 
 from ..angles import periodic_square
+from ..ccode import BuildError
 from ..config import NMPCConfig
 from ..errors import NonFiniteError
 from ..flatmap import compose, is_lower_triangular
@@ -213,8 +214,8 @@ class NMPC:
         if not exact:
             dyn = ca.Function("nmpc_dyn", [xk, uk, theta], [xn])
             if jit_opts and per_substep:  # one sub-step and its Jacobian compiled; the step composes its calls
-                one, cached = _compiled_with_jacobian(ca.Function("nmpc_substep", [xk, uk, theta], [x1]),
-                                                      self._jit_level)
+                one, cached = _with_jacobian(ca.Function("nmpc_substep", [xk, uk, theta], [x1]),
+                                             self._jit_level)
                 xm, um, tm = ca.MX.sym("x", nx), ca.MX.sym("u", nu), ca.MX.sym("theta", theta.numel())
                 xx = xm
                 for _ in range(c.substeps):
@@ -222,7 +223,7 @@ class NMPC:
                 dyn = ca.Function("nmpc_dyn", [xm, um, tm], [xx])
                 jit_reason += " (C library from the disk cache)" if cached else ""
             elif jit_opts:  # the step and its Jacobian as one C library, cached on disk by content
-                dyn, cached = _compiled_with_jacobian(dyn, self._jit_level)
+                dyn, cached = _with_jacobian(dyn, self._jit_level)
                 jit_reason += " (C library from the disk cache)" if cached else ""
         res_fn = None if exact else ca.Function("stage_r", [xk, uk, rk], [r_stage])
         S = nx + nu
@@ -467,40 +468,14 @@ class NMPC:
         return np.clip(u0, *self.system.plant_input_bounds)
 
 
-def _compiled_with_jacobian(f: ca.Function, level: int) -> tuple[ca.Function, bool]:
-    """``f`` and its Jacobian ``jac_<name>`` generated into one C file, compiled with ``-O{level}`` and loaded as
-    an external Function whose derivative is that Jacobian (CasADi finds ``jac_<name>`` in the library); the
-    shared object is cached under :func:`flatres.control.fast.cache_dir` by the hash of both Functions, the
-    flags and the CasADi version, so a second build of the same architecture compiles nothing.  Returns the
-    Function and whether the library came from the cache."""
-    import subprocess
-    import tempfile
-    from pathlib import Path
+def _with_jacobian(f: ca.Function, level: int) -> tuple[ca.Function, bool]:
+    """:func:`flatres.ccode.with_jacobian` under the cache's ``nmpc`` folder; a failed build names the NMPC."""
+    from ..ccode import with_jacobian
 
-    from .fast import _compiler, cache_dir
-
-    jac = f.jacobian()
-    cc = _compiler()
-    key = hashlib.sha256((f.serialize() + jac.serialize() + ca.__version__ + f"{cc} -O{level}").encode()
-                         ).hexdigest()[:20]
-    d = cache_dir() / "nmpc"
-    so = d / f"{f.name()}_{key}.so"
-    cached = so.is_file()
-    if not cached:
-        d.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=d) as tmp:
-            cname = f"{f.name()}_{key}.c"
-            cg = ca.CodeGenerator(cname, {"with_header": False, "casadi_real": "double"})
-            cg.add(f)
-            cg.add(jac)
-            cg.generate(tmp + os.sep)
-            tmp_so = Path(tmp) / "out.so"
-            proc = subprocess.run([cc, f"-O{level}", "-fPIC", "-shared", str(Path(tmp) / cname), "-o", str(tmp_so),
-                                   "-lm"], capture_output=True, text=True)
-            if proc.returncode != 0:
-                raise RuntimeError(f"NMPC: the C build of {f.name()} failed: {proc.stderr.strip()[:300]}")
-            os.replace(tmp_so, so)
-    return ca.external(f.name(), str(so)), cached
+    try:
+        return with_jacobian(f, level, "nmpc")
+    except BuildError as e:
+        raise RuntimeError(f"NMPC: {e}") from None
 
 
 def _read_cache_log(path: str | None) -> dict | None:

@@ -1,0 +1,75 @@
+"""Generated C for CasADi Functions: one C file per set of Functions, built with the machine's C compiler into a
+shared object and cached on disk by content.
+
+The controllers' hot path (:mod:`flatres.control.fast`), the NMPC's dynamics step and the planner's per-point
+constraints (:mod:`flatres.planning`) are built here.  The cache key is the Functions' serialisation, the CasADi
+version, the compiler and its ``-O`` level, so a second process with the same expressions compiles nothing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+
+
+class BuildError(RuntimeError):
+    """The C code of a Function could not be generated or compiled."""
+
+
+def cache_dir() -> Path:
+    """``$FLATRES_CACHE``, else ``~/.cache/flatres``: where generated code and shared objects are kept."""
+    return Path(os.environ.get("FLATRES_CACHE", Path.home() / ".cache" / "flatres"))
+
+
+def compiler() -> str | None:
+    """The C compiler: ``$CC``, else ``cc``, else ``gcc`` (``None`` when none is on the path)."""
+    cc = os.environ.get("CC") or "cc"
+    return shutil.which(cc) or shutil.which("gcc")
+
+
+def shared_library(functions: list[ca.Function], level: int = 2, folder: str = "") -> tuple[Path, bool]:
+    """``functions`` generated into one C file and compiled with ``-O{level}`` into a shared object under
+    ``cache_dir()/folder``, named after the first Function and a hash of the content.  Returns the path and
+    whether it came from the cache.  Raises :class:`BuildError` (with the compiler's message) when there is no
+    compiler, a Function has no C form, or the build fails; nothing half-written is left in the cache."""
+    cc = compiler()
+    if cc is None:
+        raise BuildError("no C compiler found (set CC)")
+    src = "".join(f.serialize() for f in functions)
+    key = hashlib.sha256((src + ca.__version__ + f"{cc} -O{level}").encode()).hexdigest()[:20]
+    d = cache_dir() / folder if folder else cache_dir()
+    name = functions[0].name()
+    so = d / f"{name}_{key}.so"
+    if so.is_file():
+        return so, True
+    d.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=d) as tmp:
+        cname = f"{name}_{key}.c"
+        cg = ca.CodeGenerator(cname, {"with_header": False, "casadi_real": "double"})
+        try:
+            for f in functions:
+                cg.add(f)
+            cg.generate(tmp + os.sep)
+        except RuntimeError as e:  # e.g. a Callback around numeric code has no C form
+            raise BuildError(f"no C code for {name} ({str(e).splitlines()[-1][:120]})") from None
+        tmp_so = Path(tmp) / "out.so"
+        proc = subprocess.run([cc, f"-O{level}", "-fPIC", "-shared", str(Path(tmp) / cname), "-o", str(tmp_so),
+                               "-lm"], capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise BuildError(f"the C build of {name} failed ({proc.stderr.strip()[:300]})")
+        os.replace(tmp_so, so)
+    return so, False
+
+
+def with_jacobian(f: ca.Function, level: int, folder: str = "") -> tuple[ca.Function, bool]:
+    """``f`` and its Jacobian ``jac_<name>`` in one shared object (:func:`shared_library`), loaded as an external
+    Function whose derivative is that Jacobian (CasADi finds ``jac_<name>`` in the library).  Returns the Function
+    and whether the library came from the cache."""
+    so, cached = shared_library([f, f.jacobian()], level, folder)
+    return ca.external(f.name(), str(so)), cached
