@@ -61,6 +61,7 @@ def main(argv=None) -> int:
         else:
             times["flatres"].append(dt)
     firsts = {"flatres": first}
+    costs: dict[str, list[float]] = {}
     if args.checkpoint:
         fl = ex.compose(args.checkpoint)
         for name, hess in (("flatres-learned", "auto"), ("flatres-learned-exact", "exact")):
@@ -70,6 +71,7 @@ def main(argv=None) -> int:
                 t0 = time.perf_counter()
                 res = plan(fl, PlanRequest(start={}, goal=goal, duration=3.0, hessian=hess), "learned")
                 dt = time.perf_counter() - t0
+                costs.setdefault(name, []).append(res.cost)
                 if i:
                     times[name].append(dt)
                 else:
@@ -112,6 +114,11 @@ def main(argv=None) -> int:
         out["methods"][name] = {"median_s": med, "p95_s": p95, "ratio_to_flatres": med / base}
         print(f"  {name:22s} median {med * 1e3:8.2f} ms  p95 {p95 * 1e3:8.2f} ms  ratio {med / base:7.2f}")
     print(f"python-control constrained solves reported unsuccessful: {failures} of {args.plans}")
+    if costs:
+        a, b = np.array(costs["flatres-learned"]), np.array(costs["flatres-learned-exact"])
+        out["learned_cost_rel_diff_max"] = float(np.max(np.abs(a - b) / np.abs(b)))
+        print(f"learned model, default against exact Hessian: largest relative difference of the plans' costs "
+              f"{out['learned_cost_rel_diff_max']:.2e} over {a.size} manoeuvres")
     out["pc_constrained_failures"] = failures
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))
