@@ -699,6 +699,7 @@ def cmd_plan(args) -> int:
         print(f"plan for {system.name} with the {label} model: T = {result.duration:.4g} s, cost {result.cost:.6g}, "
               f"{result.iterations} IPOPT iterations, {result.solve_time_s * 1e3:.1f} ms; largest bound violation on "
               f"the fine grid {result.max_relative_violation:.2g} (relative)")
+        print(f"  solver: {result.backend}")
         for mg in result.margins:
             print(f"  {mg.name:24s} in [{mg.min:.4g}, {mg.max:.4g}]  bounds [{mg.lower}, {mg.upper}]  "
                   f"margin {mg.margin:.4g}")
