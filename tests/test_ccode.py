@@ -1,0 +1,72 @@
+"""flatres.ccode: CasADi Functions built into cached shared objects, and what happens when the build fails."""
+
+import shutil
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import flatres
+from flatres.ccode import BuildError, shared_library, with_jacobian
+from flatres.control.fast import compile_c
+
+from .conftest import random_residual
+
+needs_cc = pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None, reason="no C compiler")
+
+
+def _f():
+    x = ca.SX.sym("x", 3)
+    return ca.Function("ccode_f", [x], [ca.vertcat(ca.sin(x[0]) * x[1], x[2] ** 3)])
+
+
+@needs_cc
+def test_a_library_is_built_once_and_its_jacobian_is_the_functions(tmp_path, monkeypatch):
+    monkeypatch.setenv("FLATRES_CACHE", str(tmp_path))
+    f = _f()
+    so, cached = shared_library([f], 1, "t")
+    assert not cached and so.parent == tmp_path / "t" and so.name.startswith("ccode_f_")
+    assert shared_library([f], 1, "t") == (so, True)
+    assert shared_library([f], 2, "t")[0] != so  # the -O level is part of the key
+    g, cached = with_jacobian(f, 1, "t")
+    x = np.array([0.3, -1.2, 0.7])
+    assert np.allclose(np.asarray(g(x)).ravel(), np.asarray(f(x)).ravel(), rtol=0, atol=1e-15)
+    xs = ca.MX.sym("x", 3)
+    jg = ca.Function("jg", [xs], [ca.jacobian(g(xs), xs)])  # CasADi takes the derivative from jac_ccode_f
+    assert np.allclose(np.asarray(jg(x)), np.asarray(f.jacobian()(x, 0)), rtol=0, atol=1e-14)
+
+
+def test_a_failed_build_raises_names_the_function_and_leaves_nothing_in_the_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("FLATRES_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", shutil.which("false"))
+    with pytest.raises(BuildError, match="the C build of ccode_f failed"):
+        shared_library([_f()], 1, "t")
+    assert list((tmp_path / "t").iterdir()) == []  # no object, no build folder
+    g, how = compile_c(_f())
+    assert how.startswith("interpreted: the C build of ccode_f failed") and g.name() == "ccode_f"
+    monkeypatch.setenv("CC", "no-such-compiler-xyz")
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    with pytest.raises(BuildError, match="no C compiler found"):
+        shared_library([_f()], 1, "t")
+
+
+def test_the_planner_falls_back_to_the_expanded_nlp_when_the_build_fails(tmp_path, monkeypatch):
+    """A learned model's plan without a working compiler: the per-point constraints are interpreted (the NLP
+    expanded), the backend says why, and the plan is the same."""
+    import flatres.planning as planning
+    from flatres.planning import PlanRequest, plan
+
+    quad = flatres.system("quad2d")
+    fm = quad.compose(random_residual(quad.model, seed=3, scale=0.2))
+    req = PlanRequest(start={"px": 0.0, "py": 0.0}, goal={"px": 0.8, "py": 0.3}, duration=2.5)
+    monkeypatch.setenv("FLATRES_CACHE", str(tmp_path))
+    monkeypatch.setattr(planning, "_SOLVERS", {})
+    monkeypatch.setenv("CC", shutil.which("false"))
+    fallback = plan(fm, req, "random")
+    assert "NLP expanded to SX (per-point constraints interpreted: the C build of plan_g failed" in fallback.backend
+    monkeypatch.setattr(planning, "_SOLVERS", {})
+    monkeypatch.delenv("CC")
+    if shutil.which("cc") or shutil.which("gcc"):
+        compiled = plan(fm, req, "random")
+        assert "compiled to C" in compiled.backend
+        assert abs(compiled.cost - fallback.cost) <= 1e-6 * fallback.cost
