@@ -315,13 +315,18 @@ def _seed_job(args):
                     return None
                 return cl.model_copy(update={"nmpc": with_model_substeps(system, cl.nmpc_strong, [ref], model)})
 
+            def paper_for(model, ref=ref):  # the configured NMPC; its RK4 sub-steps raised only where the model
+                # it predicts with is too stiff for one RK4 step of nmpc.dt (the Panda's learned and true models)
+                return cl.model_copy(update={"nmpc": with_model_substeps(system, cl.nmpc, [ref], model)})
+
             strong = strong_for(res)
-            cell["nmpc-paper"] = kept(run_nmpc, system, res, true, ref, cl, x0, u0, seed, plant=plant, substeps=S)
+            cell["nmpc-paper"] = kept(run_nmpc, system, res, true, ref, paper_for(res), x0, u0, seed, plant=plant,
+                                      substeps=S)
             if strong is not None:
                 cell["nmpc"] = kept(run_nmpc, system, res, true, ref, strong, x0, u0, seed, plant=plant, substeps=S)
             if true is not None:
-                cell["true:nmpc-paper"] = kept(run_nmpc, system, true, true, ref, cl, x0, u0, seed, plant=plant,
-                                               substeps=S)
+                cell["true:nmpc-paper"] = kept(run_nmpc, system, true, true, ref, paper_for(true), x0, u0, seed,
+                                               plant=plant, substeps=S)
                 strong_true = strong_for(true)
                 if strong_true is not None:
                     cell["true:nmpc"] = kept(run_nmpc, system, true, true, ref, strong_true, x0, u0, seed,
