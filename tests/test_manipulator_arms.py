@@ -340,6 +340,11 @@ def test_four_link_end_to_end(plugin, four_link, tmp_path, capsys, monkeypatch):
     assert c["flat-learned"].error_mean < c["flat-nominal"].error_mean
     assert c["flat-learned"].error_mean < 0.05  # rad: tracks, does not diverge
     assert c["nmpc"].build_time_s > 0 and c["nmpc"].build["hessian"] == "gauss-newton"
+    # the paper-style NMPC keeps its step, with the RK4 sub-steps its model needs there: the 4-link arm's true
+    # model is too stiff for one RK4 step of 10 ms (its plant needs 2), so the true-model nmpc-paper takes 2
+    t = {r.controller: r for r in cl.true_model_rows}
+    assert cfg.closed_loop.nmpc.substeps == 1 and t["nmpc-paper"].build["dt"] == pytest.approx(cfg.closed_loop.dt)
+    assert t["nmpc-paper"].build["substeps"] == 2 and t["nmpc-paper"].solver_failures == 0
     md = (tmp_path / "closed_loop.md").read_text()
     assert "NMPC solver build" in md and "Model acceptance" in md
 

@@ -275,7 +275,8 @@ class NMPC:
 
             shutil.rmtree(self._jit_tmp, ignore_errors=True)
 
-        info = {"hessian": c.hessian, "jit": bool(jit_opts), "jit_reason": jit_reason,
+        info = {"hessian": c.hessian, "horizon": c.horizon, "dt": c.dt, "substeps": c.substeps,
+                "jit": bool(jit_opts), "jit_reason": jit_reason,
                 "jit_opt_level": self._jit_level if jit_opts else None,
                 "build_time_s": time.perf_counter() - t_start, "reused": False, "jit_cache": cache}
         if cache and cache["hits"] and not cache["misses"]:
