@@ -6,7 +6,8 @@
 ``ROBOT`` as in ``benchmarks/arms.py`` (``four-link``, ``arm3``, ``ur5``, ``panda``).  The learned model of seed
 ``S`` is loaded from ``DIR`` (``DIR/models`` of an ``arms.py`` run), or trained there when missing.  For the
 paper-style NMPC (``closed_loop.nmpc``) and the strong one (``closed_loop.nmpc_strong``, with the RK4 sub-steps the
-learned model needs along the first reference, :func:`flatres.control.nmpc.with_model_substeps`) it prints the
+learned model needs along the first reference, :func:`flatres.control.nmpc.with_model_substeps`, which the
+paper-style one gets too, as in the closed loop) it prints the
 horizon, step, sub-steps, the build information (:attr:`flatres.control.nmpc.NMPC.build_info`: Hessian, jit
 reason with the number of SX instructions compiled, build time) and the median wall time of ``K`` updates along
 the first reference, started from its state under the true model and 1e-3 off it (Section 6's NMPC baseline).
@@ -69,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     if model is None:
         raise SystemExit(f"{args.robot}: the plugin declares no true residual; use --model learned")
     for name in args.which.split(","):
-        c = cl.nmpc if name == "paper" else with_model_substeps(system, cl.nmpc_strong, [ref], model)
+        c = with_model_substeps(system, cl.nmpc if name == "paper" else cl.nmpc_strong, [ref], model)
         ctrl = NMPC(system, model, c)
         b = ctrl.build_info
         K = args.updates
