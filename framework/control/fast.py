@@ -13,13 +13,9 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from ..ccode import BuildError, cache_dir, compiler, shared_library
+from ..ccode import BuildError, cache_dir, shared_library
 
 __all__ = ["BufferCall", "cache_dir", "compile_c", "fast_function"]
-
-
-def _compiler() -> str | None:
-    return compiler()
 
 
 def compile_c(f: ca.Function) -> tuple[ca.Function, str]:

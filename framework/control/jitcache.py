@@ -24,7 +24,7 @@ from pathlib import Path
 
 
 def _cache() -> Path:
-    from .fast import cache_dir
+    from ..ccode import cache_dir
 
     return cache_dir() / "jit-objects"
 

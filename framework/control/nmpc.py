@@ -311,7 +311,7 @@ class NMPC:
         self._jit_level = level
         import tempfile
 
-        from .fast import _compiler, cache_dir
+        from ..ccode import cache_dir, compiler
         from .jitcache import compiler_command
 
         jit_dir = cache_dir() / "jit"
@@ -324,7 +324,7 @@ class NMPC:
         # share one source name, and removing it twice warns); the folder is removed once the solver is built
         opts = {"jit": True, "compiler": "shell", "jit_cleanup": False, "jit_temp_suffix": False,
                 "jit_options": {"flags": [f"-O{level}"], "verbose": os.environ.get("FLATRES_JIT_VERBOSE") == "1",
-                                "directory": self._jit_tmp + os.sep, "compiler": compiler_command(_compiler()),
+                                "directory": self._jit_tmp + os.sep, "compiler": compiler_command(compiler()),
                                 "cleanup": False}}
         return opts, f"jit = {mode}: {size} SX instructions compiled with -O{level}"
 
@@ -488,9 +488,9 @@ def _read_cache_log(path: str | None) -> dict | None:
 
 
 def _has_compiler() -> bool:
-    from .fast import _compiler
+    from ..ccode import compiler
 
-    return _compiler() is not None
+    return compiler() is not None
 
 
 
