@@ -47,6 +47,7 @@ nav:
       - flatres.sampling: api/sampling.md
       - flatres.data: api/data.md
       - flatres.train: api/train.md
+      - flatres.checkpoints: api/checkpoints.md
       - flatres.plugins: api/plugins.md
       - flatres.config: api/config.md
       - flatres.resolve: api/resolve.md

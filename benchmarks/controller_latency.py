@@ -45,7 +45,8 @@ def main(argv=None) -> int:
     from flatres.experiments.reproduce import sample_data
     from flatres.flatmap import compose
     from flatres.plugins import get_system
-    from flatres.train import load_checkpoint, train_residual
+    from flatres.train import train_residual
+    from flatres.checkpoints import load_checkpoint
 
     plugin = get_system(args.system)
     sets = {}

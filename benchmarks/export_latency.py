@@ -67,7 +67,8 @@ def main(argv=None) -> int:
     from flatres.experiments.closed_loop import TimingStats, flat_design, simulate_closed_loop
     from flatres.experiments.reproduce import sample_data
     from flatres.plugins import get_system
-    from flatres.train import load_checkpoint, train_residual
+    from flatres.train import train_residual
+    from flatres.checkpoints import load_checkpoint
 
     torch.set_num_threads(1)
     plugin = get_system(args.system)

@@ -39,7 +39,7 @@ _EXPORTS = {
     "Reference": "reference", "circle": "reference", "lemniscate": "reference", "polynomial": "reference",
     # data and learning (Section 5)
     "Dataset": "simulate", "sample_dataset": "simulate",
-    "train_residual": "train", "load_checkpoint": "train", "save_checkpoint": "train",
+    "train_residual": "train", "load_checkpoint": "checkpoints", "save_checkpoint": "checkpoints",
     # control (Section 6)
     "FlatnessController": "control.flat", "NMPC": "control.nmpc", "ChainDesign": "control.linear",
     "evaluate_open_loop": "experiments.open_loop", "simulate_closed_loop": "experiments.closed_loop",

@@ -140,7 +140,7 @@ class Experiment:
                 if true is None:
                     raise UsageError(f"{self.name} has no true residual (the plugin gives none)")
                 return true
-            from .train import load_checkpoint
+            from .checkpoints import load_checkpoint
 
             return load_checkpoint(residual)[0]
         return residual

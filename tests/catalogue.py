@@ -97,7 +97,7 @@ def _nmpc_nan(tmp):
 def _crafted_pickle(tmp):
     import torch
 
-    from flatres.train import load_checkpoint
+    from flatres.checkpoints import load_checkpoint
 
     marker = tmp / "payload-ran"
 
@@ -116,7 +116,7 @@ def _crafted_pickle(tmp):
 
 
 def _garbage_checkpoint(tmp):
-    from flatres.train import load_checkpoint
+    from flatres.checkpoints import load_checkpoint
 
     path = tmp / "garbage.pt"
     path.write_bytes(b"not a checkpoint" * 10)
@@ -124,7 +124,7 @@ def _garbage_checkpoint(tmp):
 
 
 def _old_pickle_checkpoint(tmp):
-    from flatres.train import load_checkpoint
+    from flatres.checkpoints import load_checkpoint
 
     path = tmp / "old.pt"
     path.write_bytes(pickle.dumps({"format": 1}))

@@ -15,15 +15,8 @@ from flatres.errors import CheckpointError
 from flatres.experiments.reproduce import sample_data, trained_model
 from flatres.plugins import get_system
 from flatres.residual import NeuralResidual, ResidualStructure
-from flatres.train import (
-    CHECKPOINT_FORMAT,
-    TrainReport,
-    architecture_difference,
-    load_checkpoint,
-    residual_skeleton,
-    save_checkpoint,
-    train_residual,
-)
+from flatres.checkpoints import CHECKPOINT_FORMAT, architecture_difference, load_checkpoint, save_checkpoint
+from flatres.train import TrainReport, residual_skeleton, train_residual
 
 
 def _residual(blocks=None, hidden=(8,), activation="gelu", r=4, m=2, seed=0):
@@ -78,14 +71,14 @@ def test_round_trip_stores_the_architecture_as_plain_data(tmp_path):
 
 def test_periodic_inputs_are_stored_and_passed_back(tmp_path, monkeypatch):
     """A residual with ``periodic`` (angle inputs as (cos, sin) features) keeps it through a checkpoint."""
-    import flatres.train as train
+    import flatres.checkpoints as checkpoints
 
     class PeriodicNR(NeuralResidual):
         def __init__(self, structure, m, hidden=(32,), activation="gelu", periodic=None):
             super().__init__(structure, m, hidden, activation)
             self.periodic = periodic or {}
 
-    monkeypatch.setattr(train, "NeuralResidual", PeriodicNR)
+    monkeypatch.setattr(checkpoints, "NeuralResidual", PeriodicNR)
     res = PeriodicNR(ResidualStructure(r=4, blocks={2: (1, 2)}), 2, [4], periodic={2: {1: 2 * math.pi}})
     path = save_checkpoint(tmp_path / "p.pt", res, system="unicycle", config={})
     back, meta = load_checkpoint(path)

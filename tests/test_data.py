@@ -24,7 +24,8 @@ from flatres.plugins import SystemPlugin, get_system, real_plant, register, unre
 from flatres.residual import ResidualStructure
 from flatres.simulate import rk4_step_dt, sample_dataset
 from flatres.system import PureFeedbackSystem
-from flatres.train import load_checkpoint, min_samples, residual_targets
+from flatres.train import min_samples, residual_targets
+from flatres.checkpoints import load_checkpoint
 
 QUAD_COLUMNS = "trajectory,t,px,py,vx,vy,theta,omega,F,tau"
 

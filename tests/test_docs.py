@@ -25,6 +25,7 @@ API_PAGES = {
     "flatres.reference": "reference",
     "flatres.simulate": "simulate",
     "flatres.train": "train",
+    "flatres.checkpoints": "checkpoints",
     "flatres.plugins": "plugins",
     "flatres.config": "config",
     "flatres.errors": "errors",

@@ -8,7 +8,7 @@ import flatres
 from flatres.cli import main
 from flatres.config import ReferenceConfig
 from flatres.domain import along_reference
-from flatres.train import load_checkpoint, save_checkpoint
+from flatres.checkpoints import load_checkpoint, save_checkpoint
 
 
 def test_the_warning_fires_beyond_the_data_and_stays_quiet_inside(tmp_path):

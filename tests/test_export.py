@@ -30,7 +30,8 @@ from flatres.control.flat import FlatnessController
 from flatres.errors import FlatresError, NonFiniteError
 from flatres.experiments.closed_loop import flat_design, simulate_closed_loop
 from flatres.plugins import get_system
-from flatres.train import TrainReport, load_checkpoint, save_checkpoint
+from flatres.train import TrainReport
+from flatres.checkpoints import load_checkpoint, save_checkpoint
 
 from .conftest import random_residual
 

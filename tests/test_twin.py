@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from flatres.residual import ACTIVATIONS, NeuralResidual, ResidualStructure
-from flatres.train import load_checkpoint, save_checkpoint
+from flatres.checkpoints import load_checkpoint, save_checkpoint
 
 
 def _twin_vs_torch(res: NeuralResidual, block: int, Z: np.ndarray) -> float:

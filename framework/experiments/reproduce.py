@@ -27,7 +27,8 @@ from ..flatmap import compose
 from ..integration import data_substeps
 from ..plugins import get_system, real_plant, true_residual_or_none
 from ..sampling import sample_data
-from ..train import architecture_difference, load_checkpoint, residual_skeleton, save_checkpoint, train_residual
+from ..train import residual_skeleton, train_residual
+from ..checkpoints import architecture_difference, load_checkpoint, save_checkpoint
 from .executor import Executor, LocalExecutor, job_threads
 from .open_loop import evaluate_open_loop, mean_to, open_loop_protocol, path_errors
 from .results import OpenLoopResults, OpenLoopRow

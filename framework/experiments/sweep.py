@@ -336,7 +336,7 @@ class SettingsRun:
 def _model_sizes(path: Path) -> tuple[int | None, int | None]:
     """The transitions a cached model was fitted on and validated on (its checkpoint's training report)."""
     from ..errors import CheckpointError
-    from ..train import load_checkpoint
+    from ..checkpoints import load_checkpoint
 
     try:
         report = load_checkpoint(path)[1].get("report") or {}

@@ -1,0 +1,67 @@
+"""``flatres export``: the flatness controller as standalone C."""
+
+from __future__ import annotations
+
+import json
+
+from ..errors import EXIT_OK, UsageError
+from .common import _prepare_out, _system_and_config
+
+
+def cmd_export(args) -> int:
+    """``flatres export``: the flatness controller of Section 6 (eq. ``flat-controller-gain``) with a trained
+    ``Δ̂_Θ`` (Theorem 3) as one standalone C file and header, a harness ``main.c``, a Makefile and README.txt."""
+    from ..control.export import c_prefix, checkpoint_provenance, export_controller
+    from ..control.flat import FlatnessController
+    from ..experiments.closed_loop import flat_design
+    from ..checkpoints import load_checkpoint
+
+    plugin, cfg = _system_and_config(args.system, args.config, args)
+    try:
+        prefix = c_prefix(args.prefix, plugin.name)
+    except UsageError as e:
+        raise UsageError(f"--prefix: {e}") from None
+    cl = cfg.closed_loop
+    if cl is None:
+        raise UsageError(f"configuration {cfg.name} of {plugin.name} has no closed_loop settings (gains, "
+                         "observer, limits); the flatness controller cannot be built from it")
+    res, meta = load_checkpoint(args.checkpoint)
+    if meta.get("system") != plugin.name:
+        raise UsageError(f"--checkpoint {args.checkpoint} is a model of system {meta.get('system')!r}, "
+                         f"not {plugin.name!r}")
+    trained = (meta.get("config") or {}).get("params")
+    if trained is not None and trained != cfg.params:
+        diff = sorted(k for k in set(trained) | set(cfg.params) if trained.get(k) != cfg.params.get(k))
+        raise UsageError(f"--checkpoint {args.checkpoint} was trained on the nominal model with "
+                         + ", ".join(f"{k}={trained.get(k)!r}" for k in diff) + f"; configuration {cfg.name} has "
+                         + ", ".join(f"{k}={cfg.params.get(k)!r}" for k in diff)
+                         + " (choose its --config, or --set params.KEY=VALUE)")
+    out = _prepare_out(args.out)
+    system = plugin.build(cfg)
+    ctrl = FlatnessController(system, res, flat_design(system, cl), cl.flat_state, "function",
+                              on_nonfinite=cl.on_nonfinite)
+    exported = export_controller(ctrl, out, prefix=prefix,
+                                 provenance={"configuration": cfg.name,
+                                             **checkpoint_provenance(args.checkpoint, meta),
+                                             "flat state": cl.flat_state, "on_nonfinite": cl.on_nonfinite})
+    print(json.dumps({"out": str(out), "files": [p.name for p in exported.files],
+                      "compile": " ".join(exported.compile_command()), "prefix": exported.prefix,
+                      "n_meas": exported.n_meas, "n_ref": exported.n_ref, "n_u": exported.n_u,
+                      "n_state": exported.n_state, "on_nonfinite": exported.on_nonfinite}, indent=2))
+    return EXIT_OK
+
+
+def add_parser(sub, common) -> None:
+    """The ``export`` subcommand's options."""
+    p = sub.add_parser("export", help="the flatness controller with a trained model as standalone C (one .c file, "
+                                      "a header, a harness and a Makefile)", parents=[common])
+    p.add_argument("system", help="a registered system, as `flatres list` prints them")
+    p.add_argument("--checkpoint", required=True, help="the trained residual (flatres train ...)")
+    p.add_argument("--config", default=None, help="named configuration (default: the system's default)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="replace one setting by its dotted key, e.g. --set closed_loop.on_nonfinite=hold "
+                        "(repeatable; VALUE is JSON or a string; default: none)")
+    p.add_argument("--prefix", default=None,
+                   help="name of the files and of every C symbol (default: flatres_SYSTEM)")
+    p.add_argument("--out", required=True, help="output folder (created)")
+    p.set_defaults(fn=cmd_export)

@@ -1,0 +1,164 @@
+"""``flatres reproduce``: the paper's experiments for a system."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..budget import estimate_data, estimate_references, require_budget
+from ..errors import EXIT_OK, AdmissionError, NonFiniteError, UsageError
+from .common import PART_FILES, _add_overrides, _check_steps, _count, _prepare_out, _system_and_config, command_line
+
+
+def _write_timing(out: Path, part: str, ex, wall_s: float, command: str) -> None:
+    """``DIR/timing.json``, the entry of ``part``: the per-task times of the run and the wall time projected for
+    more workers (:func:`flatres.experiments.executor.timing_record`); one line of it on stderr."""
+    from ..experiments.executor import timing_record
+    from ..files import write_atomic
+
+    rec = timing_record(ex, wall_s, command)
+    path = out / "timing.json"
+    try:
+        previous = json.loads(path.read_text()) if path.exists() else {}
+        if not isinstance(previous, dict):
+            previous = {}
+    except (OSError, ValueError):
+        previous = {}
+    previous[part] = rec
+    write_atomic(path, json.dumps(previous, indent=2) + "\n")
+    proj = rec["projected_wall_s"]
+    print(f"flatres: {sum(p['tasks'] for p in rec['phases'])} tasks, {rec['task_s_total']:.0f} s of task time, "
+          f"{wall_s:.0f} s wall on {rec['executor']}; projected wall "
+          + ", ".join(f"{proj[k]:.0f} s on {k}" for k in ("1", "2", "8", "32"))
+          + f" workers (wrote {path})", file=sys.stderr)
+
+
+def cmd_reproduce(args) -> int:
+    """``flatres reproduce``: the paper's open-loop (Table 1) and closed-loop (Table 2) experiments, plans, and the
+    data and noise curves of the open loop."""
+    from ..admission import admit_experiment
+    from ..experiments.curves import CURVES_SEEDS, check_curves
+    from ..experiments.executor import check_executor_options, default_jobs
+    from ..experiments.reproduce import run_open_loop
+    from ..files import RunLock, retire_stale
+
+    plugin, cfg = _system_and_config(args.system, args.config, args)
+    if args.seeds is None:
+        args.seeds = CURVES_SEEDS if args.part == "curves" else 30
+    if args.part == "curves":
+        check_curves(plugin, cfg, args)
+    else:
+        check_executor_options(args.executor, args.address, args.jobs)
+    jobs = args.jobs or default_jobs()
+    if args.nmpc_seeds is not None and args.nmpc_seeds > args.seeds:
+        raise UsageError(f"--nmpc-seeds must be between 0 and --seeds = {args.seeds}, got {args.nmpc_seeds}")
+    if args.part in ("closed-loop", "all", "baselines") and cfg.closed_loop is None:
+        raise UsageError(f"configuration {cfg.name} of {plugin.name} has no closed_loop settings; "
+                         "use --part open-loop")
+    _check_steps(cfg, args.part)
+    system = plugin.build(cfg)
+    require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
+                    "steps)", estimate_data(system, cfg) * min(jobs, args.seeds), args,
+                    "use fewer --n-trajectories or --jobs")
+    require_budget("the reference evaluations", estimate_references(system, cfg) * min(jobs, args.seeds), args,
+                    "use a shorter --duration")
+    out = _prepare_out(args.out)
+    command = command_line()
+    admit_experiment(plugin, cfg, allow_infeasible=args.allow_infeasible,
+                     warn=lambda msg: print(f"flatres: {msg}", file=sys.stderr))
+    bad, failures = [], []
+    with RunLock(out, command):
+        moved = retire_stale(out, PART_FILES[args.part], cfg.model_dump_json())
+        if moved:
+            print(f"flatres: moved {len(moved)} earlier result file(s) into {moved[0].parent} "
+                  "(another run's, or about to be rewritten)", file=sys.stderr)
+        from ..experiments.executor import make_executor
+
+        ex_ctx = make_executor(args.executor, jobs=jobs, address=args.address, threads=args.threads) \
+            if args.part != "curves" else contextlib.nullcontext(None)
+        t_run = time.perf_counter()
+        with ex_ctx as ex:
+            if args.part in ("open-loop", "all"):
+                res = run_open_loop(plugin.name, cfg, args.seeds, out, jobs=jobs, command=command, admitted=True,
+                                    threads=args.threads, executor=ex)
+                print((out / "open_loop.md").read_text())
+                print(f"wrote {out / 'open_loop.json'}, {out / 'open_loop.md'}, {out / 'open_loop.png'}")
+                bad += [f"open loop {r.reference}/{r.model}" for r in res.rows if not np.isfinite(r.error_mean)]
+                failures += res.failures
+            if args.part in ("closed-loop", "all"):
+                from ..experiments.closed_loop import run_closed_loop
+
+                nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
+                res = run_closed_loop(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=jobs, command=command,
+                                      admitted=True, threads=args.threads, executor=ex)
+                print((out / "closed_loop.md").read_text())
+                print(f"wrote {out / 'closed_loop.json'}, {out / 'closed_loop.md'}, {out / 'closed_loop.png'}")
+                bad += [f"closed loop {r.reference}/{r.controller}"
+                        + (f" (diverged on {r.diverged} of {r.n_seeds} seeds)" if r.diverged else "")
+                        for r in res.rows + res.true_model_rows if not np.isfinite(r.error_mean)]
+            if args.part == "baselines":
+                from ..experiments.baselines import run_baselines
+
+                nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
+                run_baselines(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=jobs, command=command,
+                              threads=args.threads, executor=ex)
+                print((out / "baselines.md").read_text())
+                print(f"wrote {out / 'baselines.json'}, {out / 'baselines.md'}, {out / 'baselines.png'}")
+            if args.part == "planning":
+                from ..experiments.planning import run_planning
+
+                res = run_planning(plugin.name, cfg, args.seeds, out, jobs=jobs, command=command,
+                                   threads=args.threads, executor=ex)
+                print((out / "planning.md").read_text())
+                print(f"wrote {out / 'planning.json'}, {out / 'planning.md'}, {out / 'planning.png'}")
+            if ex is not None and ex.phases:
+                _write_timing(out, args.part, ex, time.perf_counter() - t_run, command)
+        if args.part == "curves":
+            from ..experiments.curves import nonfinite_points, reproduce_curves
+
+            res = reproduce_curves(plugin, cfg, args, out, command, moved)
+            bad += nonfinite_points(res)
+            failures += res.failures
+    if failures:
+        raise AdmissionError("; ".join(failures))
+    if bad:
+        raise NonFiniteError(f"non-finite results in {', '.join(bad)}")
+    return EXIT_OK
+
+
+def add_parser(sub, common) -> None:
+    """The ``reproduce`` subcommand's options."""
+    p = sub.add_parser("reproduce", help="reproduce the paper's experiment for a system", parents=[common])
+    p.add_argument("system", help="a registered system, as `flatres list` prints them")
+    p.add_argument("--part", choices=["open-loop", "closed-loop", "all", "planning", "curves", "baselines"],
+                   required=True,
+                   help="open-loop (Table 1), closed-loop (Table 2), both on one set of trained models, planning "
+                        "(plans with each model executed on the true plant), curves (the learned open-loop error "
+                        "against the number of trajectories and against measurement noise; the configuration's "
+                        "curves settings), or baselines (the lower-triangular model against a structure-agnostic "
+                        "one: one-step, open- and closed-loop errors, time per update, planning)")
+    p.add_argument("--seeds", type=_count(1), default=None,
+                   help="train and evaluate seeds 0 … N-1 (default: 30; 5 for --part curves)")
+    p.add_argument("--nmpc-seeds", type=_count(0), default=None,
+                   help="closed loop: run the NMPC baseline and the true-model rows on the first K seeds only "
+                        "(default: all seeds)")
+    _add_overrides(p)
+    p.add_argument("--out", required=True, help="output folder (created; locked while the run lasts)")
+    p.add_argument("--jobs", type=_count(1), default=None,
+                   help="seeds run in parallel processes (default: 2, or 1 on a one-core machine); with --executor "
+                        "ray: the CPUs of a local Ray (default: this machine's)")
+    p.add_argument("--threads", type=_count(1), default=None,
+                   help="torch threads of each parallel job (default: 1)")
+    p.add_argument("--executor", choices=["local", "ray"], default="local",
+                   help="where the per-seed tasks run, local processes or Ray (pip install 'flatres[ray]') "
+                        "(default: %(default)s)")
+    p.add_argument("--address", default=None,
+                   help="--executor ray: the address of an existing Ray cluster (default: start a local Ray)")
+    p.add_argument("--allow-infeasible", action="store_true",
+                   help="run references that fail their admission (singular, branch jump, input bounds) anyway")
+    p.set_defaults(fn=cmd_reproduce)
