@@ -419,6 +419,17 @@ CASES: list[Case] = [
          call=_chain_poles, error=ValueError),
     Case("config-json", "Python API", "a configuration file with missing sections", "validation error",
          call=_bad_config_json, error="ValidationError"),
+    # ---- round 3 (A): data files and configuration values
+    # ---- end of round 3 (A)
+
+    # ---- round 3 (B): files, checkpoints and runs
+    # ---- end of round 3 (B)
+
+    # ---- round 3 (C): the Python API and plans
+    # ---- end of round 3 (C)
+
+    # ---- round 3 (D): the command line
+    # ---- end of round 3 (D)
 ]
 
 
