@@ -46,3 +46,32 @@ def estimate_references(system, cfg) -> float:
             b += 8.0 * Kc * (cfg.closed_loop.nmpc.horizon + 1) * (system.n + system.m) * 2
         worst = max(worst, b)
     return worst
+
+
+def network_parameters(system, cfg) -> int:
+    """Weights and biases of the learned residual ``Δ̂_Θ`` (Section 5) of ``cfg``: one network per block ``i`` of
+    ``cfg.residual``, from its features (the ``m`` entries of each sub-state it reads, plus one more per angle
+    entry with ``train.periodic_features``: the (cos, sin) pair) through ``train.hidden`` to ``m`` outputs; counted
+    from the configuration, before any network exists."""
+    m = system.m
+    periodic = set(getattr(system, "periodic", {}) or {}) if cfg.train.periodic_features else set()
+    names = list(system.state_names)
+    total = 0
+    for deps in cfg.residual.values():
+        n_in = 0
+        for j in deps:
+            for c in range(m):
+                k = (int(j) - 1) * m + c
+                n_in += 2 if 0 <= k < len(names) and names[k] in periodic else 1
+        dims = [n_in, *cfg.train.hidden, m]
+        total += sum((a + 1) * b for a, b in zip(dims[:-1], dims[1:]))
+    return total
+
+
+def estimate_network(system, cfg) -> float:
+    """Bytes of training the network of ``cfg.train.hidden``: its parameters four times (the weights, their
+    gradients and Adam's two moments, in float64 at most) and one batch's activations (values and gradients of
+    every hidden layer)."""
+    params = network_parameters(system, cfg)
+    activations = cfg.train.batch_size * sum(cfg.train.hidden) * len(cfg.residual) * 3
+    return 8.0 * (4 * params + activations)

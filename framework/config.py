@@ -6,12 +6,89 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from .errors import UsageError
+
 #: RK4 sub-steps of the true plant per step: a whole number >= 1, or "auto" (from the plant's stiffness)
 Substeps = Annotated[int, Field(ge=1)] | Literal["auto"]
 
 
+#: the largest seed flatres takes: numpy's legacy and torch's seeding both take 0 … 2**32 − 1 without loss
+MAX_SEED = 2**32 - 1
+
+
+def check_seed(seed) -> int:
+    """A seed of the trainer or the sampling: a whole number 0 … :data:`flatres.config.MAX_SEED`, what numpy's and
+    torch's seeding take (a larger one is refused before any work)."""
+    import numbers
+
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= int(seed) <= MAX_SEED:
+        raise UsageError(f"seed {seed!r}: expected a whole number 0 … {MAX_SEED} (what numpy and torch take)")
+    return int(seed)
+
+
+def _is_model(ann) -> bool:
+    return isinstance(ann, type) and issubclass(ann, BaseModel)
+
+
+def strict_numbers(value, ann, where: str = "") -> None:
+    """Refuse a boolean or a text where the annotation ``ann`` expects a number (``int``, ``float``, inside lists,
+    tuples, dict values and optional unions): pydantic's lax mode reads ``true`` as 1 and ``"1_0"`` as 10 (Python's
+    ``float()`` takes digit underscores), which would change a setting silently.  Raises ``ValueError``
+    ``WHERE: expected a number, got …``; numbers themselves are left to the field's own validation."""
+    import types
+    import typing
+
+    origin = typing.get_origin(ann)
+    if origin is typing.Annotated:
+        return strict_numbers(value, typing.get_args(ann)[0], where)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(ann)
+        if value is None and type(None) in args:
+            return
+        for a in args:  # a text or a boolean that the union takes as it is
+            if a is str and isinstance(value, str) or a is bool and isinstance(value, bool):
+                return
+            if typing.get_origin(a) is typing.Literal and value in typing.get_args(a):
+                return
+        numeric = [a for a in args if a not in (type(None), str) and typing.get_origin(a) is not typing.Literal]
+        if len(numeric) == 1:
+            strict_numbers(value, numeric[0], where)
+        return
+    if ann in (int, float):
+        kind = "a whole number" if ann is int else "a number"
+        at = f"{where}: " if where else ""
+        if isinstance(value, bool):
+            raise ValueError(f"{at}expected {kind}, got {str(value).lower()} (a boolean)")
+        if isinstance(value, str):
+            hint = " (digit separators '_' are not read in a number: write the digits alone)" if "_" in value else ""
+            raise ValueError(f"{at}expected {kind}, got the text {value!r}{hint}")
+        return
+    args = typing.get_args(ann)
+    if origin is list and args and isinstance(value, (list, tuple)):
+        for k, v in enumerate(value):
+            strict_numbers(v, args[0], f"{where}.{k}" if where else f"entry {k}")
+    elif origin is tuple and args and isinstance(value, (list, tuple)):
+        items = [args[0]] * len(value) if len(args) == 2 and args[1] is Ellipsis else list(args)
+        for k, (v, a) in enumerate(zip(value, items)):
+            strict_numbers(v, a, f"{where}.{k}" if where else f"entry {k}")
+    elif origin is dict and len(args) == 2 and isinstance(value, dict):
+        for k, v in value.items():
+            strict_numbers(v, args[1], f"{where}.{k}" if where else str(k))
+
+
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """Unknown keys are refused; numbers are finite (no NaN, no infinity) and never read from a boolean or a text
+    (:func:`strict_numbers`)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _numbers(cls, v, info):
+        f = cls.model_fields.get(info.field_name)
+        if f is not None and not _is_model(f.annotation):
+            strict_numbers(v, f.annotation)
+        return v
 
 
 class DataConfig(_Strict):
@@ -96,12 +173,20 @@ class TrainConfig(_Strict):
     ``smoothing`` (:class:`SmoothingConfig`) smooths recorded data before the finite difference.
     """
 
+    #: widths of the hidden layers of each block's network (whole numbers >= 1; the commands refuse a network
+    #: whose parameters and optimiser state would exceed ``--memory-budget``: :func:`flatres.budget.estimate_network`)
     hidden: list[int] = [32]
     activation: str = "gelu"
     lr: float = Field(4e-3, gt=0)
+    #: Adam's L2 coefficient, 0 … 1: the (normalised) loss is of order one, a larger decay only drives the weights to 0
+    #: (and a huge one overflows the gradient)
     weight_decay: float = Field(3e-6, ge=0)
     batch_size: int = Field(128, gt=0)
     epochs: int = Field(20, gt=0)
+    #: the fraction of the transitions held out for the validation loss, 0 <= val_fraction < 1; with 0 there is no
+    #: validation: training uses every transition and the report's ``val_loss`` entries are ``None`` (``null`` in
+    #: JSON), never NaN.  With a positive fraction the data must give at least one validation transition
+    #: (:func:`flatres.train.min_transitions`)
     val_fraction: float = Field(0.2, ge=0, lt=1)
     targets: Literal["euler", "rk4"] = "euler"
     #: the state a step's target is paired with: "start" (x_k, the paper's) or "midpoint" ((x_k + x_{k+1})/2,
@@ -129,6 +214,14 @@ class TrainConfig(_Strict):
     def _hidden(cls, v: list[int]) -> list[int]:
         if not v or any(h < 1 for h in v):
             raise ValueError(f"hidden must list at least one positive layer width, got {v}")
+        return v
+
+    @field_validator("weight_decay")
+    @classmethod
+    def _weight_decay(cls, v: float) -> float:
+        if v > 1:
+            raise ValueError(f"weight_decay must be between 0 and 1 (Adam's L2 coefficient on a loss of order one), "
+                             f"got {v:g}")
         return v
 
 
@@ -280,7 +373,7 @@ class PlanningConfig(_Strict):
     direction from start to goal; ``request`` overrides fields of the plan request (``flatres.planning``)."""
 
     pairs: int = Field(10, gt=0)
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, le=MAX_SEED)
     duration: float = Field(3.0, gt=0)
     distance: tuple[float, float] = (0.5, 1.5)
     start_box: dict[str, tuple[float, float]] = {}
@@ -335,15 +428,26 @@ class ExperimentConfig(_Strict):
     train: TrainConfig = TrainConfig()
     open_loop: OpenLoopConfig = OpenLoopConfig()
     closed_loop: ClosedLoopConfig | None = None
+    #: the reference trajectories of the evaluations (Section 6), at least one
     references: list[ReferenceConfig]
     planning: PlanningConfig = PlanningConfig()
     curves: CurvesConfig = CurvesConfig()
     paper_figures: list[PaperFigure] = []
 
+    @field_validator("references")
+    @classmethod
+    def _some_reference(cls, v: list[ReferenceConfig]) -> list[ReferenceConfig]:
+        if not v:
+            raise ValueError("at least one reference is needed (the evaluations of Section 6 track it), got none")
+        return v
+
 
 # --------------------------------------------------------------------------- dotted overrides
 def _parse_value(text: str):
-    """A ``--set`` value: JSON when it parses (numbers, true/false, null, lists, objects), else the string."""
+    """A ``--set`` value: JSON when it parses (numbers, true/false, null, lists, objects), else the string.
+
+    A string is never read as a number afterwards (:func:`strict_numbers`): ``--set train.lr=1_0`` is refused
+    (JSON numbers have no digit separators), and ``Infinity``/``NaN`` are refused by the finite-number check."""
     import json
 
     try:
@@ -445,7 +549,11 @@ def config_to_toml(config: BaseModel) -> str:
 
 
 def config_from_text(text: str, model_cls: type[BaseModel], source: str = "<text>") -> BaseModel:
-    """Parse a TOML (or JSON, when it starts with ``{``) configuration and validate it with ``model_cls``."""
+    """Parse a TOML (or JSON, when it starts with ``{``) configuration and validate it with ``model_cls``.
+
+    Numbers are what the format says: TOML's own digit separators (``epochs = 1_000``) are TOML syntax and give the
+    number 1000; a text (``lr = "1_0"``) or a boolean where a number is expected is refused (:func:`strict_numbers`),
+    and so are NaN and infinities."""
     import json
     import tomllib
 

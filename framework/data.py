@@ -39,7 +39,16 @@ Validation (:meth:`Dataset.load`) reports the first problem as a
   trajectory there (the input held over the gap is not a transition of the data);
 * a trajectory of the file with fewer rows than the targets need (``min_samples``: 2 for the
   finite differences of Section 5, more with smoothing) is refused; pieces that splitting leaves
-  too short are dropped.  Splits and drops are reported in one :class:`FlatresDataWarning` per file.
+  too short are dropped.  Splits and drops are reported in one :class:`FlatresDataWarning` per file;
+* a number is written as a decimal (``-1.5``, ``2e-3``, ``nan``, ``inf``): digit separators (``9_8``, which
+  Python's ``float`` reads as 98) and complex values (``1+2j`` cells, complex ``.npz`` arrays) are refused, and so
+  is a value whose square overflows float64 (``|v| ≥ 1.3e154``: the squared-error loss of Section 5 would be
+  infinite); a field longer than the csv module's limit is refused naming its row;
+* a column that is constant over the whole file (its normalisation standard deviation would be 0), or a time
+  column whose median step is 100× or more away from the configuration's ``data.dt`` (``t`` in ms), gives one
+  :class:`FlatresDataQualityWarning`; a file whose every state and input column is constant is refused.
+
+:func:`load_datasets` (``--data FILE`` repeated) refuses the same recording given twice.
 """
 
 from __future__ import annotations
@@ -67,6 +76,18 @@ NonFinitePolicy = Literal["refuse", "drop"]
 
 class FlatresDataWarning(UserWarning):
     """A recorded-data file was loaded with changes: trajectories split at gaps or dropped rows, or pieces dropped."""
+
+
+class FlatresDataQualityWarning(UserWarning):
+    """A recorded-data file was loaded unchanged, but training will suffer from it: a column constant over the whole
+    file (a normalisation standard deviation of 0), or a time column whose steps are far from the configured
+    ``data.dt`` (a time in milliseconds)."""
+
+
+#: the largest magnitude of a value whose square is finite in float64 (the squared error of eq. ``loss-fn``)
+MAX_MAGNITUDE = math.sqrt(np.finfo(np.float64).max)
+#: a number cell of a ``.csv``: a decimal, ``nan`` or ``inf``; no digit separators, no complex values
+_NUMBER = re.compile(r"[+-]?(?:(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|inf|infinity|nan)", re.IGNORECASE)
 
 
 @dataclass(frozen=True, eq=False)
@@ -317,15 +338,17 @@ class Dataset:
     def load(cls, path: str | Path, system=None, *, state_names: Sequence[str] | None = None,
              input_names: Sequence[str] | None = None, units: Mapping[str, str] | None = None,
              nonfinite: NonFinitePolicy = "refuse", gap_factor: float | None = 5.0,
-             min_samples: int = 2) -> "Dataset":
+             min_samples: int = 2, dt: float | None = None) -> "Dataset":
         """Read and validate a recorded ``.csv`` or ``.npz`` file (module docstring) for a system's plant.
 
         The expected columns are ``system.plant_state_names`` and ``system.plant_input_names`` (or
         ``state_names``/``input_names``), their units ``system.units`` (or ``units``).  ``nonfinite``:
         ``"refuse"`` or ``"drop"``; ``gap_factor``: a step above this many median steps splits a trajectory
         (``None``: never); ``min_samples``: the fewest rows a trajectory needs
-        (:func:`flatres.train.min_samples` of the training configuration).  Every problem is a
-        :class:`~flatres.errors.UsageError` ``FILE: row R, column C: …``.
+        (:func:`flatres.train.min_samples` of the training configuration); ``dt``: the step the data should have
+        (the configuration's ``data.dt``), to warn about a time column in another unit than seconds.  Every problem
+        is a :class:`~flatres.errors.UsageError` ``FILE: row R, column C: …``; constant columns and a time scale
+        far from ``dt`` give one :class:`FlatresDataQualityWarning` (module docstring).
         """
         if system is not None:
             state_names = state_names if state_names is not None else system.plant_state_names
@@ -349,17 +372,75 @@ class Dataset:
         trajs, notes = _validate(table, list(state_names), list(input_names), nonfinite, gap_factor, int(min_samples))
         if notes:
             warnings.warn(f"{path}: " + "; ".join(notes), FlatresDataWarning, stacklevel=2)
+        quality = _quality(str(path), trajs, list(state_names), list(input_names), dt)
+        if quality:
+            warnings.warn(f"{path}: " + "; ".join(quality), FlatresDataQualityWarning, stacklevel=2)
         meta = {"file": str(path), "format": kind[1:], "rows": int(table.t.size), "notes": notes,
                 "nonfinite": nonfinite, "gap_factor": gap_factor, **table.meta}
         return cls.from_trajectories(trajs, meta, state_names=state_names, input_names=input_names,
                                      units={k: v for k, v in table.units.items() if k != "t"})
 
 
+def _quality(file: str, trajs: Sequence[Trajectory], state_names: list[str], input_names: list[str],
+             dt: float | None) -> list[str]:
+    """What training will suffer from in a loaded file: constant columns (refused when every state and input column
+    is), a median step far from ``dt``."""
+    X = np.concatenate([tr.x for tr in trajs])
+    U = np.concatenate([tr.u for tr in trajs])
+    const = [n for n, c in zip(state_names, X.T) if np.ptp(c) == 0]
+    if U.shape[0] > 1:  # one held input is constant by itself
+        const += [n for n, c in zip(input_names, U.T) if np.ptp(c) == 0]
+    if len(const) == len(state_names) + len(input_names):
+        raise UsageError(f"{file}: every state and input column ({', '.join(const)}) is constant over the file; the "
+                         "data show no motion to learn a residual from")
+    out = []
+    if const:
+        out.append(f"the column{'s' if len(const) > 1 else ''} {', '.join(const)} {'are' if len(const) > 1 else 'is'} "
+                   "constant over the whole file: a learned block that reads one gets a normalisation standard "
+                   "deviation of 0 and is undetermined away from the recorded value")
+    if dt is not None and dt > 0:
+        med = float(np.median(np.concatenate([tr.dt for tr in trajs])))
+        ratio = med / dt
+        if ratio >= 100 or ratio <= 0.01:
+            unit = " (is t in milliseconds?)" if 300 <= ratio <= 3000 else ""
+            out.append(f"column t: the median step {med:.4g} is {ratio:.4g} × data.dt = {dt:g} s{unit}; t must be in "
+                       "seconds")
+    return out
+
+
+def _digest(data: Dataset) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for tr in data.trajectories:
+        for a in (tr.t, tr.x, tr.u):
+            h.update(np.ascontiguousarray(a, float).tobytes())
+    return h.hexdigest()
+
+
+def check_distinct(datasets: Sequence[Dataset], paths: Sequence[str | Path]) -> None:
+    """Refuse (:class:`~flatres.errors.UsageError`) the same recording given twice: two of ``paths`` (``--data``
+    files) that are one file, or whose data (times, states, inputs) are equal, whatever their formats; joined,
+    they would count every transition twice."""
+    seen: dict[str, str] = {}
+    for d, p in zip(datasets, paths):
+        key = _digest(d)
+        if key in seen:
+            same = Path(seen[key]).resolve() == Path(p).resolve()
+            what = "the same file" if same else "the same data (times, states and inputs)"
+            raise UsageError(f"--data {p}: {what} as --data {seen[key]}; give each recording once (joined, every "
+                             "transition would count twice)")
+        seen[key] = str(p)
+
+
 def load_datasets(paths: Sequence[str | Path], system=None, **kwargs) -> Dataset:
-    """:meth:`Dataset.load` of each file, concatenated (``flatres train SYSTEM --data FILE [--data FILE …]``)."""
+    """:meth:`Dataset.load` of each file, concatenated (``flatres train SYSTEM --data FILE [--data FILE …]``); the
+    same recording given twice is refused (:func:`check_distinct`)."""
     if not paths:
         raise ValueError("no data files given")
-    return Dataset.concatenate([Dataset.load(p, system, **kwargs) for p in paths])
+    parts = [Dataset.load(p, system, **kwargs) for p in paths]
+    check_distinct(parts, paths)
+    return Dataset.concatenate(parts)
 
 
 # --------------------------------------------------------------------------- smoothing
@@ -443,6 +524,27 @@ def _err(file, row, column, what: str) -> UsageError:
     return UsageError(f"{file}: row {row}, column {column}: {what}")
 
 
+def _parse_number(file, row, column, s: str) -> float:
+    """A ``.csv`` cell as a float, or a :class:`~flatres.errors.UsageError` naming file, row and column."""
+    if _NUMBER.fullmatch(s):
+        return float(s)
+    if "_" in s:
+        try:
+            float(s)
+        except ValueError:
+            pass
+        else:
+            raise _err(file, row, column, f"{s!r} is not a number: digit separators '_' are not read (Python would "
+                                          f"read it as {float(s)!r}); write the digits alone")
+    try:
+        complex(s)
+    except ValueError:
+        pass
+    else:
+        raise _err(file, row, column, f"{s!r} is a complex number; expected a real number")
+    raise _err(file, row, column, f"{s!r} is not a number")
+
+
 def _suggest(name: str, expected: Sequence[str]) -> str:
     close = difflib.get_close_matches(name, expected, n=1, cutoff=0.5)
     return f" (did you mean {close[0]!r}?)" if close else ""
@@ -508,6 +610,14 @@ def _read_csv(path: Path, expected: list[str], plugin_units: dict[str, str]) -> 
     except OSError as e:
         raise UsageError(f"{file}: cannot be read ({e.strerror or e})") from None
     reader = csv.reader(io.StringIO(text))
+    try:
+        return _read_csv_rows(file, reader, expected, plugin_units)
+    except csv.Error as e:
+        raise UsageError(f"{file}: row {reader.line_num}: not readable as CSV ({e}; the csv module reads fields of at "
+                         f"most {csv.field_size_limit()} characters); expected one number per cell") from None
+
+
+def _read_csv_rows(file: str, reader, expected: list[str], plugin_units: dict[str, str]) -> _Table:
     header, header_row, units, units_row = None, 0, {}, 0
     for cells in reader:
         line = ",".join(cells).strip()
@@ -546,10 +656,7 @@ def _read_csv(path: Path, expected: list[str], plugin_units: dict[str, str]) -> 
                 row_vals.append(math.nan)
                 row_empty.append(True)
                 continue
-            try:
-                row_vals.append(float(s))
-            except ValueError:
-                raise _err(file, r, name, f"{s!r} is not a number") from None
+            row_vals.append(_parse_number(file, r, name, s))
             row_empty.append(False)
         ids.append(tid)
         rows.append(r)
@@ -595,6 +702,9 @@ def _read_npz(path: Path, expected: list[str], plugin_units: dict[str, str]) -> 
             M = a.size
         elif a.size != M:
             raise _err(file, min(a.size, M), c, f"{a.size} rows, the column 'trajectory' has {M}")
+        if c != "trajectory" and np.issubdtype(a.dtype, np.complexfloating):
+            k = int(np.argmax(a.imag != 0)) if np.any(a.imag != 0) else 0
+            raise _err(file, k, c, f"complex values (type {a.dtype}, {a[k]!r} at row {k}); expected real numbers")
         if c != "trajectory" and not np.issubdtype(a.dtype, np.number):
             raise _err(file, 0, c, f"values of type {a.dtype}; expected numbers")
     if not M:
@@ -692,6 +802,15 @@ def _validate(tab: _Table, state_names: list[str], input_names: list[str], nonfi
             if k > a and fin_t[k] and fin_t[k - 1] and not t[k] > t[k - 1]:
                 raise _err(file, rows[k], "t", f"t = {float(t[k])!r} does not increase from the previous row's t = "
                                                f"{float(t[k - 1])!r} (row {rows[k - 1]}) within trajectory {tid!r}")
+    # magnitudes: a value whose square overflows float64 makes the squared-error loss infinite
+    cells = np.column_stack([t, X, np.where(last[:, None], 0.0, U)])
+    big = np.isfinite(cells) & (np.abs(cells) >= MAX_MAGNITUDE)
+    if big.any():
+        k, j = (int(v) for v in np.argwhere(big)[0])
+        col = "t" if j == 0 else names[j - 1]
+        raise _err(file, rows[k], col, f"{float(cells[k, j])!r} is too large: its square overflows float64 (the "
+                                       f"squared error of the training loss); values must stay below "
+                                       f"{MAX_MAGNITUDE:.3g} in magnitude")
     # pieces: drop non-finite rows, split at gaps
     pieces: list[tuple[str, int, int]] = []
     n_dropped = int(bad_row.sum())

@@ -102,19 +102,51 @@ class SystemPlugin:
     def reference(self, rc: ReferenceConfig, config: ExperimentConfig) -> Reference:
         """Turn a reference configuration into a :class:`Reference` (Section 6's ``y_ref``); built in: ``circle``,
         ``lemniscate`` (planar flat outputs) and ``polynomial`` (any ``m``; coefficients ``c{axis}_{power}``,
-        duration ``rc.duration`` or ``rc.period``)."""
-        if rc.name == "circle":
-            return circle(rc.period, duration=rc.duration, **rc.params)
-        if rc.name == "lemniscate":
-            return lemniscate(rc.period, duration=rc.duration, **rc.params)
+        duration ``rc.duration`` or ``rc.period``).  A parameter that the reference does not take is refused
+        (:class:`~flatres.errors.UsageError` naming it and the parameters it takes)."""
+        builders = {"circle": circle, "lemniscate": lemniscate}
+        if rc.name in builders:
+            import inspect
+
+            takes = [n for n in inspect.signature(builders[rc.name]).parameters if n not in ("period", "duration")]
+            unknown = sorted(set(rc.params) - set(takes))
+            if unknown:
+                raise UsageError(f"system {self.name}: reference {rc.name!r} takes no parameter {unknown[0]!r}; "
+                                 f"{rc.name} takes {', '.join(takes)} (besides period and duration)")
+            return builders[rc.name](rc.period, duration=rc.duration, **rc.params)
         if rc.name == "polynomial":
             m = self.build(config).m
             return polynomial(m, rc.duration if rc.duration is not None else rc.period, dict(rc.params))
         raise KeyError(f"system {self.name}: unknown reference {rc.name!r}; built in: circle, lemniscate, polynomial")
 
     def references(self, config: ExperimentConfig) -> list[Reference]:
-        """The configuration's reference trajectories y_ref(t) (Section 6)."""
-        return [self.reference(rc, config) for rc in config.references]
+        """The configuration's reference trajectories y_ref(t) (Section 6).
+
+        A reference that cannot be built is refused naming its entry ``references.K``: an unknown name, a
+        parameter the reference does not take (also when the plugin's own :meth:`reference` passes it on to a
+        function that does not take it), or a plugin that builds a reference of another name than the one
+        configured (it ignored the name)."""
+        out = []
+        for k, rc in enumerate(config.references):
+            where = f"references.{k} ({rc.name})"
+            try:
+                ref = self.reference(rc, config)
+            except UsageError as e:
+                raise UsageError(f"{where}: {e}") from None
+            except KeyError as e:
+                raise UsageError(f"{where}: {e.args[0] if e.args else e}") from None
+            except TypeError as e:
+                if "unexpected keyword argument" not in str(e):
+                    raise
+                given = ", ".join(sorted(rc.params)) or "none"
+                raise UsageError(f"{where}: system {self.name} cannot build it with the parameters {given} "
+                                 f"({e}); give the parameters that reference {rc.name!r} takes") from None
+            if isinstance(ref, Reference) and ref.name != rc.name:
+                raise UsageError(f"{where}: system {self.name} built a reference named {ref.name!r} for the name "
+                                 f"{rc.name!r}; its reference() ignores the configured name (a plugin should raise "
+                                 "KeyError for a name it does not know)")
+            out.append(ref)
+        return out
 
 
 def true_residual_or_none(plugin: SystemPlugin, config: ExperimentConfig) -> LowerTriangularResidual | None:

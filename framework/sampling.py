@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import ExperimentConfig
+from .config import ExperimentConfig, check_seed
 from .integration import data_substeps
 from .plugins import real_plant
 from .simulate import holding_input, sample_dataset
@@ -16,7 +16,14 @@ def sample_data(plugin, config: ExperimentConfig, seed: int):
     """Plant data of the configuration's sampling protocol with ``seed``, simulated on the real plant
     (:func:`~flatres.plugins.real_plant`: the plugin's ``true_plant``, by default ``f̄ + Δ`` with its true
     residual), with the RK4 sub-steps that the plant's stiffness needs (:func:`flatres.integration.data_substeps`);
-    a :class:`~flatres.simulate.Dataset` whose columns carry the plant's names and units."""
+    a :class:`~flatres.simulate.Dataset` whose columns carry the plant's names and units.
+
+    The sampling boxes are checked against the plant (:func:`flatres.resolve.check_against_system`) and the seed
+    against what numpy and torch take (:func:`flatres.config.check_seed`) before anything is simulated."""
+    from .resolve import check_against_system
+
+    seed = check_seed(seed)
+    check_against_system(plugin, config)
     system = plugin.build(config)
     d = config.data
     plant = real_plant(plugin, config, "sampling training data")

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel
 
-from .config import SmoothingConfig, TrainConfig
+from .config import SmoothingConfig, TrainConfig, check_seed
 from .data import Dataset, local_polynomial, smoothing_spline
 from .errors import UsageError
 from .progress import Progress
@@ -39,7 +39,8 @@ class TrainReport(BaseModel):
     n_val: int
     epochs: int
     train_loss: list[float]
-    val_loss: list[float]
+    #: ``None`` per epoch when there is no validation (``TrainConfig.val_fraction = 0``)
+    val_loss: list[float | None]
     objective: list[float] = []
     wall_time_s: float
     targets: str
@@ -56,6 +57,39 @@ def min_samples(config: TrainConfig | None = None, smoothing: SmoothingConfig | 
     if sm.method == "spline":
         return 5
     return 2
+
+
+def split_sizes(config: TrainConfig, n_transitions: int) -> tuple[int, int]:
+    """The numbers of training and validation transitions of ``n_transitions`` (``config.val_fraction`` of them,
+    rounded, are held out)."""
+    n_val = int(round(config.val_fraction * n_transitions))
+    return n_transitions - n_val, n_val
+
+
+def min_transitions(config: TrainConfig) -> int:
+    """The fewest transitions ``τ_k`` the trainer takes (Section 5): two training transitions, so that the
+    normalisation's standard deviation exists (``config.normalise``; one otherwise), and, with a positive
+    ``val_fraction``, at least one validation transition."""
+    need_train = 2 if config.normalise else 1
+    n = need_train
+    while True:
+        n_tr, n_val = split_sizes(config, n)
+        if n_tr >= need_train and (config.val_fraction == 0 or n_val >= 1):
+            return n
+        n += 1
+
+
+def require_transitions(config: TrainConfig, n_transitions: int, what: str) -> None:
+    """Refuse (:class:`~flatres.errors.UsageError`) ``what`` when its ``n_transitions`` are fewer than
+    :func:`min_transitions`, naming the count needed."""
+    need = min_transitions(config)
+    if n_transitions < need:
+        n_tr, n_val = split_sizes(config, n_transitions)
+        why = ("two to train on (the normalisation's standard deviation)" if config.normalise else "one to train on")
+        why += " and one to validate on" if config.val_fraction > 0 else ""
+        raise UsageError(f"{what}: {n_transitions} transition{'s' if n_transitions != 1 else ''} ({n_tr} for "
+                         f"training, {n_val} for validation at train.val_fraction = {config.val_fraction:g}); "
+                         f"training needs at least {need}: {why}")
 
 
 def _smooth(t: np.ndarray, g: np.ndarray, sm: SmoothingConfig) -> np.ndarray:
@@ -167,10 +201,29 @@ def residual_targets(system: PureFeedbackSystem, data: Dataset, structure: Resid
                 a = b - (tr.n_samples - 1)
                 g = Ok[a, sl] + np.vstack([np.zeros((1, m)), np.cumsum(steps[a:b], axis=0)])
                 target[a:b] = np.diff(_smooth(tr.t, g, sm), axis=0) / dt[a:b]
+        _check_targets(system, trajs, ends, i, target)
         Oz = Ok if at == "start" else 0.5 * (Ok + Ok1)
         z = np.concatenate([Oz[:, (j - 1) * m : j * m] for j in deps], axis=1)
         out[i] = (z, target)
     return out
+
+
+def _check_targets(system: PureFeedbackSystem, trajs, ends: np.ndarray, i: int, target: np.ndarray) -> None:
+    """Refuse a residual target of block ``i`` that is not finite or whose square overflows float64, naming the
+    trajectory's file, row and the sub-state (a recorded step too short for its values, values too large)."""
+    from .data import MAX_MAGNITUDE
+
+    bad = ~np.isfinite(target) | (np.abs(np.nan_to_num(target, nan=0.0)) >= MAX_MAGNITUDE)
+    if not bad.any():
+        return
+    k, c = (int(v) for v in np.argwhere(bad)[0])
+    n = int(np.searchsorted(ends, k, side="right"))
+    tr = trajs[n]
+    local = k - (int(ends[n - 1]) if n else 0)
+    name = system.substate_names[i - 1][c] if system.substate_names else f"x_{i}[{c}]"
+    raise UsageError(f"{tr.where(local, name)}: the residual target of block {i} ({name}) at this step is "
+                     f"{float(target[k, c])!r}; targets must be finite with squares that fit float64 (the step "
+                     f"dt = {float(tr.dt[local]):.3g} s is too short for the values, or the values too large)")
 
 
 def residual_skeleton(system: PureFeedbackSystem, structure: ResidualStructure, config: TrainConfig) -> NeuralResidual:
@@ -190,6 +243,8 @@ def train_residual(system: PureFeedbackSystem, data: Dataset, structure: Residua
     network is returned in float64 so its CasADi twin agrees to rounding.
     """
     t0 = time.perf_counter()
+    seed = check_seed(seed)
+    require_transitions(config, data.n_transitions, "the training data")
     targets = residual_targets(system, data, structure, config.targets, config.smoothing,
                                config.targets_at)
     torch.manual_seed(seed)
@@ -207,8 +262,9 @@ def fit_residual(res, targets: dict[int, tuple[np.ndarray, np.ndarray]], config:
     gen = torch.Generator().manual_seed(seed)
     res.module.to(dtype)
     M = next(iter(targets.values()))[0].shape[0]
+    require_transitions(config, M, "the training data")
     perm = torch.randperm(M, generator=gen)
-    n_val = int(round(config.val_fraction * M))
+    _, n_val = split_sizes(config, M)
     val_idx, tr_idx = perm[:n_val], perm[n_val:]
     tensors = {}
     for i, (z, y) in targets.items():
@@ -246,9 +302,9 @@ def fit_residual(res, targets: dict[int, tuple[np.ndarray, np.ndarray]], config:
         train_hist.append(running_raw / n_tr)
         with torch.no_grad():  # validation loss in raw units (eq. loss-fn, mean over samples), as the train loss
             vl = sum(float(torch.mean((res.torch_block(i, zt[val_idx]) - yt[val_idx]) ** 2))
-                     for i, (zt, yt) in tensors.items()) if n_val else float("nan")
+                     for i, (zt, yt) in tensors.items()) if n_val else None  # val_fraction = 0: no validation
         val_hist.append(vl)
-        bar.set_postfix(train=f"{train_hist[-1]:.3g}", val=f"{vl:.3g}")
+        bar.set_postfix(train=f"{train_hist[-1]:.3g}", val="none" if vl is None else f"{vl:.3g}")
         bar.update(1)
         if not np.isfinite(obj_hist[-1]):
             bar.close()

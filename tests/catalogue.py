@@ -265,6 +265,104 @@ def _bad_config_json(tmp):
     ExperimentConfig.model_validate_json(json.dumps({"system": "x", "name": "y", "residual": {}, "data": {}}))
 
 
+# ------------------------------------------------------------------ round 3 (A): recorded data files
+QUAD_HEADER = "trajectory,t,px,py,vx,vy,theta,omega,F,tau"
+
+
+def quad_rows(n: int, tid: str = "0", dt: float = 0.01) -> list[str]:
+    """``n`` rows of one quad2d trajectory in the long ``.csv`` format, every column varying (rows 2 … n+1)."""
+    out = []
+    for k in range(n):
+        u = f"{9.81 + 0.01 * k!r},{0.001 * k!r}" if k < n - 1 else ","
+        out.append(f"{tid},{k * dt!r},{0.1 * k!r},{0.02 * k!r},{0.1 + 0.01 * k!r},{0.03 * k!r},{0.001 * k!r},"
+                   f"{0.002 * k!r},{u}")
+    return out
+
+
+def write_quad_csv(path: Path, rows: list[str]) -> Path:
+    """A quad2d ``.csv`` file: the header (row 1) and ``rows``."""
+    path.write_text("\n".join([QUAD_HEADER, *rows]) + "\n")
+    return path
+
+
+def _load_quad(path: Path):
+    from flatres.data import Dataset
+
+    return Dataset.load(path, _quad()[2])
+
+
+def _edited(tmp, row: int, old: str, new: str, name: str = "rec.csv") -> Path:
+    """A 20-row quad2d file whose data row ``row`` (file row ``row + 2``) has ``old`` replaced by ``new`` once."""
+    rows = quad_rows(20)
+    assert old in rows[row]
+    rows[row] = rows[row].replace(old, new, 1)
+    return write_quad_csv(tmp / name, rows)
+
+
+def _data_underscore(tmp):
+    _load_quad(_edited(tmp, 3, ",0.13,", ",9_8,"))
+
+
+def _data_complex_cell(tmp):
+    _load_quad(_edited(tmp, 3, ",0.13,", ",1+2j,"))
+
+
+def _data_complex_npz(tmp):
+    from flatres.data import Dataset
+
+    _, _, s = _quad()
+    path = Dataset.load(write_quad_csv(tmp / "rec.csv", quad_rows(20)), s).save(tmp / "rec.npz")
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["vx"] = arrays["vx"] + 1e-3j
+    np.savez(tmp / "complex.npz", **arrays)
+    Dataset.load(tmp / "complex.npz", s)
+
+
+def _data_huge_value(tmp):
+    _load_quad(_edited(tmp, 4, ",0.14,", ",1e300,"))
+
+
+def _data_long_field(tmp):
+    _load_quad(_edited(tmp, 5, ",0.15,", ',"' + "1" * 200_000 + '",'))
+
+
+def _data_constant(tmp):
+    write_quad_csv(tmp / "still.csv", [f"0,{0.01 * k!r},0,0,0,0,0,0,9.81,0" for k in range(20)])
+    _load_quad(tmp / "still.csv")
+
+
+def _data_twice(tmp):
+    from flatres.data import load_datasets
+
+    path = write_quad_csv(tmp / "rec.csv", quad_rows(20))
+    load_datasets([path, path], _quad()[2])
+
+
+def _data_same_content(tmp):
+    from flatres.data import load_datasets
+
+    a = write_quad_csv(tmp / "a.csv", quad_rows(20))
+    b = tmp / "b.csv"
+    b.write_text("# a copy with a comment\n" + a.read_text())
+    load_datasets([a, b], _quad()[2])
+
+
+def _data_two_rows(tmp):
+    from flatres.train import train_residual
+
+    p, c, s = _quad()
+    train_residual(s, _load_quad(write_quad_csv(tmp / "two.csv", quad_rows(2))), p.residual_structure(c), c.train, 0)
+
+
+def _config_binary(tmp):
+    from flatres.resolve import load_config_file
+
+    path = tmp / "M.pt"
+    path.write_bytes(bytes(range(256)) * 4)
+    load_config_file(_quad()[0], path)
+
+
 CASES: list[Case] = [
     # ---------------------------------------------------------------- the command line: usage, exit code 2
     Case("unknown-system", "command line", "an unknown system", "no system 'nosuch' is registered",
@@ -420,6 +518,63 @@ CASES: list[Case] = [
     Case("config-json", "Python API", "a configuration file with missing sections", "validation error",
          call=_bad_config_json, error="ValidationError"),
     # ---- round 3 (A): data files and configuration values
+    Case("set-underscore", "configuration values", "`--set train.lr=1_0` (Python's `float` reads 10)",
+         "train.lr: expected a number, got the text '1_0' (digit separators '_' are not read",
+         argv=["check", "quad2d", "--set", "train.lr=1_0"], code=2),
+    Case("count-underscore", "configuration values", "`--points 1_0`", "expected a whole number >= 1, got '1_0'",
+         argv=["check", "quad2d", "--points", "1_0"], code=2),
+    Case("set-boolean-count", "configuration values", "`--set train.epochs=true` (was 1 epoch)",
+         "train.epochs: expected a whole number, got true (a boolean)",
+         argv=["check", "quad2d", "--set", "train.epochs=true"], code=2),
+    Case("set-infinite", "configuration values", "`--set train.lr=Infinity`",
+         "train.lr: Input should be a finite number", argv=["check", "quad2d", "--set", "train.lr=Infinity"], code=2,
+         note="refused before training"),
+    Case("weight-decay-huge", "configuration values", "`--set train.weight_decay=1e308`",
+         "train.weight_decay: weight_decay must be between 0 and 1",
+         argv=["check", "quad2d", "--set", "train.weight_decay=1e308"], code=2),
+    Case("hidden-huge", "configuration values", "`--set train.hidden=[1e9]` (40 GB were allocated)",
+         "the network of train.hidden = [1000000000] needs about",
+         argv=["check", "quad2d", "--set", "train.hidden=[1e9]"], code=2, note="before any network exists"),
+    Case("seed-huge", "configuration values", "`train --seed 1e30`", "expected a seed, a whole number 0 … 4294967295",
+         argv=["train", "quad2d", "--seed", "1e30", "--out", "{tmp}/m.pt"], code=2, note="before any simulation"),
+    Case("box-length", "configuration values", "`--set data.x0_low=[0] --set data.x0_high=[1]`",
+         "data.x0_low = [0.0] has 1 entry; the plant state of quad2d has 6 (px, py, vx, vy, theta, omega)",
+         argv=["check", "quad2d", "--set", "data.x0_low=[0]", "--set", "data.x0_high=[1]"], code=2),
+    Case("references-empty", "configuration values", "`--set references=[]`", "at least one reference is needed",
+         argv=["check", "quad2d", "--set", "references=[]"], code=2),
+    Case("noise-infinite", "configuration values", "`--set data.measurement_noise=Infinity`",
+         "data.measurement_noise: Input should be a finite number",
+         argv=["train", "quad2d", "--set", "data.measurement_noise=Infinity", "--out", "{tmp}/m.pt"], code=2,
+         note="before any simulation"),
+    Case("reference-parameter", "configuration values", "`--set references.1.name=circle` (the lemniscate's a, b)",
+         "references.1 (circle): system quad2d: reference 'circle' takes no parameter 'a'; circle takes radius, "
+         "rotation", argv=["check", "quad2d", "--set", "references.1.name=circle"], code=2),
+    Case("params-unknown", "configuration values", "`--set params.kk=3` on a plugin without `params_model`",
+         "params.kk: unknown parameter 'kk'; the configurations of dint define: none",
+         argv=["check", "dint", "--set", "params.kk=3"], code=2),
+    Case("config-file-binary", "configuration values", "`--config-file M.pt` (a binary file)",
+         "M.pt: not a text file (invalid UTF-8 at byte 128)", call=_config_binary, error="UsageError"),
+    Case("data-underscore", "data files", "a `.csv` cell `9_8` (Python's `float` reads 98)",
+         "row 5, column vx: '9_8' is not a number: digit separators '_' are not read", call=_data_underscore,
+         error="UsageError"),
+    Case("data-complex-cell", "data files", "a `.csv` cell `1+2j`", "row 5, column vx: '1+2j' is a complex number",
+         call=_data_complex_cell, error="UsageError"),
+    Case("data-complex-npz", "data files", "a complex `.npz` array", "column vx: complex values (type complex128",
+         call=_data_complex_npz, error="UsageError"),
+    Case("data-huge-value", "data files", "a value of 1e300 (its square overflows)",
+         "row 6, column vx: 1e+300 is too large: its square overflows float64", call=_data_huge_value,
+         error="UsageError"),
+    Case("data-long-field", "data files", "a field longer than the csv module's limit",
+         "row 7: not readable as CSV (field larger than field limit", call=_data_long_field, error="UsageError"),
+    Case("data-constant", "data files", "a file whose every state and input column is constant",
+         "is constant over the file; the data show no motion", call=_data_constant, error="UsageError",
+         note="one constant column gives a FlatresDataQualityWarning naming it"),
+    Case("data-twice", "data files", "the same file given twice (`--data F --data F`)", "the same file as --data",
+         call=_data_twice, error="UsageError"),
+    Case("data-same-content", "data files", "two files with the same data", "the same data (times, states and inputs)",
+         call=_data_same_content, error="UsageError"),
+    Case("data-two-rows", "data files", "two rows (one transition)", "training needs at least 3",
+         call=_data_two_rows, error="UsageError", note="before any training"),
     # ---- end of round 3 (A)
 
     # ---- round 3 (B): files, checkpoints and runs

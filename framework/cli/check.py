@@ -8,7 +8,7 @@ import sys
 
 from ..budget import require_budget
 from ..errors import EXIT_CHECK, EXIT_OK, UsageError
-from .common import _add_overrides, _count, _system_and_config
+from .common import _add_overrides, _count, _seed, _system_and_config
 
 
 def _parse_box(items: list[str]) -> dict[str, tuple[float, float]]:
@@ -137,7 +137,7 @@ def add_parser(sub, common) -> None:
                         "default: the plugin's check_region)")
     p.add_argument("--points", type=_count(1), default=2000,
                    help="random points in the box, besides those on its faces (default: %(default)s)")
-    p.add_argument("--seed", type=_count(0), default=0, help="seed of the random points (default: %(default)s)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the random points (default: %(default)s)")
     p.add_argument("--references", action="store_true",
                    help="check every reference of the configuration instead: regularity, singular sets, "
                         "consistency, branch jumps and input bounds along the flat map of the reference's jet")

@@ -20,7 +20,7 @@ def _count(minimum: int):
             v = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a whole number >= {minimum}, got {text!r}") from None
-        if not math.isfinite(v) or v != int(v) or v < minimum:
+        if not math.isfinite(v) or v != int(v) or v < minimum or "_" in text:  # float() reads 1_0 as 10
             raise argparse.ArgumentTypeError(f"expected a whole number >= {minimum}, got {text!r}")
         return int(v)
 
@@ -28,12 +28,26 @@ def _count(minimum: int):
     return parse
 
 
+def _seed(text: str) -> int:
+    """A seed: a whole number 0 … :data:`flatres.config.MAX_SEED` (what numpy's and torch's seeding take)."""
+    from ..config import MAX_SEED
+
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not math.isfinite(v) or v != int(v) or not 0 <= int(v) <= MAX_SEED or "_" in text:
+        raise argparse.ArgumentTypeError(f"expected a seed, a whole number 0 … {MAX_SEED} (2**32 - 1, what numpy "
+                                         f"and torch take), got {text!r}")
+    return int(v)
+
+
 def _positive_float(text: str) -> float:
     try:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
+    if not (math.isfinite(v) and v > 0) or "_" in text:  # float() reads 1_0 as 10
         raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
     return v
 
@@ -84,6 +98,10 @@ def _system_and_config(name: str, config: str | None, overrides: argparse.Namesp
         from ..resolve import _apply, validate_params
 
         cfg = validate_params(plugin, _apply(base, sets))
+    from ..budget import estimate_network, require_budget
+
+    require_budget(f"the network of train.hidden = {cfg.train.hidden}", estimate_network(plugin.build(cfg), cfg),
+                   overrides, "use narrower or fewer layers")
     return plugin, cfg
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from ..budget import estimate_data, require_budget
 from ..errors import EXIT_OK, UsageError
-from .common import _add_overrides, _count, _positive_float, _prepare_out, _system_and_config
+from .common import _add_overrides, _count, _positive_float, _prepare_out, _seed, _system_and_config
 
 
 def _estimate_files(paths: list[str]) -> float:
@@ -50,11 +50,11 @@ def cmd_train(args) -> int:
     import torch
 
     from ..admission import admit_model
-    from ..data import Dataset
+    from ..checkpoints import save_checkpoint
+    from ..data import Dataset, check_distinct
     from ..experiments.executor import job_threads
     from ..sampling import sample_data
-    from ..train import min_samples, train_residual
-    from ..checkpoints import save_checkpoint
+    from ..train import min_samples, require_transitions, train_residual
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
     if args.smoothing is not None:
@@ -76,8 +76,14 @@ def cmd_train(args) -> int:
     else:
         require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
                         "steps)", estimate_data(system, cfg), args, "use fewer --n-trajectories")
+        require_transitions(cfg.train, cfg.data.n_trajectories * cfg.data.n_steps,
+                            f"the simulated data (data.n_trajectories = {cfg.data.n_trajectories} of "
+                            f"{cfg.data.n_steps} steps)")
     parts = [Dataset.load(p, system, nonfinite=args.nonfinite, gap_factor=args.gap_factor,
-                          min_samples=min_samples(cfg.train)) for p in args.data or []]
+                          min_samples=min_samples(cfg.train), dt=cfg.data.dt) for p in args.data or []]
+    if parts:
+        check_distinct(parts, args.data)
+        require_transitions(cfg.train, sum(d.n_transitions for d in parts), f"--data {' '.join(args.data)}")
     admit_model(plugin, cfg)
     torch.set_num_threads(job_threads(args.threads))
     config = cfg.model_dump(mode="json")
@@ -125,7 +131,7 @@ def add_parser(sub, common) -> None:
                    help="smooth before differentiating the residual targets, for noisy recorded data: Savitzky-Golay "
                         "or a smoothing spline; an alias of --set train.smoothing.method=… (default: the "
                         "configuration's)")
-    p.add_argument("--seed", type=_count(0), default=0,
+    p.add_argument("--seed", type=_seed, default=0,
                    help="seed of the training, and of the sampled data without --data (default: %(default)s)")
     p.add_argument("--out", default=None, help="checkpoint path (default: results/SYSTEM-CONFIG-seedS.pt)")
     p.add_argument("--threads", type=_count(1), default=None,
