@@ -502,10 +502,9 @@ def with_overrides(config: BaseModel, overrides: dict[str, object]) -> BaseModel
             last = depth == len(parts) - 1
             where = ".".join(parts[:depth]) or "the configuration"
             if isinstance(node, list):
-                try:
-                    idx = int(part)
-                except ValueError:
-                    raise ValueError(f"--set {key}: {where} is a list; expected an index, got {part!r}") from None
+                if not part.lstrip("-").isascii() or not part.lstrip("-").isdigit():  # int() reads 1_0 and ١ too
+                    raise ValueError(f"--set {key}: {where} is a list; expected an index, got {part!r}")
+                idx = int(part)
                 if not -len(node) <= idx < len(node):
                     raise ValueError(f"--set {key}: {where} has {len(node)} entries, no index {idx}")
                 if last:

@@ -96,12 +96,23 @@ def check_against_system(plugin: SystemPlugin, config: ExperimentConfig) -> None
     plugin.references(config)
 
 
+#: the largest configuration file read (``flatres config show`` writes a few kB)
+CONFIG_FILE_MAX_BYTES = 1 << 24
+
+
 def load_config_file(plugin: SystemPlugin, path: str | Path) -> ExperimentConfig:
     """A configuration read from a TOML (or JSON) file, validated by the plugin's configuration model; an unknown
-    or mistyped key is refused with its dotted path."""
+    or mistyped key is refused with its dotted path, and a file that is not a regular text file of at most
+    :data:`CONFIG_FILE_MAX_BYTES` (a checkpoint, a folder, a device) is refused naming ``--config-file`` and the
+    file."""
     from .config import config_from_text
 
     p = Path(path)
+    if str(p) != "-" and p.exists() and not p.is_file():
+        raise UsageError(f"--config-file {path}: not a regular file; expected a TOML or JSON configuration")
+    if str(p) != "-" and p.is_file() and p.stat().st_size > CONFIG_FILE_MAX_BYTES:
+        raise UsageError(f"--config-file {path}: {p.stat().st_size} bytes, more than a configuration holds (at most "
+                         f"{CONFIG_FILE_MAX_BYTES}); expected a TOML or JSON configuration")
     try:
         text = p.read_bytes().decode("utf-8") if str(p) != "-" else sys.stdin.read()
     except UnicodeDecodeError as e:

@@ -71,10 +71,18 @@ def test_numbers_in_configuration_files_are_read_as_their_format_says(quad, tmp_
     ("references.0.params.radius=1_0", "references.0.params: radius: expected a number, got the text '1_0'"),
     ("data.n_trajectories=1_000", "data.n_trajectories: expected a whole number, got the text '1_000'"),
     ("train.hidden=[32, true]", "train.hidden: entry 1: expected a whole number, got true"),
+    ("references.0_0.period=3", "references is a list; expected an index, got '0_0'"),
 ])
 def test_set_never_reads_a_number_from_text_or_a_boolean(capsys, setting, fragment):
     assert main(["config", "show", "quad2d", "--set", setting]) == 2
     assert fragment in _one_error(capsys)
+
+
+def test_command_line_numbers_never_take_digit_separators(capsys):
+    for argv in (["check", "quad2d", "--points", "1_0"], ["check", "quad2d", "--box", "F=1_0:20"],
+                 ["reproduce", "quad2d", "--duration", "1_0"], ["train", "quad2d", "--seed", "1_0"]):
+        assert main(argv) == 2, argv
+        assert "1_0" in _one_error(capsys)
 
 
 def test_data_cells_with_digit_separators_are_refused_on_the_command_line(tmp_path, capsys):
@@ -226,6 +234,8 @@ def test_a_binary_configuration_file_is_named(tmp_path, capsys):
     bad.write_text("[train\nlr = 1")
     assert main(["check", "quad2d", "--config-file", str(bad)]) == 2
     assert f"--config-file {bad}: not valid TOML or JSON" in _one_error(capsys)
+    assert main(["check", "quad2d", "--config-file", str(tmp_path)]) == 2  # a folder (or a device, a FIFO)
+    assert f"--config-file {tmp_path}: not a regular file" in _one_error(capsys)
 
 
 # --------------------------------------------------------------------------- §4 data files

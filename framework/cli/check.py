@@ -16,6 +16,8 @@ def _parse_box(items: list[str]) -> dict[str, tuple[float, float]]:
     for it in items or []:
         try:
             name, rng = it.split("=", 1)
+            if "_" in rng:  # float() reads 1_0 as 10
+                raise ValueError(rng)
             lo, hi = (float(v) for v in rng.split(":"))
         except ValueError:
             raise UsageError(f"--box expects NAME=LO:HI (for example F=-2:15), got {it!r}") from None
