@@ -267,7 +267,14 @@ def fit_residual(res, targets: dict[int, tuple[np.ndarray, np.ndarray]], config:
     _, n_val = split_sizes(config, M)
     val_idx, tr_idx = perm[:n_val], perm[n_val:]
     tensors = {}
+    limit = float(np.sqrt(np.finfo(np.float32 if config.dtype == "float32" else np.float64).max))
     for i, (z, y) in targets.items():
+        for what, a in (("inputs", z), ("targets", y)):
+            big = float(np.max(np.abs(a))) if a.size else 0.0
+            if not big < limit:
+                how = "; set train.dtype = float64" if config.dtype == "float32" else ""
+                raise UsageError(f"block {i}: its {what} reach {big:.3g} in magnitude, whose square overflows "
+                                 f"{config.dtype} (the training loss, the normalisation){how}")
         zt = torch.as_tensor(z, dtype=dtype)
         yt = torch.as_tensor(y, dtype=dtype)
         if config.normalise:  # statistics of the block's features φ(z) and of its targets

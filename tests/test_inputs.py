@@ -324,3 +324,13 @@ def test_config_models_refuse_what_the_experiments_cannot_use():
     ExperimentConfig(**base, references=[ReferenceConfig(name="circle", period=1.0)])
     with pytest.raises(ValidationError, match="finite number"):
         DataConfig(**{**base["data"].model_dump(), "measurement_noise": float("inf")})
+
+
+def test_values_beyond_float32_are_refused_before_a_float32_training(tmp_path, capsys):
+    rows = quad_rows(20)
+    rows[4] = rows[4].replace(",0.14,", ",1e25,", 1)  # finite in float64, its square overflows float32
+    path = write_quad_csv(tmp_path / "e25.csv", rows)
+    out = tmp_path / "m.pt"
+    assert main(["train", "quad2d", "--data", str(path), "--out", str(out), "--quiet"]) == 2
+    assert "reach 1e+25 in magnitude, whose square overflows float32" in _one_error(capsys)
+    assert not out.exists()
