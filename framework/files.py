@@ -1,16 +1,22 @@
 """Files a run writes: atomic writes with ordinary permissions, the run lock, stale results, a writable ``--out``.
 
 These guard the results of the paper's experiments (Section 6: Table 1, the closed-loop tracking
-figures) against being left half-written, written with surprising permissions, overwritten by a
-second run on the same folder, or left beside new results as if they were current:
+figures) against being left half-written, written with surprising permissions, written over a device
+or a FIFO, overwritten by a second run on the same folder, or left beside new results as if they were
+current:
 
 * :func:`write_atomic` / :func:`atomic_file`: a temporary file in the destination folder, flushed
   and ``fsync``-ed, then renamed over the destination; the final file gets ``0o666 & ~umask``
-  (0644 under the usual umask), as ``open()`` would give it.
+  (0644 under the usual umask), as ``open()`` would give it.  The destination must be new or a
+  regular file (:func:`check_output_file`); a full disk is reported naming the path
+  (:func:`write_error`).  :func:`all_or_none` holds the renames of one result family (``NAME.json``,
+  ``NAME.md``, ``NAME.png``) back until all of its files are written.
 * :class:`RunLock`: ``OUT/.flatres.lock`` (JSON: pid, host, command, started), created with
-  ``O_CREAT | O_EXCL``; a second run on the folder is refused, a lock of a dead process is taken over.
-* :func:`retire_stale`: moves result families (``open_loop``, ``closed_loop``, …) that a run will
-  rewrite, or that belong to another configuration, into ``OUT/stale/<UTC timestamp>/``.
+  ``O_CREAT | O_EXCL`` and held with a shared ``flock`` by the run and its workers
+  (:func:`join_run_lock`); a second run on the folder is refused, a lock of a dead run none of
+  whose processes lives is taken over.
+* :func:`retire_stale`: moves the earlier results of the families a run writes into
+  ``OUT/stale/<UTC timestamp>/`` when they were made with other settings; other families stay.
 * :func:`check_writable_dir`: creates ``--out`` and proves that a file can be created in it,
   before any work starts.
 """
@@ -18,10 +24,13 @@ second run on the same folder, or left beside new results as if they were curren
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import datetime as _dt
+import errno
 import json
 import os
 import socket
+import stat
 import sys
 import tempfile
 import time
@@ -38,6 +47,8 @@ RESULT_FAMILIES = ("open_loop", "closed_loop", "planning", "curves", "sweep", "b
 
 LOCK_NAME = ".flatres.lock"
 STALE_DIR = "stale"
+#: the environment variable through which a run's worker processes find its lock file (:func:`join_run_lock`)
+RUN_LOCK_ENV = "FLATRES_RUN_LOCK"
 
 
 # --------------------------------------------------------------------------- atomic writes
@@ -77,6 +88,139 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+#: temporary files of unfinished atomic writes in this process (removed by :func:`remove_pending_temps`)
+_PENDING: set[str] = set()
+
+#: errors that mean the file system is full
+_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+def remove_pending_temps() -> None:
+    """Remove the temporary files of this process's unfinished atomic writes (a worker ended by SIGTERM calls it,
+    so that it leaves nothing half-written behind)."""
+    for tmp in list(_PENDING):
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        _PENDING.discard(tmp)
+
+
+def _kind(mode: int) -> str | None:
+    """What a file of ``mode`` is, when it is not a regular file (``None`` when it is)."""
+    if stat.S_ISREG(mode):
+        return None
+    for test, name in ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def not_a_regular_file(path: str | Path) -> str | None:
+    """What ``path`` is when it exists and is not a regular file (``"a FIFO (named pipe)"``, ``"a character
+    device"``, …, following symbolic links), else ``None`` (a regular file, or nothing there yet)."""
+    try:
+        st = os.stat(path)
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    except OSError:
+        return None  # the write itself reports what is wrong
+    return _kind(st.st_mode)
+
+
+def check_output_file(path: str | Path, what: str = "--out") -> Path:
+    """Refuse (:class:`~flatres.errors.UsageError`) an output file ``path`` that exists and is not a regular file:
+    a device, a FIFO, a socket or a folder would be replaced by a regular file (as root, ``--out /dev/null``
+    would replace ``/dev/null``).  A new path or a regular file passes; returns ``path``."""
+    kind = not_a_regular_file(path)
+    if kind is not None:
+        raise UsageError(f"{what} {path}: it is {kind}, not a regular file; give a new path or a regular file "
+                         "(flatres replaces the file it writes)")
+    return Path(path)
+
+
+def write_error(path: str | Path, e: OSError) -> FlatresError:
+    """The one-line error of a write to ``path`` that failed with ``e``: ``cannot write PATH: no space left on
+    device …`` when the file system is full (``ENOSPC``, ``EDQUOT``), else the OS's reason."""
+    if e.errno in _FULL:
+        why = "disk quota exceeded" if e.errno == errno.EDQUOT else "ENOSPC"
+        return FlatresError(f"cannot write {path}: no space left on device ({why}); nothing of it was written: "
+                            "free some space or write elsewhere")
+    return FlatresError(f"cannot write {path}: {e.strerror or e}")
+
+
+class _Group:
+    """The writes of one result family that :func:`all_or_none` holds back until all of them are complete."""
+
+    def __init__(self, folder: Path, families: tuple[str, ...]):
+        self.folder = Path(os.path.abspath(folder))
+        self.families = families
+        self.pending: dict[Path, str] = {}  # destination -> its complete temporary file
+
+    def claims(self, path: Path) -> bool:
+        if Path(os.path.abspath(path.parent)) != self.folder:
+            return False
+        name = path.name
+        return any(name.partition(".")[0] == f or name.startswith(f + "_") for f in self.families)
+
+    def add(self, path: Path, tmp: str) -> None:
+        old = self.pending.pop(path, None)
+        if old is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(old)
+            _PENDING.discard(old)
+        self.pending[path] = tmp
+
+    def abort(self) -> None:
+        for tmp in self.pending.values():
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            _PENDING.discard(tmp)
+        self.pending.clear()
+
+    def commit(self) -> None:
+        items = list(self.pending.items())
+        try:
+            for path, tmp in items:
+                os.replace(tmp, path)
+                _PENDING.discard(tmp)
+                del self.pending[path]
+        except OSError as e:
+            self.abort()
+            raise write_error(path, e) from None
+        _fsync_dir(self.folder)
+
+
+_GROUPS: contextvars.ContextVar[tuple[_Group, ...]] = contextvars.ContextVar("flatres_file_groups", default=())
+
+
+@contextlib.contextmanager
+def all_or_none(folder: str | Path, families: list[str] | tuple[str, ...]) -> Iterator[None]:
+    """Write the files of result ``families`` in ``folder`` all or none: inside the block, every
+    :func:`atomic_file` / :func:`write_atomic` of ``folder/FAMILY.*`` or ``folder/FAMILY_*`` (``open_loop.json``,
+    ``open_loop.md``, ``open_loop.png``; ``sweep_KEY.png``) writes its temporary file completely and ``fsync``-s it
+    but is renamed into place only when the block ends without an error; if it raises (a full disk, an interrupt),
+    every temporary file is removed and the earlier files are left as they were.  Other files (checkpoints,
+    ``timing.json``) are written at once."""
+    group = _Group(Path(folder), tuple(families))
+    token = _GROUPS.set(_GROUPS.get() + (group,))
+    try:
+        yield
+    except BaseException:
+        _GROUPS.reset(token)
+        group.abort()
+        raise
+    _GROUPS.reset(token)
+    group.commit()
+
+
+def _claiming_group(path: Path) -> _Group | None:
+    for g in reversed(_GROUPS.get()):
+        if g.claims(path):
+            return g
+    return None
+
+
 @contextlib.contextmanager
 def atomic_file(path: str | Path, mode: int | None = None) -> Iterator[BinaryIO]:
     """Open a binary temporary file beside ``path``; on a clean exit it replaces ``path`` atomically.
@@ -85,22 +229,53 @@ def atomic_file(path: str | Path, mode: int | None = None) -> Iterator[BinaryIO]
     :func:`default_file_mode`), and the folder is ``fsync``-ed after it.  If the body raises, the
     temporary file is removed and ``path`` is left as it was (absent, or its previous content).
     Use it for writers that need a file object, e.g. ``torch.save(obj, fh)`` or ``np.savez(fh, …)``.
+
+    ``path`` must be new or a regular file: a device, FIFO, socket or folder there is refused
+    (:class:`~flatres.errors.UsageError`) before anything is written.  A full file system (``ENOSPC``),
+    or any other failure of the OS while writing, raises :class:`~flatres.errors.FlatresError` naming
+    ``path`` (:func:`write_error`).  Inside :func:`all_or_none` the rename of a file it claims waits
+    for the end of that block.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    kind = not_a_regular_file(path)
+    if kind is not None:
+        raise UsageError(f"{path}: it is {kind}, not a regular file; flatres will not replace it with its output")
     final_mode = default_file_mode() if mode is None else mode
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "wb") as fh:
-            yield fh
-            fh.flush()
-            os.fchmod(fh.fileno(), final_mode)
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as e:
+        raise write_error(path, e) from None
+    _PENDING.add(tmp)
+    group = _claiming_group(path)
+    deferred = False
+    try:
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                try:
+                    yield fh
+                except OSError as e:
+                    if e.errno in _FULL:
+                        raise write_error(path, e) from None
+                    raise
+                fh.flush()
+                os.fchmod(fh.fileno(), final_mode)
+                os.fsync(fh.fileno())
+            if group is not None:
+                group.add(path, tmp)
+                deferred = True
+            else:
+                os.replace(tmp, path)
+        except OSError as e:
+            raise write_error(path, e) from None
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    _fsync_dir(path.parent)
+        if not deferred:
+            with contextlib.suppress(OSError):
+                if os.path.lexists(tmp):
+                    os.unlink(tmp)
+            _PENDING.discard(tmp)
+    if not deferred:
+        _fsync_dir(path.parent)
 
 
 def write_atomic(path: str | Path, data: bytes | str, mode: int | None = None) -> Path:
@@ -195,13 +370,80 @@ def _describe(info: dict) -> str:
 _HELD: set[str] = set()
 
 
+def _flock_holders(path: Path) -> list[int] | None:
+    """The PIDs that hold an ``flock`` on ``path`` (a run and its workers), ``[]`` when none does, ``None`` when it
+    cannot be told (no ``fcntl``, or the file cannot be opened).  PIDs come from ``/proc/locks`` (Linux; empty
+    elsewhere, though held)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        return None
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pass
+        except OSError:
+            return None
+        else:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            return []
+        ino = os.fstat(fd).st_ino
+        pids = []
+        with contextlib.suppress(OSError, ValueError), open("/proc/locks", encoding="ascii") as fh:
+            for line in fh:
+                f = line.split()
+                if len(f) >= 6 and f[1] == "FLOCK" and f[5].rsplit(":", 1)[-1] == str(ino):
+                    pids.append(int(f[4]))
+        return sorted(set(pids)) or [0]
+    finally:
+        os.close(fd)
+
+
+#: the file descriptor by which this worker process holds its run's lock (:func:`join_run_lock`)
+_JOINED: list[int] = []
+
+
+def join_run_lock() -> None:
+    """In a worker process of a run: hold a shared ``flock`` on the run's lock file (named by the environment
+    variable :data:`RUN_LOCK_ENV`, which :class:`RunLock` sets) for as long as this process lives, so that the
+    lock is not taken over while the worker may still write into the folder, even when the run's own process is
+    gone.  Does nothing outside a run, or when the file cannot be opened."""
+    path = os.environ.get(RUN_LOCK_ENV)
+    if not path or _JOINED:
+        return
+    try:
+        import fcntl
+
+        fd = os.open(path, os.O_RDONLY)
+    except (ImportError, OSError):
+        return
+    for _ in range(50):  # a run checking whether the lock is stale holds it exclusively for an instant
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            _JOINED.append(fd)
+            return
+        except BlockingIOError:
+            time.sleep(0.01)
+        except OSError:
+            break
+    os.close(fd)
+
+
 class RunLock:
     """A lock on an output folder: ``OUT/.flatres.lock`` holds the running command's pid, host, command, start.
 
     Use as a context manager around everything a run writes into ``OUT``.  A second run on the same
-    folder raises :class:`~flatres.errors.FlatresError` naming the first run's PID and command.  A lock
-    left by a process that no longer exists on this host (or whose PID now belongs to a process started
-    after the lock) is stale: it is taken over, with one line on stderr.  The lock file is created with
+    folder raises :class:`~flatres.errors.FlatresError` naming the first run's PID and command.  The run
+    and its worker processes (:func:`join_run_lock`, through the environment variable :data:`RUN_LOCK_ENV`)
+    each hold a shared ``flock`` on the lock file.  A lock is stale when its process no longer exists on
+    this host (or its PID now belongs to a process started after the lock) *and* no process holds that
+    ``flock`` any more: then it is taken over, with one line on stderr.  While a worker of a dead run still
+    holds it, the folder is refused, naming the workers' PIDs.  The lock file is created with
     ``O_CREAT | O_EXCL``, so two runs cannot both take it, and it is removed on exit, also on an exception.
     """
 
@@ -210,6 +452,8 @@ class RunLock:
         self.path = self.out_dir / LOCK_NAME
         self.command = command
         self.info: dict | None = None
+        self._fd: int | None = None
+        self._env: str | None = None
 
     # -- helpers
     def _stale_reason(self, info: dict) -> str | None:
@@ -228,6 +472,15 @@ class RunLock:
             return f"PID {pid} now belongs to a process started after the lock was taken"
         return None
 
+    def _workers_alive(self, info: dict) -> list[int] | None:
+        """The PIDs of the processes (workers) of the run ``info`` that still hold its lock file, or ``None``."""
+        holders = _flock_holders(self.path)
+        if not holders:
+            return None
+        if _read_lock(self.path) != info:  # replaced meanwhile: the caller looks again
+            return None
+        return holders
+
     def _create(self) -> bool:
         """Try to create the lock file exclusively with our JSON; ``False`` if it exists."""
         try:
@@ -237,8 +490,18 @@ class RunLock:
         try:
             os.write(fd, (json.dumps(self.info, indent=1) + "\n").encode("utf-8"))
             os.fsync(fd)
-        finally:
+        except BaseException:
             os.close(fd)
+            with contextlib.suppress(OSError):
+                os.unlink(self.path)
+            raise
+        try:
+            import fcntl
+
+            fcntl.flock(fd, fcntl.LOCK_SH)
+        except (ImportError, OSError):
+            pass
+        self._fd = fd
         return True
 
     def _take_over(self, stale: dict) -> None:
@@ -282,6 +545,8 @@ class RunLock:
         for _attempt in range(50):
             if self._create():
                 _HELD.add(token)
+                self._env = os.environ.get(RUN_LOCK_ENV)
+                os.environ[RUN_LOCK_ENV] = str(self.path.absolute())
                 return self
             other = _read_lock(self.path)
             if other is None:
@@ -296,6 +561,14 @@ class RunLock:
                     f"--out {self.out_dir} is locked by {self.path}, which cannot be read; if no other flatres "
                     "run uses this folder, delete that file")
             reason = self._stale_reason(other)
+            workers = self._workers_alive(other) if reason is not None else None
+            if workers is not None:
+                self.info = None
+                pids = " ".join(str(p) for p in workers if p)
+                raise FlatresError(
+                    f"--out {self.out_dir} is in use: the flatres run that locked it ({_describe(other)}) is gone, "
+                    f"but its worker processes{' (PIDs ' + pids + ')' if pids else ''} still hold {self.path} and "
+                    f"may be writing; wait for them to end{' or end them (kill ' + pids + ')' if pids else ''}")
             if reason is None:
                 self.info = None
                 raise FlatresError(
@@ -320,6 +593,15 @@ class RunLock:
         finally:
             _HELD.discard(token)
             self.info = None
+            if self._fd is not None:
+                with contextlib.suppress(OSError):
+                    os.close(self._fd)
+                self._fd = None
+            if self._env is None:
+                os.environ.pop(RUN_LOCK_ENV, None)
+            else:
+                os.environ[RUN_LOCK_ENV] = self._env
+            self._env = None
 
     def __enter__(self) -> "RunLock":
         return self.acquire()
@@ -329,21 +611,98 @@ class RunLock:
 
 
 # --------------------------------------------------------------------------- stale results
+#: the configuration sections that the results of each family depend on (the others are another part's, or text);
+#: a family not listed depends on every section but the description
+FAMILY_SETTINGS = {
+    "open_loop": ("system", "name", "params", "residual", "data", "train", "references", "open_loop",
+                  "paper_figures"),
+    "closed_loop": ("system", "name", "params", "residual", "data", "train", "references", "closed_loop",
+                    "paper_figures"),
+}
+#: sections that a family not in :data:`FAMILY_SETTINGS` does not depend on
+FAMILY_IGNORES = {"planning": ("description", "curves"), "baselines": ("description", "curves"),
+                  "curves": ("description", "closed_loop", "planning"), "sweep": ("description", "curves", "planning")}
+
+
 def family_files(out_dir: str | Path, family: str) -> list[Path]:
-    """The files of result family ``family`` in ``out_dir``: ``family.json``, ``family.md``, … (``family.*``)."""
+    """The files of result family ``family`` in ``out_dir``: ``family.json``, ``family.md``, … (``family.*``), and
+    its figures ``family_*`` (a sweep's ``sweep_KEY.png``, the curves' ``curves_data.png``)."""
     out_dir = Path(out_dir)
     if not out_dir.is_dir():
         return []
     return sorted(p for p in out_dir.iterdir()
-                  if p.name.partition(".")[0] == family and not p.is_dir())
+                  if (p.name.partition(".")[0] == family or p.name.startswith(f"{family}_")) and not p.is_dir())
 
 
-def _family_config(out_dir: Path, family: str):
-    """The ``config`` recorded in ``family.json``; raises ``ValueError`` when it cannot be read."""
-    data = json.loads((out_dir / f"{family}.json").read_text(encoding="utf-8"))
-    if not isinstance(data, dict) or "config" not in data:
-        raise ValueError("no 'config' key")
-    return data["config"]
+def _family_record(out_dir: Path, family: str) -> dict:
+    """``family.json`` of ``out_dir`` as a dict with a ``config`` object; ``ValueError`` when it cannot be read."""
+    path = out_dir / f"{family}.json"
+    if not_a_regular_file(path) is not None or not path.is_file():
+        raise ValueError(f"there is no readable {family}.json")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        raise ValueError(f"its {family}.json cannot be read") from None
+    if not isinstance(data, dict) or not isinstance(data.get("config"), dict):
+        raise ValueError(f"its {family}.json records no configuration")
+    return data
+
+
+def _short(v) -> str:
+    text = json.dumps(v, sort_keys=True)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _settings_difference(before, now, where: str = "") -> str | None:
+    """The first setting (a dotted key) in which ``before`` (a stored configuration) differs from ``now``.  A setting
+    that ``now`` leaves unset (``null``) while ``before`` holds a value counts as equal: an experiment records the
+    settings it derives (``closed_loop.nmpc_strong``) in the configuration it stores."""
+    if now is None:
+        return None
+    if isinstance(before, dict) and isinstance(now, dict):
+        for k in sorted(set(before) | set(now), key=str):
+            sub = f"{where}.{k}" if where else str(k)
+            if k not in now:
+                continue
+            if k not in before:
+                if now[k] is None:
+                    continue
+                return f"{sub}: unset before, {_short(now[k])} now"
+            d = _settings_difference(before[k], now[k], sub)
+            if d is not None:
+                return d
+        return None
+    if isinstance(before, list) and isinstance(now, list) and len(before) == len(now):
+        for i, (a, b) in enumerate(zip(before, now)):
+            d = _settings_difference(a, b, f"{where}.{i}" if where else str(i))
+            if d is not None:
+                return d
+        return None
+    if before != now:
+        return f"{where or 'value'}: {_short(before)} before, {_short(now)} now"
+    return None
+
+
+def family_difference(family: str, record: dict, config: dict, run: dict | None = None) -> str | None:
+    """Why the results ``record`` (the parsed ``family.json``) of an earlier run are not what this run would write
+    for ``family``: the first difference in the configuration sections the family depends on
+    (:data:`FAMILY_SETTINGS`, :data:`FAMILY_IGNORES`) or in ``run`` (entries of the results that are not
+    configuration, e.g. ``seeds``); ``None`` when they agree."""
+    stored = record.get("config") or {}
+    keys = FAMILY_SETTINGS.get(family)
+    if keys is None:
+        ignored = FAMILY_IGNORES.get(family, ("description",))
+        keys = tuple(k for k in sorted(set(stored) | set(config)) if k not in ignored)
+    for k in keys:
+        if k not in config:
+            continue
+        d = _settings_difference(stored.get(k), config[k], k)
+        if d is not None:
+            return d
+    for k, v in (run or {}).items():
+        if k in record and json.loads(json.dumps(record[k])) != json.loads(json.dumps(v)):
+            return f"{k}: {_short(record[k])} before, {_short(v)} now"
+    return None
 
 
 def _stale_folder(out_dir: Path) -> Path:
@@ -359,40 +718,50 @@ def _stale_folder(out_dir: Path) -> Path:
     raise FlatresError(f"{base}: cannot create a fresh folder for stale results")
 
 
-def retire_stale(out_dir: str | Path, will_write: list[str], config_json: str) -> list[Path]:
-    """Move result families that would look current but are not into ``OUT/stale/<UTC timestamp>/``.
+def retire_stale(out_dir: str | Path, will_write: list[str], config_json: str, run: dict | None = None,
+                 say=None) -> list[Path]:
+    """Move the earlier results of the families this run writes into ``OUT/stale/<UTC timestamp>/`` when they are
+    not what this run would write, so that they are kept and never look like this run's results.
 
-    Called at the start of a run, before anything is written.  A family (``open_loop``, ``closed_loop``,
-    ``planning``, ``curves``, ``sweep``: the files ``NAME.*``) is moved when this run will write it
-    (``will_write``), so an interrupted run never leaves old files looking current, and also when its
-    ``NAME.json`` records a ``config`` that differs from ``config_json`` (compared as parsed JSON) or
-    cannot be read.  Nothing is deleted and nothing is printed; returns the new paths of the moved files
-    (all in one fresh folder), empty when nothing was moved.
+    Called at the start of a run, before anything is written.  Only the families in ``will_write``
+    (``open_loop``, ``closed_loop``, ``planning``, ``curves``, ``baselines``, ``sweep``: the files ``NAME.*``
+    and ``NAME_*``) are looked at; another part's files are never moved.  A family is moved when its
+    ``NAME.json`` cannot be read or records no configuration, or when it differs from this run in a setting
+    its results depend on (:func:`family_difference`: the configuration ``config_json``, compared as parsed
+    JSON, and the entries of ``run``, e.g. ``{"seeds": [0, 1]}``).  A family made with the same settings stays
+    where it is: this run writes the same results over it (all at once, with :func:`all_or_none`).  Nothing is
+    deleted.  ``say`` (a callable taking one line) is told what was moved and why.  Returns the new paths of
+    the moved files (all in one fresh folder), empty when nothing was moved.
     """
     out_dir = Path(out_dir)
     unknown = [f for f in will_write if f not in RESULT_FAMILIES]
     if unknown:
         raise ValueError(f"unknown result families {unknown}; expected some of {list(RESULT_FAMILIES)}")
     want = json.loads(config_json)
-    to_move: list[Path] = []
-    for fam in RESULT_FAMILIES:
+    to_move: list[tuple[str, list[Path], str]] = []
+    for fam in will_write:
         files = family_files(out_dir, fam)
         if not files:
             continue
-        if fam not in will_write:
-            try:
-                if _family_config(out_dir, fam) == want:
-                    continue
-            except (OSError, ValueError):
-                pass  # unreadable or missing NAME.json: retire it
-        to_move += files
+        try:
+            why = family_difference(fam, _family_record(out_dir, fam), want, run)
+        except ValueError as e:
+            why = str(e)
+        else:
+            if why is None:
+                continue
+            why = f"made with other settings ({why})"
+        to_move.append((fam, files, why))
     if not to_move:
         return []
     dest = _stale_folder(out_dir)
     moved = []
-    for p in to_move:
-        target = dest / p.name
-        os.rename(p, target)
-        moved.append(target)
+    for fam, files, why in to_move:
+        for p in files:
+            target = dest / p.name
+            os.rename(p, target)
+            moved.append(target)
+        if say is not None:
+            say(f"moved the earlier {fam} results ({', '.join(p.name for p in files)}) into {dest}: {why}")
     _fsync_dir(out_dir)
     return moved

@@ -245,37 +245,41 @@ def _family(out, name, config=None, json_text=None, exts=("json", "md", "png")):
             (out / f"{name}.{ext}").write_text(f"{name} {ext}")
 
 
-def test_retire_stale_moves_what_would_look_current(tmp_path):
+def test_retire_stale_moves_only_this_runs_families_made_otherwise(tmp_path):
     out = tmp_path / "out"
     (out / "models").mkdir(parents=True)
     (out / "models" / "paper-seed0.pt").write_text("ckpt")
     (out / "notes.txt").write_text("mine")
-    _family(out, "open_loop", CFG_A)                       # this run will write it: moved
-    _family(out, "closed_loop", CFG_A, exts=("json", "md", "png", "seed0.png"))  # same config: kept
-    _family(out, "planning", CFG_B)                        # another configuration: moved
-    _family(out, "curves", json_text="{ truncated")        # unreadable JSON: moved
-    _family(out, "sweep", exts=("md", "png"))              # no JSON at all: moved
+    _family(out, "open_loop", CFG_B)                       # this run writes it, other settings: moved
+    _family(out, "closed_loop", CFG_A, exts=("json", "md", "png", "seed0.png"))  # this run writes it, same: kept
+    _family(out, "planning", CFG_B)                        # another part's: never moved
+    _family(out, "curves", json_text="{ truncated")        # another part's, even unreadable: never moved
+    _family(out, "sweep", exts=("md", "png"))              # this run writes it, no JSON at all: moved
     config_json = json.dumps(CFG_A, indent=3, sort_keys=True)  # compared parsed, not as text
-    moved = retire_stale(out, ["open_loop"], config_json)
+    said = []
+    moved = retire_stale(out, ["open_loop", "closed_loop", "sweep"], config_json, say=said.append)
     dests = {p.parent for p in moved}
     assert len(dests) == 1
     dest = dests.pop()
     assert dest.parent == out / "stale" and dest.name.endswith("Z")
-    assert sorted(p.name for p in moved) == sorted(
-        ["open_loop.json", "open_loop.md", "open_loop.png", "planning.json", "planning.md", "planning.png",
-         "curves.json", "curves.md", "curves.png", "sweep.md", "sweep.png"])
-    assert (dest / "planning.md").read_text() == "planning md"  # moved, not rewritten or deleted
+    assert sorted(p.name for p in moved) == ["open_loop.json", "open_loop.md", "open_loop.png", "sweep.md",
+                                             "sweep.png"]
+    assert (dest / "open_loop.md").read_text() == "open_loop md"  # moved, not rewritten or deleted
     assert sorted(p.name for p in out.iterdir()) == [
-        "closed_loop.json", "closed_loop.md", "closed_loop.png", "closed_loop.seed0.png", "models", "notes.txt",
-        "stale"]
+        "closed_loop.json", "closed_loop.md", "closed_loop.png", "closed_loop.seed0.png", "curves.json", "curves.md",
+        "curves.png", "models", "notes.txt", "planning.json", "planning.md", "planning.png", "stale"]
     assert (out / "models" / "paper-seed0.pt").read_text() == "ckpt"
+    assert said == [f"moved the earlier open_loop results (open_loop.json, open_loop.md, open_loop.png) into {dest}: "
+                    "made with other settings (data.n_trajectories: 100 before, 80 now)",
+                    f"moved the earlier sweep results (sweep.md, sweep.png) into {dest}: there is no readable "
+                    "sweep.json"]
     # nothing left to retire: no new folder
     assert retire_stale(out, [], json.dumps(CFG_A)) == []
+    assert retire_stale(out, ["closed_loop"], json.dumps(CFG_A)) == []  # the same settings: rewritten in place
     assert len(list((out / "stale").iterdir())) == 1
-    # the families this run writes are retired even when their configuration matches
-    again = retire_stale(out, ["closed_loop"], json.dumps(CFG_A))
-    assert sorted(p.name for p in again) == ["closed_loop.json", "closed_loop.md", "closed_loop.png",
-                                              "closed_loop.seed0.png"]
+    # an unreadable family of this run is retired
+    again = retire_stale(out, ["curves"], json.dumps(CFG_A))
+    assert sorted(p.name for p in again) == ["curves.json", "curves.md", "curves.png"]
     assert len(list((out / "stale").iterdir())) == 2 and again[0].parent != dest
 
 

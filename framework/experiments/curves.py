@@ -441,7 +441,7 @@ def reproduce_curves(plugin, config: ExperimentConfig, args, out: Path, command:
     (``--jobs``, ``--address``, ``--threads``), print the table and the files written."""
     from .executor import make_executor
 
-    figures = retire_curve_figures(out, moved[0].parent if moved else None)
+    figures = retire_curve_figures(out, moved[0].parent) if moved else []  # kept with their curves.json
     if figures:
         print(f"flatres: moved {len(figures)} earlier figure(s) into {figures[0].parent}", file=sys.stderr)
     with make_executor(args.executor, jobs=args.jobs, address=args.address, threads=args.threads) as ex:
