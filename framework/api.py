@@ -140,9 +140,11 @@ class Experiment:
                 if true is None:
                     raise UsageError(f"{self.name} has no true residual (the plugin gives none)")
                 return true
-            from .checkpoints import load_checkpoint
+            from .checkpoints import check_compatible, load_checkpoint
 
-            return load_checkpoint(residual)[0]
+            res, meta = load_checkpoint(residual)
+            check_compatible(meta, self.plugin, self.config, f"checkpoint {residual}", self.model)
+            return res
         return residual
 
     def flatness_controller(self, residual=None, **options):

@@ -46,3 +46,41 @@ def estimate_references(system, cfg) -> float:
             b += 8.0 * Kc * (cfg.closed_loop.nmpc.horizon + 1) * (system.n + system.m) * 2
         worst = max(worst, b)
     return worst
+
+
+def estimate_network(structure, m: int, hidden, periodic=None, copies: int = 3) -> float:
+    """Bytes of a learned residual ``Δ̂_Θ`` (Section 5) of ``structure`` (Definition 1), ``m`` inputs and the MLP
+    layer widths ``hidden``: for each block ``i`` the weights and biases of ``φ(z_i) → hidden → m`` and the
+    normalisation ``μ_in, σ_in, μ_out, σ_out``, as ``copies`` float64 copies (building, the float64 cast and the
+    state being loaded).  ``periodic`` (``{block: {input: period}}``) adds a (cos, sin) feature per periodic input.
+    A non-positive width gives 0 (the network's own check refuses it)."""
+    widths = [int(h) for h in hidden]
+    if any(h < 1 for h in widths) or int(m) < 1:
+        return 0.0
+    periodic = periodic or {}
+    n = 0
+    for i, deps in structure.blocks.items():
+        n_feat = len(deps) * int(m) + len(periodic.get(i, {}) or {})
+        dims = [n_feat, *widths, int(m)]
+        n += sum(a * b + b for a, b in zip(dims[:-1], dims[1:])) + 2 * n_feat + 2 * int(m)
+    return 8.0 * copies * n
+
+
+def estimate_seeds(system, cfg, seeds: int, *, open_loop: bool = True, closed_loop: bool = False,
+                   paths: bool = True, settings: int = 1) -> float:
+    """Bytes that a run over ``seeds`` seeds (and ``settings`` settings of a sweep) holds in the command's own process:
+    per seed and setting the job's arguments (the configuration as JSON text), its bookkeeping and, with ``paths``,
+    the results it sends back (the flat-output path of every reference as Python floats, for the open loop's learned
+    model and the closed loop's controllers, and the closed loop's update times)."""
+    per = float(len(cfg.model_dump_json())) + 4096.0
+    parts = int(open_loop) + int(closed_loop)
+    per *= max(parts, 1)
+    if paths:
+        row = 32.0 * system.m + 64.0  # a list of m Python floats
+        for rc in cfg.references:
+            T = rc.duration if rc.duration is not None else rc.period
+            if open_loop:
+                per += (T / cfg.open_loop.dt + 1) * row
+            if closed_loop and cfg.closed_loop is not None:
+                per += 5 * (T / cfg.closed_loop.dt + 1) * (row + 32.0)
+    return per * float(seeds) * float(settings)

@@ -8,6 +8,7 @@ torch module and its CasADi twin.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import pickle
@@ -18,9 +19,9 @@ import torch
 
 from . import __version__
 from .errors import CheckpointError
-from .files import atomic_file
+from .files import write_atomic
 from .residual import NeuralResidual, ResidualStructure
-from .train import TrainReport, residual_skeleton
+from .train import TrainReport
 
 CHECKPOINT_FORMAT = 2
 
@@ -120,7 +121,10 @@ def save_checkpoint(path: str | Path, residual: NeuralResidual, *, system: str, 
     Format 2 (``CHECKPOINT_FORMAT``) is plain data, read back with ``torch.load(weights_only=True)``:
     ``{"format": 2, "meta": JSON string, "state_dict": {name: tensor}}``.  The JSON holds the system
     name, the residual structure, m, hidden sizes, activation, periodic inputs, the state layout (names
-    and shapes of the state entries), ``config``, ``report`` and the flatres version.
+    and shapes of the state entries), ``config``, ``report`` (with the seed) and the flatres version.
+    ``path`` must be new or a regular file; a full disk raises :class:`~flatres.errors.FlatresError`
+    ``cannot write PATH: no space left on device …`` (:func:`flatres.files.write_atomic`), with ``path``
+    left as it was.
     """
     path = Path(path)
     dom = getattr(residual, "domain", None)
@@ -134,8 +138,9 @@ def save_checkpoint(path: str | Path, residual: NeuralResidual, *, system: str, 
         raise ValueError(f"checkpoint {path}: config and report must be plain JSON data ({e})") from None
     state = {k: v.detach().cpu().clone().contiguous() for k, v in residual.state_dict().items()}
     payload = {"format": CHECKPOINT_FORMAT, "meta": meta_json, "state_dict": state}
-    with atomic_file(path) as fh:
-        torch.save(payload, fh)
+    buf = io.BytesIO()  # serialised in memory: a full disk then fails in write_atomic, which names the path
+    torch.save(payload, buf)
+    write_atomic(path, buf.getbuffer())
     return path
 
 
@@ -200,15 +205,49 @@ def _periodic_from_json(path: Path, p) -> dict[int, dict[int, float]] | None:
     return out
 
 
-def load_checkpoint(path: str | Path) -> tuple[NeuralResidual, dict]:
+def _layout_bytes(layout: dict) -> float:
+    """Bytes of the float64 tensors a declared state layout (``{name: shape}``) describes."""
+    total = 0.0
+    for shape in layout.values():
+        if not isinstance(shape, list) or not all(isinstance(d, int) and not isinstance(d, bool) for d in shape):
+            continue  # the layout comparison names a malformed entry
+        total += 8.0 * math.prod(max(d, 0) for d in shape)
+    return total
+
+
+def _check_size(path: Path, meta: dict, structure: ResidualStructure, periodic, memory_budget_gb: float | None):
+    """Refuse, before the network is built, an architecture or a declared layout above the memory budget."""
+    from .budget import MEMORY_BUDGET_GB, estimate_network, gib
+
+    budget = memory_budget_gb or MEMORY_BUDGET_GB
+    need = max(estimate_network(structure, meta["m"], meta["hidden"], periodic), 3 * _layout_bytes(meta["layout"]))
+    if need > budget * 2**30:
+        raise _ckpt_error(path, f"its architecture (m = {meta['m']}, hidden {meta['hidden']}) needs about {gib(need)} "
+                                f"of memory to build, above the budget of {budget:g} GiB",
+                          "it is not a checkpoint flatres wrote, or raise --memory-budget")
+
+
+def _check_normalisation(path: Path, state: dict) -> None:
+    """Refuse a normalisation standard deviation ``σ_in`` or ``σ_out`` (Section 5) that is not positive: ``Δ̂_i``
+    divides by ``σ_in``, and the trainer never writes one below 1e-8."""
+    for k, v in state.items():
+        if k.rsplit(".", 1)[-1] in ("in_std", "out_std") and v.numel() and not bool((v > 0).all()):
+            bad = v.flatten()[(v.flatten() > 0).logical_not()]
+            raise _ckpt_error(path, f"its normalisation entry {k!r} holds {float(bad[0]):g}, expected a standard "
+                                    "deviation > 0", "it was not written by flatres train or was altered")
+
+
+def load_checkpoint(path: str | Path, memory_budget_gb: float | None = None) -> tuple[NeuralResidual, dict]:
     """Reload a format-2 checkpoint into a :class:`NeuralResidual` ``Δ̂_Θ`` (torch module and CasADi twin).
 
     Loading never runs code (``torch.load(weights_only=True)``, JSON metadata).  Returns the residual
     and the metadata (``system``, ``config``, ``report``, ``structure``, ``m``, ``hidden``, ``activation``,
     ``periodic``, ``layout``, ``flatres_version``).  Every failure (missing, empty, truncated or foreign
-    file, a pickle that would need code, format 1, missing keys, weights that do not fit the declared
-    architecture, non-finite weights) raises :class:`~flatres.errors.CheckpointError` naming the path
-    and the reason; ``.reason`` holds the reason alone.
+    file, a pickle that would need code, format 1, missing keys, an architecture whose network would need
+    more than ``memory_budget_gb`` GiB (default :data:`flatres.budget.MEMORY_BUDGET_GB`; checked before it
+    is built), weights that do not fit the declared architecture, non-finite weights, a normalisation
+    standard deviation ``σ_in``/``σ_out`` that is not positive) raises :class:`~flatres.errors.CheckpointError`
+    naming the path and the reason; ``.reason`` holds the reason alone.
     """
     path = Path(path)
     if not path.exists():
@@ -237,6 +276,7 @@ def load_checkpoint(path: str | Path) -> tuple[NeuralResidual, dict]:
         msg = e.errors()[0]["msg"] if hasattr(e, "errors") else str(e)
         raise _ckpt_error(path, f"its residual structure {meta['structure']!r} is invalid ({msg})") from None
     periodic = _periodic_from_json(path, meta["periodic"])
+    _check_size(path, meta, structure, periodic, memory_budget_gb)
     kwargs = {} if periodic is None else {"periodic": periodic}
     try:
         res = NeuralResidual(structure, meta["m"], meta["hidden"], meta["activation"], **kwargs)
@@ -265,6 +305,7 @@ def load_checkpoint(path: str | Path) -> tuple[NeuralResidual, dict]:
     nonfinite = [k for k, v in state.items() if not bool(torch.isfinite(v).all())]
     if nonfinite:
         raise _ckpt_error(path, f"its state_dict entries {nonfinite[:3]} hold NaN or infinite values")
+    _check_normalisation(path, state)
     res.module.double()
     try:
         res.load_state_dict({k: v.double() for k, v in state.items()})
@@ -280,3 +321,52 @@ def load_checkpoint(path: str | Path) -> tuple[NeuralResidual, dict]:
         except ValueError as e:
             raise _ckpt_error(path, f"its training domain is malformed ({_first_sentence(e)})") from None
     return res, meta
+
+
+# --------------------------------------------------------------------------- what a checkpoint may be used for
+def compatibility_difference(meta: dict, plugin, config, system=None) -> str | None:
+    """Why a checkpoint (its metadata ``meta``) is not a model ``Δ̂_Θ`` of ``plugin`` with the configuration
+    ``config``, as a phrase; ``None`` when it is.
+
+    Compared in order: the system, that the checkpoint records its configuration, the configuration's name, the
+    nominal parameters (``params``: the flat map of Theorem 3 composes ``Δ̂_Θ`` with this ``f̄``), the residual
+    structure of Definition 1 and ``m``.  The network's own sizes (hidden widths, activation) are the checkpoint's
+    and are not compared.  ``system`` is ``plugin.build(config)`` when the caller has it.
+    """
+    if meta.get("system") != plugin.name:
+        return f"is a model of system {meta.get('system')!r}, not {plugin.name!r}"
+    cfg = meta.get("config")
+    if not isinstance(cfg, dict) or not isinstance(cfg.get("name"), str) or not isinstance(cfg.get("params"), dict):
+        return ("records no configuration (its name and params), so it cannot be checked against configuration "
+                f"{config.name}; save it with config=CONFIG.model_dump(mode='json')")
+    if cfg["name"] != config.name:
+        return (f"was trained with configuration {cfg['name']!r}, not {config.name!r} (choose --config "
+                f"{cfg['name']}, or train a model of {config.name})")
+    trained, now = cfg["params"], dict(config.params)
+    if trained != now:
+        diff = sorted(k for k in set(trained) | set(now) if trained.get(k) != now.get(k))
+        return ("was trained on the nominal model with " + ", ".join(f"{k}={trained.get(k)!r}" for k in diff)
+                + f"; configuration {config.name} has " + ", ".join(f"{k}={now.get(k)!r}" for k in diff)
+                + " (choose its --config, or --set params.KEY=VALUE)")
+    expected = plugin.residual_structure(config)
+    try:
+        found = ResidualStructure.model_validate(meta.get("structure"))
+    except ValueError:
+        return f"has an invalid residual structure {meta.get('structure')!r}"
+    if found != expected:
+        return (f"has the residual structure {_blocks_text(found)}; configuration {config.name} has "
+                f"{_blocks_text(expected)}")
+    m = (system if system is not None else plugin.build(config)).m
+    if meta.get("m") != m:
+        return f"has m = {meta.get('m')} inputs; {plugin.name} has m = {m}"
+    return None
+
+
+def check_compatible(meta: dict, plugin, config, what: str = "--checkpoint", system=None) -> None:
+    """Refuse (:class:`~flatres.errors.CheckpointError`, exit code 2) a checkpoint that is not a model of ``plugin``
+    with ``config`` (:func:`compatibility_difference`): ``WHAT is a model of system 'unicycle', not 'quad2d'``,
+    ``WHAT was trained with configuration 'paper-text', not 'paper' …``.  ``what`` names the checkpoint in the
+    message (``--checkpoint PATH``).  Every command and API call that takes a checkpoint calls it."""
+    why = compatibility_difference(meta, plugin, config, system)
+    if why is not None:
+        raise CheckpointError(f"{what} {why}")

@@ -42,13 +42,13 @@ def _state_arg(text: str, what: str) -> dict[str, float]:
 
 def cmd_plan(args) -> int:
     """``flatres plan``: a flat-space plan (``flatres.planning``) for the nominal, true or a learned model."""
+    from ..checkpoints import check_compatible, load_checkpoint
     from ..experiments.planning import execute
     from ..experiments.report import plan_figure
     from ..files import RunLock
     from ..flatmap import compose
     from ..planning import PlanRequest, Waypoint, plan
     from ..plugins import real_plant, true_residual_or_none
-    from ..checkpoints import load_checkpoint
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
     system = plugin.build(cfg)
@@ -78,9 +78,7 @@ def cmd_plan(args) -> int:
         raise UsageError(f"plan request: {e}") from None
     if args.checkpoint:
         residual, meta = load_checkpoint(args.checkpoint)
-        if meta.get("system") != system.name:
-            raise UsageError(f"--checkpoint {args.checkpoint} is a model of {meta.get('system')!r}, "
-                             f"not {system.name!r}")
+        check_compatible(meta, plugin, cfg, f"--checkpoint {args.checkpoint}", system)
         label = "learned"
     elif args.model == "true":
         residual = true_residual_or_none(plugin, cfg)

@@ -4,8 +4,8 @@ For each seed ``s``: sample the plant data with seed ``s`` (Appendix protocol), 
 ``Δ̂_Θ`` with seed ``s`` (Section 5), compose ``(Φ̂, Ψ̂)`` (Theorem 3) and evaluate it
 open loop on every reference; the nominal and true-residual maps are evaluated
 once (they do not depend on the seed).  Results go to ``open_loop.json``,
-``open_loop.md`` and ``open_loop.png`` in the output folder, each written
-atomically.
+``open_loop.md`` and ``open_loop.png`` in the output folder, written all or none
+(:func:`flatres.files.all_or_none`).
 """
 
 from __future__ import annotations
@@ -19,16 +19,17 @@ import numpy as np
 
 from ..acceptance import Acceptance, accept_model
 from ..admission import admit_experiment
+from ..checkpoints import architecture_difference, load_checkpoint, save_checkpoint
 from ..config import ExperimentConfig, named_protocol, protocol_differences
 from ..domain import aggregate, along_reference
 from ..errors import CheckpointError
-from ..files import write_atomic
+from ..files import all_or_none, write_atomic
 from ..flatmap import compose
 from ..integration import data_substeps
 from ..plugins import get_system, real_plant, true_residual_or_none
+from ..residual import NeuralResidual
 from ..sampling import sample_data
 from ..train import residual_skeleton, train_residual
-from ..checkpoints import architecture_difference, load_checkpoint, save_checkpoint
 from .executor import Executor, LocalExecutor, job_threads
 from .open_loop import evaluate_open_loop, mean_to, open_loop_protocol, path_errors
 from .results import OpenLoopResults, OpenLoopRow
@@ -96,22 +97,59 @@ def _first_difference(a, b, where: str = "") -> str | None:
     return None
 
 
-def _reuse_difference(res, meta: dict, system_name: str, cfg_dump: dict, expected) -> str | None:
-    """Why the checkpoint ``(res, meta)`` may not stand for the model this configuration trains, or ``None``."""
+def _reuse_difference(res, meta: dict, system_name: str, cfg_dump: dict, expected, seed: int,
+                      by_training_key: bool = False) -> str | None:
+    """Why the checkpoint ``(res, meta)`` may not stand for the model this configuration trains with ``seed``, or
+    ``None``: its system, its seed (of the training and of the sampled data), its configuration's name (not in a
+    folder named by training key, whose models are shared by configurations with the same training settings),
+    its training settings (system, params, residual, data, train) and its architecture must all match."""
     if meta.get("system") != system_name:
         return f"system {meta.get('system')!r} in the checkpoint, {system_name!r} in the configuration"
+    report = meta.get("report") if isinstance(meta.get("report"), dict) else {}
+    found = report.get("seed")
+    if not isinstance(found, int) or isinstance(found, bool):
+        return f"it records no seed; seed {seed} is wanted"
+    if found != seed:
+        return f"seed {found} in the checkpoint, {seed} wanted (a copy of another seed's model)"
     d = architecture_difference(res, expected)
     if d is not None:
         return d
     if not isinstance(meta.get("config"), dict):
         return "it records no configuration"
+    if not by_training_key and meta["config"].get("name") != cfg_dump.get("name"):
+        return (f"configuration {json.dumps(meta['config'].get('name'))} in the checkpoint, "
+                f"{json.dumps(cfg_dump.get('name'))} wanted")
     d = _first_difference(_training_key(meta["config"]), _training_key(cfg_dump))
     if d is not None:
         return f"training setting {d}"
-    wall = (meta.get("report") or {}).get("wall_time_s")
+    wall = report.get("wall_time_s")
     if not isinstance(wall, (int, float)) or not math.isfinite(wall):
         return "it records no training time"
     return None
+
+
+def reusable_model(system_name: str, config: ExperimentConfig, seed: int, models_dir: Path | None
+                   ) -> tuple[NeuralResidual | None, dict | None, str | None]:
+    """The checkpoint of ``config`` and ``seed`` in ``models_dir`` (:func:`model_path`) when it may be reused:
+    ``(residual, metadata, None)``; ``(None, None, WHY)`` when there is one that may not (``WHY`` the line
+    :func:`trained_model` prints), ``(None, None, None)`` when there is none."""
+    if models_dir is None:
+        return None, None, None
+    ckpt = model_path(models_dir, config, seed)
+    if not (ckpt.exists() or ckpt.is_symlink()):
+        return None, None, None
+    try:
+        res, meta = load_checkpoint(ckpt)
+    except CheckpointError as e:
+        return None, None, f"checkpoint {ckpt} unreadable ({getattr(e, 'reason', str(e))}); retraining"
+    plugin = get_system(system_name)
+    system = plugin.build(config)
+    expected = residual_skeleton(system, plugin.residual_structure(config), config.train)
+    by_key = (Path(models_dir) / HASHED_MODELS_MARKER).is_file()
+    diff = _reuse_difference(res, meta, system_name, config.model_dump(mode="json"), expected, seed, by_key)
+    if diff is not None:
+        return None, None, f"checkpoint {ckpt} differs from the configuration ({diff}); retraining"
+    return res, meta, None
 
 
 def trained_model(system_name: str, config: ExperimentConfig, seed: int, models_dir: Path | None,
@@ -120,35 +158,27 @@ def trained_model(system_name: str, config: ExperimentConfig, seed: int, models_
     ``NAME-seedS.pt``, or in a content-addressed folder (:func:`init_hashed_models`, the sweeps' cache)
     ``HASH-seedS.pt`` with ``HASH`` = :func:`training_key_hash` of the configuration (:func:`model_path`).
 
-    A checkpoint is reused only when its system, training settings (system, params, residual, data,
-    train) and architecture (residual structure of Definition 1, hidden sizes, activation, periodic
-    inputs, normalisation layout) all match the configuration.  Otherwise, or when it cannot be read,
-    one line goes to stderr (``checkpoint PATH unreadable (WHY); retraining`` or ``checkpoint PATH differs
-    from the configuration (WHAT); retraining``) and the model is retrained and the checkpoint
-    overwritten.  Returns ``(residual, training wall time in s, reused?)``.
+    A checkpoint is reused only when its system, seed (recorded in its training report), configuration name
+    (except in a content-addressed folder), training settings (system, params, residual, data, train) and
+    architecture (residual structure of Definition 1, hidden sizes, activation, periodic inputs, normalisation
+    layout) all match (:func:`reusable_model`).  Otherwise, or when it cannot be read, one line goes to stderr
+    (``checkpoint PATH unreadable (WHY); retraining`` or ``checkpoint PATH differs from the configuration (WHAT);
+    retraining``) and the model is retrained and the checkpoint overwritten.  Returns ``(residual, training wall
+    time in s, reused?)``.
     """
+    res, meta, why = reusable_model(system_name, config, seed, models_dir)
+    if res is not None:
+        return res, float(meta["report"]["wall_time_s"]), True
+    if why is not None:
+        print(why, file=sys.stderr)
     plugin = get_system(system_name)
-    cfg_dump = config.model_dump(mode="json")
     system = plugin.build(config)
-    structure = plugin.residual_structure(config)
-    ckpt = model_path(models_dir, config, seed) if models_dir is not None else None
-    if ckpt is not None and (ckpt.exists() or ckpt.is_symlink()):
-        try:
-            res, meta = load_checkpoint(ckpt)
-        except CheckpointError as e:
-            why = getattr(e, "reason", str(e))
-            print(f"checkpoint {ckpt} unreadable ({why}); retraining", file=sys.stderr)
-        else:
-            diff = _reuse_difference(res, meta, system_name, cfg_dump, residual_skeleton(system, structure,
-                                                                                           config.train))
-            if diff is None:
-                return res, float(meta["report"]["wall_time_s"]), True
-            print(f"checkpoint {ckpt} differs from the configuration ({diff}); retraining", file=sys.stderr)
     data = sample_data(plugin, config, seed)
-    res, report = train_residual(system, data, structure, config.train, seed,
+    res, report = train_residual(system, data, plugin.residual_structure(config), config.train, seed,
                                  progress=progress, desc=f"seed {seed}")
-    if ckpt is not None:
-        save_checkpoint(ckpt, res, system=system_name, config=cfg_dump, report=report)
+    if models_dir is not None:
+        save_checkpoint(model_path(models_dir, config, seed), res, system=system_name,
+                        config=config.model_dump(mode="json"), report=report)
     return res, report.wall_time_s, False
 
 
@@ -275,7 +305,8 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
     from .report import open_loop_figure, open_loop_markdown
 
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "open_loop.json", json.dumps(out_res.model_dump(mode="json"), indent=2))
-    write_atomic(out / "open_loop.md", open_loop_markdown(out_res))
-    open_loop_figure(out_res, paths, out / "open_loop.png")
+    with all_or_none(out, ["open_loop"]):  # a full disk or an interrupt leaves the earlier files, not a mix
+        write_atomic(out / "open_loop.json", json.dumps(out_res.model_dump(mode="json"), indent=2))
+        write_atomic(out / "open_loop.md", open_loop_markdown(out_res))
+        open_loop_figure(out_res, paths, out / "open_loop.png")
     return out_res

@@ -44,11 +44,11 @@ from pydantic import BaseModel
 from .. import __version__
 from ..config import ExperimentConfig, _parse_value
 from ..errors import UsageError
-from ..files import write_atomic
+from ..files import all_or_none, write_atomic
 from ..plugins import get_system
 from .closed_loop import CONTROLLERS, TimingStats
 from .executor import Executor, LocalExecutor, job_threads
-from .reproduce import init_hashed_models, model_path, training_key_hash
+from .reproduce import init_hashed_models, reusable_model, training_key_hash
 from .results import Measure
 
 PARTS = ("open-loop", "closed-loop", "all")
@@ -335,8 +335,8 @@ class SettingsRun:
 
 def _model_sizes(path: Path) -> tuple[int | None, int | None]:
     """The transitions a cached model was fitted on and validated on (its checkpoint's training report)."""
-    from ..errors import CheckpointError
     from ..checkpoints import load_checkpoint
+    from ..errors import CheckpointError
 
     try:
         report = load_checkpoint(path)[1].get("report") or {}
@@ -406,8 +406,10 @@ def evaluate_settings(system_name: str, settings: Sequence[Mapping[str, Any]], c
             if kind != "fixed":
                 cfg = configs[cfg_json.index(args[1])]
                 need.setdefault((training_key_hash(cfg), args[2]), (args[1], args[2], cfg))
+        # a checkpoint is trained again unless it may stand for the model (its seed, training settings and
+        # architecture match: reusable_model); the evaluations then load it instead of training it each
         train = [(system_name, cj, s, str(models_dir), threads) for cj, s, cfg in need.values()
-                 if not model_path(models_dir, cfg, s).exists()]
+                 if reusable_model(system_name, cfg, s, models_dir)[0] is None]
         trained: dict[tuple[str, int], tuple[float, bool]] = {}
         if train:
             for key, s, wall, reused in executor.map(_train_job, train, f"{system_name} {label}: train", "model",
@@ -491,28 +493,22 @@ def run_sweep(system_name: str, base: ExperimentConfig, grid: Mapping[str, Seque
         tasks_cached=run.tasks_cached, wall_time_s=time.perf_counter() - t_start, command=command,
         failures=run.failures)
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "sweep.json", json.dumps(res.model_dump(mode="json"), indent=2))
-    write_atomic(out / "sweep.md", sweep_markdown(res))
-    sweep_figures(res, out)
+    with all_or_none(out, ["sweep"]):  # sweep.json, sweep.md and every sweep_KEY.png, or none of them
+        write_atomic(out / "sweep.json", json.dumps(res.model_dump(mode="json"), indent=2))
+        write_atomic(out / "sweep.md", sweep_markdown(res))
+        sweep_figures(res, out)
     return res
 
 
-def retire_sweep(out: Path, config_json: str) -> list[Path]:
-    """:func:`flatres.files.retire_stale` for a sweep: the family ``sweep`` (``sweep.json``, ``sweep.md``) and the
-    figures ``sweep_KEY.png`` of an earlier sweep go into ``OUT/stale/<time>/``, with the other families whose
-    configuration differs; the model and task caches stay.  Returns the moved files."""
-    import os
+def retire_sweep(out: Path, config_json: str, run: dict | None = None, say=None) -> list[Path]:
+    """:func:`flatres.files.retire_stale` for a sweep: the family ``sweep`` (``sweep.json``, ``sweep.md`` and the
+    figures ``sweep_KEY.png``) of an earlier sweep goes into ``OUT/stale/<time>/`` when it was made with other
+    settings (the base configuration ``config_json``, and ``run``: the grid, the part, the seeds); the other
+    families, and the model and task caches, stay.  ``say`` is told what was moved and why.  Returns the moved
+    files."""
+    from ..files import retire_stale
 
-    from ..files import _stale_folder, retire_stale
-
-    moved = retire_stale(out, ["sweep"], config_json)
-    figures = sorted(p for p in Path(out).glob("sweep_*.png") if p.is_file())
-    if figures:
-        dest = moved[0].parent if moved else _stale_folder(Path(out))
-        for p in figures:
-            os.rename(p, dest / p.name)
-            moved.append(dest / p.name)
-    return moved
+    return retire_stale(out, ["sweep"], config_json, run, say=say)
 
 
 def admit_settings(plugin, settings, configs, allow_infeasible: bool = False) -> None:
