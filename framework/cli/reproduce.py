@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..budget import estimate_data, estimate_references, require_budget
+from ..budget import estimate_data, estimate_references, estimate_seeds, require_budget
 from ..errors import EXIT_OK, AdmissionError, NonFiniteError, UsageError
 from .common import PART_FILES, _add_overrides, _check_steps, _count, _prepare_out, _system_and_config, command_line
 
@@ -43,9 +43,9 @@ def cmd_reproduce(args) -> int:
     data and noise curves of the open loop."""
     from ..admission import admit_experiment
     from ..experiments.curves import CURVES_SEEDS, check_curves
-    from ..experiments.executor import check_executor_options, default_jobs
+    from ..experiments.executor import check_executor_options, default_jobs, stop_on_sigterm
     from ..experiments.reproduce import run_open_loop
-    from ..files import RunLock, retire_stale
+    from ..files import RunLock, all_or_none, retire_stale
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
     if args.seeds is None:
@@ -62,6 +62,10 @@ def cmd_reproduce(args) -> int:
                          "use --part open-loop")
     _check_steps(cfg, args.part)
     system = plugin.build(cfg)
+    nmpc_n = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
+    require_budget(f"--seeds {args.seeds}", estimate_seeds(
+        system, cfg, args.seeds, open_loop=args.part in ("open-loop", "all", "curves", "planning"),
+        closed_loop=args.part in ("closed-loop", "all", "baselines")), args, "use fewer --seeds")
     require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
                     "steps)", estimate_data(system, cfg) * min(jobs, args.seeds), args,
                     "use fewer --n-trajectories or --jobs")
@@ -72,20 +76,23 @@ def cmd_reproduce(args) -> int:
     admit_experiment(plugin, cfg, allow_infeasible=args.allow_infeasible,
                      warn=lambda msg: print(f"flatres: {msg}", file=sys.stderr))
     bad, failures = [], []
-    with RunLock(out, command):
-        moved = retire_stale(out, PART_FILES[args.part], cfg.model_dump_json())
-        if moved:
-            print(f"flatres: moved {len(moved)} earlier result file(s) into {moved[0].parent} "
-                  "(another run's, or about to be rewritten)", file=sys.stderr)
+    with stop_on_sigterm("flatres"), RunLock(out, command):
+        run = {"seeds": list(range(args.seeds))}
+        if args.part in ("closed-loop", "all", "baselines"):
+            run["nmpc_seeds"] = list(range(nmpc_n))
+        moved = retire_stale(out, PART_FILES[args.part], cfg.model_dump_json(), run,
+                             say=lambda line: print(f"flatres: {line}", file=sys.stderr))
         from ..experiments.executor import make_executor
 
-        ex_ctx = make_executor(args.executor, jobs=jobs, address=args.address, threads=args.threads) \
+        # a Ray cluster (--address) has its own CPUs; a local Ray takes --jobs, by default this machine's
+        ex_jobs = args.jobs if args.executor == "ray" else jobs
+        ex_ctx = make_executor(args.executor, jobs=ex_jobs, address=args.address, threads=args.threads) \
             if args.part != "curves" else contextlib.nullcontext(None)
         t_run = time.perf_counter()
         with ex_ctx as ex:
             if args.part in ("open-loop", "all"):
                 res = run_open_loop(plugin.name, cfg, args.seeds, out, jobs=jobs, command=command, admitted=True,
-                                    threads=args.threads, executor=ex)
+                                    threads=args.threads, executor=ex)  # its three files: all or none
                 print((out / "open_loop.md").read_text())
                 print(f"wrote {out / 'open_loop.json'}, {out / 'open_loop.md'}, {out / 'open_loop.png'}")
                 bad += [f"open loop {r.reference}/{r.model}" for r in res.rows if not np.isfinite(r.error_mean)]
@@ -94,8 +101,9 @@ def cmd_reproduce(args) -> int:
                 from ..experiments.closed_loop import run_closed_loop
 
                 nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
-                res = run_closed_loop(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=jobs, command=command,
-                                      admitted=True, threads=args.threads, executor=ex)
+                with all_or_none(out, ["closed_loop"]):
+                    res = run_closed_loop(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=jobs,
+                                          command=command, admitted=True, threads=args.threads, executor=ex)
                 print((out / "closed_loop.md").read_text())
                 print(f"wrote {out / 'closed_loop.json'}, {out / 'closed_loop.md'}, {out / 'closed_loop.png'}")
                 bad += [f"closed loop {r.reference}/{r.controller}"
@@ -105,15 +113,17 @@ def cmd_reproduce(args) -> int:
                 from ..experiments.baselines import run_baselines
 
                 nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
-                run_baselines(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=jobs, command=command,
-                              threads=args.threads, executor=ex)
+                with all_or_none(out, ["baselines"]):
+                    run_baselines(plugin.name, cfg, args.seeds, nmpc_seeds, out, jobs=jobs, command=command,
+                                  threads=args.threads, executor=ex)
                 print((out / "baselines.md").read_text())
                 print(f"wrote {out / 'baselines.json'}, {out / 'baselines.md'}, {out / 'baselines.png'}")
             if args.part == "planning":
                 from ..experiments.planning import run_planning
 
-                res = run_planning(plugin.name, cfg, args.seeds, out, jobs=jobs, command=command,
-                                   threads=args.threads, executor=ex)
+                with all_or_none(out, ["planning"]):
+                    res = run_planning(plugin.name, cfg, args.seeds, out, jobs=jobs, command=command,
+                                       threads=args.threads, executor=ex)
                 print((out / "planning.md").read_text())
                 print(f"wrote {out / 'planning.json'}, {out / 'planning.md'}, {out / 'planning.png'}")
             if ex is not None and ex.phases:

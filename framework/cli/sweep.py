@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 
-from ..budget import estimate_data, estimate_references, require_budget
+from ..budget import estimate_data, estimate_references, estimate_seeds, require_budget
 from ..errors import EXIT_OK, AdmissionError, NonFiniteError, UsageError
 from .common import _add_overrides, _check_steps, _count, _prepare_out, _system_and_config, command_line
 
@@ -19,7 +19,7 @@ _SHORTHAND_KEYS = {"n_trajectories": "data.n_trajectories", "epochs": "train.epo
 def cmd_sweep(args) -> int:
     """``flatres sweep``: the open-loop (Table 1) and closed-loop (Table 2) experiments over the product of a grid
     of configuration overrides × seeds, on local processes or a Ray cluster; one table and a figure per key."""
-    from ..experiments.executor import check_executor_options, default_jobs, make_executor
+    from ..experiments.executor import check_executor_options, default_jobs, make_executor, stop_on_sigterm
     from ..experiments.sweep import (
         admit_settings,
         grid_settings,
@@ -46,6 +46,11 @@ def cmd_sweep(args) -> int:
     if args.nmpc_seeds is not None and args.nmpc_seeds > args.seeds:
         raise UsageError(f"--nmpc-seeds must be between 0 and --seeds = {args.seeds}, got {args.nmpc_seeds}")
     settings = grid_settings(grid)
+    system = plugin.build(base)
+    require_budget(f"--seeds {args.seeds} × {len(settings)} grid setting(s)", estimate_seeds(
+        system, base, args.seeds, open_loop=args.part in ("open-loop", "all"),
+        closed_loop=args.part in ("closed-loop", "all"), paths=False, settings=len(settings)), args,
+        "use fewer --seeds or grid values")
     configs = setting_configs(plugin, base, settings)
     for st, c in zip(settings, configs):
         if args.part in ("closed-loop", "all") and c.closed_loop is None:
@@ -67,11 +72,11 @@ def cmd_sweep(args) -> int:
     out = _prepare_out(args.out)
     command = command_line()
     admit_settings(plugin, settings, configs, args.allow_infeasible)
-    with RunLock(out, command):
-        moved = retire_sweep(out, base.model_dump_json())
-        if moved:
-            print(f"flatres: moved {len(moved)} earlier result file(s) into {moved[0].parent} "
-                  "(another run's, or about to be rewritten)", file=sys.stderr)
+    nmpc_n = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
+    run = {"grid": grid, "part": args.part, "seeds": list(range(args.seeds)),
+           "nmpc_seeds": list(range(nmpc_n)) if args.part in ("closed-loop", "all") else []}
+    with stop_on_sigterm("flatres"), RunLock(out, command):
+        retire_sweep(out, base.model_dump_json(), run, say=lambda line: print(f"flatres: {line}", file=sys.stderr))
         with make_executor(args.executor, jobs=args.jobs, address=args.address, threads=args.threads) as ex:
             res = run_sweep(plugin.name, base, grid, args.seeds, out, part=args.part, nmpc_seeds=args.nmpc_seeds,
                             executor=ex, threads=args.threads, command=command, admitted=True)

@@ -50,11 +50,12 @@ def cmd_train(args) -> int:
     import torch
 
     from ..admission import admit_model
+    from ..checkpoints import save_checkpoint
     from ..data import Dataset
     from ..experiments.executor import job_threads
+    from ..files import check_output_file
     from ..sampling import sample_data
     from ..train import min_samples, train_residual
-    from ..checkpoints import save_checkpoint
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
     if args.smoothing is not None:
@@ -65,6 +66,7 @@ def cmd_train(args) -> int:
     out = Path(args.out) if args.out else Path("results") / f"{system.name}-{cfg.name}-seed{args.seed}.pt"
     if out.is_dir():
         raise UsageError(f"--out {out} is a folder; give the checkpoint's file name")
+    check_output_file(out)  # a device or a FIFO would be replaced by the checkpoint
     if args.data and args.n_trajectories is not None:
         raise UsageError("--n-trajectories sets the size of the simulated data; with --data nothing is simulated")
     if not args.gap_factor > 1:

@@ -20,9 +20,13 @@ Threads: every job sets its own torch thread count (``torch.set_num_threads``). 
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import sys
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from ..errors import UsageError
@@ -34,14 +38,19 @@ DEFAULT_THREADS = 1
 EXECUTORS = ("local", "ray")
 
 __all__ = ["DEFAULT_THREADS", "EXECUTORS", "Executor", "LocalExecutor", "RayExecutor", "make_executor",
-           "job_threads", "default_jobs", "check_executor_options", "projected_makespan", "timing_record"]
+           "job_threads", "default_jobs", "check_executor_options", "projected_makespan", "timing_record",
+           "stop_on_sigterm", "probe_ray_address", "EXIT_TERMINATED"]
+
+#: the exit code of a run ended by SIGTERM (128 + 15, as a shell reports it)
+EXIT_TERMINATED = 128 + signal.SIGTERM
 
 
 def check_executor_options(executor: str, address: str | None = None, jobs: int | None = None) -> None:
     """Refuse an inconsistent choice of where the per-seed jobs of Section 6's experiments run, before any work:
     ``executor`` not one of :data:`EXECUTORS`, ``ray`` without Ray installed, an ``address`` without ``ray``, or an
-    ``address`` together with ``jobs`` (a cluster's CPUs are its own).  Raises :class:`UsageError` naming the
-    option."""
+    ``address`` together with ``jobs`` (a cluster's CPUs are its own), or an ``address`` at which nothing accepts a
+    connection within :data:`RAY_CONNECT_TIMEOUT_S` (:func:`probe_ray_address`).  Raises :class:`UsageError`
+    naming the option."""
     import importlib.util
 
     if executor not in EXECUTORS:
@@ -54,6 +63,36 @@ def check_executor_options(executor: str, address: str | None = None, jobs: int 
     if address is not None and jobs is not None:
         raise UsageError("--address connects to an existing Ray cluster, whose CPUs are its own; give --jobs only "
                          "for local processes or a local Ray")
+    if address is not None:
+        probe_ray_address(address)
+
+
+#: seconds :func:`probe_ray_address` waits for a Ray cluster's address to accept a connection
+RAY_CONNECT_TIMEOUT_S = 5.0
+
+
+def probe_ray_address(address: str, timeout: float = RAY_CONNECT_TIMEOUT_S) -> None:
+    """Refuse (:class:`UsageError`), within ``timeout`` seconds, a Ray cluster address (``HOST:PORT`` of its head,
+    ``ray://HOST:PORT`` of its client server) at which nothing accepts a connection, before ``ray.init`` (which
+    waits on such an address for minutes).  ``auto`` and ``local`` are left to Ray."""
+    import socket
+
+    if address in ("auto", "local"):
+        return
+    text = address[len("ray://"):] if address.startswith("ray://") else address
+    host, sep, port = text.rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise UsageError(f"--address {address}: expected HOST:PORT (a Ray head, as `ray start --head` prints it), "
+                         "ray://HOST:PORT or auto")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except TimeoutError:
+        raise UsageError(f"--address {address}: {host}:{port} did not answer within {timeout:g} s; is a Ray head "
+                         "running there and reachable from here?") from None
+    except OSError as e:
+        raise UsageError(f"--address {address}: nothing is listening at {host}:{port} ({e.strerror or e}); start "
+                         "the cluster there (`ray start --head`) or give the address it printed") from None
 
 
 def job_threads(threads: int | None = None) -> int:
@@ -71,12 +110,65 @@ def default_jobs() -> int:
 
 
 def _quiet_worker() -> None:
-    """Worker processes do not repeat the parent's plugin-loading warnings."""
+    """Worker processes do not repeat the parent's plugin-loading warnings, and hold the run's lock while they
+    live (:func:`flatres.files.join_run_lock`: the folder is not taken over while they may still write)."""
     import warnings
 
+    from ..files import join_run_lock
     from ..plugins import FlatresPluginWarning
 
     warnings.simplefilter("ignore", FlatresPluginWarning)
+    join_run_lock()
+
+
+def _worker_terminated(signum, frame) -> None:  # pragma: no cover - runs in a worker process
+    """SIGTERM in a local worker: remove the temporary files of its unfinished writes and exit at once (143)."""
+    from ..files import remove_pending_temps
+
+    remove_pending_temps()
+    os._exit(EXIT_TERMINATED)
+
+
+def _local_worker() -> None:
+    """A local worker process: :func:`_quiet_worker`; Ctrl-C is the parent's to handle (it ends the workers), and
+    SIGTERM ends the worker at once without leaving a temporary file behind."""
+    _quiet_worker()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _worker_terminated)
+
+
+@contextlib.contextmanager
+def stop_on_sigterm(what: str = "flatres") -> Iterator[None]:
+    """While the block runs (in the main thread), SIGTERM raises ``SystemExit(143)`` here, with one line on stderr,
+    so that every ``with`` around the work unwinds: the executor ends its workers at once (an executor left by
+    an exception terminates them, :meth:`LocalExecutor.terminate`) and the run's lock is released.  A second
+    SIGTERM during that ends the process at once."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        print(f"{what}: terminated (SIGTERM); ending the worker processes", file=sys.stderr, flush=True)
+        raise SystemExit(EXIT_TERMINATED)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    _SIGTERM_HANDLERS.append(handler)
+    try:
+        yield
+    finally:
+        _SIGTERM_HANDLERS.remove(handler)
+        signal.signal(signal.SIGTERM, previous)
+
+
+#: the handlers of the active :func:`stop_on_sigterm` blocks (a local Ray's ``ray.init`` replaces the handler)
+_SIGTERM_HANDLERS: list = []
+
+
+def _restore_sigterm() -> None:
+    """Put the active :func:`stop_on_sigterm` handler back (``ray.init`` installs its own in the main thread)."""
+    if _SIGTERM_HANDLERS and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _SIGTERM_HANDLERS[-1])
 
 
 def _timed(job: Callable[[Any], Any], a: Any) -> tuple[Any, float]:
@@ -145,11 +237,18 @@ class Executor:
     def close(self) -> None:
         """Release the workers (processes, or this process's connection to Ray)."""
 
+    def terminate(self) -> None:
+        """End the work at once: queued tasks are cancelled and running ones stopped (by default :meth:`close`)."""
+        self.close()
+
     def __enter__(self) -> Executor:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:  # an error, Ctrl-C or SIGTERM: nothing queued may start, nothing running may go on
+            self.terminate()
 
 
 class LocalExecutor(Executor):
@@ -177,7 +276,7 @@ class LocalExecutor(Executor):
             from concurrent.futures import ProcessPoolExecutor
 
             self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
-                                             initializer=_quiet_worker)
+                                             initializer=_local_worker)
         return self._pool
 
     def map(self, job, args, desc="", unit="task", progress=None) -> list:
@@ -217,6 +316,52 @@ class LocalExecutor(Executor):
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+
+    def terminate(self) -> None:
+        """Cancel the queued tasks and end the worker processes at once (SIGTERM, then SIGKILL after 5 s): what an
+        exception, Ctrl-C or SIGTERM in the parent does, so that no queued seed starts and no worker goes on
+        training and writing after the command has stopped."""
+        pool, self._pool = self._pool, None
+        if pool is None:
+            return
+        procs = list((getattr(pool, "_processes", None) or {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for p in procs:
+            with contextlib.suppress(Exception):
+                p.terminate()
+        deadline = time.monotonic() + 5.0
+        for p in procs:
+            with contextlib.suppress(Exception):
+                p.join(max(0.0, deadline - time.monotonic()))
+                if p.is_alive():
+                    p.kill()
+                    p.join(1.0)
+
+
+#: seconds ``ray.init`` may take to connect to an existing cluster (``--address``) before the command gives up
+RAY_INIT_TIMEOUT_S = 60.0
+
+
+def _init_within(ray, kwargs: dict, timeout: float) -> None:
+    """``ray.init(**kwargs)`` for an existing cluster, given up after ``timeout`` seconds: Ray retries a head that
+    accepts the connection but does not answer as Ray for ever (a :class:`UsageError` naming the address)."""
+    box: dict[str, BaseException] = {}
+
+    def run():
+        try:
+            ray.init(**kwargs)
+        except BaseException as e:  # noqa: BLE001 - handed to the caller's thread
+            box["error"] = e
+
+    t = threading.Thread(target=run, name="flatres-ray-init", daemon=True)
+    t.start()
+    t.join(timeout)
+    if t.is_alive():
+        raise UsageError(f"--address {kwargs['address']}: something accepts connections there, but no Ray cluster "
+                         f"answered within {timeout:g} s; give the address of a Ray head (`ray start --head` prints "
+                         "it)")
+    if "error" in box:
+        raise box["error"]
 
 
 def _ray_task(job, a, quiet: bool = True):
@@ -259,6 +404,8 @@ class RayExecutor(Executor):
         self.cpus_per_task = max(1, int(cpus_per_task))
         self._owned = False
         if not ray.is_initialized():
+            if address is not None:
+                probe_ray_address(address)
             kwargs: dict[str, Any] = {"include_dashboard": False, "logging_level": "WARNING",
                                       "configure_logging": True}
             if address is not None:
@@ -266,11 +413,23 @@ class RayExecutor(Executor):
             else:
                 kwargs["num_cpus"] = num_cpus or os.cpu_count() or 1
             try:
-                ray.init(**kwargs)
+                if address is None:
+                    ray.init(**kwargs)
+                else:
+                    _init_within(ray, kwargs, RAY_INIT_TIMEOUT_S)
+            except UsageError:
+                raise
             except Exception as e:  # noqa: BLE001 - Ray raises many kinds; each becomes one line
                 where = f"the Ray cluster at {address}" if address else "a local Ray"
+                text = str(e).splitlines()[0] if str(e) else ""
+                hint = ""
+                if address is not None and "token" in text.lower():
+                    hint = ("; a cluster started with token authentication needs its token here (RAY_AUTH_TOKEN), "
+                            "or start it with RAY_AUTH_MODE=disabled")
                 raise UsageError(f"--executor ray: could not start or reach {where} "
-                                 f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
+                                 f"({type(e).__name__}: {text}){hint}") from None
+            finally:
+                _restore_sigterm()
             self._owned = True
         cpus = int(ray.cluster_resources().get("CPU", 0))
         if cpus < self.cpus_per_task:
@@ -310,6 +469,11 @@ class RayExecutor(Executor):
                     bar.update(1)
             self._record(desc, times, time.perf_counter() - t0)
             return results
+        except BaseException:  # Ctrl-C, SIGTERM, a failed task: nothing queued may start, nothing running go on
+            for p in pending:
+                with contextlib.suppress(Exception):
+                    ray.cancel(p, force=True)
+            raise
         finally:
             bar.close()
 
