@@ -319,8 +319,9 @@ def test_export_command_writes_a_folder_that_make_builds(tmp_path, capsys):
     cfg = plugin.config(None)
     ckpt = _checkpoint(tmp_path, "unicycle", random_residual(plugin.build(cfg), seed=3), cfg)
     out = tmp_path / "c"
+    # the random residual is full lower-triangular: the configuration declares that structure too
     assert main(["export", "unicycle", "--checkpoint", str(ckpt), "--set", "closed_loop.on_nonfinite=hold",
-                 "--out", str(out)]) == 0
+                 "--set", 'residual={"1": [1], "2": [1, 2]}', "--out", str(out)]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["compile"] == "cc -O2 -fno-math-errno -o harness main.c flatres_unicycle.c -lm"
     assert sorted(p.name for p in out.iterdir()) == ["Makefile", "README.txt", "export.json", "flatres_unicycle.c",

@@ -11,10 +11,10 @@ from .common import _prepare_out, _system_and_config
 def cmd_export(args) -> int:
     """``flatres export``: the flatness controller of Section 6 (eq. ``flat-controller-gain``) with a trained
     ``Δ̂_Θ`` (Theorem 3) as one standalone C file and header, a harness ``main.c``, a Makefile and README.txt."""
-    from ..control.export import c_prefix, checkpoint_provenance, export_controller
+    from ..checkpoints import check_compatible, load_checkpoint
+    from ..control.export import c_prefix, check_export_folder, checkpoint_provenance, export_controller
     from ..control.flat import FlatnessController
     from ..experiments.closed_loop import flat_design
-    from ..checkpoints import load_checkpoint
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
     try:
@@ -25,25 +25,18 @@ def cmd_export(args) -> int:
     if cl is None:
         raise UsageError(f"configuration {cfg.name} of {plugin.name} has no closed_loop settings (gains, "
                          "observer, limits); the flatness controller cannot be built from it")
-    res, meta = load_checkpoint(args.checkpoint)
-    if meta.get("system") != plugin.name:
-        raise UsageError(f"--checkpoint {args.checkpoint} is a model of system {meta.get('system')!r}, "
-                         f"not {plugin.name!r}")
-    trained = (meta.get("config") or {}).get("params")
-    if trained is not None and trained != cfg.params:
-        diff = sorted(k for k in set(trained) | set(cfg.params) if trained.get(k) != cfg.params.get(k))
-        raise UsageError(f"--checkpoint {args.checkpoint} was trained on the nominal model with "
-                         + ", ".join(f"{k}={trained.get(k)!r}" for k in diff) + f"; configuration {cfg.name} has "
-                         + ", ".join(f"{k}={cfg.params.get(k)!r}" for k in diff)
-                         + " (choose its --config, or --set params.KEY=VALUE)")
-    out = _prepare_out(args.out)
+    res, meta = load_checkpoint(args.checkpoint, getattr(args, "memory_budget", None))
     system = plugin.build(cfg)
+    check_compatible(meta, plugin, cfg, f"--checkpoint {args.checkpoint}", system)
+    out = _prepare_out(args.out)
+    check_export_folder(out, args.force)  # before anything is built: the user's main.c or Makefile stay
     ctrl = FlatnessController(system, res, flat_design(system, cl), cl.flat_state, "function",
                               on_nonfinite=cl.on_nonfinite)
     exported = export_controller(ctrl, out, prefix=prefix,
                                  provenance={"configuration": cfg.name,
                                              **checkpoint_provenance(args.checkpoint, meta),
-                                             "flat state": cl.flat_state, "on_nonfinite": cl.on_nonfinite})
+                                             "flat state": cl.flat_state, "on_nonfinite": cl.on_nonfinite},
+                                 force=args.force)
     print(json.dumps({"out": str(out), "files": [p.name for p in exported.files],
                       "compile": " ".join(exported.compile_command()), "prefix": exported.prefix,
                       "n_meas": exported.n_meas, "n_ref": exported.n_ref, "n_u": exported.n_u,
@@ -63,5 +56,10 @@ def add_parser(sub, common) -> None:
                         "(repeatable; VALUE is JSON or a string; default: none)")
     p.add_argument("--prefix", default=None,
                    help="name of the files and of every C symbol (default: flatres_SYSTEM)")
-    p.add_argument("--out", required=True, help="output folder (created)")
+    p.add_argument("--out", required=True,
+                   help="output folder (created); a folder holding files that flatres did not write is refused, "
+                        "and an earlier export's files (listed in its export.json) are replaced")
+    p.add_argument("--force", action="store_true",
+                   help="export into a folder that holds other files too (files named as the export's are "
+                        "overwritten)")
     p.set_defaults(fn=cmd_export)

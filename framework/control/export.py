@@ -323,23 +323,82 @@ def checkpoint_provenance(path: str | Path, meta: dict) -> dict[str, str]:
             "checkpoint system": str(meta.get("system")), "checkpoint configuration": str(cfg.get("name"))}
 
 
+#: files in an export folder that the export makes without listing them: the harness ``make`` builds, and the
+#: temporary file :meth:`ExportedController.build` writes it through
+_BUILT = re.compile(r"harness|\.harness\.\d+\.tmp")
+
+
+def _earlier_export(out_dir: Path) -> dict[str, str | None] | None:
+    """The files an earlier export into ``out_dir`` wrote, from its manifest ``export.json``: ``{name: SHA-256 or
+    None}`` (``None`` for a manifest without hashes), or ``None`` when there is no manifest of an export."""
+    try:
+        meta = json.loads((out_dir / "export.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+    if not isinstance(meta, dict) or meta.get("format") != EXPORT_FORMAT or not isinstance(meta.get("files"), list):
+        return None
+    hashes = meta.get("sha256") if isinstance(meta.get("sha256"), dict) else {}
+    return {str(f): hashes.get(f) for f in meta["files"] if isinstance(f, str) and "/" not in f and f != ".."}
+
+
+def foreign_files(out_dir: str | Path) -> list[str]:
+    """What in ``out_dir`` flatres did not write: every entry except the files the manifest ``export.json`` of an
+    earlier export lists with the content it recorded, the manifest itself and the harness built from them.  A
+    listed file changed since is foreign too (``main.c (changed since the export)``)."""
+    out_dir = Path(out_dir)
+    if not out_dir.is_dir():
+        return []
+    earlier = _earlier_export(out_dir)
+    out = []
+    for p in sorted(out_dir.iterdir()):
+        name = p.name
+        if earlier is not None:
+            if name == "export.json" or (_BUILT.fullmatch(name) and p.is_file()):
+                continue
+            if name in earlier and p.is_file() and not p.is_symlink():
+                if earlier[name] is None or _sha256(p) == earlier[name]:
+                    continue
+                out.append(f"{name} (changed since the export)")
+                continue
+        out.append(name + ("/" if p.is_dir() else ""))
+    return out
+
+
+def check_export_folder(out_dir: str | Path, force: bool = False) -> None:
+    """Refuse (:class:`~flatres.errors.UsageError`) to export into a folder that holds files flatres did not write
+    (:func:`foreign_files`): an export writes ``PREFIX.c``, ``PREFIX.h``, ``main.c``, ``Makefile``, ``README.txt``
+    and ``export.json`` over files of those names and removes ``harness``.  ``force`` writes anyway."""
+    if force:
+        return
+    foreign = foreign_files(out_dir)
+    if foreign:
+        shown = ", ".join(foreign[:6]) + (f" and {len(foreign) - 6} more" if len(foreign) > 6 else "")
+        raise UsageError(f"--out {out_dir} holds files that flatres did not write ({shown}); an export would overwrite "
+                         "or delete files there: choose a new or empty folder, or give --force to write beside them")
+
+
 def export_controller(controller, out_dir: str | Path, prefix: str | None = None,
-                      provenance: dict[str, str] | None = None) -> ExportedController:
+                      provenance: dict[str, str] | None = None, force: bool = False) -> ExportedController:
     """Write ``controller`` (a :class:`~flatres.control.flat.FlatnessController`, Section 6) as standalone C.
 
     ``prefix`` names the files and every C symbol (default ``flatres_SYSTEM``); ``provenance`` (text
     pairs, e.g. :func:`checkpoint_provenance` and the configuration) goes into the header's comment,
     the README and ``export.json``.  The controller's policy ``on_nonfinite`` is the C default.  Every
-    file is written atomically, ``export.json`` last; a harness built from an earlier export in
-    ``out_dir`` is removed.  Raises :class:`~flatres.errors.UsageError` for a
-    prefix that is not a C identifier and :class:`~flatres.errors.FlatresError` if CasADi cannot
-    generate C for the controller (a model behind a numeric callback).
+    file is written atomically, ``export.json`` last: the manifest, listing every file the export wrote with
+    its SHA-256.  A folder holding files flatres did not write is refused before anything is generated
+    (:func:`check_export_folder`), unless ``force``; the files of an earlier export that this one does not
+    write again (another prefix's ``.c`` and ``.h``) and a harness built from its sources are removed.
+    Raises :class:`~flatres.errors.UsageError` for a prefix that is not a C identifier or such a folder, and
+    :class:`~flatres.errors.FlatresError` if CasADi cannot generate C for the controller (a model behind a
+    numeric callback).
     """
     from .. import __version__
 
     s = controller.system
     prefix = c_prefix(prefix, s.name)
     out_dir = Path(out_dir)
+    check_export_folder(out_dir, force)
+    earlier = _earlier_export(out_dir) or {}
     pu = prefix.upper()
     step = _renamed(controller.step_function, f"{prefix}_casadi_update")
     init = _renamed(init_function(controller), f"{prefix}_casadi_init")
@@ -393,10 +452,16 @@ def export_controller(controller, out_dir: str | Path, prefix: str | None = None
                                         ("prefix", "system", "source", "on_nonfinite", "dt", "n_meas", "n_ref",
                                          "n_u", "n_state")},
             "names": {"meas": s.plant_state_names, "ref": jet, "u": s.plant_input_names, "state": state_names},
-            "compile": compile_line, "files": sorted(texts), "provenance": provenance,
-            "flatres_version": __version__, "casadi_version": ca.__version__}
+            "compile": compile_line, "files": sorted(texts),
+            "sha256": {name: hashlib.sha256(text.encode("utf-8")).hexdigest() for name, text in sorted(texts.items())},
+            "provenance": provenance, "flatres_version": __version__, "casadi_version": ca.__version__}
+    out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "harness").unlink(missing_ok=True)  # built from an earlier export's sources
     for name, text in texts.items():
         exported.files.append(write_atomic(out_dir / name, text))
     exported.files.append(write_atomic(out_dir / "export.json", json.dumps(meta, indent=2) + "\n"))
+    for name, digest in earlier.items():  # the earlier export's files that this one did not write again
+        old = out_dir / name
+        if name not in texts and old.is_file() and not old.is_symlink() and (digest is None or _sha256(old) == digest):
+            old.unlink()
     return exported
