@@ -122,8 +122,8 @@ def test_a_finished_sweep_reruns_from_its_caches(local_sweep, capsys):
     assert {p.name: p.stat().st_mtime_ns for p in (local_sweep / "models").glob("*.pt")} == stamps
     assert "train:" not in capsys.readouterr().err
     assert _rows(local_sweep) == before
-    # the earlier results were moved aside, not deleted
-    assert any((local_sweep / "stale").rglob("sweep_train.epochs.png"))
+    # the earlier results were made with the same settings: rewritten in place, nothing moved into stale/
+    assert not (local_sweep / "stale").exists()
 
 
 def test_settings_with_the_same_training_key_share_their_models(tmp_path):
