@@ -324,30 +324,33 @@ def load_checkpoint(path: str | Path, memory_budget_gb: float | None = None) -> 
 
 
 # --------------------------------------------------------------------------- what a checkpoint may be used for
-def compatibility_difference(meta: dict, plugin, config, system=None) -> str | None:
+def compatibility_difference(meta: dict, plugin, config, system=None, check_name: bool = True,
+                             hints: bool = True) -> str | None:
     """Why a checkpoint (its metadata ``meta``) is not a model ``Δ̂_Θ`` of ``plugin`` with the configuration
     ``config``, as a phrase; ``None`` when it is.
 
     Compared in order: the system, that the checkpoint records its configuration, the configuration's name, the
     nominal parameters (``params``: the flat map of Theorem 3 composes ``Δ̂_Θ`` with this ``f̄``), the residual
     structure of Definition 1 and ``m``.  The network's own sizes (hidden widths, activation) are the checkpoint's
-    and are not compared.  ``system`` is ``plugin.build(config)`` when the caller has it.
+    and are not compared.  ``system`` is ``plugin.build(config)`` when the caller has it.  ``check_name=False``
+    leaves the name out (a folder of models named by their training settings shares them between
+    configurations); ``hints=False`` leaves out what to do about it.
     """
     if meta.get("system") != plugin.name:
         return f"is a model of system {meta.get('system')!r}, not {plugin.name!r}"
     cfg = meta.get("config")
     if not isinstance(cfg, dict) or not isinstance(cfg.get("name"), str) or not isinstance(cfg.get("params"), dict):
         return ("records no configuration (its name and params), so it cannot be checked against configuration "
-                f"{config.name}; save it with config=CONFIG.model_dump(mode='json')")
-    if cfg["name"] != config.name:
-        return (f"was trained with configuration {cfg['name']!r}, not {config.name!r} (choose --config "
-                f"{cfg['name']}, or train a model of {config.name})")
+                f"{config.name}" + ("; save it with config=CONFIG.model_dump(mode='json')" if hints else ""))
+    if check_name and cfg["name"] != config.name:
+        return (f"was trained with configuration {cfg['name']!r}, not {config.name!r}"
+                + (f" (choose --config {cfg['name']}, or train a model of {config.name})" if hints else ""))
     trained, now = cfg["params"], dict(config.params)
     if trained != now:
         diff = sorted(k for k in set(trained) | set(now) if trained.get(k) != now.get(k))
         return ("was trained on the nominal model with " + ", ".join(f"{k}={trained.get(k)!r}" for k in diff)
                 + f"; configuration {config.name} has " + ", ".join(f"{k}={now.get(k)!r}" for k in diff)
-                + " (choose its --config, or --set params.KEY=VALUE)")
+                + (" (choose its --config, or --set params.KEY=VALUE)" if hints else ""))
     expected = plugin.residual_structure(config)
     try:
         found = ResidualStructure.model_validate(meta.get("structure"))

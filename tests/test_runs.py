@@ -230,7 +230,8 @@ def test_reuse_checks_the_configuration_name_except_by_training_key(tmp_path, ti
         get_system("quad2d").build(tiny), get_system("quad2d").residual_structure(tiny), tiny.train),
         system="quad2d", config={**tiny.model_dump(mode="json"), "name": "mine"}, report=_report(0))
     res, _, why = reusable_model("quad2d", tiny, 0, tmp_path)
-    assert res is None and 'configuration "mine" in the checkpoint, "paper" wanted' in why
+    assert res is None and why.endswith("differs from the configuration (it was trained with configuration 'mine', "
+                                        "not 'paper'); retraining")
     no_seed = tmp_path / "other"
     save_checkpoint(no_seed / "paper-seed0.pt", residual_skeleton(
         get_system("quad2d").build(tiny), get_system("quad2d").residual_structure(tiny), tiny.train),

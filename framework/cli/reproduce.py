@@ -24,7 +24,7 @@ def _write_timing(out: Path, part: str, ex, wall_s: float, command: str) -> None
     rec = timing_record(ex, wall_s, command)
     path = out / "timing.json"
     try:
-        previous = json.loads(path.read_text()) if path.exists() else {}
+        previous = json.loads(path.read_text()) if path.is_file() else {}
         if not isinstance(previous, dict):
             previous = {}
     except (OSError, ValueError):

@@ -147,8 +147,11 @@ def stop_on_sigterm(what: str = "flatres") -> Iterator[None]:
         yield
         return
 
+    got = []
+
     def handler(signum, frame):
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        got.append(signum)
         print(f"{what}: terminated (SIGTERM); ending the worker processes", file=sys.stderr, flush=True)
         raise SystemExit(EXIT_TERMINATED)
 
@@ -156,6 +159,10 @@ def stop_on_sigterm(what: str = "flatres") -> Iterator[None]:
     _SIGTERM_HANDLERS.append(handler)
     try:
         yield
+    except BaseException:
+        if got:  # Ray's wait turns the interrupt into SystemExit(1): the exit code stays SIGTERM's
+            raise SystemExit(EXIT_TERMINATED) from None
+        raise
     finally:
         _SIGTERM_HANDLERS.remove(handler)
         signal.signal(signal.SIGTERM, previous)
@@ -345,6 +352,8 @@ RAY_INIT_TIMEOUT_S = 60.0
 def _init_within(ray, kwargs: dict, timeout: float) -> None:
     """``ray.init(**kwargs)`` for an existing cluster, given up after ``timeout`` seconds: Ray retries a head that
     accepts the connection but does not answer as Ray for ever (a :class:`UsageError` naming the address)."""
+    import logging
+
     box: dict[str, BaseException] = {}
 
     def run():
@@ -353,9 +362,16 @@ def _init_within(ray, kwargs: dict, timeout: float) -> None:
         except BaseException as e:  # noqa: BLE001 - handed to the caller's thread
             box["error"] = e
 
+    class _Note(logging.Filter):  # Ray's note that it leaves SIGTERM alone here: stop_on_sigterm handles it
+        def filter(self, record):
+            return "SIGTERM handler is not set" not in record.getMessage()
+
+    note, log = _Note(), logging.getLogger("ray._private.worker")
+    log.addFilter(note)
     t = threading.Thread(target=run, name="flatres-ray-init", daemon=True)
     t.start()
     t.join(timeout)
+    log.removeFilter(note)
     if t.is_alive():
         raise UsageError(f"--address {kwargs['address']}: something accepts connections there, but no Ray cluster "
                          f"answered within {timeout:g} s; give the address of a Ray head (`ray start --head` prints "

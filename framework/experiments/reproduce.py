@@ -19,7 +19,7 @@ import numpy as np
 
 from ..acceptance import Acceptance, accept_model
 from ..admission import admit_experiment
-from ..checkpoints import architecture_difference, load_checkpoint, save_checkpoint
+from ..checkpoints import architecture_difference, compatibility_difference, load_checkpoint, save_checkpoint
 from ..config import ExperimentConfig, named_protocol, protocol_differences
 from ..domain import aggregate, along_reference
 from ..errors import CheckpointError
@@ -97,14 +97,16 @@ def _first_difference(a, b, where: str = "") -> str | None:
     return None
 
 
-def _reuse_difference(res, meta: dict, system_name: str, cfg_dump: dict, expected, seed: int,
+def _reuse_difference(res, meta: dict, plugin, config: ExperimentConfig, system, expected, seed: int,
                       by_training_key: bool = False) -> str | None:
     """Why the checkpoint ``(res, meta)`` may not stand for the model this configuration trains with ``seed``, or
-    ``None``: its system, its seed (of the training and of the sampled data), its configuration's name (not in a
-    folder named by training key, whose models are shared by configurations with the same training settings),
-    its training settings (system, params, residual, data, train) and its architecture must all match."""
-    if meta.get("system") != system_name:
-        return f"system {meta.get('system')!r} in the checkpoint, {system_name!r} in the configuration"
+    ``None``: its system, its seed (of the training and of the sampled data), its architecture, what
+    :func:`flatres.checkpoints.compatibility_difference` compares (the configuration's name, except in a folder
+    named by training key, whose models are shared by configurations with the same training settings; params;
+    residual structure) and its training settings (system, params, residual, data, train) must all match."""
+    cfg_dump = config.model_dump(mode="json")
+    if meta.get("system") != plugin.name:
+        return f"system {meta.get('system')!r} in the checkpoint, {plugin.name!r} in the configuration"
     report = meta.get("report") if isinstance(meta.get("report"), dict) else {}
     found = report.get("seed")
     if not isinstance(found, int) or isinstance(found, bool):
@@ -114,11 +116,9 @@ def _reuse_difference(res, meta: dict, system_name: str, cfg_dump: dict, expecte
     d = architecture_difference(res, expected)
     if d is not None:
         return d
-    if not isinstance(meta.get("config"), dict):
-        return "it records no configuration"
-    if not by_training_key and meta["config"].get("name") != cfg_dump.get("name"):
-        return (f"configuration {json.dumps(meta['config'].get('name'))} in the checkpoint, "
-                f"{json.dumps(cfg_dump.get('name'))} wanted")
+    d = compatibility_difference(meta, plugin, config, system, check_name=not by_training_key, hints=False)
+    if d is not None:
+        return f"it {d}"
     d = _first_difference(_training_key(meta["config"]), _training_key(cfg_dump))
     if d is not None:
         return f"training setting {d}"
@@ -146,7 +146,7 @@ def reusable_model(system_name: str, config: ExperimentConfig, seed: int, models
     system = plugin.build(config)
     expected = residual_skeleton(system, plugin.residual_structure(config), config.train)
     by_key = (Path(models_dir) / HASHED_MODELS_MARKER).is_file()
-    diff = _reuse_difference(res, meta, system_name, config.model_dump(mode="json"), expected, seed, by_key)
+    diff = _reuse_difference(res, meta, plugin, config, system, expected, seed, by_key)
     if diff is not None:
         return None, None, f"checkpoint {ckpt} differs from the configuration ({diff}); retraining"
     return res, meta, None
