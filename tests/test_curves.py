@@ -115,9 +115,7 @@ def test_a_finished_run_reruns_from_its_caches(curves):
     again = _load(curves)
     assert again.tasks_run == 0 and not any(m.trained_now for m in again.models)
     assert again.data == before.data and again.noise == before.noise and again.nominal == before.nominal
-    stale = [p for p in (curves / "stale").iterdir()]  # the earlier results were moved aside, into one folder
-    assert len(stale) == 1
-    assert {p.name for p in stale[0].iterdir()} == {"curves.json", "curves.md", "curves_data.png", "curves_noise.png"}
+    assert not (curves / "stale").exists()  # the earlier results had the same settings: rewritten in place
 
 
 @pytest.mark.parametrize("extra, fragment", [

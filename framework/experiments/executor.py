@@ -331,6 +331,7 @@ class LocalExecutor(Executor):
         pool, self._pool = self._pool, None
         if pool is None:
             return
+        # the pool's worker processes (Python 3.14 has ProcessPoolExecutor.terminate_workers; before, _processes)
         procs = list((getattr(pool, "_processes", None) or {}).values())
         pool.shutdown(wait=False, cancel_futures=True)
         for p in procs:
