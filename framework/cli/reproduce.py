@@ -62,15 +62,16 @@ def cmd_reproduce(args) -> int:
                          "use --part open-loop")
     _check_steps(cfg, args.part)
     system = plugin.build(cfg)
-    nmpc_n = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
-    require_budget(f"--seeds {args.seeds}", estimate_seeds(
-        system, cfg, args.seeds, open_loop=args.part in ("open-loop", "all", "curves", "planning"),
-        closed_loop=args.part in ("closed-loop", "all", "baselines")), args, "use fewer --seeds")
     require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
                     "steps)", estimate_data(system, cfg) * min(jobs, args.seeds), args,
                     "use fewer --n-trajectories or --jobs")
     require_budget("the reference evaluations", estimate_references(system, cfg) * min(jobs, args.seeds), args,
                     "use a shorter --duration")
+    nmpc_n = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
+    require_budget(f"--seeds {args.seeds}", estimate_seeds(
+        system, cfg, args.seeds, open_loop=args.part in ("open-loop", "all", "curves", "planning"),
+        closed_loop=args.part in ("closed-loop", "all", "baselines")), args,
+        "use fewer --seeds (or a shorter --duration)")
     out = _prepare_out(args.out)
     command = command_line()
     admit_experiment(plugin, cfg, allow_infeasible=args.allow_infeasible,
