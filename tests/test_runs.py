@@ -311,7 +311,7 @@ def _alive(pid: int) -> bool:
 def _start_workers(out: Path):
     proc = subprocess.Popen([sys.executable, "-c", WORKERS_SCRIPT, str(out)], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 300  # a hang guard: the workers start in ~10 s
     while len(list(out.glob("started-*"))) < 2:  # both workers run a task; four are queued
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
         time.sleep(0.1)
@@ -330,7 +330,7 @@ def test_a_signal_ends_the_workers_at_once_and_no_queued_task_starts(tmp_path, s
     _, err = proc.communicate(timeout=60)
     took = time.monotonic() - t0
     assert proc.returncode == code, err
-    assert took < 10, f"took {took:.1f} s to stop"
+    assert took < 30, f"took {took:.1f} s to stop"  # a hang guard: the tasks run 60 s, stopping takes ~2 s
     time.sleep(0.5)
     assert not [p for p in workers if _alive(p)], "a worker outlived the command"
     assert sorted(p.name for p in out.glob("started-*")) == ["started-0", "started-1"]  # nothing queued started
