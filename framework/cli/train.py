@@ -53,6 +53,7 @@ def cmd_train(args) -> int:
     from ..checkpoints import save_checkpoint
     from ..data import Dataset, check_distinct
     from ..experiments.executor import job_threads
+    from ..files import check_output_file
     from ..sampling import sample_data
     from ..train import min_samples, require_transitions, train_residual
 
@@ -65,6 +66,7 @@ def cmd_train(args) -> int:
     out = Path(args.out) if args.out else Path("results") / f"{system.name}-{cfg.name}-seed{args.seed}.pt"
     if out.is_dir():
         raise UsageError(f"--out {out} is a folder; give the checkpoint's file name")
+    check_output_file(out)  # a device or a FIFO would be replaced by the checkpoint
     if args.data and args.n_trajectories is not None:
         raise UsageError("--n-trajectories sets the size of the simulated data; with --data nothing is simulated")
     if not args.gap_factor > 1:
