@@ -1,23 +1,32 @@
 """The Python workflow of flatres, named after the paper's objects; the command line is a thin layer over it.
 
-::
-
-    import flatres
-    quad = flatres.system("quad2d", config="paper", overrides={"train.epochs": 5})
-    data = quad.simulate(seed=0)                  # plant data (Section 5), or quad.load_data("run.csv")
-    residual, report = quad.fit(data, seed=0)     # Δ̂_Θ, lower-triangular (Definition 1)
-    flat_map = quad.compose(residual)             # (Φ̂, Ψ̂) of f̄ + Δ̂ (Theorem 3)
-    [ol] = quad.open_loop(residual, reference="circle")            # Section 6.1
-    run = quad.closed_loop(residual, reference="circle")           # Section 6.2, flatness controller
-    results = quad.reproduce("open-loop", seeds=2, out="results/q")  # open_loop.json/.md/.png
+```python
+import flatres
+quad = flatres.system("quad2d", config="paper", overrides={"train.epochs": 5})
+data = quad.simulate(seed=0)                  # plant data (Section 5), or quad.load_data("run.csv")
+residual, report = quad.fit(data, seed=0)     # Δ̂_Θ, lower-triangular (Definition 1)
+flat_map = quad.compose(residual)             # (Φ̂, Ψ̂) of f̄ + Δ̂ (Theorem 3)
+[ol] = quad.open_loop(residual, reference="circle")            # Section 6.1
+run = quad.closed_loop(residual, reference="circle")           # Section 6.2, flatness controller
+results = quad.reproduce("open-loop", seeds=2, out="results/q")  # open_loop.json/.md/.png
+```
 
 Every result is the pydantic model (or dataclass) that the command line writes.
+
+**Threads.** Training runs with one torch thread per job, as the command line does
+(:data:`flatres.experiments.executor.DEFAULT_THREADS`; on a shared two-core machine many threads made a
+training about 20 times slower): :meth:`Experiment.fit` and :meth:`Experiment.reproduce` take ``threads=``
+(default 1) and restore the caller's ``torch.get_num_threads()`` afterwards.
+
+Every argument is checked before any work: a wrong type or a value of another system or configuration is
+refused with a one-line :class:`~flatres.errors.UsageError` that names the argument and what was expected.
 """
 
 from __future__ import annotations
 
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -30,15 +39,83 @@ from .plugins import SystemPlugin, get_system
 from .resolve import _apply, apply_overrides, load_config_file, resolve_config, validate_params
 
 __all__ = ["Experiment", "system", "experiment", "systems", "resolve_config", "load_config_file", "validate_params",
-           "apply_overrides"]
+           "apply_overrides", "torch_threads"]
+
+
+def _short(value: Any, width: int = 60) -> str:
+    """``repr(value)`` cut to ``width`` characters, for a one-line message."""
+    text = repr(value).replace("\n", " ")
+    return text if len(text) <= width else text[: width - 1] + "…"
+
+
+def _check_overrides(overrides: Any, where: str) -> None:
+    """Refuse ``overrides`` that are not a mapping of dotted keys (a ``"KEY=VALUE"`` string, a list, …)."""
+    if overrides is None or isinstance(overrides, Mapping):
+        bad = [k for k in (overrides or {}) if not isinstance(k, str)]
+        if bad:
+            raise UsageError(f"{where}: overrides keys must be dotted strings such as 'train.epochs', got "
+                             f"{_short(bad[0])}")
+        return
+    hint = ""
+    if isinstance(overrides, str) and "=" in overrides:
+        key, _, value = overrides.partition("=")
+        hint = f" (for {overrides!r}: overrides={{{key.strip()!r}: {value.strip()}}})"
+    raise UsageError(f"{where}: overrides must be a mapping of dotted keys to values, e.g. "
+                     f"{{'train.epochs': 5}}, got {type(overrides).__name__} {_short(overrides)}{hint}")
+
+
+@contextmanager
+def torch_threads(threads: int | None = None) -> Iterator[int]:
+    """Run a block with ``threads`` torch threads (default :data:`~flatres.experiments.executor.DEFAULT_THREADS`,
+    one per job, the command line's default for training the residual of Section 5), restoring the caller's
+    ``torch.get_num_threads()`` afterwards.
+
+    Parameters
+    ----------
+    threads
+        Torch threads inside the block, a whole number >= 1, or ``None`` for the default (1).
+
+    Yields
+    ------
+    int
+        The number of threads in effect inside the block.
+
+    Raises
+    ------
+    UsageError
+        ``threads`` is not a whole number >= 1 or ``None``.
+    """
+    import torch
+
+    from .experiments.executor import DEFAULT_THREADS
+
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, (int, np.integer))
+                                or threads < 1):
+        raise UsageError(f"threads must be a whole number >= 1 or None (the default, {DEFAULT_THREADS}), "
+                         f"got {_short(threads)}")
+    n = DEFAULT_THREADS if threads is None else int(threads)
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield n
+    finally:
+        torch.set_num_threads(before)
 
 
 class Experiment:
     """A system with one resolved configuration: the plugin, the nominal model ``f̄`` in pure-feedback form
     (Assumption 1) and everything the paper does with it.
 
-    Build it with :func:`system`.  ``model`` is the :class:`~flatres.system.PureFeedbackSystem`,
-    ``config`` the :class:`~flatres.config.ExperimentConfig`.
+    Build it with :func:`system`.
+
+    Attributes
+    ----------
+    plugin : SystemPlugin
+        The registered plugin.
+    config : ExperimentConfig
+        The resolved configuration (:class:`~flatres.config.ExperimentConfig`).
+    model : PureFeedbackSystem
+        The nominal model (:class:`~flatres.system.PureFeedbackSystem`).
     """
 
     def __init__(self, plugin: SystemPlugin, config: ExperimentConfig):
@@ -55,7 +132,24 @@ class Experiment:
         return self.plugin.name
 
     def with_overrides(self, overrides: Mapping[str, Any]) -> Experiment:
-        """The same system with dotted overrides applied to its configuration."""
+        """The same system with dotted overrides applied to its configuration (the settings of Sections 5 and 6).
+
+        Parameters
+        ----------
+        overrides
+            Dotted keys and values, e.g. ``{"train.epochs": 5, "references.1.period": 10}``.
+
+        Returns
+        -------
+        Experiment
+            A new experiment; this one is unchanged.
+
+        Raises
+        ------
+        UsageError
+            ``overrides`` is not a mapping, or a key or value is refused by the configuration.
+        """
+        _check_overrides(overrides, "with_overrides")
         return Experiment(self.plugin, validate_params(self.plugin, _apply(self.config, overrides)))
 
     # ------------------------------------------------------------------ the model and the truth
@@ -67,7 +161,7 @@ class Experiment:
         return _true_residual_or_none(self.plugin, self.config)
 
     def true_plant(self):
-        """The real system ``ẋ_p = f_p(x_p, u_p)`` that experiments simulate (a CasADi Function)."""
+        """The real system ``ẋ_p = f_p(x_p, u_p)`` that experiments simulate (Section 6), a CasADi Function."""
         return self.plugin.true_plant(self.config)
 
     def references(self) -> list:
@@ -75,10 +169,29 @@ class Experiment:
         return self.plugin.references(self.config)
 
     def reference(self, name: str | None = None):
-        """One reference by name (default: the first)."""
+        """One flat-output reference ``y_ref(t)`` of Section 6 by name.
+
+        Parameters
+        ----------
+        name
+            The reference's name (default: the configuration's first).
+
+        Returns
+        -------
+        Reference
+            The :class:`~flatres.reference.Reference`.
+
+        Raises
+        ------
+        UsageError
+            The configuration has no reference of that name.
+        """
         refs = self.references()
         if name is None:
             return refs[0]
+        if not isinstance(name, str):
+            raise UsageError(f"reference must be a reference's name (one of {[r.name for r in refs]}) or None, got "
+                             f"{type(name).__name__} {_short(name)}")
         for r in refs:
             if r.name == name:
                 return r
@@ -91,14 +204,45 @@ class Experiment:
 
     # ------------------------------------------------------------------ checks
     def check(self, n: int = 2000, seed: int = 0):
-        """Assumptions 2 and 3 on the plugin's region (:func:`flatres.admission.admit_model`, refusing on failure)."""
+        """Assumptions 2 and 3 on the plugin's region (:func:`flatres.admission.admit_model`).
+
+        Parameters
+        ----------
+        n
+            Points sampled in the region.
+        seed
+            Seed of the sample.
+
+        Returns
+        -------
+        ModelReport
+            The report of the check.
+
+        Raises
+        ------
+        AdmissionError
+            The model fails Assumption 2 or 3 on its region.
+        """
         from .admission import admit_model
 
         return admit_model(self.plugin, self.config, n=n, seed=seed)
 
     def check_references(self, residual=None, model: str = "") -> list:
-        """Reference admission (:func:`flatres.admission.check_reference`) of every reference for the flat map of
-        ``f̄ + residual``; returns the reports (``report.ok``, ``report.message()``)."""
+        """Reference admission (Assumption 2 along ``y_ref``, :func:`flatres.admission.check_reference`) of every
+        reference for the flat map of ``f̄ + residual``.
+
+        Parameters
+        ----------
+        residual
+            As in :meth:`compose`.
+        model
+            The label of the model in the reports (default: ``"nominal"`` or ``"given"``).
+
+        Returns
+        -------
+        list of ReferenceReport
+            One per reference (``report.ok``, ``report.message()``); never raises for a failing reference.
+        """
         from .admission import check_reference
 
         fm = self.compose(residual)
@@ -107,31 +251,138 @@ class Experiment:
 
     # ------------------------------------------------------------------ data and learning (Section 5)
     def simulate(self, seed: int = 0):
-        """Plant data by the configuration's sampling protocol (the paper's appendix) with ``seed``."""
+        """Plant data by the configuration's sampling protocol (Section 5 and the paper's appendix).
+
+        Parameters
+        ----------
+        seed
+            Seed of the initial states and inputs.
+
+        Returns
+        -------
+        Dataset
+            The trajectories (:class:`~flatres.data.Dataset`).
+        """
         from .sampling import sample_data
 
         return sample_data(self.plugin, self.config, seed)
 
     def load_data(self, *paths: str | Path, **options):
-        """Recorded plant data from ``.csv`` / ``.npz`` files (see :mod:`flatres.data`)."""
+        """Recorded plant data for Section 5's training from ``.csv`` / ``.npz`` files (see :mod:`flatres.data`).
+
+        Parameters
+        ----------
+        *paths
+            One or more files; their trajectories are concatenated.
+        **options
+            Passed to :func:`flatres.data.load_datasets` (for example ``nonfinite=``).
+
+        Returns
+        -------
+        Dataset
+            The trajectories, checked against this system's plant columns.
+
+        Raises
+        ------
+        UsageError
+            A file is missing or malformed (the message names the file, row and column).
+        """
         from . import data as _data
 
+        if not paths:
+            raise UsageError("load_data: give at least one .csv or .npz file")
+        bad = [p for p in paths if not isinstance(p, (str, Path))]
+        if bad:
+            raise UsageError(f"load_data: paths must be file names (str or Path), got {type(bad[0]).__name__} "
+                             f"{_short(bad[0])}")
         return _data.load_datasets([Path(p) for p in paths], self.model, **options)
 
-    def fit(self, data, seed: int = 0, progress: bool | None = False):
-        """Train ``Δ̂_Θ`` on ``data`` (Section 5, eq. ``loss-fn``); returns the residual and its report."""
+    def _check_data(self, data, where: str = "fit") -> None:
+        """Refuse what is not a :class:`~flatres.data.Dataset` of this system's plant (a path, data of another
+        system) before the training starts."""
+        from .data import Dataset
+
+        if isinstance(data, (str, Path)):
+            raise UsageError(f"{where}(data): got the path {str(data)!r}; {where} takes a Dataset: read the file "
+                             f"with {self.name}.load_data({str(data)!r}) first")
+        if not isinstance(data, Dataset):
+            raise UsageError(f"{where}(data): expected a flatres Dataset (from simulate() or load_data()), got "
+                             f"{type(data).__name__} {_short(data)}")
+        s = self.model
+        xs, us = list(s.plant_state_names), list(s.plant_input_names)
+        tr = data.trajectories[0]
+        n_x, n_u = tr.x.shape[1], tr.u.shape[1]
+        got = f"{n_x} states{f' {data.state_names}' if data.state_names else ''} and {n_u} inputs" + \
+              (f" {data.input_names}" if data.input_names else "")
+        if (n_x, n_u) != (len(xs), len(us)) or (data.state_names is not None and list(data.state_names) != xs) \
+                or (data.input_names is not None and list(data.input_names) != us):
+            raise UsageError(f"{where}(data): the dataset has {got}; the plant of {self.name} has {len(xs)} states "
+                             f"{xs} and {len(us)} inputs {us} (data of another system?)")
+
+    def fit(self, data, seed: int = 0, progress: bool | None = False, threads: int | None = None):
+        """Train ``Δ̂_Θ`` on ``data`` (Section 5, eq. ``loss-fn``) with the configuration's ``train`` settings.
+
+        Parameters
+        ----------
+        data : Dataset
+            Plant data from :meth:`simulate` or :meth:`load_data` (not a file name).
+        seed
+            Seed of the initialisation, the validation split and the batches.
+        progress
+            ``True``: a progress bar (or, without a terminal, a line at least every 10 s) on stderr; ``False``
+            (the default): silent; ``None``: a bar when stderr is a terminal.
+        threads
+            Torch threads of the training (default ``None``: 1, as the command line; see the module
+            docstring).  The caller's ``torch.get_num_threads()`` is restored afterwards.
+
+        Returns
+        -------
+        tuple of (NeuralResidual, TrainReport)
+            The learned residual (lower-triangular, Definition 1) and its training report.
+
+        Raises
+        ------
+        UsageError
+            ``data`` is not a Dataset, or its states and inputs are not this system's plant's, or ``threads``
+            is not a whole number >= 1.
+        """
         from .train import train_residual
 
-        return train_residual(self.model, data, self.structure(), self.config.train, seed, progress=progress)
+        self._check_data(data)
+        with torch_threads(threads):
+            return train_residual(self.model, data, self.structure(), self.config.train, seed, progress=progress)
 
     # ------------------------------------------------------------------ flat maps and controllers
     def compose(self, residual=None):
-        """The flat map ``(Φ̂, Ψ̂)`` of ``f̄ + residual`` and the forward map (Theorem 3); ``None``: nominal."""
+        """The flat map ``(Φ̂, Ψ̂)`` of ``f̄ + residual`` and the forward map (Theorem 3).
+
+        Parameters
+        ----------
+        residual
+            ``None`` or ``"nominal"``: the nominal map of Theorem 1; ``"true"``: the plugin's true residual; a
+            checkpoint's path; or a residual from :meth:`fit` / :func:`flatres.checkpoints.load_checkpoint`,
+            which must have this configuration's residual structure.
+
+        Returns
+        -------
+        FlatMap
+            The :class:`~flatres.flatmap.FlatMap`.
+
+        Raises
+        ------
+        UsageError
+            ``residual`` is of another type, or of another system or configuration (its ``m``, ``r``, block
+            structure or angle features differ).
+        NotFlatError
+            The residual is not lower-triangular (Definition 1).
+        """
         from .flatmap import compose
 
         return compose(self.model, self._residual(residual))
 
     def _residual(self, residual):
+        if isinstance(residual, Path):
+            residual = str(residual)
         if isinstance(residual, str):
             if residual == "nominal":
                 return None
@@ -142,25 +393,136 @@ class Experiment:
                 return true
             from .checkpoints import load_checkpoint
 
-            return load_checkpoint(residual)[0]
+            return self._checked_residual(load_checkpoint(residual)[0])
+        return self._checked_residual(residual)
+
+    def _checked_residual(self, residual):
+        """``residual`` when it is ``None`` or a residual of this system and configuration (module docstring)."""
+        from .flatmap import FlatMap
+        from .residual import LowerTriangularResidual, NeuralResidual, periodic_inputs
+
+        if residual is None:
+            return None
+        expected = ("None, 'nominal', 'true', a checkpoint's path or a residual from fit() or load_checkpoint()")
+        if isinstance(residual, FlatMap):
+            raise UsageError(f"residual: expected {expected}, got a FlatMap (pass flat_map=… where a function takes "
+                             "one, or its .residual)")
+        if not isinstance(residual, LowerTriangularResidual):
+            raise UsageError(f"residual: expected {expected}, got {type(residual).__name__} {_short(residual)}")
+        s = self.model
+        if residual.m != s.m or residual.structure.r != s.r:
+            raise UsageError(f"residual: a model with m={residual.m}, r={residual.structure.r}; {self.name} has "
+                             f"m={s.m}, r={s.r} (a residual of another system)")
+        if isinstance(residual, NeuralResidual):
+            want = self.structure()
+            have = {i: list(d) for i, d in sorted(residual.structure.blocks.items())}
+            if residual.structure != want:
+                raise UsageError(
+                    f"residual: learned blocks {have} differ from configuration {self.config.name}'s residual "
+                    f"structure {dict(sorted(self.config.residual.items()))} (a model of another configuration or "
+                    "system; train it with this configuration, or choose the configuration it was trained with)")
+            if residual.periodic != periodic_inputs(s, want):
+                raise UsageError(
+                    f"residual: its angle features {residual.periodic} differ from those {self.name} declares "
+                    f"({periodic_inputs(s, want)}, from PureFeedbackSystem.periodic): a model of another system")
         return residual
 
-    def flatness_controller(self, residual=None, **options):
-        """The flatness controller of Section 6 (eq. ``flat-controller-gain``) with the configuration's gains."""
+    def _flat_map(self, residual, flat_map):
+        """The resolved residual and the flat map: ``flat_map`` when given (checked against ``residual``), else
+        composed once."""
+        from .flatmap import FlatMap
+
+        if flat_map is None:
+            res = self._residual(residual)
+            return res, self.compose(res)
+        if not isinstance(flat_map, FlatMap):
+            raise UsageError(f"flat_map: expected a FlatMap from compose(), got {type(flat_map).__name__} "
+                             f"{_short(flat_map)}")
+        if flat_map.system is not self.model:
+            raise UsageError(f"flat_map: composed for another model ({flat_map.system.name}); use "
+                             f"{self.name}.compose(…) of this experiment")
+        if residual is None:
+            return flat_map.residual, flat_map
+        res = self._residual(residual)
+        if res is not flat_map.residual:
+            raise UsageError("flat_map: composed with another residual than the one given; pass the residual the "
+                             "flat map was composed with, or only flat_map=")
+        return res, flat_map
+
+    def flatness_controller(self, residual=None, *, source: str | None = None, backend: str | None = None,
+                            on_nonfinite: str | None = None, design=None, flat_map=None):
+        """The flatness controller of Section 6 (eq. ``flat-controller-gain``) with the configuration's gains.
+
+        Parameters
+        ----------
+        residual
+            The model, as in :meth:`compose` (default: nominal, or the residual of ``flat_map``).
+        source : {"observer", "forward-map"}, optional
+            Where the flat state comes from (default: ``closed_loop.flat_state``).
+        backend : {"c", "buffer", "function"}, optional
+            Generated C, the interpreted buffer API or a normal CasADi call (default: ``closed_loop.backend``).
+        on_nonfinite : {"raise", "hold"}, optional
+            A non-finite measurement, reference or input raises, or holds the last finite input (default:
+            ``closed_loop.on_nonfinite``).
+        design : ChainDesign, optional
+            The gains and observer (default: from ``closed_loop``'s gains or poles, for its ``dt``).
+        flat_map : FlatMap, optional
+            A flat map from :meth:`compose` of the same residual, used instead of composing it again.
+
+        Returns
+        -------
+        FlatnessController
+            Call ``reset(jet_ref(0))`` first, then ``ctrl(measured plant state, jet_ref(t_k))`` every period.
+
+        Raises
+        ------
+        UsageError
+            The configuration has no ``closed_loop`` settings, or ``residual`` / ``flat_map`` do not belong to
+            this experiment.
+        """
         from .control.flat import FlatnessController
         from .experiments.closed_loop import flat_design
 
         cl = self._closed_loop_config()
-        return FlatnessController(self.model, self._residual(residual), flat_design(self.model, cl),
-                                  options.pop("source", cl.flat_state), options.pop("backend", cl.backend),
-                                  on_nonfinite=options.pop("on_nonfinite", cl.on_nonfinite), **options)
+        res, fm = self._flat_map(residual, flat_map)
+        return FlatnessController(self.model, res, design if design is not None else flat_design(self.model, cl),
+                                  source or cl.flat_state, backend or cl.backend,
+                                  on_nonfinite=on_nonfinite or cl.on_nonfinite, flat_map=fm)
 
-    def nmpc(self, residual=None, **options):
-        """The NMPC baseline (Section 6.2) on ``f̄ + residual`` with the configuration's settings."""
+    def nmpc(self, residual=None, *, config=None, jit: bool | None = None, on_nonfinite: str | None = None,
+             flat_map=None):
+        """The NMPC baseline of Section 6.2 on ``f̄ + residual`` with the configuration's settings.
+
+        Parameters
+        ----------
+        residual
+            The model it predicts with, as in :meth:`compose` (default: nominal).
+        config : NMPCConfig, optional
+            The solver's settings (default: ``closed_loop.nmpc``, the paper's NMPC).
+        jit : bool, optional
+            Compile the stage Function to C (default: ``config.jit``; ``FLATRES_NMPC_JIT=0`` turns it off).
+        on_nonfinite : {"raise", "hold"}, optional
+            A non-finite measurement raises, or applies the previous plan (default: ``closed_loop.on_nonfinite``).
+        flat_map : FlatMap, optional
+            A flat map from :meth:`compose` of the same residual, for the references (not composed again).
+
+        Returns
+        -------
+        NMPC
+            Call ``reset(x0, u0, window)`` first, then ``nmpc(measured plant state, reference window)``.
+
+        Raises
+        ------
+        UsageError
+            The configuration has no ``closed_loop`` settings, or ``residual`` / ``flat_map`` do not belong to
+            this experiment.
+        """
         from .control.nmpc import NMPC
 
         cl = self._closed_loop_config()
-        return NMPC(self.model, self._residual(residual), cl.nmpc, on_nonfinite=cl.on_nonfinite, **options)
+        res = self._residual(residual) if flat_map is None else self._flat_map(residual, flat_map)[0]
+        return NMPC(self.model, res, config if config is not None else cl.nmpc, jit=jit,
+                    on_nonfinite=on_nonfinite or cl.on_nonfinite, flat_map=flat_map)
 
     def _closed_loop_config(self):
         if self.config.closed_loop is None:
@@ -169,8 +531,28 @@ class Experiment:
 
     # ------------------------------------------------------------------ evaluations (Section 6)
     def open_loop(self, residual=None, reference: str | None = None, plant=None) -> list:
-        """The open-loop protocol of Section 6.1 for the flat map of ``f̄ + residual`` on the true plant (or
-        ``plant``), on one reference or all; returns :class:`~flatres.experiments.open_loop.OpenLoopResult` s."""
+        """The open-loop protocol of Section 6.1: the feed-forward ``Ψ̂(jet_ref)`` of ``f̄ + residual`` on the true
+        plant.
+
+        Parameters
+        ----------
+        residual
+            The model, as in :meth:`compose` (default: nominal).
+        reference
+            One reference's name (default: every reference of the configuration).
+        plant
+            The plant to run on, a CasADi Function ``(x_p, u_p) ↦ ẋ_p`` (default: :meth:`true_plant`).
+
+        Returns
+        -------
+        list of OpenLoopResult
+            One :class:`~flatres.experiments.open_loop.OpenLoopResult` per reference.
+
+        Raises
+        ------
+        UsageError
+            A bad ``residual`` or an unknown ``reference``.
+        """
         from .experiments.open_loop import evaluate_open_loop
 
         fm = self.compose(residual)
@@ -181,11 +563,40 @@ class Experiment:
 
     def closed_loop(self, residual=None, reference: str | None = None, controller: str = "flat", seed: int = 0,
                     plant=None, sensor=None):
-        """The closed loop of Section 6.2 on the true plant (or ``plant``) with the flatness controller
-        (``controller="flat"``) or the NMPC (``"nmpc"``) on ``f̄ + residual``; returns a
-        :class:`~flatres.experiments.closed_loop.ClosedLoopRun`."""
+        """The closed loop of Section 6.2 on the true plant with the flatness controller or the NMPC on
+        ``f̄ + residual``, started on the reference; the flat map is composed once and shared.
+
+        Parameters
+        ----------
+        residual
+            The controller's model, as in :meth:`compose` (default: nominal).
+        reference
+            The reference's name (default: the configuration's first).
+        controller : {"flat", "nmpc"}
+            The flatness controller (eq. ``flat-controller-gain``) or the paper's NMPC.
+        seed
+            Seed of the measurement and actuation noise.
+        plant
+            The plant to run on (default: :meth:`true_plant`).
+        sensor
+            ``sensor(k, meas) -> meas``: replaces the measurement of step ``k`` (fault injection).
+
+        Returns
+        -------
+        ClosedLoopRun
+            Error, flat-output path, inputs, update times (:class:`~flatres.experiments.closed_loop.ClosedLoopRun`).
+
+        Raises
+        ------
+        UsageError
+            No ``closed_loop`` settings, a bad ``residual``, ``reference`` or ``controller``.
+        NonFiniteError
+            A non-finite value reached the controller (with ``on_nonfinite = "raise"``) or the plant diverged.
+        """
         from .experiments.closed_loop import run_flat, run_nmpc
 
+        if controller not in ("flat", "nmpc"):
+            raise UsageError(f"controller must be 'flat' or 'nmpc', got {_short(controller)}")
         cl = self._closed_loop_config()
         res = self._residual(residual)
         ref = self.reference(reference)
@@ -195,39 +606,116 @@ class Experiment:
         x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
         plant = plant if plant is not None else self.true_plant()
         if controller == "flat":
-            return run_flat(self.model, res, self.true_residual, ref, cl, x0, seed, plant=plant, sensor=sensor)[0]
-        if controller == "nmpc":
-            return run_nmpc(self.model, res, self.true_residual, ref, cl, x0, u0, seed, plant=plant, sensor=sensor)
-        raise UsageError(f"controller must be 'flat' or 'nmpc', got {controller!r}")
+            return run_flat(self.model, res, self.true_residual, ref, cl, x0, seed, plant=plant, sensor=sensor,
+                            flat_map=fm)[0]
+        return run_nmpc(self.model, res, self.true_residual, ref, cl, x0, u0, seed, plant=plant, sensor=sensor,
+                        flat_map=fm)
 
     def reproduce(self, part: str, seeds: int, out: str | Path, *, nmpc_seeds: int | None = None, jobs: int = 1,
-                  allow_infeasible: bool = False, progress: bool | None = None) -> BaseModel | list[BaseModel]:
-        """The paper's experiment over seeds ``0 … seeds−1``, written into ``out`` as the command line does
-        (``open_loop.*``, ``closed_loop.*``); returns the results object(s)."""
+                  allow_infeasible: bool = False, progress: bool | None = None,
+                  threads: int | None = None) -> BaseModel | list[BaseModel]:
+        """The paper's experiments of Section 6 (Tables 1 and 2) over seeds ``0 … seeds−1``, written into ``out``
+        as ``flatres reproduce`` does (``open_loop.*``, ``closed_loop.*``).
+
+        Parameters
+        ----------
+        part : {"open-loop", "closed-loop", "all"}
+            Section 6.1 (Table 1), Section 6.2 (Table 2) or both.
+        seeds
+            Number of seeds (one trained model each), at least 1.
+        out
+            Output folder (created; its ``models/`` keeps the trained checkpoints for reuse).
+        nmpc_seeds
+            Seeds on which the NMPC rows run too, ``0 … seeds`` (default: all ``seeds``).
+        jobs
+            Seeds run at once, in spawned processes when above 1 (default 1: in this process).
+        allow_infeasible
+            Run references that fail their admission (Assumption 2, input bounds), with a warning, instead of
+            refusing them.
+        progress
+            A progress bar or line on stderr (``None``: when stderr is a terminal).
+        threads
+            Torch threads of each job (default ``None``: 1, as the command line); the caller's setting is
+            restored afterwards.
+
+        Returns
+        -------
+        OpenLoopResults or ClosedLoopResults or list
+            The results object of the part, or both for ``"all"`` (open loop first).
+
+        Raises
+        ------
+        UsageError
+            A bad ``part``, count or folder, or a configuration without ``closed_loop`` settings.
+        AdmissionError
+            The model or a reference fails its check (and ``allow_infeasible`` is not set).
+        """
         from .admission import admit_experiment
         from .experiments.reproduce import run_open_loop
 
         if part not in ("open-loop", "closed-loop", "all"):
-            raise UsageError(f"part must be open-loop, closed-loop or all, got {part!r}")
-        out = Path(out)
-        admit_experiment(self.plugin, self.config, allow_infeasible=allow_infeasible,
-                         warn=lambda msg: print(f"flatres: {msg}", file=sys.stderr))
-        results = []
-        if part in ("open-loop", "all"):
-            results.append(run_open_loop(self.name, self.config, seeds, out, jobs=jobs, progress=progress,
-                                         admitted=True))
+            raise UsageError(f"part must be 'open-loop', 'closed-loop' or 'all', got {_short(part)}")
+        for what, v, low in (("seeds", seeds, 1), ("jobs", jobs, 1), ("nmpc_seeds", nmpc_seeds, 0)):
+            if what == "nmpc_seeds" and v is None:
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
+                raise UsageError(f"{what} must be a whole number >= {low}, got {_short(v)}")
+        if nmpc_seeds is not None and nmpc_seeds > seeds:
+            raise UsageError(f"nmpc_seeds must be between 0 and seeds = {seeds}, got {nmpc_seeds}")
+        if not isinstance(out, (str, Path)):
+            raise UsageError(f"out must be a folder name (str or Path), got {type(out).__name__} {_short(out)}")
         if part in ("closed-loop", "all"):
-            from .experiments.closed_loop import run_closed_loop
+            self._closed_loop_config()
+        out = Path(out)
+        with torch_threads(threads) as n_threads:
+            admit_experiment(self.plugin, self.config, allow_infeasible=allow_infeasible,
+                             warn=lambda msg: print(f"flatres: {msg}", file=sys.stderr))
+            results = []
+            if part in ("open-loop", "all"):
+                results.append(run_open_loop(self.name, self.config, seeds, out, jobs=jobs, progress=progress,
+                                             admitted=True, threads=n_threads))
+            if part in ("closed-loop", "all"):
+                from .experiments.closed_loop import run_closed_loop
 
-            results.append(run_closed_loop(self.name, self.config, seeds, seeds if nmpc_seeds is None else nmpc_seeds,
-                                           out, jobs=jobs, progress=progress, admitted=True))
+                results.append(run_closed_loop(self.name, self.config, seeds,
+                                               seeds if nmpc_seeds is None else nmpc_seeds, out, jobs=jobs,
+                                               progress=progress, admitted=True, threads=n_threads))
         return results[0] if len(results) == 1 else results
 
 
 def system(name: str, config: str | None = None, overrides: Mapping[str, Any] | None = None, *,
            config_file: str | Path | None = None) -> Experiment:
-    """A registered system with a resolved configuration (named, the default, or from a file, with dotted
-    ``overrides``): the entry point of the Python workflow (module docstring)."""
+    """A registered system with a resolved configuration (Section 6's protocol): the entry point of the Python
+    workflow (module docstring).
+
+    Parameters
+    ----------
+    name
+        A registered system, as :func:`systems` lists them (``flatres list``).
+    config
+        A named configuration (default: the plugin's default).
+    overrides
+        Dotted keys and values applied to the configuration, e.g. ``{"train.epochs": 5}`` (as ``--set``).
+    config_file
+        A whole configuration from a TOML (or JSON) file, instead of ``config``.
+
+    Returns
+    -------
+    Experiment
+        The system with its resolved configuration.
+
+    Raises
+    ------
+    UsageError
+        An unknown system or configuration, ``overrides`` that are not a mapping, or a refused key or value.
+    """
+    if not isinstance(name, str):
+        raise UsageError(f"system: name must be a registered system's name (one of {list(systems())}), got "
+                         f"{type(name).__name__} {_short(name)}")
+    if config is not None and not isinstance(config, str):
+        raise UsageError(f"system: config must be a configuration's name or None, got {type(config).__name__} "
+                         f"{_short(config)} (a file: config_file=…)")
+    _check_overrides(overrides, "system")
     try:
         plugin = get_system(name)
     except KeyError as e:

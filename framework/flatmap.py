@@ -117,6 +117,29 @@ class FlatMap:
         return x, u
 
 
+def checked_flat_map(flat_map, system: PureFeedbackSystem, residual, what: str) -> FlatMap:
+    """``flat_map`` when it is the flat map ``(Φ̂, Ψ̂)`` (Theorem 3) of ``system`` and ``residual`` themselves (the same
+    objects: composed once, passed on), else a one-line :class:`~flatres.errors.UsageError` from ``what``."""
+    from .errors import UsageError
+
+    if not isinstance(flat_map, FlatMap):
+        raise UsageError(f"{what}: flat_map must be a FlatMap from flatres.flatmap.compose, got "
+                         f"{type(flat_map).__name__}")
+    if flat_map.system is not system:
+        raise UsageError(f"{what}: flat_map is the flat map of another model ({flat_map.system.name}); compose it "
+                         f"with the controller's own system {system.name}")
+    if flat_map.residual is not residual:
+        def name(r):
+            return "none (nominal)" if r is None else getattr(r, "name", type(r).__name__)
+
+        raise UsageError(f"{what}: flat_map was composed with another residual ({name(flat_map.residual)}) than the "
+                         f"controller's ({name(residual)}); compose it with the same residual object")
+    if flat_map.n_extra:
+        raise UsageError(f"{what}: flat_map has {flat_map.n_extra} extra symbolic inputs (a parametric flat map); "
+                         "give one composed without extra_inputs")
+    return flat_map
+
+
 def flat_rate(flat_map: FlatMap) -> ca.Function:
     """``jet_{r+1} ↦ ([Φ̂; Ψ̂], d/dt [Φ̂; Ψ̂])``: the flat map of Theorem 3 and its time derivative along the
     jet (``DΦ̂ · [ẏ; …; y^(r+1)]`` by ``casadi.jtimes``), used to tell a smooth change between two samples

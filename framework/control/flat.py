@@ -35,8 +35,8 @@ import casadi as ca
 import numpy as np
 
 from ..angles import ca_wrap
-from ..errors import NonFiniteError
-from ..flatmap import compose, measured_jet
+from ..errors import NonFiniteError, UsageError
+from ..flatmap import FlatMap, checked_flat_map, compose, measured_jet
 from ..residual import LowerTriangularResidual
 from ..simulate import rk4_step
 from ..system import PureFeedbackSystem
@@ -56,7 +56,8 @@ class FlatnessController:
     """
 
     def __init__(self, system: PureFeedbackSystem, residual: LowerTriangularResidual | None, design: ChainDesign,
-                 source: FlatSource = "observer", backend: str = "c", on_nonfinite: str = "raise"):
+                 source: FlatSource = "observer", backend: str = "c", on_nonfinite: str = "raise",
+                 flat_map: FlatMap | None = None):
         if (design.m, design.r) != (system.m, system.r):
             raise ValueError(f"design is for m={design.m}, r={design.r}; system {system.name} has "
                              f"m={system.m}, r={system.r}")
@@ -72,7 +73,8 @@ class FlatnessController:
                                  f"of {system.name} determines {self.measured_depth(system)}")
         self.system, self.residual, self.design, self.source = system, residual, design, source
         self.on_nonfinite = on_nonfinite
-        self.flat_map = compose(system, residual)
+        self.flat_map = checked_flat_map(flat_map, system, residual, "FlatnessController") if flat_map is not None \
+            else compose(system, residual)
         self.step_function = self._build()
         self.backend = backend
         if backend == "function":
@@ -80,6 +82,9 @@ class FlatnessController:
         else:
             self._call, self.backend_used = fast_function(self.step_function, backend)
         self.state = np.zeros(self.step_function.nnz_in(1))
+        self._meas_shape = (self.step_function.nnz_in(0),)
+        self._ref_shape = (self.step_function.nnz_in(2),)
+        self._ready = False  # reset() has set the controller state (the exported C returns status 8 before it)
         self.saturations = 0
         self.updates = 0
         self.nonfinite_events = 0
@@ -167,6 +172,9 @@ class FlatnessController:
         f = ca.Function(f"{s.name}_flat_{self.source.replace('-', '_')}_step", [meas, st, ref],
                         [up_sat, st_next, n_sat, nu, status], ["meas", "state", "ref"],
                         ["u", "state_next", "n_sat", "nu", "status"])
+        # what a non-finite status reports: the input before clipping and the next controller state (interpreted,
+        # evaluated only when an update has gone non-finite)
+        self._diagnostic = ca.Function("nonfinite_diagnostic", [meas, st, ref], [up, st_next])
         if sym is ca.MX:
             try:
                 f = f.expand()
@@ -195,6 +203,15 @@ class FlatnessController:
         self.updates = 0
         self.nonfinite_events = 0
         self.last_clipped = False
+        self._ready = True
+
+    @property
+    def state_names(self) -> list[str]:
+        """Names of the controller state: the flat-state estimate ``ẑ = (y … y^(r−1))`` (observer) or the
+        dynamic-extension states (forward map)."""
+        if self.source == "observer":
+            return self.flat_map.jet_names(self.system.r - 1)
+        return [self.system.state_names[j] for j in self.ext_index]
 
     def _nonfinite(self, status: int, meas: np.ndarray, ref_jet: np.ndarray, u: np.ndarray) -> np.ndarray:
         what = []
@@ -207,7 +224,16 @@ class FlatnessController:
             what.append("reference " + ", ".join(f"{names[j]} = {ref_jet[j]}"
                                                   for j in np.flatnonzero(~np.isfinite(ref_jet))))
         if status & 4:
-            what.append("computed input " + ", ".join(f"{n} = {v}" for n, v in zip(self.system.plant_input_names, u)))
+            up, st_next = (np.asarray(v, float).ravel() for v in self._diagnostic(meas, self.state, ref_jet))
+            bad_u = [f"{n} = {v}" for n, v in zip(self.system.plant_input_names, up) if not np.isfinite(v)]
+            bad_s = [f"{n} = {v}" for n, v in zip(self.state_names, st_next) if not np.isfinite(v)]
+            if bad_u:
+                what.append("computed input (before clipping) " + ", ".join(bad_u))
+            if bad_s:
+                what.append("next controller state " + ", ".join(bad_s))
+            if not (bad_u or bad_s):
+                what.append("computed input " + ", ".join(f"{n} = {v}"
+                                                          for n, v in zip(self.system.plant_input_names, u)))
         msg = f"update {self.updates}: non-finite " + "; ".join(what)
         if self.on_nonfinite == "raise":
             raise NonFiniteError(msg + " (never clipped to a limit; on_nonfinite='hold' keeps the last finite input)")
@@ -216,8 +242,30 @@ class FlatnessController:
         self.last_clipped = False
         return self._u_last.copy()
 
+    def _sizes(self, meas, ref_jet) -> tuple[np.ndarray, np.ndarray]:
+        """``meas`` and ``ref_jet`` as flat float arrays of the controller's sizes, or a one-line refusal."""
+        if not self._ready:
+            raise UsageError("FlatnessController: call reset(jet_ref(0)) before the first update (the exported C "
+                             "controller returns status 8)")
+        a = np.asarray(meas, float).ravel()
+        b = np.asarray(ref_jet, float).ravel()
+        if a.shape != self._meas_shape:
+            names = self.system.plant_state_names
+            raise UsageError(f"FlatnessController: meas has {a.size} entries, expected the {len(names)} plant states "
+                             f"({', '.join(names)})")
+        if b.shape != self._ref_shape:
+            raise UsageError(f"FlatnessController: ref_jet has {b.size} entries, expected (r+1) m = "
+                             f"{self._ref_shape[0]} ({', '.join(self.flat_map.jet_names())})")
+        return a, b
+
     def __call__(self, meas: np.ndarray, ref_jet: np.ndarray) -> np.ndarray:
-        """One control update: the plant input for the measured plant state and the reference jet at ``t_k``."""
+        """One control update: the plant input for the measured plant state and the reference jet at ``t_k``.
+
+        ``meas`` must have the plant's ``n_x`` entries and ``ref_jet`` the ``(r+1) m`` of ``y_ref … y_ref^(r)``
+        (checked on their shapes, a cheap test); :meth:`reset` must have been called first."""
+        if getattr(meas, "shape", None) != self._meas_shape or getattr(ref_jet, "shape", None) != self._ref_shape \
+                or not self._ready:
+            meas, ref_jet = self._sizes(meas, ref_jet)
         if self._call is None:
             u, st, ns, _, status = self.step_function(meas, self.state, ref_jet)
             if int(status):

@@ -48,8 +48,8 @@ import numpy as np
 from ..angles import periodic_square
 from ..ccode import BuildError
 from ..config import NMPCConfig
-from ..errors import NonFiniteError
-from ..flatmap import compose, is_lower_triangular
+from ..errors import NonFiniteError, UsageError
+from ..flatmap import FlatMap, checked_flat_map, compose, is_lower_triangular
 from ..reference import Reference
 from ..residual import LowerTriangularResidual
 from ..system import PureFeedbackSystem
@@ -76,7 +76,7 @@ class NMPC:
     """Multiple-shooting NMPC with IPOPT for any system with a plant view (Section 6 baseline)."""
 
     def __init__(self, system: PureFeedbackSystem, residual: LowerTriangularResidual | None, config: NMPCConfig,
-                 jit: bool | None = None, on_nonfinite: str = "raise"):
+                 jit: bool | None = None, on_nonfinite: str = "raise", flat_map: FlatMap | None = None):
         if jit is None and os.environ.get("FLATRES_NMPC_JIT", "1") == "0":
             jit = False  # FLATRES_NMPC_JIT=0 skips the C build of the stage Function (quick tests)
         if on_nonfinite not in ("raise", "hold"):
@@ -91,7 +91,9 @@ class NMPC:
                              f"x_1 … x_{min(system.observable_depth, system.r)}")
         # the references come from the flat map of the same model, or, for a model beyond Definition 1 (a
         # structure-agnostic residual, a true residual that reads later sub-states), of the nominal one
-        self.flat_map = compose(system, residual if is_lower_triangular(residual) else None)
+        ref_model = residual if is_lower_triangular(residual) else None
+        self.flat_map = checked_flat_map(flat_map, system, ref_model, "NMPC") if flat_map is not None \
+            else compose(system, ref_model)
         self._build()
         self.failures = 0
         self.statuses: list[str] = []
@@ -395,6 +397,10 @@ class NMPC:
         :meth:`reference_windows`, starting at the measured ``x0``)."""
         N = self.cfg.horizon
         x0, u0 = np.asarray(x0, float).ravel(), np.asarray(u0, float).ravel()
+        if x0.size != self.nx or u0.size != self.nu:
+            raise UsageError(f"NMPC.reset: x0 has {x0.size} entries and u0 {u0.size}; expected the {self.nx} plant "
+                             f"states ({', '.join(self.system.plant_state_names)}) and the {self.nu} plant inputs "
+                             f"({', '.join(self.system.plant_input_names)})")
         if self.cfg.warm_start == "flat" and window is not None:
             nu, nx = self.nu, self.nx
             ur = window[:, self.n_tr : self.n_tr + nu]
@@ -415,11 +421,28 @@ class NMPC:
         self.iterations = []
 
     # ------------------------------------------------------------------ run time
+    def _sizes(self, meas, ref_window) -> tuple[np.ndarray, np.ndarray]:
+        """``meas`` and ``ref_window`` as float arrays of the solver's sizes, or a one-line refusal."""
+        a = np.asarray(meas, float).ravel()
+        names = self.system.plant_state_names
+        if a.size != self.nx:
+            raise UsageError(f"NMPC: meas has {a.size} entries, expected the {self.nx} plant states "
+                             f"({', '.join(names)})")
+        w = np.asarray(ref_window, float)
+        N1 = self.cfg.horizon + 1
+        if w.ndim != 2 or w.shape[0] != N1 or w.shape[1] < self.n_ref:
+            raise UsageError(f"NMPC: ref_window has shape {w.shape}, expected (horizon + 1, at least {self.n_ref}) = "
+                             f"({N1}, {self.n_ref}) or wider (the rows of reference_windows)")
+        return a, w
+
     def __call__(self, meas: np.ndarray, ref_window: np.ndarray) -> np.ndarray:
         """Solve for the measured plant state and the tracked references at ``t_k … t_{k+N}``
         (``ref_window``: ``(N+1, n_tracked m)``); return the first input of the plan."""
         if self._w0 is None:
-            raise RuntimeError("call reset(x0, u0) before the first solve")
+            raise UsageError("NMPC: call reset(x0, u0) before the first solve")
+        if getattr(meas, "shape", None) != (self.nx,) or getattr(ref_window, "ndim", 0) != 2 \
+                or ref_window.shape[0] != self.cfg.horizon + 1 or ref_window.shape[1] < self.n_ref:
+            meas, ref_window = self._sizes(meas, ref_window)
         if not (np.all(np.isfinite(meas)) and np.all(np.isfinite(ref_window))):
             names = self.system.plant_state_names
             bad = ", ".join(f"{names[j]} = {meas[j]}" for j in np.flatnonzero(~np.isfinite(meas))) or "the reference"
@@ -562,10 +585,13 @@ def strong_config(system: PureFeedbackSystem, closed_loop, references, residual=
         "input_reference": True, "warm_start": "flat", "state_bounds": {}})
 
 
-def _feed_forward(system: PureFeedbackSystem, references, residual=None, n: int = 201):
+def _feed_forward(system: PureFeedbackSystem, references, residual=None, n: int = 201, flat_map=None):
     """The plant states and inputs of the flat feed-forward ``(Φ̂, Ψ̂)(jet_ref(t))`` (Definition 1) of the model
-    (``residual``, or nominal when it is ``None`` or not lower-triangular) on ``n`` instants of each reference."""
-    fm = compose(system, residual if is_lower_triangular(residual) else None)
+    (``residual``, or nominal when it is ``None`` or not lower-triangular) on ``n`` instants of each reference;
+    ``flat_map``: that model's flat map, already composed."""
+    model = residual if is_lower_triangular(residual) else None
+    fm = checked_flat_map(flat_map, system, model, "NMPC sub-steps") if flat_map is not None \
+        else compose(system, model)
     XP, UP = [], []
     for ref in references:
         t = np.linspace(0.0, ref.duration, n)
@@ -585,14 +611,16 @@ def _substeps_along(system: PureFeedbackSystem, residual, XP: np.ndarray, UP: np
     return int(auto_substeps(local_stiffness(f, XP, UP).rho, dt))
 
 
-def with_model_substeps(system: PureFeedbackSystem, cfg: NMPCConfig, references, residual) -> NMPCConfig:
+def with_model_substeps(system: PureFeedbackSystem, cfg: NMPCConfig, references, residual,
+                        flat_map=None) -> NMPCConfig:
     """``cfg`` with its RK4 sub-steps raised, where needed, to what the model the NMPC predicts with
     (``f̄ + Δ̂`` of ``residual``) needs along the references' feed-forward.
 
     :func:`strong_config` is derived once per experiment from the nominal model; a learned residual can be
     stiffer than the nominal dynamics (an arm's learned Coulomb friction ``F_c tanh(q̇/ε)``), and its prediction
     over the strong NMPC's longer steps is then inaccurate enough that IPOPT runs out of iterations.  Only the
-    sub-steps change (the problem's horizon, weights and time grid stay those of the experiment)."""
-    XP, UP = _feed_forward(system, references, residual)
+    sub-steps change (the problem's horizon, weights and time grid stay those of the experiment).  ``flat_map``:
+    the flat map of ``residual`` (or of the nominal model for a residual beyond Definition 1), already composed."""
+    XP, UP = _feed_forward(system, references, residual, flat_map=flat_map)
     S = max(int(cfg.substeps), _substeps_along(system, residual, XP, UP, cfg.dt))
     return cfg if S == cfg.substeps else cfg.model_copy(update={"substeps": S})

@@ -32,7 +32,7 @@ from ..control.flat import FlatnessController
 from ..control.linear import ChainDesign
 from ..control.nmpc import NMPC, with_model_substeps
 from ..domain import aggregate, along_reference
-from ..errors import DivergedError, NonFiniteError
+from ..errors import DivergedError, NonFiniteError, UsageError
 from ..flatmap import compose, is_lower_triangular
 from ..integration import reference_substeps
 from ..plugins import get_system, real_plant, true_residual_or_none
@@ -163,18 +163,40 @@ def fault_sensor(system: PureFeedbackSystem, cl: ClosedLoopConfig):
 
 
 def flat_design(system: PureFeedbackSystem, cl: ClosedLoopConfig, dt: float | None = None) -> ChainDesign:
-    """The chain design of a closed-loop configuration (gains or poles; observer measuring what the plant gives)."""
-    return ChainDesign.build(
-        system.m, system.r, dt if dt is not None else cl.dt, gains=cl.gains, continuous_poles=cl.continuous_poles,
+    """The chain design of a closed-loop configuration for eq. ``flat-controller-gain`` (gains or poles; observer
+    measuring what the plant gives).
+
+    Refused up front (:class:`~flatres.errors.UsageError`) when the design is not well defined in float64 at the
+    period: gains ``K`` with ``max |K| · ε ≥ 1`` (``ε`` the machine epsilon) feed back the rounding of the flat
+    state's last bit as more than one unit of ``y^(r)`` — discrete poles given per step of another period do this
+    at a period far shorter (the quadrotor's poles at ``dt = 1e-6`` s: gains of 4e16, and a NaN input)."""
+    dt = dt if dt is not None else cl.dt
+    d = ChainDesign.build(
+        system.m, system.r, dt, gains=cl.gains, continuous_poles=cl.continuous_poles,
         discrete_poles=cl.controller_poles, n_measured=FlatnessController.measured_depth(system),
         observer_poles=cl.observer_poles if cl.flat_state == "observer" else None)
+    big = float(np.max(np.abs(d.K))) if d.K.size else 0.0
+    if not np.isfinite(d.K).all() or big * np.finfo(float).eps >= 1.0:
+        if cl.controller_poles is not None:
+            z = np.asarray(cl.controller_poles, float)
+            rate = float(np.max(-np.log(np.clip(z, 1e-300, None)) / dt))
+            why = (f"closed_loop.controller_poles {list(cl.controller_poles)} are discrete poles per step: at this "
+                   f"period they ask for continuous rates up to {rate:.3g} 1/s; give poles for this dt, or "
+                   "dt-independent closed_loop.continuous_poles or gains")
+        else:
+            why = "choose slower poles or smaller gains"
+        raise UsageError(f"closed_loop.dt = {dt:g} s: the flatness controller's gains reach {big:.3g}, beyond 1/ε = "
+                         f"{1 / np.finfo(float).eps:.3g} (float64 cannot represent the feedback); {why}")
+    return d
 
 
 def run_flat(system, residual, true_residual, reference, cl: ClosedLoopConfig, x0, seed: int,
-             backend: str | None = None, plant=None, sensor=None, substeps: int = 1) -> tuple[ClosedLoopRun, str]:
-    """The flatness controller of Section 6 with ``residual`` (None: nominal) on the true plant."""
+             backend: str | None = None, plant=None, sensor=None, substeps: int = 1,
+             flat_map=None) -> tuple[ClosedLoopRun, str]:
+    """The flatness controller of Section 6 with ``residual`` (None: nominal) on the true plant; ``flat_map``: the
+    flat map of ``system`` and ``residual`` when it is already composed (Theorem 3; not composed again)."""
     ctrl = FlatnessController(system, residual, flat_design(system, cl), cl.flat_state, backend or cl.backend,
-                              on_nonfinite=cl.on_nonfinite)
+                              on_nonfinite=cl.on_nonfinite, flat_map=flat_map)
     K = int(round(reference.duration / cl.dt))
     jets = reference.jet(cl.dt * np.arange(K), system.r)
     ctrl.reset(jets[0])
@@ -185,10 +207,11 @@ def run_flat(system, residual, true_residual, reference, cl: ClosedLoopConfig, x
 
 
 def run_nmpc(system, residual, true_residual, reference, cl: ClosedLoopConfig, x0, u0, seed: int,
-             plant=None, sensor=None, substeps: int = 1) -> ClosedLoopRun:
-    """The NMPC baseline with ``residual`` on the true plant; the run's ``build_info`` holds the solver's build
-    time and choices (:attr:`flatres.control.nmpc.NMPC.build_info`)."""
-    ctrl = NMPC(system, residual, cl.nmpc, on_nonfinite=cl.on_nonfinite)
+             plant=None, sensor=None, substeps: int = 1, flat_map=None) -> ClosedLoopRun:
+    """The NMPC baseline of Section 6.2 with ``residual`` on the true plant; the run's ``build_info`` holds the
+    solver's build time and choices (:attr:`flatres.control.nmpc.NMPC.build_info`).  ``flat_map``: the flat map
+    of the references' model (``residual``, or the nominal one beyond Definition 1), already composed."""
+    ctrl = NMPC(system, residual, cl.nmpc, on_nonfinite=cl.on_nonfinite, flat_map=flat_map)
     K = int(round(reference.duration / cl.dt))
     N = cl.nmpc.horizon
     # the reference over each horizon, sampled at the NMPC's prediction step, on the plant's angle branch
@@ -287,10 +310,14 @@ def _seed_job(args):
     res, _, _ = trained_model(system_name, config, seed, Path(models_dir) if models_dir else None)
     acc = accept_model(plugin, config, res, seed)
     S = closed_loop_substeps(plugin, config)
+    # each model's flat map is composed once and passed on to every controller that uses it (Theorem 3)
     fm = compose(system, res)
+    nominal = compose(system, None)
+    true_fm = compose(system, true) if true is not None and is_lower_triangular(true) else None
     # every controller starts from the same plant state: the reference's state under the real system (the true
     # model's flat map), or the nominal one's when the true residual is unknown or not lower-triangular
-    start_map = compose(system, true) if true is not None and is_lower_triangular(true) else compose(system, None)
+    start_map = true_fm if true_fm is not None else nominal
+    true_ref_map = true_fm if true_fm is not None else nominal  # the NMPC's references on the true model
     out = {}
 
     def kept(run_fn, *a, **kw):
@@ -307,33 +334,38 @@ def _seed_job(args):
         xp0, up0 = system.pf_to_plant()(*start_map.flat(ref.jet(0.0, system.r)[0]))
         x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
         cell = {}
-        cell["flat-learned"], backend = kept(run_flat, system, res, true, ref, cl, x0, seed, plant=plant, substeps=S)
-        cell["flat-nominal"], _ = kept(run_flat, system, None, true, ref, cl, x0, seed, plant=plant, substeps=S)
+        cell["flat-learned"], backend = kept(run_flat, system, res, true, ref, cl, x0, seed, plant=plant, substeps=S,
+                                             flat_map=fm)
+        cell["flat-nominal"], _ = kept(run_flat, system, None, true, ref, cl, x0, seed, plant=plant, substeps=S,
+                                       flat_map=nominal)
         if run_nmpc_too:
-            def strong_for(model, ref=ref):  # the strong NMPC, with the sub-steps the model it predicts with needs
+            def strong_for(model, model_fm, ref=ref):  # the strong NMPC, with the sub-steps its model needs
                 if cl.nmpc_strong is None:
                     return None
-                return cl.model_copy(update={"nmpc": with_model_substeps(system, cl.nmpc_strong, [ref], model)})
+                return cl.model_copy(update={"nmpc": with_model_substeps(system, cl.nmpc_strong, [ref], model,
+                                                                         flat_map=model_fm)})
 
-            def paper_for(model, ref=ref):  # the configured NMPC; its RK4 sub-steps raised only where the model
-                # it predicts with is too stiff for one RK4 step of nmpc.dt (the Panda's learned and true models)
-                return cl.model_copy(update={"nmpc": with_model_substeps(system, cl.nmpc, [ref], model)})
+            def paper_for(model, model_fm, ref=ref):  # the configured NMPC; its RK4 sub-steps raised only where the
+                # model it predicts with is too stiff for one RK4 step of nmpc.dt (the Panda's learned and true models)
+                return cl.model_copy(update={"nmpc": with_model_substeps(system, cl.nmpc, [ref], model,
+                                                                         flat_map=model_fm)})
 
-            strong = strong_for(res)
-            cell["nmpc-paper"] = kept(run_nmpc, system, res, true, ref, paper_for(res), x0, u0, seed, plant=plant,
-                                      substeps=S)
+            strong = strong_for(res, fm)
+            cell["nmpc-paper"] = kept(run_nmpc, system, res, true, ref, paper_for(res, fm), x0, u0, seed,
+                                      plant=plant, substeps=S, flat_map=fm)
             if strong is not None:
-                cell["nmpc"] = kept(run_nmpc, system, res, true, ref, strong, x0, u0, seed, plant=plant, substeps=S)
+                cell["nmpc"] = kept(run_nmpc, system, res, true, ref, strong, x0, u0, seed, plant=plant, substeps=S,
+                                    flat_map=fm)
             if true is not None:
-                cell["true:nmpc-paper"] = kept(run_nmpc, system, true, true, ref, paper_for(true), x0, u0, seed,
-                                               plant=plant, substeps=S)
-                strong_true = strong_for(true)
+                cell["true:nmpc-paper"] = kept(run_nmpc, system, true, true, ref, paper_for(true, true_ref_map), x0,
+                                               u0, seed, plant=plant, substeps=S, flat_map=true_ref_map)
+                strong_true = strong_for(true, true_ref_map)
                 if strong_true is not None:
                     cell["true:nmpc"] = kept(run_nmpc, system, true, true, ref, strong_true, x0, u0, seed,
-                                             plant=plant, substeps=S)
-                if is_lower_triangular(true):  # beyond Definition 1 the true model has no flatness controller
+                                             plant=plant, substeps=S, flat_map=true_ref_map)
+                if true_fm is not None:  # beyond Definition 1 the true model has no flatness controller
                     cell["true:flat"], _ = kept(run_flat, system, true, true, ref, cl, x0, seed, plant=plant,
-                                                substeps=S)
+                                                substeps=S, flat_map=true_fm)
         out[ref.name] = {k: (v.error, v.path.tolist() if seed == 0 else None, v.times_ns.tolist(), v.saturations,
                              v.solver_failures, v.backend, v.nonfinite_events, v.build_info, v.diverged_at)
                          for k, v in cell.items()}
@@ -397,6 +429,7 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
         admit_experiment(plugin, config, allow_infeasible=allow_infeasible,
                          warn=lambda msg: print(msg, file=sys.stderr))
     system = plugin.build(config)
+    flat_design(system, config.closed_loop)  # a design not defined at closed_loop.dt is refused before any training
     refs = plugin.references(config)
     differences = protocol_differences(config, named_protocol(plugin, config.name))
     config = with_strong_nmpc(system, config, refs)
