@@ -350,7 +350,11 @@ class Experiment:
 
         self._check_data(data)
         with torch_threads(threads):
-            return train_residual(self.model, data, self.structure(), self.config.train, seed, progress=progress)
+            res, report = train_residual(self.model, data, self.structure(), self.config.train, seed,
+                                         progress=progress)
+        # where it belongs: compose() and the controllers refuse it for another system, configuration or parameters
+        res.trained_for = {"system": self.name, "config": self.config.name, "params": dict(self.config.params)}
+        return res, report
 
     # ------------------------------------------------------------------ flat maps and controllers
     def compose(self, residual=None):
@@ -360,8 +364,9 @@ class Experiment:
         ----------
         residual
             ``None`` or ``"nominal"``: the nominal map of Theorem 1; ``"true"``: the plugin's true residual; a
-            checkpoint's path; or a residual from :meth:`fit` / :func:`flatres.checkpoints.load_checkpoint`,
-            which must have this configuration's residual structure.
+            checkpoint's path; or a residual object.  A trained one (from :meth:`fit` or
+            :func:`flatres.checkpoints.load_checkpoint`) must have this configuration's residual structure, and
+            one from :meth:`fit` this system, configuration and parameters.
 
         Returns
         -------
@@ -371,8 +376,8 @@ class Experiment:
         Raises
         ------
         UsageError
-            ``residual`` is of another type, or of another system or configuration (its ``m``, ``r``, block
-            structure or angle features differ).
+            ``residual`` is of another type, or of another system, configuration or parameters (its ``m``,
+            ``r``, block structure, angle features or the record of :meth:`fit` differ).
         NotFlatError
             The residual is not lower-triangular (Definition 1).
         """
@@ -413,7 +418,23 @@ class Experiment:
         if residual.m != s.m or residual.structure.r != s.r:
             raise UsageError(f"residual: a model with m={residual.m}, r={residual.structure.r}; {self.name} has "
                              f"m={s.m}, r={s.r} (a residual of another system)")
-        if isinstance(residual, NeuralResidual):
+        origin = getattr(residual, "trained_for", None)
+        if origin is not None:
+            if origin.get("system") != self.name:
+                raise UsageError(f"residual: trained for system {origin.get('system')!r}, not {self.name!r}")
+            if origin.get("config") != self.config.name:
+                raise UsageError(f"residual: trained with configuration {origin.get('config')!r} of {self.name}, not "
+                                 f"{self.config.name!r} (its nominal model and residual structure belong to that one; "
+                                 f"use flatres.system({self.name!r}, config={origin.get('config')!r}))")
+            theirs, ours = origin.get("params", {}), dict(self.config.params)
+            diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
+            if diff:
+                k = diff[0]
+                raise UsageError(f"residual: trained for params.{k} = {theirs.get(k)!r}, this experiment has "
+                                 f"params.{k} = {ours.get(k)!r} (a residual belongs to the nominal model it was "
+                                 f"trained beside; {len(diff)} parameter(s) differ)")
+        if isinstance(residual, NeuralResidual) and getattr(residual, "domain", None) is not None:
+            # a trained residual (from fit() or a checkpoint): it must have this configuration's structure
             want = self.structure()
             have = {i: list(d) for i, d in sorted(residual.structure.blocks.items())}
             if residual.structure != want:

@@ -277,7 +277,9 @@ class PlanningConfig(_Strict):
     plugin's ``check_region``), the goal at a flat-output distance uniform in ``distance`` in a uniform random
     direction, both inside the region — each planned in ``duration`` s.  ``endpoint_state`` fixes further
     coordinates at both endpoints (the unicycle's speed), ``align`` names a heading coordinate set to the
-    direction from start to goal; ``request`` overrides fields of the plan request (``flatres.planning``)."""
+    direction from start to goal; ``request`` overrides fields of the plan request (``flatres.planning``).  With
+    ``within_data`` (the default) a pair is kept only when its unconstrained plan keeps the coordinates that the
+    learned residual reads inside the data's sampling box ``data.x0_low … x0_high``, where the model was trained."""
 
     pairs: int = Field(10, gt=0)
     seed: int = Field(0, ge=0)
@@ -287,6 +289,8 @@ class PlanningConfig(_Strict):
     endpoint_state: dict[str, float] = {}
     align: str | None = None
     request: dict[str, object] = {}
+    #: draw only pairs whose unconstrained plan keeps the learned blocks' inputs inside the data's sampling box
+    within_data: bool = True
 
     @model_validator(mode="after")
     def _ranges(self) -> "PlanningConfig":

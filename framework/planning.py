@@ -37,7 +37,7 @@ from typing import Literal
 
 import casadi as ca
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.interpolate import BSpline, PPoly
 
 from .errors import AdmissionError, UsageError
@@ -166,7 +166,7 @@ class Waypoint(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     point: dict[str, float]
-    t: float | None = Field(None, gt=0)
+    t: float | None = Field(None, gt=0, allow_inf_nan=False)
 
 
 class PlanRequest(BaseModel):
@@ -178,9 +178,10 @@ class PlanRequest(BaseModel):
 
     start: dict[str, float] = {}
     goal: dict[str, float] = {}
-    duration: float = Field(gt=0)
+    duration: float = Field(gt=0, allow_inf_nan=False)
     free_time: bool = False
-    time_weight: float = Field(0.0, ge=0)
+    #: cost per second of duration with ``free_time`` (positive then: with 0 nothing keeps the duration finite)
+    time_weight: float = Field(0.0, ge=0, allow_inf_nan=False)
     via: list[Waypoint] = []
     derivative: int | None = Field(None, ge=1)
     segments: int = Field(6, ge=1, le=64)
@@ -201,6 +202,14 @@ class PlanRequest(BaseModel):
     #: with the limited-memory Hessian, compile the per-point constraint function ``(jet, θ) ↦ g`` and its
     #: Jacobian to C (cached on disk by content) and call them at every point, instead of expanding the NLP
     compiled: bool = True
+
+    @model_validator(mode="after")
+    def _free_time_needs_a_weight(self) -> "PlanRequest":
+        if self.free_time and not self.time_weight > 0:
+            raise ValueError("time_weight: a free final time needs a positive cost per second of duration (with 0 "
+                             "the smoothness cost ∫‖y^(k)‖² dt falls as the duration grows and nothing keeps it "
+                             "finite); for example 1")
+        return self
 
 
 class ConstraintMargin(BaseModel):
@@ -240,6 +249,11 @@ class PlanResult(BaseModel):
     waypoint_times: list[float] = []
     #: how the NLP was solved: the Hessian used and whether the per-point constraints ran as compiled C
     backend: str = ""
+    #: with a learned model: where the plan leaves the model's training data (:func:`flatres.domain.along_reference`
+    #: on the grid of ``open_loop.dt``): the fraction of the samples outside, the first time and what left
+    ood_fraction: float | None = None
+    ood_first_t: float | None = None
+    ood_where: str | None = None
 
     def spline(self) -> Spline:
         """The plan's spline."""
@@ -418,8 +432,26 @@ def plan(flat_map: FlatMap, request: PlanRequest, model: str = "") -> PlanResult
     or waypoint in a singular set or outside the state bounds, IPOPT finding no feasible plan, a plan that
     violates a bound on the fine grid)."""
     s = flat_map.system
-    m, r = s.m, s.r
     req = request
+    k, degree, basis, (jet0, x0, u0), (jetT, xT, uT), side, theta_val, (gfun, gnames, glo, ghi) = \
+        _prepare(flat_map, req)
+    ys = list(s.substate_names[0])
+    hessian = req.hessian if req.hessian != "auto" else ("limited-memory" if theta_val.size else "exact")
+    solver, layout = _build(s, req, basis, k, gfun, len(gnames), theta_val.size, hessian)
+    return _solve(flat_map, req, model, k, degree, basis, jet0, jetT, theta_val, gnames, glo, ghi, solver, layout, ys)
+
+
+def check_request(flat_map: FlatMap, request: PlanRequest) -> None:
+    """Every check :func:`plan` makes before it solves (its docstring): endpoints, sides of the singular sets,
+    bounds at the endpoints, waypoints; raises as :func:`plan` would, and costs no solve — so that a caller can
+    refuse a request before it creates anything (``flatres plan --out``)."""
+    _prepare(flat_map, request)
+
+
+def _prepare(flat_map: FlatMap, req: PlanRequest):
+    """The checks and the pieces of a plan that come before the solver (see :func:`check_request`)."""
+    s = flat_map.system
+    r = s.r
     k = req.derivative if req.derivative is not None else r
     degree = req.degree if req.degree is not None else max(r + 3, k + 1)
     if degree < r + 2:
@@ -455,9 +487,14 @@ def plan(flat_map: FlatMap, request: PlanRequest, model: str = "") -> PlanResult
             raise UsageError(f"waypoint {i} at t = {w.t} s is not inside (0, {req.duration}) s")
         if any(c not in ys for c in w.point):
             raise UsageError(f"waypoint {i}: waypoints constrain the flat output {ys}; got {sorted(w.point)}")
+    return k, degree, basis, (jet0, x0, u0), (jetT, xT, uT), side, theta_val, (gfun, gnames, glo, ghi)
 
-    hessian = req.hessian if req.hessian != "auto" else ("limited-memory" if theta_val.size else "exact")
-    solver, layout = _build(s, req, basis, k, gfun, len(gnames), theta_val.size, hessian)
+
+def _solve(flat_map: FlatMap, req: PlanRequest, model: str, k: int, degree: int, basis: SplineBasis, jet0, jetT,
+           theta_val, gnames, glo, ghi, solver, layout, ys) -> PlanResult:
+    """Solve the NLP of :func:`plan` (with continuation and refinement, module docstring) and check the plan."""
+    s = flat_map.system
+    m, r = s.m, s.r
     gfun = layout["gfun"]  # the compiled one when the NLP calls it
     n_c = basis.n
     # initial guess: the unconstrained minimum of the cost with the boundary conditions (a QP, exact)

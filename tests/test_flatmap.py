@@ -11,31 +11,15 @@ from hypothesis import strategies as st
 from flatres.experiments.open_loop import evaluate_open_loop
 from flatres.flatmap import compose
 from flatres.regularity import check_model, sample_region
-from flatres.simulate import rk4_step, rollout_staged
+from flatres.simulate import rk4_step
+from flatres.testing.registry_checks import (
+    composer_vs_finite_differences,
+    fornberg_weights,
+    relative_residual,
+    round_trip_against_nominal,
+)
 
 from .conftest import random_residual
-
-
-def fornberg_weights(z: float, x: np.ndarray, order: int) -> np.ndarray:
-    """Finite-difference weights for derivatives 0 … order at z on nodes x (Fornberg's recursion)."""
-    n = len(x)
-    c = np.zeros((n, order + 1))
-    c1, c4 = 1.0, x[0] - z
-    c[0, 0] = 1.0
-    for i in range(1, n):
-        mn, c2, c5, c4 = min(i, order), 1.0, c4, x[i] - z
-        for j in range(i):
-            c3 = x[i] - x[j]
-            c2 *= c3
-            if j == i - 1:
-                for k in range(mn, 0, -1):
-                    c[i, k] = c1 * (k * c[i - 1, k - 1] - c5 * c[i - 1, k]) / c2
-                c[i, 0] = -c1 * c5 * c[i - 1, 0] / c2
-            for k in range(mn, 0, -1):
-                c[j, k] = (c4 * c[j, k] - k * c[j, k - 1]) / c3
-            c[j, 0] = c4 * c[j, 0] / c3
-        c1 = c2
-    return c
 
 
 def test_fornberg_weights_differentiate_a_polynomial():
@@ -52,55 +36,20 @@ def _ref_and_system(plugin):
 
 def test_composer_matches_finite_differences_of_a_simulated_trajectory(plugin):
     """Simulate f̄ + Δ̂ under a smooth input; the jet of y from finite differences, fed to Φ̂ and Ψ̂,
-    gives back the simulated state and input."""
-    system, ref, _ = _ref_and_system(plugin)
-    res = random_residual(system, seed=1)
-    fm = compose(system, res)
-    x0, u0 = fm.flat(ref.jet(0.0, system.r)[0])
-    x0, u0 = np.asarray(x0).ravel(), np.asarray(u0).ravel()
-    f = system.dynamics(res)
-    # smooth input u(t) = u0 + a sin(2t) + b t, integrated with a fine RK4 at stage times
-    a = 0.02 * (1 + np.abs(u0))
-    b = 0.01 * (1 + np.abs(u0))
-
-    def u_of(t):
-        return u0 + a * np.sin(2 * t) + b * t
-
-    dt, K = 1e-3, 600
-    ts = (dt * np.arange(K)[:, None] + np.array([0, dt / 2, dt])[None, :]).ravel()
-    U = np.array([u_of(t) for t in ts]).reshape(K, 3, -1)
-    X = rollout_staged(f, dt, x0, U)
-    m, r = system.m, system.r
-    k0, h = 300, 25  # stencil of 13 points spaced 25 steps around t* = 0.3 s
-    idx = k0 + h * np.arange(-6, 7)
-    W = fornberg_weights(0.0, dt * (idx - k0), r)
-    Y = X[idx, :m]
-    jet = np.concatenate([W[:, k] @ Y for k in range(r + 1)])
-    x_fd, u_fd = fm.flat(jet)
-    scale = 1 + np.abs(X[k0])
-    assert np.max(np.abs(np.asarray(x_fd).ravel() - X[k0]) / scale) < 1e-5
-    assert np.max(np.abs(np.asarray(u_fd).ravel() - u_of(dt * k0)) / (1 + np.abs(u0))) < 1e-4
-    # and the nominal map does not (the residual matters, so the test can fail)
-    xn, un = compose(system, None).flat(jet)
-    assert np.max(np.abs(np.asarray(un).ravel() - u_of(dt * k0)) / (1 + np.abs(u0))) > 1e-3
+    gives back the simulated state and input, and the nominal map does not (so the test can fail).  The
+    residual, the input and the thresholds are relative to the plugin's own sizes on its check region
+    (flatres.testing.registry_checks), so that a correct plugin of any scale passes."""
+    system, ref, cfg = _ref_and_system(plugin)
+    box = plugin.check_region(cfg)
+    composer_vs_finite_differences(system, ref, relative_residual(system, box, seed=1), box).require()
 
 
 def test_round_trip_reproduces_the_reference(plugin):
-    """From Φ̂(jet(0)), applying Ψ̂(jet(t)) on f̄ + Δ̂ reproduces y(t) within 1e-6."""
-    system, ref, _ = _ref_and_system(plugin)
-    res = random_residual(system, seed=2)
-    fm = compose(system, res)
-    dt = 0.01
-    K = int(round(ref.duration / dt))
-    ts = (dt * np.arange(K)[:, None] + np.array([0, dt / 2, dt])[None, :]).ravel()
-    x, u = fm.state_and_input(ref.jet(ts, system.r))
-    X = rollout_staged(system.dynamics(res), dt, x[0], u.reshape(K, 3, -1))
-    err = np.linalg.norm(X[1:, :system.m] - ref.jet(dt * np.arange(1, K + 1), 0), axis=1)
-    assert err.max() < 1e-6
-    # the nominal map on the augmented model drifts: the round trip is not trivially satisfied
-    xn, un = compose(system, None).state_and_input(ref.jet(ts, system.r))
-    Xn = rollout_staged(system.dynamics(res), dt, xn[0], un.reshape(K, 3, -1))
-    assert np.linalg.norm(Xn[-1, :system.m] - ref.jet(dt * K, 0)[0]) > 1e-3
+    """From Φ̂(jet(0)), applying Ψ̂(jet(t)) on f̄ + Δ̂ reproduces y(t) within 1e-6 of the flat output's scale; the
+    nominal map on the augmented model drifts by more than 1e-3 of it (the round trip is not trivially met)."""
+    system, ref, cfg = _ref_and_system(plugin)
+    box = plugin.check_region(cfg)
+    round_trip_against_nominal(system, ref, relative_residual(system, box, seed=2), box).require()
 
 
 @settings(max_examples=25, deadline=None)

@@ -263,8 +263,11 @@ class FlatnessController:
 
         ``meas`` must have the plant's ``n_x`` entries and ``ref_jet`` the ``(r+1) m`` of ``y_ref … y_ref^(r)``
         (checked on their shapes, a cheap test); :meth:`reset` must have been called first."""
-        if getattr(meas, "shape", None) != self._meas_shape or getattr(ref_jet, "shape", None) != self._ref_shape \
-                or not self._ready:
+        try:  # the sizes, cheaply (an attribute each); anything else goes through the full check
+            ok = meas.size == self._meas_shape[0] and ref_jet.size == self._ref_shape[0] and self._ready
+        except AttributeError:
+            ok = False
+        if not ok:
             meas, ref_jet = self._sizes(meas, ref_jet)
         if self._call is None:
             u, st, ns, _, status = self.step_function(meas, self.state, ref_jet)
@@ -278,9 +281,14 @@ class FlatnessController:
             self._u_last = np.asarray(u).ravel()
             return self._u_last.copy()
         c = self._call
-        np.copyto(c.args[0], meas)
+        try:
+            np.copyto(c.args[0], meas)
+            np.copyto(c.args[2], ref_jet)
+        except ValueError:  # the right sizes in another shape, e.g. a column
+            meas, ref_jet = self._sizes(meas, ref_jet)
+            np.copyto(c.args[0], meas)
+            np.copyto(c.args[2], ref_jet)
         np.copyto(c.args[1], self.state)
-        np.copyto(c.args[2], ref_jet)
         c.trigger()
         u, res = c.res[0], c.res
         if res[4][0]:
