@@ -165,9 +165,10 @@ def check_reference(flat_map: FlatMap, reference: Reference, *, model: str = "",
     if jump is not None:
         tj, col, size = jump
         near = _nearest_singular(s, names, XU, t, tj)
-        fail(tj, "branch-jump",
-             f"{names[col]} jumps by {size:.4g} {s.units.get(names[col], '')} between samples: Φ̂/Ψ̂ change branch "
-             f"(an h_k passes through a point where it is not invertible){near}".replace("  ", " "))
+        turn = _full_turn_hint(names[col], size, periods[col])
+        why = turn or f"Φ̂/Ψ̂ change branch (an h_k passes through a point where it is not invertible){near}"
+        unit = s.units.get(names[col], "")
+        fail(tj, "branch-jump", f"{names[col]} jumps by {size:.4g} {unit} between samples: {why}".replace("  ", " "))
     # ---- plant input bounds
     lo, hi = s.plant_input_bounds
     inputs = []
@@ -193,6 +194,25 @@ def check_reference(flat_map: FlatMap, reference: Reference, *, model: str = "",
     return ReferenceReport(system=s.name, reference=reference.name, model=model, duration=reference.duration,
                            n_points=int(t.size), dt=step, ok=not fl, failures=fl, singular_distance=dist,
                            inputs=inputs)
+
+
+#: full turns that an angle coordinate computed by ``atan2`` (or in degrees) jumps by at its branch cut
+FULL_TURNS = {"2π": 2 * math.pi, "360": 360.0}
+
+
+def _full_turn_hint(name: str, size: float, period: float) -> str:
+    """How to fix a jump of exactly one full turn of a coordinate that is not declared periodic: it is an angle
+    (from ``atan2``) whose branch cut the reference crosses, and ``PureFeedbackSystem.periodic`` makes flatres
+    unwrap it (Φ̂/Ψ̂ stay continuous modulo the period)."""
+    if period > 0:
+        return ""
+    for label, turn in FULL_TURNS.items():
+        if abs(size - turn) <= 1e-4 * turn:
+            value = "2 * math.pi" if label == "2π" else "360.0"
+            return (f"one full turn ({label}), so {name} is an angle (from atan2) crossing its branch cut that the "
+                    f"system does not declare periodic; declare it, PureFeedbackSystem(..., periodic={{{name!r}: "
+                    f"{value}}}), and flatres unwraps it along references and wraps its errors")
+    return ""
 
 
 def _point(names, p, only=None) -> str:
