@@ -265,6 +265,137 @@ def _bad_config_json(tmp):
     ExperimentConfig.model_validate_json(json.dumps({"system": "x", "name": "y", "residual": {}, "data": {}}))
 
 
+# ------------------------------------------------------------------ round 3 (C): the Python API and plans
+def _api_overrides_string(tmp):
+    import flatres
+
+    flatres.system("quad2d", overrides="train.epochs=5")
+
+
+def _api_compose_int(tmp):
+    import flatres
+
+    flatres.system("quad2d").compose(42)
+
+
+def _api_fit_path(tmp):
+    import flatres
+
+    flatres.system("quad2d").fit("data.csv")
+
+
+def _quad_dataset():
+    """A tiny dataset with the quadrotor's plant columns (what quad2d.simulate() gives, in shape)."""
+    from flatres.data import Dataset
+
+    return Dataset(0.01 * np.arange(3.0), np.zeros((1, 3, 6)), np.zeros((1, 2, 2)),
+                   state_names=["px", "py", "vx", "vy", "theta", "omega"], input_names=["F", "tau"])
+
+
+def _api_fit_other_system(tmp):
+    import flatres
+
+    flatres.system("unicycle").fit(_quad_dataset())
+
+
+def _api_fit_threads(tmp):
+    import flatres
+
+    flatres.system("quad2d").fit(_quad_dataset(), threads=0)
+
+
+def _api_residual_other_config(tmp):
+    import flatres
+
+    body = flatres.system("quad2d", config="body-drag", overrides={"data.n_trajectories": 20, "train.epochs": 1})
+    residual, _ = body.fit(body.simulate(0))
+    flatres.system("quad2d").compose(residual)
+
+
+def _api_flat_controller(reset: bool = True):
+    import flatres
+
+    quad = flatres.system("quad2d")
+    ctrl = quad.flatness_controller(backend="buffer")
+    jet = quad.reference().jet(0.0, 4)[0]
+    if reset:
+        ctrl.reset(jet)
+    return ctrl, jet
+
+
+def _api_controller_four_measurements(tmp):
+    ctrl, jet = _api_flat_controller()
+    ctrl(np.zeros(4), jet)
+
+
+def _api_controller_before_reset(tmp):
+    ctrl, jet = _api_flat_controller(reset=False)
+    ctrl(np.zeros(6), jet)
+
+
+def _api_controller_nonfinite_input(tmp):
+    ctrl, jet = _api_flat_controller()
+    bad = jet.copy()
+    bad[[0, 8]] = 1e308  # finite, but the computed input overflows
+    ctrl(np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 0.0], bad)
+
+
+def _api_nmpc(reset: bool = True):
+    from flatres.control.nmpc import NMPC
+
+    _, c, s = _quad()
+    n = NMPC(s, None, c.closed_loop.nmpc, jit=False)
+    if reset:
+        n.reset(np.zeros(6), np.array([9.81, 0.0]))
+    return n, np.zeros((c.closed_loop.nmpc.horizon + 1, 4))
+
+
+def _api_nmpc_four_measurements(tmp):
+    n, window = _api_nmpc()
+    n(np.zeros(4), window)
+
+
+def _api_nmpc_before_reset(tmp):
+    n, window = _api_nmpc(reset=False)
+    n(np.zeros(6), window)
+
+
+def _api_flat_map_other_residual(tmp):
+    from flatres.control.flat import FlatnessController
+    from flatres.experiments.closed_loop import flat_design
+    from flatres.flatmap import compose
+
+    p, c, s = _quad()
+    FlatnessController(s, None, flat_design(s, c.closed_loop), flat_map=compose(s, p.true_residual(c)))
+
+
+def _api_tiny_dt(tmp):
+    import flatres
+
+    flatres.system("quad2d", overrides={"closed_loop.dt": 1e-6}).flatness_controller(backend="buffer")
+
+
+def _plan_free_time_api(tmp):
+    from flatres.planning import PlanRequest
+
+    PlanRequest(start={"px": 0.0}, goal={"px": 1.0}, duration=3.0, free_time=True)
+
+
+def _full_turn_not_periodic(tmp):
+    import dataclasses
+
+    import flatres
+    from flatres.admission import check_reference, require_admitted
+    from flatres.flatmap import compose
+
+    uni = flatres.system("unicycle")
+    heading_not_declared = dataclasses.replace(uni.model, periodic={})
+    require_admitted([check_reference(compose(heading_not_declared), uni.reference("circle"))])
+
+
+PLAN = ["plan", "quad2d", "--from", "px=0,py=0", "--to", "px=1,py=0", "--duration", "3", "--out", "{tmp}/p"]
+
+
 CASES: list[Case] = [
     # ---------------------------------------------------------------- the command line: usage, exit code 2
     Case("unknown-system", "command line", "an unknown system", "no system 'nosuch' is registered",
@@ -426,6 +557,67 @@ CASES: list[Case] = [
     # ---- end of round 3 (B)
 
     # ---- round 3 (C): the Python API and plans
+    Case("api-overrides-string", "Python API", "`flatres.system(..., overrides=\"train.epochs=5\")` (a string)",
+         "overrides must be a mapping of dotted keys to values", call=_api_overrides_string, error="UsageError"),
+    Case("api-compose-int", "Python API", "`quad.compose(42)`", "residual: expected None, 'nominal', 'true'",
+         call=_api_compose_int, error="UsageError"),
+    Case("api-fit-path", "Python API", "`quad.fit(\"data.csv\")` (a path instead of a Dataset)",
+         "read the file with quad2d.load_data('data.csv') first", call=_api_fit_path, error="UsageError"),
+    Case("api-fit-other-system", "Python API", "`fit` on another system's data",
+         "the plant of unicycle has 4 states ['px', 'py', 'v', 'theta']", call=_api_fit_other_system,
+         error="UsageError", note="checked before CasADi sees the data"),
+    Case("api-fit-threads", "Python API", "`fit(data, threads=0)`", "threads must be a whole number >= 1",
+         call=_api_fit_threads, error="UsageError"),
+    Case("api-residual-other-config", "Python API", "a residual trained with another configuration",
+         "trained with configuration 'body-drag' of quad2d, not 'paper'", call=_api_residual_other_config,
+         error="UsageError"),
+    Case("api-controller-measurements", "Python API", "a flatness controller given 4 of its 6 measurements",
+         "meas has 4 entries, expected the 6 plant states", call=_api_controller_four_measurements,
+         error="UsageError", note="a size test per update, a few tens of nanoseconds"),
+    Case("api-controller-reset", "Python API", "a flatness controller called before `reset()`",
+         "call reset(jet_ref(0)) before the first update", call=_api_controller_before_reset, error="UsageError",
+         note="the exported C returns status 8"),
+    Case("api-controller-nonfinite", "Python API", "a computed input that overflows",
+         "non-finite computed input (before clipping) tau = -inf", call=_api_controller_nonfinite_input,
+         error="NonFiniteError", note="the entries that are not finite, not the clipped input"),
+    Case("api-nmpc-measurements", "Python API", "an NMPC given 4 of its 6 measurements",
+         "NMPC: meas has 4 entries, expected the 6 plant states", call=_api_nmpc_four_measurements,
+         error="UsageError"),
+    Case("api-nmpc-reset", "Python API", "an NMPC called before `reset()`",
+         "NMPC: call reset(x0, u0) before the first solve", call=_api_nmpc_before_reset, error="UsageError"),
+    Case("api-flat-map-residual", "Python API", "`flat_map=` composed with another residual than the controller's",
+         "flat_map was composed with another residual", call=_api_flat_map_other_residual, error="UsageError"),
+    Case("api-tiny-dt", "Python API", "`closed_loop.dt=1e-6` with discrete poles meant for 0.01 s",
+         "closed_loop.dt = 1e-06 s: the flatness controller's gains reach 3.96e+16", call=_api_tiny_dt,
+         error="UsageError", note="refused before any simulation"),
+    Case("plan-via-negative", "plans", "`--via …@-1`", "--via 'px=0.5@-1': the time after @ must be a number of "
+         "seconds inside (0, --duration = 3)", argv=[*PLAN, "--via", "px=0.5@-1"], code=2),
+    Case("plan-via-nan", "plans", "`--via …@nan`", "--via 'px=0.5@nan': the time after @ must be",
+         argv=[*PLAN, "--via", "px=0.5@nan"], code=2),
+    Case("plan-time-weight-negative", "plans", "`--time-weight -1`",
+         "argument --time-weight: expected a positive finite number, got '-1'",
+         argv=[*PLAN, "--free-time", "--time-weight", "-1"], code=2),
+    Case("plan-time-weight-nan", "plans", "`--time-weight nan`",
+         "argument --time-weight: expected a positive finite number, got 'nan'",
+         argv=[*PLAN, "--free-time", "--time-weight", "nan"], code=2),
+    Case("plan-segments-huge", "plans", "`--segments 1000`", "argument --segments: expected a whole number in 1 … 64",
+         argv=[*PLAN, "--segments", "1000"], code=2),
+    Case("plan-free-time-weight", "plans", "`--free-time` without a time weight",
+         "--free-time needs --time-weight W > 0", argv=[*PLAN, "--free-time"], code=2,
+         note="with a weight of 0 the duration grew to 24198 s"),
+    Case("plan-weight-fixed-time", "plans", "`--time-weight` without `--free-time`",
+         "--time-weight 1 applies only with --free-time", argv=[*PLAN, "--time-weight", "1"], code=2),
+    Case("plan-free-time-api", "plans", "`PlanRequest(free_time=True)` with the default weight 0",
+         "a free final time needs a positive cost per second of duration", call=_plan_free_time_api,
+         error="ValidationError"),
+    Case("plan-endpoint-singular", "plans", "a unicycle plan from rest (its singular set v = 0)",
+         "lies in the singular set v = 0", argv=["plan", "unicycle", "--from", "px=0,py=0", "--to", "px=1,py=0",
+                                                 "--duration", "3", "--out", "{tmp}/pu"], code=3,
+         note="refused before the --out folder is created"),
+    Case("full-turn-not-periodic", "model and reference checks",
+         "an atan2 heading that the system does not declare periodic, on a circle",
+         "one full turn (2π), so theta is an angle (from atan2)", call=_full_turn_not_periodic,
+         error="AdmissionError", note="the message shows PureFeedbackSystem(periodic=…)"),
     # ---- end of round 3 (C)
 
     # ---- round 3 (D): the command line
