@@ -52,7 +52,13 @@ class FlatnessController:
     ``design`` holds the gains and, for ``source="observer"``, the observer gain; build it with
     :meth:`ChainDesign.build` using ``n_measured = self.n_measured`` (see :meth:`for_system`).
     ``backend``: ``"c"`` (generated C, falls back to interpreted), ``"buffer"`` or ``"function"``
-    (a normal CasADi call, for reference).
+    (a normal CasADi call, for reference).  ``flat_map``: the flat map ``(Φ̂, Ψ̂)`` of ``system`` and ``residual``
+    (Theorem 3) when the caller has composed it already (the same objects; :func:`flatres.flatmap.checked_flat_map`),
+    else it is composed here.
+
+    Every update checks the sizes of ``meas`` and ``ref_jet`` (a comparison of ``.size``) and that :meth:`reset`
+    was called (the exported C controller returns status 8 before its init); both refusals are
+    :class:`~flatres.errors.UsageError`.
     """
 
     def __init__(self, system: PureFeedbackSystem, residual: LowerTriangularResidual | None, design: ChainDesign,

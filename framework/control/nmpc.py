@@ -73,7 +73,13 @@ _SOLVERS: dict[str, tuple[ca.Function, dict]] = {}
 
 
 class NMPC:
-    """Multiple-shooting NMPC with IPOPT for any system with a plant view (Section 6 baseline)."""
+    """Multiple-shooting NMPC with IPOPT for any system with a plant view (Section 6 baseline).
+
+    ``flat_map``: the flat map of the references' model (``residual``, or the nominal one for a residual beyond
+    Definition 1) when the caller has composed it already (the same objects), else it is composed here.  A solve
+    before :meth:`reset`, or a measurement or reference window of the wrong size, is refused with
+    :class:`~flatres.errors.UsageError`.
+    """
 
     def __init__(self, system: PureFeedbackSystem, residual: LowerTriangularResidual | None, config: NMPCConfig,
                  jit: bool | None = None, on_nonfinite: str = "raise", flat_map: FlatMap | None = None):

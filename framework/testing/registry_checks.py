@@ -169,11 +169,31 @@ def fornberg_weights(z: float, x: np.ndarray, order: int) -> np.ndarray:
     return c
 
 
+#: the finite-difference stencil's spacing: at most this (s), and at most this fraction of the system's fastest time
+#: scale ``1 / max |λ(∂f̂/∂x)|`` along the reference, so that a stiff or fast system (a joint spring at 87 rad/s) is
+#: resolved as a slow one is
+STENCIL_SPACING, STENCIL_FRACTION = 0.025, 0.15
+
+
+def stencil_spacing(system: PureFeedbackSystem, reference, residual, n: int = 21) -> float:
+    """The spacing of :func:`composer_vs_finite_differences`'s stencil: :data:`STENCIL_SPACING`, or
+    :data:`STENCIL_FRACTION` of the fastest time scale of ``f̄ + Δ̂`` (its Jacobian's largest eigenvalue modulus) at
+    ``n`` states of the reference's flat map, if that is shorter."""
+    from ..integration import local_stiffness
+
+    fm = compose(system, residual)
+    t = np.linspace(0.0, reference.duration, n)
+    x, u = fm.state_and_input(reference.jet(t, system.r))
+    rho = local_stiffness(system.dynamics(residual), x, u).rho
+    return float(min(STENCIL_SPACING, STENCIL_FRACTION / rho)) if rho > 0 else STENCIL_SPACING
+
+
 def composer_vs_finite_differences(system: PureFeedbackSystem, reference, residual, box: Box) -> ResidualCheck:
     """Simulate ``f̄ + Δ̂`` from ``Φ̂(jet_ref(0))`` under a smooth input ``u(t) = u_0 + a sin 2t + b t`` (``a``, ``b``
-    2 % and 1 % of the input's size) with RK4 steps of 1 ms; the jet of ``y`` at ``t = 0.3`` s from finite
-    differences (13 points 25 ms apart), fed to ``Φ̂`` and ``Ψ̂`` (Theorem 3), must give back the simulated state
-    and input, and ``Ψ̄`` of the nominal map must not."""
+    2 % and 1 % of the input's size) with RK4 steps of ``h / 25``; the jet of ``y`` at ``t = 12 h`` from finite
+    differences (13 points ``h`` apart, ``h`` = 25 ms or shorter for a fast system: :func:`stencil_spacing`), fed
+    to ``Φ̂`` and ``Ψ̂`` (Theorem 3), must give back the simulated state and input, and ``Ψ̄`` of the nominal map
+    must not."""
     s = system
     sc = coordinate_scales(s, box)
     sx, su = sc[: s.n], sc[s.n :]
@@ -186,13 +206,14 @@ def composer_vs_finite_differences(system: PureFeedbackSystem, reference, residu
     def u_of(t):
         return u0 + a * np.sin(2 * t) + b * t
 
-    dt, K = 1e-3, 600
+    h = stencil_spacing(s, reference, residual)
+    dt, K = h / 25, 600  # 25 RK4 steps between the stencil's points, the stencil around step 300
     ts = (dt * np.arange(K)[:, None] + np.array([0, dt / 2, dt])[None, :]).ravel()
     U = np.array([u_of(t) for t in ts]).reshape(K, 3, -1)
     X = rollout_staged(f, dt, x0, U)
     m, r = s.m, s.r
-    k0, h = 300, 25
-    idx = k0 + h * np.arange(-6, 7)
+    k0, step = 300, 25
+    idx = k0 + step * np.arange(-6, 7)
     W = fornberg_weights(0.0, dt * (idx - k0), r)
     jet = np.concatenate([W[:, k] @ X[idx, :m] for k in range(r + 1)])
     x_fd, u_fd = (np.asarray(v, float).ravel() for v in fm.flat(jet))
@@ -238,4 +259,5 @@ def round_trip_against_nominal(system: PureFeedbackSystem, reference, residual, 
 
 
 __all__ = ["FLOOR", "MATTERS", "RESIDUAL_SIZE", "ResidualCheck", "block_sizes", "composer_vs_finite_differences",
-           "coordinate_scales", "fornberg_weights", "relative_residual", "round_trip_against_nominal"]
+           "coordinate_scales", "fornberg_weights", "relative_residual", "round_trip_against_nominal",
+           "stencil_spacing"]
