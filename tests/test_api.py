@@ -210,29 +210,45 @@ def test_a_learned_plan_outside_its_training_data_is_flagged(tmp_path, capsys):
 
 
 # --------------------------------------------------------------------------- §2: other scales
-FACTORS = {"inputs / 100": None, "all × 100": 100.0, "all / 100": 0.01}
+#: unit factors (None: the inputs 100 times smaller, a small-inertia copy) and how many times faster
+FACTORS = {"inputs / 100": (None, 1.0), "all × 100": (100.0, 1.0), "all / 100": (0.01, 1.0),
+           "100 × faster": (1.0, 100.0)}
 
 
 def _scaled(plugin, label):
     cfg = plugin.config()
     s, ref, box = plugin.build(cfg), plugin.references(cfg)[0], plugin.check_region(cfg)
-    f = FACTORS[label]
-    factors = {c: 0.01 for c in s.input_names} if f is None else f
-    return s, ref, box, scaled_system(s, factors), scaled_reference(ref, 1.0 if f is None else f), \
-        scaled_box(s, box, factors), factors
+    f, c = FACTORS[label]
+    factors = {n: 0.01 for n in s.input_names} if f is None else f
+    return s, ref, box, scaled_system(s, factors, time_factor=c), \
+        scaled_reference(ref, 1.0 if f is None else f, time_factor=c), scaled_box(s, box, factors), factors
 
 
 @pytest.mark.parametrize("label", list(FACTORS))
 @pytest.mark.parametrize("name", ["quad2d", "manipulator"])
 def test_the_composer_checks_hold_for_a_system_at_100x_scales(name, label):
-    """A system in units 100 times off the built-ins' (a small-inertia copy: inputs 100 times smaller; or every
-    coordinate scaled) passes the registry-wide composer checks, with the same relative numbers."""
+    """A system 100 times off the built-ins' (a small-inertia copy: inputs 100 times smaller; every coordinate
+    scaled; or 100 times faster) passes the registry-wide composer checks; in other units with the same numbers."""
     s, ref, box, s2, ref2, box2, _ = _scaled(get_system(name), label)
     for check, seed in ((composer_vs_finite_differences, 1), (round_trip_against_nominal, 2)):
         a = check(s, ref, relative_residual(s, box, seed=seed), box).require()
         b = check(s2, ref2, relative_residual(s2, box2, seed=seed), box2).require()
-        assert b.nominal_error == pytest.approx(a.nominal_error, rel=1e-6)
-        assert abs(b.error - a.error) < a.tolerance / 10  # both at the level of rounding and truncation
+        if FACTORS[label][1] == 1.0:  # a change of units only: the same relative numbers
+            assert b.nominal_error == pytest.approx(a.nominal_error, rel=1e-6)
+            assert abs(b.error - a.error) < a.tolerance / 10  # both at the level of rounding and truncation
+
+
+def test_a_fast_system_gets_a_finer_stencil_and_fails_without_it(monkeypatch):
+    """The 100 times faster arm (modes of about 1000 rad/s) is resolved by a stencil of 0.15 ms; with the fixed
+    25 ms of the slow systems the same correct model fails, so the adaptation is what makes it pass."""
+    import flatres.testing.registry_checks as rc
+
+    s, ref, box, s2, ref2, box2, _ = _scaled(get_system("manipulator"), "100 × faster")
+    res = relative_residual(s2, box2, seed=1)
+    assert rc.stencil_spacing(s2, ref2, res) < rc.stencil_spacing(s, ref, relative_residual(s, box, seed=1)) / 50
+    assert rc.composer_vs_finite_differences(s2, ref2, res, box2).ok
+    monkeypatch.setattr(rc, "STENCIL_FRACTION", float("inf"))
+    assert not rc.composer_vs_finite_differences(s2, ref2, res, box2).ok
 
 
 def test_an_absolute_threshold_fails_the_small_inertia_copy():
@@ -240,7 +256,7 @@ def test_an_absolute_threshold_fails_the_small_inertia_copy():
     threshold |Δu| / (1 + |u|) > 1e-3, the arm with 100 times smaller inputs "fails" although it is correct."""
     from flatres.flatmap import compose
 
-    s, ref, box, s2, ref2, box2, _ = _scaled(get_system("manipulator"), "inputs / 100")
+    _, _, _, s2, ref2, box2, _ = _scaled(get_system("manipulator"), "inputs / 100")
     res = random_residual(s2, seed=1)
     jet = ref2.jet(0.3, s2.r)[0]
     u_hat = np.asarray(compose(s2, res).flat(jet)[1]).ravel()

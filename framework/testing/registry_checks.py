@@ -21,11 +21,13 @@ then gives the same verdicts, numbers and all.  Each check returns a :class:`Res
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..angles import wrap
 from ..flatmap import compose
 from ..residual import NeuralResidual, ResidualStructure, periodic_inputs
 from ..simulate import rollout_staged
@@ -44,6 +46,8 @@ FD_STATE_TOL, FD_INPUT_TOL = 1e-5, 1e-4
 #: tolerance of the round trip, relative to the flat output's scale, and the nominal drift it must see
 ROUND_TRIP_TOL = 1e-6
 ROUND_TRIP_MATTERS = 1e3
+#: the round trip's RK4 step: at most this (s), and at most this fraction of the system's fastest time scale
+ROUND_TRIP_DT, ROUND_TRIP_FRACTION = 0.01, 0.05
 
 
 @dataclass(frozen=True)
@@ -175,16 +179,35 @@ def fornberg_weights(z: float, x: np.ndarray, order: int) -> np.ndarray:
 STENCIL_SPACING, STENCIL_FRACTION = 0.025, 0.15
 
 
-def stencil_spacing(system: PureFeedbackSystem, reference, residual, n: int = 21) -> float:
-    """The spacing of :func:`composer_vs_finite_differences`'s stencil: :data:`STENCIL_SPACING`, or
-    :data:`STENCIL_FRACTION` of the fastest time scale of ``f̄ + Δ̂`` (its Jacobian's largest eigenvalue modulus) at
-    ``n`` states of the reference's flat map, if that is shorter."""
+def reference_rate(reference, order: int, n: int = 201) -> float:
+    """How fast the reference moves: ``max_k max_t ‖y^(k+1)‖ / max_t ‖y^(k)‖`` over ``k < order`` (``2π/P`` for a
+    sinusoid of period ``P``), from its jet on ``n`` points; derivatives that vanish along it are left out."""
+    t = np.linspace(0.0, reference.duration, n)
+    m = reference.m
+    J = reference.jet(t, order)
+    size = [float(np.max(np.linalg.norm(J[:, k * m : (k + 1) * m], axis=1))) for k in range(order + 1)]
+    top = max(size) if size else 0.0
+    rates = [size[k + 1] / size[k] for k in range(order) if size[k] > 1e-12 * max(top, 1e-300)]
+    return float(max(rates)) if rates else 0.0
+
+
+def fastest_rate(system: PureFeedbackSystem, reference, residual, n: int = 21) -> float:
+    """The inverse of the fastest time scale of a check: ``max |λ(∂f̂/∂x)|`` of ``f̄ + Δ̂`` at ``n`` states of the
+    reference's flat map (Theorem 3; 0 for a chain of integrators), or how fast the reference itself moves
+    (:func:`reference_rate`), whichever is larger."""
     from ..integration import local_stiffness
 
     fm = compose(system, residual)
     t = np.linspace(0.0, reference.duration, n)
     x, u = fm.state_and_input(reference.jet(t, system.r))
-    rho = local_stiffness(system.dynamics(residual), x, u).rho
+    rho = float(local_stiffness(system.dynamics(residual), x, u).rho)
+    return max(rho, reference_rate(reference, system.r))
+
+
+def stencil_spacing(system: PureFeedbackSystem, reference, residual) -> float:
+    """The spacing of :func:`composer_vs_finite_differences`'s stencil: :data:`STENCIL_SPACING`, or
+    :data:`STENCIL_FRACTION` of the fastest time scale (:func:`fastest_rate`) if that is shorter."""
+    rho = fastest_rate(system, reference, residual)
     return float(min(STENCIL_SPACING, STENCIL_FRACTION / rho)) if rho > 0 else STENCIL_SPACING
 
 
@@ -218,10 +241,11 @@ def composer_vs_finite_differences(system: PureFeedbackSystem, reference, residu
     jet = np.concatenate([W[:, k] @ X[idx, :m] for k in range(r + 1)])
     x_fd, u_fd = (np.asarray(v, float).ravel() for v in fm.flat(jet))
     u_true = u_of(dt * k0)
-    ex = np.abs(x_fd - X[k0]) / (np.abs(X[k0]) + FLOOR * sx)
-    eu = np.abs(u_fd - u_true) / u_size
+    px, pu = s.periods(s.state_names), s.periods(list(s.input_names))  # angles compared modulo their period
+    ex = np.abs(wrap((x_fd - X[k0])[None], px)[0]) / (np.abs(X[k0]) + FLOOR * sx)
+    eu = np.abs(wrap((u_fd - u_true)[None], pu)[0]) / u_size
     un = np.asarray(compose(s, None).flat(jet)[1], float).ravel()
-    en = float(np.max(np.abs(un - u_true) / u_size))
+    en = float(np.max(np.abs(wrap((un - u_true)[None], pu)[0]) / u_size))
     en = en if np.isfinite(en) else float("inf")  # the nominal map fails outright: the residual matters
     # one tolerance for both parts: the state's error is compared in units of its own tolerance
     err = float(max(ex.max() * FD_INPUT_TOL / FD_STATE_TOL, eu.max()))
@@ -234,14 +258,20 @@ def composer_vs_finite_differences(system: PureFeedbackSystem, reference, residu
 
 
 def round_trip_against_nominal(system: PureFeedbackSystem, reference, residual, box: Box,
-                               dt: float = 0.01) -> ResidualCheck:
+                               dt: float | None = None) -> ResidualCheck:
     """From ``Φ̂(jet_ref(0))``, applying ``Ψ̂(jet_ref(t))`` at the RK4 stage times on ``f̄ + Δ̂`` reproduces
     ``y_ref(t)`` (Theorem 3) within :data:`ROUND_TRIP_TOL` of the flat output's scale; the nominal map's
-    feed-forward on ``f̄ + Δ̂`` drifts by more than :data:`ROUND_TRIP_MATTERS` times that at the end."""
+    feed-forward on ``f̄ + Δ̂`` drifts by more than :data:`ROUND_TRIP_MATTERS` times that at the end.  The RK4
+    step ``dt`` is 10 ms, or :data:`ROUND_TRIP_FRACTION` of the system's fastest time scale if that is shorter
+    (:func:`fastest_rate`), rounded to whole steps of the reference."""
     s = system
     y_scale = float(np.linalg.norm(coordinate_scales(s, box)[: s.m]))
     fm = compose(s, residual)
-    K = int(round(reference.duration / dt))
+    if dt is None:
+        rho = fastest_rate(s, reference, residual)
+        dt = min(ROUND_TRIP_DT, ROUND_TRIP_FRACTION / rho) if rho > 0 else ROUND_TRIP_DT
+    K = max(1, int(math.ceil(reference.duration / dt - 1e-9)))
+    dt = reference.duration / K
     ts = (dt * np.arange(K)[:, None] + np.array([0, dt / 2, dt])[None, :]).ravel()
     jets = reference.jet(ts, s.r)
     f = s.dynamics(residual)
@@ -260,4 +290,4 @@ def round_trip_against_nominal(system: PureFeedbackSystem, reference, residual, 
 
 __all__ = ["FLOOR", "MATTERS", "RESIDUAL_SIZE", "ResidualCheck", "block_sizes", "composer_vs_finite_differences",
            "coordinate_scales", "fornberg_weights", "relative_residual", "round_trip_against_nominal",
-           "stencil_spacing"]
+           "fastest_rate", "reference_rate", "stencil_spacing"]

@@ -52,12 +52,18 @@ def _blocks(system: PureFeedbackSystem, d: np.ndarray) -> list[np.ndarray]:
     return [d[k * m : (k + 1) * m] for k in range(system.r + 1)]
 
 
-def scaled_system(system: PureFeedbackSystem, factors: Mapping[str, float] | float,
-                  name: str | None = None) -> PureFeedbackSystem:
+def scaled_system(system: PureFeedbackSystem, factors: Mapping[str, float] | float = 1.0,
+                  name: str | None = None, time_factor: float = 1.0) -> PureFeedbackSystem:
     """``system`` in new units ``x' = D x``, ``u' = E u`` (module docstring); ``factors`` as :func:`unit_factors`.
+    With ``time_factor`` ``c`` the system also runs ``c`` times faster, ``ẋ' = c f̄'(x', u')`` (``h'_k`` reads
+    ``ẋ'_k / c``): the same trajectories on a time axis shrunk by ``c`` (:func:`scaled_reference` with the same
+    ``time_factor``).
 
     The new system is a :class:`~flatres.system.PureFeedbackSystem` like any plugin's: the composer, the
     controllers and the property suite take it as they take the original."""
+    c = float(time_factor)
+    if not (np.isfinite(c) and c > 0):
+        raise ValueError(f"time_factor must be positive and finite, got {time_factor}")
     d = unit_factors(system, factors)
     D = _blocks(system, d)
     by_name = dict(zip(system.coordinate_names, d))
@@ -69,10 +75,10 @@ def scaled_system(system: PureFeedbackSystem, factors: Mapping[str, float] | flo
         return v / ca.DM(D[k])
 
     def f_block(k, f):
-        return lambda xs: scale(f([unscale(x, j) for j, x in enumerate(xs)]), k)
+        return lambda xs: c * scale(f([unscale(x, j) for j, x in enumerate(xs)]), k)
 
     def h_block(k, h):
-        return lambda xs, xdot: scale(h([unscale(x, j) for j, x in enumerate(xs)], unscale(xdot, k)), k + 1)
+        return lambda xs, xdot: scale(h([unscale(x, j) for j, x in enumerate(xs)], unscale(xdot, k) / c), k + 1)
 
     f_bar = tuple(f_block(k, f) for k, f in enumerate(system.f_bar))
     h = tuple(h_block(k, hk) for k, hk in enumerate(system.h))
@@ -108,12 +114,15 @@ def scaled_box(system: PureFeedbackSystem, box: Mapping[str, tuple[float, float]
     return {c: (float(lo * by_name.get(c, 1.0)), float(hi * by_name.get(c, 1.0))) for c, (lo, hi) in box.items()}
 
 
-def scaled_reference(reference: Reference, factors: Sequence[float] | float) -> Reference:
-    """The flat-output reference in new units, ``y'_ref(t) = D_1 y_ref(t)``; ``factors``: the ``m`` factors of the
-    flat output (the first ``m`` of :func:`unit_factors`), or one for all."""
+def scaled_reference(reference: Reference, factors: Sequence[float] | float = 1.0,
+                     time_factor: float = 1.0) -> Reference:
+    """The flat-output reference in new units, ``y'_ref(t) = D_1 y_ref(c t)`` over ``T / c``; ``factors``: the ``m``
+    factors of the flat output (the first ``m`` of :func:`unit_factors`), or one for all; ``c``: ``time_factor``."""
     f = np.broadcast_to(np.asarray(factors, float), (reference.m,)).copy()
-    return Reference(reference.name, reference.m, reference.duration,
-                     lambda t: ca.DM(f) * reference.expr(t), f"{reference.description} (scaled by {f.tolist()})")
+    c = float(time_factor)
+    return Reference(reference.name, reference.m, reference.duration / c,
+                     lambda t: ca.DM(f) * reference.expr(c * t),
+                     f"{reference.description} (scaled by {f.tolist()}, {c:g} times faster)")
 
 
 class ScaledResidual(LowerTriangularResidual):
@@ -121,15 +130,16 @@ class ScaledResidual(LowerTriangularResidual):
     kept: block ``i`` reads what it read before)."""
 
     def __init__(self, residual: LowerTriangularResidual, system: PureFeedbackSystem,
-                 factors: Mapping[str, float] | float):
+                 factors: Mapping[str, float] | float = 1.0, time_factor: float = 1.0):
         self.residual = residual
         self.structure = residual.structure
         self.m = residual.m
         self.name = f"{getattr(residual, 'name', type(residual).__name__)} (scaled)"
         self._D = _blocks(system, unit_factors(system, factors))
+        self._c = float(time_factor)
 
     def block(self, i, xs):
-        """``Δ'_i`` on the sub-states ``xs`` in the new units."""
+        """``Δ'_i`` on the sub-states ``xs`` in the new units (times ``c`` for a faster system)."""
         old = [x / ca.DM(self._D[j]) for j, x in enumerate(xs)]
         d = self.residual.block(i, old)
-        return None if d is None else ca.DM(self._D[i - 1]) * d
+        return None if d is None else self._c * ca.DM(self._D[i - 1]) * d
