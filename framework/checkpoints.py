@@ -220,7 +220,8 @@ def _check_size(path: Path, meta: dict, structure: ResidualStructure, periodic, 
     from .budget import MEMORY_BUDGET_GB, estimate_residual_bytes, gib
 
     budget = memory_budget_gb or MEMORY_BUDGET_GB
-    need = max(estimate_residual_bytes(structure, meta["m"], meta["hidden"], periodic), 3 * _layout_bytes(meta["layout"]))
+    need = max(estimate_residual_bytes(structure, meta["m"], meta["hidden"], periodic),
+               3 * _layout_bytes(meta["layout"]))
     if need > budget * 2**30:
         raise _ckpt_error(path, f"its architecture (m = {meta['m']}, hidden {meta['hidden']}) needs about {gib(need)} "
                                 f"of memory to build, above the budget of {budget:g} GiB",

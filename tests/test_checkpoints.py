@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from flatres import __version__
+from flatres.checkpoints import CHECKPOINT_FORMAT, architecture_difference, load_checkpoint, save_checkpoint
 from flatres.errors import CheckpointError
 from flatres.experiments.reproduce import sample_data, trained_model
 from flatres.plugins import get_system
 from flatres.residual import NeuralResidual, ResidualStructure
-from flatres.checkpoints import CHECKPOINT_FORMAT, architecture_difference, load_checkpoint, save_checkpoint
 from flatres.train import TrainReport, residual_skeleton, train_residual
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from flatres.checkpoints import load_checkpoint
 from flatres.cli import main
 from flatres.config import ClosedLoopConfig, DataConfig, ExperimentConfig, ReferenceConfig, SmoothingConfig
 from flatres.data import Dataset, FlatresDataWarning, Trajectory, local_polynomial
@@ -25,7 +26,6 @@ from flatres.residual import ResidualStructure
 from flatres.simulate import rk4_step_dt, sample_dataset
 from flatres.system import PureFeedbackSystem
 from flatres.train import min_samples, residual_targets
-from flatres.checkpoints import load_checkpoint
 
 QUAD_COLUMNS = "trajectory,t,px,py,vx,vy,theta,omega,F,tau"
 

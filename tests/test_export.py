@@ -17,6 +17,7 @@ import subprocess
 import numpy as np
 import pytest
 
+from flatres.checkpoints import load_checkpoint, save_checkpoint
 from flatres.cli import main
 from flatres.config import with_overrides
 from flatres.control.export import (
@@ -31,7 +32,6 @@ from flatres.errors import FlatresError, NonFiniteError
 from flatres.experiments.closed_loop import flat_design, simulate_closed_loop
 from flatres.plugins import get_system
 from flatres.train import TrainReport
-from flatres.checkpoints import load_checkpoint, save_checkpoint
 
 from .conftest import random_residual
 

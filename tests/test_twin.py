@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from flatres.residual import ACTIVATIONS, NeuralResidual, ResidualStructure
 from flatres.checkpoints import load_checkpoint, save_checkpoint
+from flatres.residual import ACTIVATIONS, NeuralResidual, ResidualStructure
 
 
 def _twin_vs_torch(res: NeuralResidual, block: int, Z: np.ndarray) -> float:

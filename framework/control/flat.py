@@ -35,8 +35,8 @@ import casadi as ca
 import numpy as np
 
 from ..angles import ca_wrap
-from ..errors import NonFiniteError
-from ..flatmap import compose, measured_jet
+from ..errors import NonFiniteError, UsageError
+from ..flatmap import FlatMap, checked_flat_map, compose, measured_jet
 from ..residual import LowerTriangularResidual
 from ..simulate import rk4_step
 from ..system import PureFeedbackSystem
@@ -52,11 +52,18 @@ class FlatnessController:
     ``design`` holds the gains and, for ``source="observer"``, the observer gain; build it with
     :meth:`ChainDesign.build` using ``n_measured = self.n_measured`` (see :meth:`for_system`).
     ``backend``: ``"c"`` (generated C, falls back to interpreted), ``"buffer"`` or ``"function"``
-    (a normal CasADi call, for reference).
+    (a normal CasADi call, for reference).  ``flat_map``: the flat map ``(Φ̂, Ψ̂)`` of ``system`` and ``residual``
+    (Theorem 3) when the caller has composed it already (the same objects; :func:`flatres.flatmap.checked_flat_map`),
+    else it is composed here.
+
+    Every update checks the sizes of ``meas`` and ``ref_jet`` (a comparison of ``.size``) and that :meth:`reset`
+    was called (the exported C controller returns status 8 before its init); both refusals are
+    :class:`~flatres.errors.UsageError`.
     """
 
     def __init__(self, system: PureFeedbackSystem, residual: LowerTriangularResidual | None, design: ChainDesign,
-                 source: FlatSource = "observer", backend: str = "c", on_nonfinite: str = "raise"):
+                 source: FlatSource = "observer", backend: str = "c", on_nonfinite: str = "raise",
+                 flat_map: FlatMap | None = None):
         if (design.m, design.r) != (system.m, system.r):
             raise ValueError(f"design is for m={design.m}, r={design.r}; system {system.name} has "
                              f"m={system.m}, r={system.r}")
@@ -72,7 +79,8 @@ class FlatnessController:
                                  f"of {system.name} determines {self.measured_depth(system)}")
         self.system, self.residual, self.design, self.source = system, residual, design, source
         self.on_nonfinite = on_nonfinite
-        self.flat_map = compose(system, residual)
+        self.flat_map = checked_flat_map(flat_map, system, residual, "FlatnessController") if flat_map is not None \
+            else compose(system, residual)
         self.step_function = self._build()
         self.backend = backend
         if backend == "function":
@@ -80,6 +88,9 @@ class FlatnessController:
         else:
             self._call, self.backend_used = fast_function(self.step_function, backend)
         self.state = np.zeros(self.step_function.nnz_in(1))
+        self._meas_shape = (self.step_function.nnz_in(0),)
+        self._ref_shape = (self.step_function.nnz_in(2),)
+        self._ready = False  # reset() has set the controller state (the exported C returns status 8 before it)
         self.saturations = 0
         self.updates = 0
         self.nonfinite_events = 0
@@ -167,6 +178,9 @@ class FlatnessController:
         f = ca.Function(f"{s.name}_flat_{self.source.replace('-', '_')}_step", [meas, st, ref],
                         [up_sat, st_next, n_sat, nu, status], ["meas", "state", "ref"],
                         ["u", "state_next", "n_sat", "nu", "status"])
+        # what a non-finite status reports: the input before clipping and the next controller state (interpreted,
+        # evaluated only when an update has gone non-finite)
+        self._diagnostic = ca.Function("nonfinite_diagnostic", [meas, st, ref], [up, st_next])
         if sym is ca.MX:
             try:
                 f = f.expand()
@@ -195,6 +209,15 @@ class FlatnessController:
         self.updates = 0
         self.nonfinite_events = 0
         self.last_clipped = False
+        self._ready = True
+
+    @property
+    def state_names(self) -> list[str]:
+        """Names of the controller state: the flat-state estimate ``ẑ = (y … y^(r−1))`` (observer) or the
+        dynamic-extension states (forward map)."""
+        if self.source == "observer":
+            return self.flat_map.jet_names(self.system.r - 1)
+        return [self.system.state_names[j] for j in self.ext_index]
 
     def _nonfinite(self, status: int, meas: np.ndarray, ref_jet: np.ndarray, u: np.ndarray) -> np.ndarray:
         what = []
@@ -207,7 +230,16 @@ class FlatnessController:
             what.append("reference " + ", ".join(f"{names[j]} = {ref_jet[j]}"
                                                   for j in np.flatnonzero(~np.isfinite(ref_jet))))
         if status & 4:
-            what.append("computed input " + ", ".join(f"{n} = {v}" for n, v in zip(self.system.plant_input_names, u)))
+            up, st_next = (np.asarray(v, float).ravel() for v in self._diagnostic(meas, self.state, ref_jet))
+            bad_u = [f"{n} = {v}" for n, v in zip(self.system.plant_input_names, up) if not np.isfinite(v)]
+            bad_s = [f"{n} = {v}" for n, v in zip(self.state_names, st_next) if not np.isfinite(v)]
+            if bad_u:
+                what.append("computed input (before clipping) " + ", ".join(bad_u))
+            if bad_s:
+                what.append("next controller state " + ", ".join(bad_s))
+            if not (bad_u or bad_s):
+                what.append("computed input " + ", ".join(f"{n} = {v}"
+                                                          for n, v in zip(self.system.plant_input_names, u)))
         msg = f"update {self.updates}: non-finite " + "; ".join(what)
         if self.on_nonfinite == "raise":
             raise NonFiniteError(msg + " (never clipped to a limit; on_nonfinite='hold' keeps the last finite input)")
@@ -216,8 +248,33 @@ class FlatnessController:
         self.last_clipped = False
         return self._u_last.copy()
 
+    def _sizes(self, meas, ref_jet) -> tuple[np.ndarray, np.ndarray]:
+        """``meas`` and ``ref_jet`` as flat float arrays of the controller's sizes, or a one-line refusal."""
+        if not self._ready:
+            raise UsageError("FlatnessController: call reset(jet_ref(0)) before the first update (the exported C "
+                             "controller returns status 8)")
+        a = np.asarray(meas, float).ravel()
+        b = np.asarray(ref_jet, float).ravel()
+        if a.shape != self._meas_shape:
+            names = self.system.plant_state_names
+            raise UsageError(f"FlatnessController: meas has {a.size} entries, expected the {len(names)} plant states "
+                             f"({', '.join(names)})")
+        if b.shape != self._ref_shape:
+            raise UsageError(f"FlatnessController: ref_jet has {b.size} entries, expected (r+1) m = "
+                             f"{self._ref_shape[0]} ({', '.join(self.flat_map.jet_names())})")
+        return a, b
+
     def __call__(self, meas: np.ndarray, ref_jet: np.ndarray) -> np.ndarray:
-        """One control update: the plant input for the measured plant state and the reference jet at ``t_k``."""
+        """One control update: the plant input for the measured plant state and the reference jet at ``t_k``.
+
+        ``meas`` must have the plant's ``n_x`` entries and ``ref_jet`` the ``(r+1) m`` of ``y_ref … y_ref^(r)``
+        (checked on their shapes, a cheap test); :meth:`reset` must have been called first."""
+        try:  # the sizes, cheaply (an attribute each); anything else goes through the full check
+            ok = meas.size == self._meas_shape[0] and ref_jet.size == self._ref_shape[0] and self._ready
+        except AttributeError:
+            ok = False
+        if not ok:
+            meas, ref_jet = self._sizes(meas, ref_jet)
         if self._call is None:
             u, st, ns, _, status = self.step_function(meas, self.state, ref_jet)
             if int(status):
@@ -230,9 +287,14 @@ class FlatnessController:
             self._u_last = np.asarray(u).ravel()
             return self._u_last.copy()
         c = self._call
-        np.copyto(c.args[0], meas)
+        try:
+            np.copyto(c.args[0], meas)
+            np.copyto(c.args[2], ref_jet)
+        except ValueError:  # the right sizes in another shape, e.g. a column
+            meas, ref_jet = self._sizes(meas, ref_jet)
+            np.copyto(c.args[0], meas)
+            np.copyto(c.args[2], ref_jet)
         np.copyto(c.args[1], self.state)
-        np.copyto(c.args[2], ref_jet)
         c.trigger()
         u, res = c.res[0], c.res
         if res[4][0]:
