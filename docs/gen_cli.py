@@ -5,10 +5,10 @@
 
 The sections sit between ``<!-- gen_cli: NAME -->`` and ``<!-- /gen_cli: NAME -->`` lines; everything else on the
 page is hand-written.  ``synopsis`` is one usage line per command, ``options`` one table per command with every
-option's argument and its help text as ``flatres COMMAND --help`` prints it (``%(default)s`` expanded).  The
-options that ``check``, ``train``, ``reproduce`` and ``config show`` share (the configuration and its overrides)
-are listed once.  Nothing here depends on the machine: a default that does (``--jobs``) is stated in words by its
-help text.
+option's argument and its help text as ``flatres COMMAND --help`` prints it (``%(default)s`` expanded), under
+the headings of its argument groups (configuration, data, training, evaluation, execution, output, …).  The
+configuration options, which every command but ``list`` takes, are listed once.  Nothing here depends on the
+machine: a default that does (``--jobs``) is stated in words by its help text.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 
 PAGE = Path(__file__).resolve().parent / "cli.md"
-WIDTH = 100
+WIDTH = 88
 
 
 def commands(parser: argparse.ArgumentParser) -> list[tuple[str, argparse.ArgumentParser]]:
@@ -49,13 +49,34 @@ def _options(p: argparse.ArgumentParser) -> list[argparse.Action]:
     return [a for a in p._actions if not isinstance(a, (argparse._HelpAction, argparse._SubParsersAction))]
 
 
-def shared_dests() -> list[str]:
-    """The options of the configuration and its overrides (``flatres.cli._add_overrides``), in their order."""
-    from flatres.cli import _add_overrides
+#: the argument group every command but ``list`` takes, listed once on the page
+SHARED = "configuration"
+
+
+def shared_dests(parser: argparse.ArgumentParser | None = None) -> list[str]:
+    """The options of the configuration group (``flatres.cli.common.add_configuration``), in their order."""
+    from flatres.cli.common import add_configuration
 
     p = argparse.ArgumentParser(add_help=False)
-    _add_overrides(p)
+    add_configuration(p)
     return [a.dest for a in p._actions]
+
+
+def groups(p: argparse.ArgumentParser) -> list[tuple[str, list[argparse.Action]]]:
+    """The argument groups of a command in ``--help`` order, with their options (help and ``--debug`` left out;
+    options outside a named group under ``other``)."""
+    out = []
+    for g in p._action_groups:
+        acts = [a for a in g._group_actions if not isinstance(a, (argparse._HelpAction, argparse._SubParsersAction))
+                and a.dest != "debug"]
+        if acts:
+            title = g.title if g.title not in ("options", "optional arguments") else "other"
+            out.append(("arguments" if title == "positional arguments" else title, acts))
+    return out
+
+
+def _has_shared(p: argparse.ArgumentParser) -> bool:
+    return set(shared_dests()) <= {a.dest for a in _options(p)}
 
 
 def _is_flag(a: argparse.Action) -> bool:
@@ -109,20 +130,21 @@ def _wrap(words: list[str], first: str, indent: int) -> list[str]:
 
 
 def synopsis(parser: argparse.ArgumentParser) -> str:
-    """One usage line per command, wrapped at ``WIDTH``; the shared options appear as ``[overrides]``."""
+    """One usage line per command, wrapped at ``WIDTH``; the configuration options appear as ``[configuration]``."""
     shared = set(shared_dests())
     out = ["```text"]
     for name, p in commands(parser):
         opts = [a for a in _options(p) if a.dest != "debug"]
-        has_shared = shared <= {a.dest for a in opts}
-        items = [_usage_item(a) for a in opts if not (has_shared and a.dest in shared)]
+        has_shared = _has_shared(p)
+        items = [_usage_item(a) for a in opts if a.option_strings and not (has_shared and a.dest in shared)]
         if has_shared:
-            items.append("[overrides]")
+            items.append("[configuration]")
+        items += [_usage_item(a) for a in opts if not a.option_strings]
         head = f"flatres {name}"
         out += _wrap(items, head, len(head) + 1)
     p0 = dict(commands(parser))["check"]
     items = [_usage_item(a) for a in _options(p0) if a.dest in shared]
-    out += _wrap(items, "overrides:", len("overrides: "))
+    out += _wrap(items, "configuration:", len("configuration: "))
     out.append("every command: [--debug] [--help]")
     out.append("```")
     return "\n".join(out)
@@ -151,29 +173,30 @@ def _table(actions: list[argparse.Action]) -> list[str]:
 
 
 def options(parser: argparse.ArgumentParser) -> str:
-    """A table per command of its options, with their help text; the shared options in one table first."""
-    shared = shared_dests()
+    """A table per command and argument group of its options, with their help text; the configuration options,
+    which every command but ``list`` shares, in one table first."""
     cmds = commands(parser)
     helps = command_help(parser)
-    out = ["### The shared options", "",
-           "`" + "`, `".join(n for n, p in cmds if set(shared) <= {a.dest for a in _options(p)}) + "` take these:",
-           ""]
+    users = [n for n, p in cmds if _has_shared(p)]
+    out = ["### The configuration options", "",
+           "`" + "`, `".join(users) + "` take these:", ""]
     p0 = dict(cmds)["check"]
-    out += _table([a for a in _options(p0) if a.dest in shared])
+    out += _table(dict(groups(p0))[SHARED])
     out += ["", "Every command also takes `--debug` (show the traceback of an error) and `-h`, `--help`.", ""]
     for name, p in cmds:
-        opts = [a for a in _options(p) if a.dest != "debug"]
-        has_shared = set(shared) <= {a.dest for a in opts}
-        own = [a for a in opts if not (has_shared and a.dest in shared)]
         out += [f"### Options of `flatres {name}`", ""]
         if helps.get(name):
             out += [helps[name][0].upper() + helps[name][1:] + ".", ""]
-        if own:
-            out += _table(own)
-        else:
+        own = [(title, acts) for title, acts in groups(p) if not (title == SHARED and _has_shared(p)
+                                                                 and {a.dest for a in acts} == set(shared_dests()))]
+        if not own:
             out += ["No options besides `--debug`."]
-        if has_shared:
-            out += ["", "and [the shared options](#the-shared-options)."]
+        for title, acts in own:
+            if title == SHARED and _has_shared(p):
+                acts = [a for a in acts if a.dest not in shared_dests()]
+            out += [f"*{title}*", ""] + _table(acts) + [""]
+        if _has_shared(p):
+            out += ["and [the configuration options](#the-configuration-options).", ""]
         out.append("")
     return "\n".join(out).rstrip()
 

@@ -91,3 +91,75 @@ def test_documented_list_output_is_what_list_prints(capsys):
     text = PAGE.read_text(encoding="utf-8")
     block = text.split("## `flatres list`", 1)[1].split("```text\n", 1)[1].split("```", 1)[0].splitlines()
     assert block and all(line in printed for line in block), (block, printed)
+
+
+# --------------------------------------------------------------------------- --help and the parser's errors
+def _error(capsys, argv: list[str]) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+def test_each_command_takes_only_the_options_it_uses(capsys):
+    """``check``, ``config show``, ``export`` and ``plan`` refuse the training shorthands instead of ignoring them,
+    naming the commands that take them; every command but ``list`` takes the configuration options."""
+    err = _error(capsys, ["check", "quad2d", "--epochs", "3", "--loss", "raw"])
+    assert err.startswith("flatres: error: check takes no --epochs; it is an option of train, reproduce, sweep"), err
+    for argv in (["config", "show", "quad2d", "--n-trajectories", "5"],
+                 ["export", "quad2d", "--checkpoint", "m.pt", "--out", "d", "--targets", "rk4"],
+                 ["plan", "quad2d", "--from", "px=0", "--to", "px=1", "--duration", "3", "--out", "d", "--loss", "raw"],
+                 ["train", "quad2d", "--duration", "2"]):
+        assert "takes no --" in _error(capsys, argv), argv
+    gen = _gen_cli()
+    for name, p in gen.commands(build_parser()):
+        dests = {a.dest for a in p._actions}
+        assert (name == "list") != ({"config", "config_file", "set", "urdf"} <= dests), name
+
+
+def test_typos_get_the_nearest_command_option_or_choice(capsys):
+    assert "unknown command 'reproduc'; did you mean reproduce?" in _error(capsys, ["reproduc", "quad2d"])
+    assert "check: unknown option --pionts; did you mean --points?" in _error(capsys, ["check", "quad2d", "--pionts"])
+    err = _error(capsys, ["reproduce", "quad2d", "--part", "open-lop", "--out", "d"])
+    assert "reproduce --part: invalid choice: 'open-lop'; did you mean open-loop?" in err
+
+
+def test_parser_errors_have_one_prefix_and_no_internal_names(capsys):
+    for argv in ([], ["reproduce", "quad2d", "--seeds", "x", "--part", "all", "--out", "d"], ["reproduce", "quad2d"],
+                 ["config"], ["nosuch"], ["check"]):
+        err = _error(capsys, argv)
+        assert err.count("flatres") == 2 and err.startswith("flatres: error: ") and "error: flatres" not in err, err
+        assert "argument " not in err and " cmd" not in err and "config_cmd" not in err, err
+        assert err.endswith("--help)"), err
+    assert "reproduce --seeds: expected a whole number >= 1, got 'x'" in _error(
+        capsys, ["reproduce", "quad2d", "--seeds", "x", "--part", "all", "--out", "d"])
+    assert "reproduce: missing --part, --out" in _error(capsys, ["reproduce", "quad2d"])
+    assert "no command given; choose one of list, config" in _error(capsys, [])
+
+
+def test_help_groups_the_options_gives_metavars_and_examples_that_parse():
+    """Every option of every command sits in a named group, every option with a value names it by a metavar (or
+    its choices), and the examples of each command's epilog are commands its parser accepts."""
+    import shlex
+
+    from flatres.cli.common import GROUPS
+
+    gen = _gen_cli()
+    parser = build_parser()
+    for name, p in gen.commands(parser):
+        for title, acts in gen.groups(p):
+            assert title in GROUPS or title == "arguments" or (title == "other" and not acts), (name, title)
+        for a in gen._options(p):
+            if a.option_strings and a.nargs != 0:
+                assert a.metavar is not None or a.choices is not None, f"flatres {name} {a.option_strings[-1]}"
+        if name == "list":
+            continue
+        assert p.epilog and p.epilog.startswith("examples:"), name
+        text = p.epilog.split("\n", 1)[1].replace("\\\n", " ")
+        for line in text.splitlines():
+            words = shlex.split(line, comments=True)
+            words = words[:next((i for i, w in enumerate(words) if w in (">", "|")), len(words))]   # redirections
+            assert words[0] == "flatres", line
+            parser.parse_args(words[1:])
+    assert "--seeds 30" in dict(gen.commands(parser))["reproduce"].format_help()
+    assert "default: 3" in " ".join(dict(gen.commands(parser))["reproduce"].format_help().split())

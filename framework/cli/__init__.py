@@ -27,11 +27,21 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``flatres`` command."""
     common_opts = argparse.ArgumentParser(add_help=False)
     common_opts.add_argument("--debug", action="store_true", help="show the traceback of an error")
-    ap = _Parser(prog="flatres", description="learn flatness-preserving residual dynamics", parents=[common_opts])
-    sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+    ap = _Parser(prog="flatres", description="Learn flatness-preserving residual dynamics for pure-feedback "
+                 "systems, and plan and control with the learned model.", parents=[common_opts],
+                 epilog=common.examples(
+                     "flatres list                                # the registered systems",
+                     "flatres check quad2d                        # Assumptions 2 and 3 on its region",
+                     "flatres reproduce quad2d --part open-loop --out results/quick",
+                     "flatres COMMAND --help                      # the options of one command"))
+    sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser, metavar="COMMAND")
     for mod in (list_cmd, config_cmd, check, train, plan, reproduce, sweep, export):
         mod.add_parser(sub, common_opts)
+    for _, p in common._all_commands(ap):          # --help lists the groups in one order for every command
+        rank = {t: i for i, t in enumerate(common.GROUPS)}
+        p._action_groups.sort(key=lambda g: rank.get(g.title, -1))
     return ap
+
 
 def _warning_line(message, category, filename, lineno, file=None, line=None):
     print(f"flatres: warning: {message}", file=sys.stderr)

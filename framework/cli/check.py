@@ -8,7 +8,16 @@ import sys
 
 from ..budget import require_budget
 from ..errors import EXIT_CHECK, EXIT_OK, UsageError
-from .common import _add_overrides, _count, _system_and_config
+from .common import (
+    _count,
+    _system_and_config,
+    add_configuration,
+    add_duration,
+    add_memory_budget,
+    add_system,
+    examples,
+    group,
+)
 
 
 def _parse_box(items: list[str]) -> dict[str, tuple[float, float]]:
@@ -129,24 +138,35 @@ def _check_references(plugin, cfg, system, args) -> int:
 def add_parser(sub, common) -> None:
     """The ``check`` subcommand's options."""
     p = sub.add_parser("check", help="regularity (Assumption 2) and consistency (Assumption 3) of a system, "
-                                     "or the admission of its references", parents=[common])
-    p.add_argument("system", help="a registered system, as `flatres list` prints them")
-    _add_overrides(p)
-    p.add_argument("--box", action="append", metavar="NAME=LO:HI",
+                                     "or the admission of its references", parents=[common],
+                       description="Check Assumptions 2 and 3 on random points of the plugin's region, or admit "
+                                   "every reference (--references), or run the property suite (--properties).",
+                       epilog=examples(
+                           "flatres check quad2d                      # the plugin's own region",
+                           "flatres check quad2d --box F=-2:15        # widen one range (exit code 3: F = 0)",
+                           "flatres check quad2d --references         # every reference of the configuration",
+                           "flatres check unicycle --properties --examples 5"))
+    add_system(p)
+    add_configuration(p)
+    add_duration(p)
+    g = group(p, "checking")
+    g.add_argument("--box", action="append", metavar="NAME=LO:HI",
                    help="override the range of one coordinate, e.g. --box F=-2:15 (repeatable, each name once; "
                         "default: the plugin's check_region)")
-    p.add_argument("--points", type=_count(1), default=2000,
+    g.add_argument("--points", type=_count(1), default=2000, metavar="N",
                    help="random points in the box, besides those on its faces (default: %(default)s)")
-    p.add_argument("--seed", type=_count(0), default=0, help="seed of the random points (default: %(default)s)")
-    p.add_argument("--references", action="store_true",
+    g.add_argument("--seed", type=_count(0), default=0, metavar="N",
+                   help="seed of the random points (default: %(default)s)")
+    g.add_argument("--references", action="store_true",
                    help="check every reference of the configuration instead: regularity, singular sets, "
                         "consistency, branch jumps and input bounds along the flat map of the reference's jet")
-    p.add_argument("--properties", action="store_true",
+    g.add_argument("--properties", action="store_true",
                    help="run the property suite of flatres.testing instead (Assumptions 2-3, Theorems 2-3, "
                         "Definition 1, the twin, external Functions, the closed loop) on random examples, seeded "
                         "by --seed; prints one row per property with the shrunk counterexample of a failure")
-    p.add_argument("--examples", type=_count(1), default=None, metavar="N",
-                   help="with --properties: examples of every property (default: per property, from the "
-                        "hypothesis profile 'default')")
-    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    g.add_argument("--examples", type=_count(1), default=None, metavar="N",
+                   help="with --properties: examples of every property; a few (5) make a quick smoke run "
+                        "(default: per property, from the hypothesis profile 'default')")
+    add_memory_budget(p)
+    group(p, "output").add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(fn=cmd_check)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import shlex
 import sys
 from pathlib import Path
@@ -38,11 +39,99 @@ def _positive_float(text: str) -> float:
     return v
 
 
+def _near(word: str, choices, cutoff: float = 0.6) -> str | None:
+    """The choice closest to a mistyped ``word``, or ``None``."""
+    import difflib
+
+    hit = difflib.get_close_matches(str(word), [str(c) for c in choices], n=1, cutoff=cutoff)
+    return hit[0] if hit else None
+
+
 class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors and exit code 2."""
+    """argparse with one-line errors (a :class:`~flatres.errors.UsageError`, exit code 2) that name the command
+    and the option, suggest the nearest command, choice or option for a typo, and keep the epilog's layout."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)   # the epilog's examples
+        if kwargs.get("description"):                                                # and a wrapped description
+            import shutil
+            import textwrap
+
+            width = min(shutil.get_terminal_size().columns, 100) - 2
+            kwargs["description"] = textwrap.fill(kwargs["description"], width)
+        super().__init__(*args, **kwargs)
+
+    @property
+    def command(self) -> str:
+        """The command's words after ``flatres`` (``"reproduce"``, ``"config show"``; ``""`` for the top level)."""
+        return self.prog.split(" ", 1)[1] if " " in self.prog else ""
+
+    def _check_value(self, action, value):  # argparse API: a value outside an option's choices
+        if action.choices is None or value in action.choices:
+            return
+        choices = [str(c) for c in action.choices]
+        near = _near(value, choices)
+        hint = f"; did you mean {near}?" if near else ""
+        if isinstance(action, argparse._SubParsersAction):
+            raise argparse.ArgumentError(None, f"unknown command {value!r}{hint} (commands: {', '.join(choices)})")
+        raise argparse.ArgumentError(action, f"invalid choice: {value!r}{hint} (choose from {', '.join(choices)})")
+
+    def _subcommands(self):
+        return next((a for a in self._actions if isinstance(a, argparse._SubParsersAction)), None)
 
     def error(self, message: str):  # noqa: D401 - argparse API
-        raise UsageError(f"{self.prog}: {message}")
+        message = re.sub(r"^argument ([^:]+): ", lambda m: m[1].split("/")[-1] + ": ", message)
+        m = re.match(r"the following arguments are required: (.*)", message)
+        if m:
+            names = m[1].split(", ")
+            sub = self._subcommands()
+            if sub is not None and sub.metavar in names:
+                message = f"no command given; choose one of {', '.join(sub.choices)}"
+            else:
+                message = f"missing {', '.join(names)}"
+        where = self.command
+        if where:
+            message = f"{where} {message}" if message.startswith(("--", "takes ")) else f"{where}: {message}"
+        raise UsageError(f"{message} (see {self.prog} --help)")
+
+    def parse_args(self, args=None, namespace=None):
+        """As argparse's, but an unknown option is refused by the command it was given to, naming the nearest
+        option of that command, or the commands that do take it."""
+        ns, extras = self.parse_known_args(args, namespace)
+        if extras:
+            leaf = self._leaf(ns)
+            leaf.error(leaf._unknown(extras, self))
+        return ns
+
+    def _leaf(self, ns) -> _Parser:
+        sub = self._subcommands()
+        if sub is None or getattr(ns, sub.dest, None) not in sub.choices:
+            return self
+        return sub.choices[getattr(ns, sub.dest)]._leaf(ns)
+
+    def _options(self) -> list[str]:
+        return [s for a in self._actions for s in a.option_strings if s.startswith("--")]
+
+    def _unknown(self, extras: list[str], top: _Parser) -> str:
+        opt = next((e.split("=", 1)[0] for e in extras if e.startswith("-")), None)
+        if opt is None:
+            return f"unexpected argument {extras[0]!r}"
+        others = [name for name, p in _all_commands(top) if opt in p._options()]
+        if others:
+            return (f"takes no {opt}; it is an option of {', '.join(others)}")
+        near = _near(opt, self._options(), cutoff=0.75)
+        return f"unknown option {opt}" + (f"; did you mean {near}?" if near else "")
+
+
+def _all_commands(parser: argparse.ArgumentParser) -> list[tuple[str, argparse.ArgumentParser]]:
+    """``(name, parser)`` of every (nested) command of ``parser``."""
+    out = []
+    for a in parser._actions:
+        if isinstance(a, argparse._SubParsersAction):
+            for name, sub in a.choices.items():
+                nested = _all_commands(sub)
+                out += [(f"{name} {n}", p) for n, p in nested] if nested else [(name, sub)]
+    return out
 
 
 # --------------------------------------------------------------------------- configuration
@@ -123,33 +212,90 @@ PART_FILES = {"open-loop": ["open_loop"], "closed-loop": ["closed_loop"], "all":
 
 
 # --------------------------------------------------------------------------- parser
-def _add_overrides(p: argparse.ArgumentParser, duration: bool = True) -> None:
-    p.add_argument("--config", default=None, help="named configuration (default: the system's default)")
-    p.add_argument("--config-file", default=None, metavar="FILE",
+#: the argument groups of ``--help``, in the order they are shown
+GROUPS = ("configuration", "data", "training", "evaluation", "planning", "checking", "model", "execution", "output")
+
+#: the default of ``flatres reproduce --seeds`` (a run of minutes; the paper's protocol is ``--seeds 30``)
+DEFAULT_SEEDS = 3
+
+
+def group(p: argparse.ArgumentParser, title: str):
+    """The argument group ``title`` of ``p`` (created on first use), so that ``--help`` lists options by purpose."""
+    for g in p._action_groups:
+        if g.title == title:
+            return g
+    return p.add_argument_group(title)
+
+
+def add_system(p: argparse.ArgumentParser) -> None:
+    """The positional ``SYSTEM`` of a command."""
+    p.add_argument("system", metavar="SYSTEM", help="a registered system, as `flatres list` prints them")
+
+
+def add_configuration(p: argparse.ArgumentParser) -> None:
+    """The options that choose the configuration and change single settings: every command but ``list``."""
+    g = group(p, "configuration")
+    g.add_argument("--config", default=None, metavar="NAME",
+                   help="named configuration (default: the system's default, see `flatres list`)")
+    g.add_argument("--config-file", default=None, metavar="FILE",
                    help="a whole configuration from a TOML (or JSON) file, e.g. the output of `flatres config show` "
                         "(default: none; not together with --config)")
-    p.add_argument("--n-trajectories", type=_count(1), default=None,
-                   help="override the number of data trajectories (default: the configuration's)")
-    p.add_argument("--epochs", type=_count(1), default=None,
-                   help="override the number of training epochs (default: the configuration's)")
-    p.add_argument("--targets", choices=["euler", "rk4"], default=None,
-                   help="residual targets: the paper's Euler finite difference or the RK4 one (default: the "
-                        "configuration's)")
-    p.add_argument("--urdf", default=None, help="robot description for systems built from a URDF (manipulator) "
-                                                "(default: the configuration's params.urdf)")
-    if duration:
-        p.add_argument("--duration", type=_positive_float, default=None,
-                       help="evaluate only the first S seconds of every reference (default: one period)")
-    p.add_argument("--loss", choices=["normalised", "raw"], default=None,
-                   help="training loss scale: per-output normalised or raw, as the published code (default: the "
-                        "configuration's)")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="replace one setting by its dotted key, e.g. --set train.lr=1e-3 --set references.0.period=10 "
-                        "(repeatable; VALUE is JSON or a string; applied after the options above; default: none)")
-    p.add_argument("--memory-budget", type=_positive_float, default=MEMORY_BUDGET_GB, metavar="GB",
-                   help="refuse a run whose data or evaluations would need more memory than this "
-                        "(default: %(default)s GiB)")
+    g.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="replace one setting by its dotted key, e.g. --set train.lr=1e-3 (repeatable; VALUE is JSON or "
+                        "a string; applied after the other options; default: none)")
+    g.add_argument("--urdf", default=None, metavar="FILE",
+                   help="robot description for systems built from a URDF (manipulator) (default: the "
+                        "configuration's params.urdf)")
 
+
+def add_data_overrides(p: argparse.ArgumentParser) -> None:
+    """The shorthand of ``data.n_trajectories``: the commands that sample training data."""
+    group(p, "data").add_argument("--n-trajectories", type=_count(1), default=None, metavar="N",
+                                  help="number of sampled data trajectories, data.n_trajectories (default: the "
+                                       "configuration's)")
+
+
+def add_training_overrides(p: argparse.ArgumentParser) -> None:
+    """The shorthands of ``train.epochs``, ``train.targets`` and ``train.loss``: the commands that train."""
+    g = group(p, "training")
+    g.add_argument("--epochs", type=_count(1), default=None, metavar="N",
+                   help="training epochs, train.epochs (default: the configuration's)")
+    g.add_argument("--targets", choices=["euler", "rk4"], default=None,
+                   help="residual targets, train.targets: the paper's Euler finite difference or the RK4 one "
+                        "(default: the configuration's)")
+    g.add_argument("--loss", choices=["normalised", "raw"], default=None,
+                   help="training loss scale, train.loss: per-output normalised, or raw as the published code "
+                        "(default: the configuration's)")
+
+
+def add_duration(p: argparse.ArgumentParser) -> None:
+    """``--duration S``: the commands that evaluate the configuration's references."""
+    group(p, "evaluation").add_argument(
+        "--duration", type=_positive_float, default=None, metavar="S",
+        help="evaluate only the first S seconds of every reference (default: one period of each)")
+
+
+def add_memory_budget(p: argparse.ArgumentParser) -> None:
+    """``--memory-budget GB``: the commands whose allocations are estimated before they start."""
+    group(p, "execution").add_argument(
+        "--memory-budget", type=_positive_float, default=MEMORY_BUDGET_GB, metavar="GB",
+        help="refuse a run whose data or evaluations would need more memory than this (default: %(default)s GiB)")
+
+
+def _add_overrides(p: argparse.ArgumentParser, duration: bool = True) -> None:
+    """Every configuration option and override (configuration, data, training, ``--duration``, the memory budget):
+    what ``reproduce`` and ``sweep`` take."""
+    add_configuration(p)
+    add_data_overrides(p)
+    add_training_overrides(p)
+    if duration:
+        add_duration(p)
+    add_memory_budget(p)
+
+
+def examples(*lines: str) -> str:
+    """An epilog of examples for ``--help``: one command a line, ``#`` comments aligned."""
+    return "examples:\n" + "\n".join(f"  {ln}" for ln in lines)
 
 
 #: the argument list of this run, for the command recorded in results (``main`` sets it)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..errors import EXIT_OK
-from .common import _add_overrides, _Parser, _system_and_config
+from .common import _Parser, _system_and_config, add_configuration, add_system, examples
 
 
 def cmd_config(args) -> int:
@@ -17,10 +17,16 @@ def cmd_config(args) -> int:
 
 def add_parser(sub, common) -> None:
     """The ``config`` subcommand's options."""
-    p = sub.add_parser("config", help="show a resolved configuration", parents=[common])
-    csub = p.add_subparsers(dest="config_cmd", required=True, parser_class=_Parser)
+    p = sub.add_parser("config", help="show a resolved configuration", parents=[common],
+                       description="Show a resolved configuration.")
+    csub = p.add_subparsers(dest="config_cmd", required=True, parser_class=_Parser, metavar="COMMAND")
     q = csub.add_parser("show", help="print the resolved configuration as TOML (reusable with --config-file)",
-                        parents=[common])
-    q.add_argument("system", help="a registered system, as `flatres list` prints them")
-    _add_overrides(q)
+                        parents=[common],
+                        description="Print the configuration a command with the same options would use, as TOML "
+                                    "(reusable with --config-file).",
+                        epilog=examples(
+                            "flatres config show quad2d --config paper-text --set train.lr=1e-3 > pt.toml",
+                            "flatres reproduce quad2d --config-file pt.toml --part open-loop --out results/pt"))
+    add_system(q)
+    add_configuration(q)
     q.set_defaults(fn=cmd_config)

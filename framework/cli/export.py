@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from ..errors import EXIT_OK, UsageError
-from .common import _prepare_out, _system_and_config
+from .common import _prepare_out, _system_and_config, add_configuration, add_system, examples, group
 
 
 def cmd_export(args) -> int:
@@ -54,14 +54,19 @@ def cmd_export(args) -> int:
 def add_parser(sub, common) -> None:
     """The ``export`` subcommand's options."""
     p = sub.add_parser("export", help="the flatness controller with a trained model as standalone C (one .c file, "
-                                      "a header, a harness and a Makefile)", parents=[common])
-    p.add_argument("system", help="a registered system, as `flatres list` prints them")
-    p.add_argument("--checkpoint", required=True, help="the trained residual (flatres train ...)")
-    p.add_argument("--config", default=None, help="named configuration (default: the system's default)")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="replace one setting by its dotted key, e.g. --set closed_loop.on_nonfinite=hold "
-                        "(repeatable; VALUE is JSON or a string; default: none)")
-    p.add_argument("--prefix", default=None,
+                                      "a header, a harness and a Makefile)", parents=[common],
+                       description="Write the flatness controller with a trained model as standalone C: one .c "
+                                   "file and its header, a harness main.c, a Makefile and README.txt.",
+                       epilog=examples(
+                           "flatres export quad2d --checkpoint m.pt --out ctrl",
+                           "flatres export quad2d --checkpoint m.pt --set closed_loop.on_nonfinite=hold \\",
+                           "    --prefix quad --out ctrl-hold"))
+    add_system(p)
+    add_configuration(p)
+    group(p, "model").add_argument("--checkpoint", required=True, metavar="FILE",
+                                   help="the trained residual (flatres train …)")
+    g = group(p, "output")
+    g.add_argument("--prefix", default=None, metavar="NAME",
                    help="name of the files and of every C symbol (default: flatres_SYSTEM)")
-    p.add_argument("--out", required=True, help="output folder (created)")
+    g.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
     p.set_defaults(fn=cmd_export)

@@ -31,4 +31,6 @@ def cmd_list(args) -> int:
 
 def add_parser(sub, common) -> None:
     """The ``list`` subcommand's options."""
-    sub.add_parser("list", help="list registered systems", parents=[common]).set_defaults(fn=cmd_list)
+    sub.add_parser("list", help="list registered systems", parents=[common],
+                   description="List the registered systems (entry-point group flatres) with m, r and their "
+                               "configurations.").set_defaults(fn=cmd_list)

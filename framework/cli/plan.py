@@ -9,7 +9,17 @@ import numpy as np
 
 from ..errors import EXIT_OK, UsageError
 from ..files import write_atomic
-from .common import _add_overrides, _count, _positive_float, _prepare_out, _system_and_config, command_line
+from .common import (
+    _count,
+    _positive_float,
+    _prepare_out,
+    _system_and_config,
+    add_configuration,
+    add_system,
+    command_line,
+    examples,
+    group,
+)
 
 
 def _state_arg(text: str, what: str) -> dict[str, float]:
@@ -145,30 +155,42 @@ def _write_track(system, cfg, fm, result, label, out: Path, command: str) -> Non
 def add_parser(sub, common) -> None:
     """The ``plan`` subcommand's options."""
     p = sub.add_parser("plan", help="plan a trajectory in flat-output space with the nominal, true or a learned model",
-                       parents=[common])
-    p.add_argument("system", help="a registered system, as `flatres list` prints them")
-    p.add_argument("--from", dest="start", required=True, metavar="STATE",
+                       parents=[common],
+                       description="Plan a state-to-state trajectory (with waypoints) in flat-output space through "
+                                   "the flat map of the nominal, true or a learned model, within the plant's input "
+                                   "bounds; writes plan.json and plan.png.",
+                       epilog=examples(
+                           "flatres plan quad2d --from px=0,py=0 --to px=1,py=0.5 --duration 3 --out results/plan",
+                           "flatres plan quad2d --from px=0,py=0 --to px=1,py=0 --via px=0.5,py=0.5@1.5 \\",
+                           "    --duration 3 --checkpoint m.pt --track --out results/plan-learned"))
+    add_system(p)
+    add_configuration(p)
+    g = group(p, "planning")
+    g.add_argument("--from", dest="start", required=True, metavar="STATE",
                    help="start: NAME=VALUE,… (coordinates left out are at rest) or a JSON/TOML file")
-    p.add_argument("--to", dest="goal", required=True, metavar="STATE", help="goal, like --from")
-    p.add_argument("--duration", type=_positive_float, required=True, metavar="T",
-                   help="duration in seconds (the initial guess with --free-time)")
-    p.add_argument("--via", action="append", metavar="POINT[@T]",
+    g.add_argument("--to", dest="goal", required=True, metavar="STATE", help="goal, like --from")
+    g.add_argument("--duration", type=_positive_float, required=True, metavar="S",
+                   help="the plan's duration in seconds (the initial guess with --free-time)")
+    g.add_argument("--via", action="append", metavar="POINT[@T]",
                    help="a waypoint of the flat output, e.g. px=0.5,py=0.8@1.5 (time optional: free) (repeatable; "
                         "default: none)")
-    p.add_argument("--checkpoint", default=None,
-                   help="plan with this learned model (flatres train …; default: none, see --model)")
-    p.add_argument("--model", choices=["nominal", "true"], default=None,
-                   help="plan with the nominal or the true model (default: nominal, or the --checkpoint's)")
-    p.add_argument("--free-time", action="store_true", help="optimise the duration too")
-    p.add_argument("--time-weight", type=float, default=0.0,
+    g.add_argument("--free-time", action="store_true", help="optimise the duration too")
+    g.add_argument("--time-weight", type=float, default=0.0, metavar="W",
                    help="cost per second of duration with --free-time (default: %(default)s)")
-    p.add_argument("--derivative", type=_count(1), default=None,
+    g.add_argument("--derivative", type=_count(1), default=None, metavar="K",
                    help="minimise the integral of the squared K-th derivative of the flat output (default: r)")
-    p.add_argument("--segments", type=_count(1), default=6, help="spline segments (default: %(default)s)")
-    p.add_argument("--state-bound", action="append", metavar="NAME=LO:HI",
+    g.add_argument("--segments", type=_count(1), default=6, metavar="N",
+                   help="spline segments (default: %(default)s)")
+    g.add_argument("--state-bound", action="append", metavar="NAME=LO:HI",
                    help="bound a state coordinate along the plan (repeatable; default: none)")
-    p.add_argument("--track", action="store_true",
-                   help="also run the plan closed loop on the true plant with the flatness controller")
-    _add_overrides(p, duration=False)
-    p.add_argument("--out", required=True, help="output folder: plan.json, plan.png (and closed_loop.* with --track)")
+    g = group(p, "model")
+    g.add_argument("--checkpoint", default=None, metavar="FILE",
+                   help="plan with this learned model (flatres train …; default: none, see --model)")
+    g.add_argument("--model", choices=["nominal", "true"], default=None,
+                   help="plan with the nominal or the true model (default: nominal, or the --checkpoint's)")
+    group(p, "evaluation").add_argument(
+        "--track", action="store_true", help="also run the plan closed loop on the true plant with the flatness "
+                                             "controller")
+    group(p, "output").add_argument("--out", required=True, metavar="DIR",
+                                    help="output folder: plan.json, plan.png (and closed_loop.* with --track)")
     p.set_defaults(fn=cmd_plan)

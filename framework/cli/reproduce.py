@@ -12,7 +12,19 @@ import numpy as np
 
 from ..budget import estimate_data, estimate_references, require_budget
 from ..errors import EXIT_OK, AdmissionError, NonFiniteError, UsageError
-from .common import PART_FILES, _add_overrides, _check_steps, _count, _prepare_out, _system_and_config, command_line
+from .common import (
+    DEFAULT_SEEDS,
+    PART_FILES,
+    _add_overrides,
+    _check_steps,
+    _count,
+    _prepare_out,
+    _system_and_config,
+    add_system,
+    command_line,
+    examples,
+    group,
+)
 
 
 def _write_timing(out: Path, part: str, ex, wall_s: float, command: str) -> None:
@@ -49,7 +61,7 @@ def cmd_reproduce(args) -> int:
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
     if args.seeds is None:
-        args.seeds = CURVES_SEEDS if args.part == "curves" else 30
+        args.seeds = CURVES_SEEDS if args.part == "curves" else DEFAULT_SEEDS
     if args.part == "curves":
         check_curves(plugin, cfg, args)
     else:
@@ -133,32 +145,44 @@ def cmd_reproduce(args) -> int:
 
 def add_parser(sub, common) -> None:
     """The ``reproduce`` subcommand's options."""
-    p = sub.add_parser("reproduce", help="reproduce the paper's experiment for a system", parents=[common])
-    p.add_argument("system", help="a registered system, as `flatres list` prints them")
-    p.add_argument("--part", choices=["open-loop", "closed-loop", "all", "planning", "curves", "baselines"],
+    p = sub.add_parser("reproduce", help="reproduce the paper's experiment for a system", parents=[common],
+                       description="Reproduce the paper's experiments for a system: train one model per seed and "
+                                   "evaluate it open loop (Table 1), closed loop (Table 2), in plans, against the "
+                                   "data size and noise, or against a structure-agnostic model.",
+                       epilog=examples(
+                           "flatres reproduce quad2d --part open-loop --out results/quick       # 3 seeds, minutes",
+                           "flatres reproduce quad2d --part closed-loop --out results/quick     # reuses the models",
+                           "flatres reproduce quad2d --part all --seeds 30 --nmpc-seeds 30 --jobs 2 \\",
+                           "    --out results/paper                                     # the paper's protocol"))
+    add_system(p)
+    g = group(p, "evaluation")
+    g.add_argument("--part", metavar="PART", choices=["open-loop", "closed-loop", "all", "planning", "curves", "baselines"],
                    required=True,
                    help="open-loop (Table 1), closed-loop (Table 2), both on one set of trained models, planning "
                         "(plans with each model executed on the true plant), curves (the learned open-loop error "
                         "against the number of trajectories and against measurement noise; the configuration's "
                         "curves settings), or baselines (the lower-triangular model against a structure-agnostic "
                         "one: one-step, open- and closed-loop errors, time per update, planning)")
-    p.add_argument("--seeds", type=_count(1), default=None,
-                   help="train and evaluate seeds 0 … N-1 (default: 30; 5 for --part curves)")
-    p.add_argument("--nmpc-seeds", type=_count(0), default=None,
+    g.add_argument("--seeds", type=_count(1), default=None, metavar="N",
+                   help=f"train and evaluate seeds 0 … N-1 (default: {DEFAULT_SEEDS}, a run of minutes, or 5 for "
+                        "--part curves; the paper's protocol is --seeds 30)")
+    g.add_argument("--nmpc-seeds", type=_count(0), default=None, metavar="K",
                    help="closed loop: run the NMPC baseline and the true-model rows on the first K seeds only "
                         "(default: all seeds)")
-    _add_overrides(p)
-    p.add_argument("--out", required=True, help="output folder (created; locked while the run lasts)")
-    p.add_argument("--jobs", type=_count(1), default=None,
-                   help="seeds run in parallel processes (default: 2, or 1 on a one-core machine); with --executor "
-                        "ray: the CPUs of a local Ray (default: this machine's)")
-    p.add_argument("--threads", type=_count(1), default=None,
-                   help="torch threads of each parallel job (default: 1)")
-    p.add_argument("--executor", choices=["local", "ray"], default="local",
-                   help="where the per-seed tasks run, local processes or Ray (pip install 'flatres[ray]') "
-                        "(default: %(default)s)")
-    p.add_argument("--address", default=None,
-                   help="--executor ray: the address of an existing Ray cluster (default: start a local Ray)")
-    p.add_argument("--allow-infeasible", action="store_true",
+    g.add_argument("--allow-infeasible", action="store_true",
                    help="run references that fail their admission (singular, branch jump, input bounds) anyway")
+    _add_overrides(p)
+    g = group(p, "execution")
+    g.add_argument("--jobs", type=_count(1), default=None, metavar="N",
+                   help="seeds at once: local processes (default: 2, or 1 on a one-core machine), or with --executor "
+                        "ray the CPUs of a local Ray (default: this machine's)")
+    g.add_argument("--threads", type=_count(1), default=None, metavar="N",
+                   help="torch threads of each job (default: 1)")
+    g.add_argument("--executor", choices=["local", "ray"], default="local",
+                   help="where the seeds run: local processes, or Ray (pip install 'flatres[ray]') "
+                        "(default: %(default)s)")
+    g.add_argument("--address", default=None, metavar="HOST:PORT",
+                   help="--executor ray: the address of an existing Ray cluster (default: start a local Ray)")
+    group(p, "output").add_argument("--out", required=True, metavar="DIR",
+                                    help="output folder (created; locked while the run lasts)")
     p.set_defaults(fn=cmd_reproduce)

@@ -9,7 +9,17 @@ import numpy as np
 
 from ..budget import estimate_data, estimate_references, require_budget
 from ..errors import EXIT_OK, AdmissionError, NonFiniteError, UsageError
-from .common import _add_overrides, _check_steps, _count, _prepare_out, _system_and_config, command_line
+from .common import (
+    _add_overrides,
+    _check_steps,
+    _count,
+    _prepare_out,
+    _system_and_config,
+    add_system,
+    command_line,
+    examples,
+    group,
+)
 
 #: shorthand options and the dotted key each one sets (a --grid over the key refuses the option)
 _SHORTHAND_KEYS = {"n_trajectories": "data.n_trajectories", "epochs": "train.epochs", "targets": "train.targets",
@@ -92,30 +102,42 @@ def cmd_sweep(args) -> int:
 def add_parser(sub, common) -> None:
     """The ``sweep`` subcommand's options."""
     p = sub.add_parser("sweep", help="the experiments over a grid of settings × seeds, on local processes or Ray",
-                       parents=[common])
-    p.add_argument("system", help="a registered system, as `flatres list` prints them")
-    p.add_argument("--grid", action="append", required=True, metavar="KEY=V1,V2,…",
+                       parents=[common],
+                       description="Run the open- or closed-loop experiment for every setting of a grid × seeds; "
+                                   "the tasks run on local processes or on Ray, and finished tasks are reused.",
+                       epilog=examples(
+                           "flatres sweep quad2d --grid train.epochs=5,10,20 --part open-loop --seeds 3 \\",
+                           "    --out results/epochs",
+                           "flatres sweep quad2d --grid data.n_trajectories=500,5000 --part all --seeds 2 \\",
+                           "    --executor ray --out results/data"))
+    add_system(p)
+    g = group(p, "configuration")
+    g.add_argument("--grid", action="append", required=True, metavar="KEY=V1,V2,…",
                    help="sweep one setting by its dotted key (as --set) over the values, e.g. "
                         "--grid train.epochs=5,10,20 or --grid train.hidden=[16],[32,32] (repeatable: the product "
                         "of the grids is run)")
-    p.add_argument("--part", choices=["open-loop", "closed-loop", "all"], required=True,
+    g = group(p, "evaluation")
+    g.add_argument("--part", metavar="PART", choices=["open-loop", "closed-loop", "all"], required=True,
                    help="open-loop (Table 1), closed-loop (Table 2) or both, for every setting")
-    p.add_argument("--seeds", type=_count(1), required=True, help="train and evaluate seeds 0 … N-1 per setting")
-    p.add_argument("--nmpc-seeds", type=_count(0), default=None,
+    g.add_argument("--seeds", type=_count(1), required=True, metavar="N",
+                   help="train and evaluate seeds 0 … N-1 per setting")
+    g.add_argument("--nmpc-seeds", type=_count(0), default=None, metavar="K",
                    help="closed loop: run the NMPC baseline on the first K seeds only (default: all)")
-    _add_overrides(p)
-    p.add_argument("--out", required=True,
-                   help="output folder (created; locked while the run lasts; its models/ and tasks/ are reused)")
-    p.add_argument("--executor", choices=["local", "ray"], default="local",
-                   help="where the tasks run: local processes, or Ray (pip install 'flatres[ray]') (default: "
-                        "%(default)s)")
-    p.add_argument("--address", default=None,
-                   help="--executor ray: the address of an existing Ray cluster (default: start a local Ray with "
-                        "this machine's CPUs)")
-    p.add_argument("--jobs", type=_count(1), default=None,
-                   help="tasks at once: local processes (default: 2, or 1 on a one-core machine), or the CPUs of a "
-                        "local Ray (default: this machine's)")
-    p.add_argument("--threads", type=_count(1), default=None, help="torch threads of each task (default: 1)")
-    p.add_argument("--allow-infeasible", action="store_true",
+    g.add_argument("--allow-infeasible", action="store_true",
                    help="run references that fail their admission (singular, branch jump, input bounds) anyway")
+    _add_overrides(p)
+    g = group(p, "execution")
+    g.add_argument("--jobs", type=_count(1), default=None, metavar="N",
+                   help="tasks at once: local processes (default: 2, or 1 on a one-core machine), or with --executor "
+                        "ray the CPUs of a local Ray (default: this machine's)")
+    g.add_argument("--threads", type=_count(1), default=None, metavar="N",
+                   help="torch threads of each task (default: 1)")
+    g.add_argument("--executor", choices=["local", "ray"], default="local",
+                   help="where the tasks run: local processes, or Ray (pip install 'flatres[ray]') "
+                        "(default: %(default)s)")
+    g.add_argument("--address", default=None, metavar="HOST:PORT",
+                   help="--executor ray: the address of an existing Ray cluster (default: start a local Ray)")
+    group(p, "output").add_argument(
+        "--out", required=True, metavar="DIR",
+        help="output folder (created; locked while the run lasts; its models/ and tasks/ are reused)")
     p.set_defaults(fn=cmd_sweep)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from ..budget import estimate_data, require_budget
 from ..errors import EXIT_OK, UsageError
-from .common import _add_overrides, _count, _positive_float, _prepare_out, _system_and_config
+from .common import _add_overrides, _count, _positive_float, _prepare_out, _system_and_config, add_system, examples, group
 
 
 def _estimate_files(paths: list[str]) -> float:
@@ -108,28 +108,38 @@ def cmd_train(args) -> int:
 def add_parser(sub, common) -> None:
     """The ``train`` subcommand's options."""
     p = sub.add_parser("train", help="train one residual model, on sampled plant data or on recorded files (--data)",
-                       parents=[common])
-    p.add_argument("system", help="a registered system, as `flatres list` prints them")
-    _add_overrides(p)
-    p.add_argument("--data", action="append", metavar="FILE",
+                       parents=[common],
+                       description="Train one residual model: on data sampled from the plugin's plant, or on "
+                                   "recorded files (--data); writes a checkpoint.",
+                       epilog=examples(
+                           "flatres train quad2d --seed 0 --out m.pt",
+                           "flatres train quad2d --epochs 20 --n-trajectories 500 --out small.pt",
+                           "flatres train quad2d --data run1.csv --data run2.csv --smoothing savgol --out rec.pt"))
+    add_system(p)
+    _add_overrides(p, duration=False)
+    g = group(p, "data")
+    g.add_argument("--data", action="append", metavar="FILE",
                    help="train on recorded plant data instead of simulating: a .csv or .npz file in long format "
                         "(columns trajectory, t, the plant's state and input names; repeatable, the files are "
                         "joined; default: none, sample the configuration's protocol)")
-    p.add_argument("--nonfinite", choices=["refuse", "drop"], default="refuse",
+    g.add_argument("--nonfinite", choices=["refuse", "drop"], default="refuse",
                    help="--data rows with NaN, inf or empty cells: refuse the file, or drop the rows and split "
                         "their trajectories there (default: %(default)s)")
-    p.add_argument("--gap-factor", type=_positive_float, default=5.0, metavar="K",
+    g.add_argument("--gap-factor", type=_positive_float, default=5.0, metavar="K",
                    help="--data: a step longer than K times the file's median step splits its trajectory "
                         "(default: %(default)s)")
-    p.add_argument("--smoothing", choices=["none", "savgol", "spline"], default=None,
+    g = group(p, "training")
+    g.add_argument("--smoothing", choices=["none", "savgol", "spline"], default=None,
                    help="smooth before differentiating the residual targets, for noisy recorded data: Savitzky-Golay "
                         "or a smoothing spline; an alias of --set train.smoothing.method=… (default: the "
                         "configuration's)")
-    p.add_argument("--seed", type=_count(0), default=0,
+    g.add_argument("--seed", type=_count(0), default=0, metavar="N",
                    help="seed of the training, and of the sampled data without --data (default: %(default)s)")
-    p.add_argument("--out", default=None, help="checkpoint path (default: results/SYSTEM-CONFIG-seedS.pt)")
-    p.add_argument("--threads", type=_count(1), default=None,
-                   help="torch threads of the training (default: 1, the fastest on a shared machine; see "
-                        "benchmarks/threads.py)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar or progress lines")
+    group(p, "execution").add_argument(
+        "--threads", type=_count(1), default=None, metavar="N",
+        help="torch threads of the training (default: 1, the fastest on a shared machine; see benchmarks/threads.py)")
+    g = group(p, "output")
+    g.add_argument("--out", default=None, metavar="FILE",
+                   help="checkpoint path (default: results/SYSTEM-CONFIG-seedS.pt)")
+    g.add_argument("--quiet", action="store_true", help="no progress bar or progress lines")
     p.set_defaults(fn=cmd_train)
