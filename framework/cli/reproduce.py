@@ -156,8 +156,8 @@ def add_parser(sub, common) -> None:
                            "    --out results/paper                                     # the paper's protocol"))
     add_system(p)
     g = group(p, "evaluation")
-    g.add_argument("--part", metavar="PART", choices=["open-loop", "closed-loop", "all", "planning", "curves", "baselines"],
-                   required=True,
+    g.add_argument("--part", metavar="PART", required=True,
+                   choices=["open-loop", "closed-loop", "all", "planning", "curves", "baselines"],
                    help="open-loop (Table 1), closed-loop (Table 2), both on one set of trained models, planning "
                         "(plans with each model executed on the true plant), curves (the learned open-loop error "
                         "against the number of trajectories and against measurement noise; the configuration's "

@@ -8,7 +8,16 @@ from pathlib import Path
 
 from ..budget import estimate_data, require_budget
 from ..errors import EXIT_OK, UsageError
-from .common import _add_overrides, _count, _positive_float, _prepare_out, _system_and_config, add_system, examples, group
+from .common import (
+    _add_overrides,
+    _count,
+    _positive_float,
+    _prepare_out,
+    _system_and_config,
+    add_system,
+    examples,
+    group,
+)
 
 
 def _estimate_files(paths: list[str]) -> float:
