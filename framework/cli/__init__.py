@@ -59,7 +59,11 @@ def main(argv: list[str] | None = None) -> int:
             args = build_parser().parse_args(raw)
         except SystemExit as e:  # --help, or argparse's own exit
             return int(e.code or 0)
-        return args.fn(args)
+        from ..progress import command
+
+        what = " ".join(x for x in (args.cmd, getattr(args, "config_cmd", None), getattr(args, "system", None)) if x)
+        with command(what, quiet=getattr(args, "quiet", False)):   # a line at least every few seconds
+            return args.fn(args)
     except KeyboardInterrupt:
         print("flatres: interrupted", file=sys.stderr)
         return 130

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 
 from ..budget import require_budget
 from ..errors import EXIT_CHECK, EXIT_OK, UsageError
+from ..progress import say
 from .common import (
     _count,
     _system_and_config,
@@ -68,8 +68,7 @@ def cmd_check(args) -> int:
                              "pip install 'flatres[dev]')") from None
 
         def progress(r: PropertyReport) -> None:
-            if sys.stderr.isatty():
-                print(f"flatres: {r.property}: {r.status} ({r.examples} examples, {r.seconds:.1f} s)", file=sys.stderr)
+            say(f"{r.property}: {r.status} ({r.examples} examples, {r.seconds:.1f} s)")
 
         rep = run_suite(plugin, cfg, examples=args.examples, seed=args.seed, box=extra, progress=progress)
         print(rep.model_dump_json(indent=2) if args.json else rep.table())

@@ -282,8 +282,8 @@ class NMPC:
         if cache and cache["hits"] and not cache["misses"]:
             import sys
 
-            print(f"nmpc: compiled stage from cache ({cache['hits']} objects, {info['build_time_s']:.1f} s to set "
-                  "up)", file=sys.stderr)
+            print(f"flatres: nmpc: compiled stage from cache ({cache['hits']} objects, {info['build_time_s']:.1f} s "
+                  "to set up)", file=sys.stderr)
         info["setup_time_s"] = info["build_time_s"]
         self.build_info = info
         _SOLVERS[key] = (self.solver, info)
