@@ -112,8 +112,8 @@ def out_of_domain(residual, system, x: np.ndarray, t: np.ndarray) -> DomainRepor
             cols = np.flatnonzero(beyond[k])
             first_what[k] = (f"block {i}: {feat[cols[0]]} = {f[k, cols[0]]:.4g} outside the training range "
                              f"[{low[cols[0]]:.4g}, {high[cols[0]]:.4g}]" if cols.size else
-                             f"block {i}: no training sample near (normalised distance beyond {NN_FACTOR:g}× "
-                             "the data's own nearest-neighbour spacing)")
+                             f"block {i}: no training sample within {NN_FACTOR:g}× the data's own "
+                             "nearest-neighbour spacing, in normalised features")
         outside |= out
     if not outside.any():
         return DomainReport(fraction=0.0, first_t=None, where=None)

@@ -21,7 +21,9 @@ each of which must exit with 0 or with the code its comment names (``# … (exit
 ``flatres reproduce`` gets ``--seeds 1 --nmpc-seeds 1 --n-trajectories 50 --epochs 1 --duration 0.2
 --jobs 1``, ``flatres sweep`` the same (without the sizes its grid sweeps), ``flatres train`` without
 ``--data`` gets ``--n-trajectories 50 --epochs 1``,
-``flatres check`` gets ``--points 200``, ``benchmarks/controller_latency.py`` gets ``--steps 20 --set
+``flatres check`` gets ``--points 200`` (and with ``--properties`` also ``--examples 2``; ``python`` blocks run
+under the hypothesis profile ``docs`` of 2 examples, which scales the property suite's default counts by 2/100),
+``benchmarks/controller_latency.py`` gets ``--steps 20 --set
 data.n_trajectories=50 --set train.epochs=1``; ``pip install`` installs into the scratch folder
 (``--no-deps --no-build-isolation --upgrade --target DIR/site-packages``, on ``PYTHONPATH``);
 ``./run test`` only collects the suite; ``FLATRES_NMPC_JIT=0``.
@@ -56,6 +58,11 @@ SMALL_SWEEP = ["--seeds", "1", "--nmpc-seeds", "1", "--duration", "0.2", "--jobs
 SMALL_TRAIN = ["--n-trajectories", "50", "--epochs", "1"]
 #: appended to ``flatres check``
 SMALL_CHECK = ["--points", "200"]
+#: appended as well to ``flatres check --properties``: a few examples of each property
+SMALL_PROPERTIES = ["--examples", "2"]
+#: the hypothesis profile that ``python`` blocks (and the warm server) run under: the property suite's default
+#: counts scaled by ``max_examples`` / 100 (at least one example each; ``flatres.testing.default_examples``)
+DOCS_PROFILE, DOCS_MAX_EXAMPLES = "docs", 2
 #: appended to ``benchmarks/controller_latency.py``
 SMALL_LATENCY = ["--steps", "20", "--set", "data.n_trajectories=50", "--set", "train.epochs=1"]
 #: appended to ``python -m pytest`` (what ``./run test`` runs): the suite is collected, not run
@@ -162,7 +169,7 @@ def small_args(tool: str, args: list[str], scratch: Path | None = None) -> list[
         if cmd == "train":
             return args if "--data" in args else args + SMALL_TRAIN
         if cmd == "check":
-            return args + SMALL_CHECK
+            return args + SMALL_CHECK + (SMALL_PROPERTIES if "--properties" in args else [])
         return args
     if tool in ("python", "python3"):
         if args and Path(args[0]).name == "controller_latency.py":
@@ -263,6 +270,16 @@ def _serve_one(conn) -> int:
     return int(code or 0)
 
 
+def docs_profile() -> None:
+    """Load the hypothesis profile :data:`DOCS_PROFILE` (a few examples per property), when hypothesis is installed."""
+    try:
+        from hypothesis import settings
+    except ImportError:
+        return
+    settings.register_profile(DOCS_PROFILE, max_examples=DOCS_MAX_EXAMPLES, deadline=None)
+    settings.load_profile(DOCS_PROFILE)
+
+
 def serve(sock_path: str) -> None:
     """The warm server of a page: import flatres once, then run every ``flatres`` command of the page in a fork
     (``fork`` before any torch or CasADi work has started threads); one line ``ready`` on stdout when listening."""
@@ -273,6 +290,7 @@ def serve(sock_path: str) -> None:
 
     for mod in WARM:
         importlib.import_module(mod)
+    docs_profile()
     srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     srv.bind(sock_path)
     srv.listen(16)
@@ -423,6 +441,8 @@ def _run_blocks(page: Path, scratch: Path, env: dict[str, str], todo: list[Block
     os.environ.update(env)
     os.chdir(scratch)
     sys.path[:0] = [str(scratch / "site-packages")]
+    if any(b.lang == "python" for b in todo):
+        docs_profile()
     namespace: dict = {"__name__": "__main__"}
     for b in todo:
         print(f"docs: {b.where}: {b.lang} block", file=sys.stderr, flush=True)

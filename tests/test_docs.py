@@ -239,3 +239,21 @@ def test_every_code_block_of_a_page_is_one_the_docs_test_sees(site):
         html = html_file.read_text(encoding="utf-8")
         built = re.findall(r'<div class="language-([\w-]+) highlight">', html)
         assert built == [b.lang for b in blocks(md)], md.name
+
+
+#: the widest code line a page may show: wider lines are cut off in the site's code blocks (about 85 columns
+#: are visible at the default width) and wrap in a terminal of 88 columns
+CODE_WIDTH = 88
+
+
+def test_code_blocks_fit_the_page():
+    """Every line of every code block of the pages, of the README and of the files they include (snippets) is at
+    most ``CODE_WIDTH`` columns wide."""
+    from .docs_blocks import blocks
+
+    pages = sorted((ROOT / "docs").glob("*.md")) + sorted((ROOT / "docs" / "tutorials").glob("*.md"))
+    pages.append(ROOT / "README.md")
+    wide = [f"{b.where} (+{k}): {len(ln)} columns: {ln[:60]}…" for p in pages for b in blocks(p)
+            for k, ln in enumerate(b.code.splitlines(), 1) if len(ln) > CODE_WIDTH]
+    assert not wide, "\n".join(wide)
+    assert sum(len(b.code.splitlines()) for p in pages for b in blocks(p)) > 400   # the test sees the blocks

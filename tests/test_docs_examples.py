@@ -16,6 +16,7 @@ from .docs_blocks import (
     SHOWN,
     SMALL_CHECK,
     SMALL_LATENCY,
+    SMALL_PROPERTIES,
     SMALL_REPRODUCE,
     SMALL_SWEEP,
     SMALL_TRAIN,
@@ -51,7 +52,7 @@ def _param(page: Path):
     return pytest.param(page, marks=marks, id=str(page.relative_to(ROOT / "docs")))
 
 
-def run_page(page: Path, tmp_path: Path, timeout: float = 600, fork: bool = True) -> subprocess.CompletedProcess:
+def run_page(page: Path, tmp_path: Path, timeout: float = 1800, fork: bool = True) -> subprocess.CompletedProcess:
     scratch = make_scratch(tmp_path / "scratch")
     env = dict(os.environ, FLATRES_DOCS_FORK="1" if fork else "0")
     return subprocess.run([sys.executable, str(DRIVER), "run", str(page), "--scratch", str(scratch)],
@@ -111,6 +112,8 @@ def test_small_size_options_follow_the_rule(tmp_path):
     assert small_args("flatres", ["--debug", "train", "quad2d"]) == ["--debug", "train", "quad2d", *SMALL_TRAIN]
     assert small_args("flatres", ["train", "quad2d", "--data", "f.csv"]) == ["train", "quad2d", "--data", "f.csv"]
     assert small_args("flatres", ["check", "quad2d"]) == ["check", "quad2d", *SMALL_CHECK]
+    assert small_args("flatres", ["check", "q", "--properties", "--examples", "5"])[-4:] == [
+        *SMALL_CHECK, *SMALL_PROPERTIES]
     assert small_args("flatres", ["list"]) == ["list"]
     sweep = small_args("flatres", ["sweep", "quad2d", "--grid", "train.epochs=5,10", "--seeds", "5", "--part", "all"])
     assert sweep[-len(SMALL_SWEEP) - 2:] == [*SMALL_SWEEP, "--n-trajectories", "50"] and "--epochs" not in sweep

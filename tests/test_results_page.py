@@ -130,3 +130,31 @@ def test_the_tables_accents_become_math_on_the_page():
     text = mr._math_accents("relative to u_ref = Ψ̂(jet_ref), `Φ̂(jet)` and x̂")
     assert text == "relative to u_ref = $\\hat{\\Psi}$(jet_ref), `Φ̂(jet)` and $\\hat{x}$"
     assert mr._math_accents("no accents here") == "no accents here"
+
+
+def test_the_run_tables_print_plain_numbers(tiny_run):
+    """The tables of a run print configuration values as a reader writes them: no float noise
+    (``10.791000000000002``), no numpy reprs (``np.float64(1.0)``), boxes as products of intervals, no empty
+    lines in the configuration."""
+    import re
+
+    for name in ("open_loop.md", "closed_loop.md"):
+        text = (tiny_run / name).read_text(encoding="utf-8")
+        assert "np.float" not in text and "np.int" not in text, name
+        assert not re.search(r"\d\.\d{9,}", text), re.search(r"\d\.\d{9,}", text)[0]
+        assert "* parameters: \n" not in text and "\n* parameters:\n" not in text
+    ol = (tiny_run / "open_loop.md").read_text(encoding="utf-8")
+    assert re.search(r"x0 in \[[^]]+\] × \[", ol) and re.search(r"u in \[[^]]+\] × \[", ol), ol
+    assert "in m, τ = 0.01 s" in ol
+
+
+def test_report_number_helpers():
+    import numpy as np
+
+    from flatres.experiments.report import _box, _plain, _sig, _unit
+
+    assert _plain([8.829, -0.5]) == "[8.829, -0.5]" and _plain(10.791000000000002) == "10.791"
+    assert _plain({"mass": np.float64(1.0), "n": np.int64(3), "on": True}) == "{mass: 1, n: 3, on: true}"
+    assert _box([8.829, -0.5], [10.791000000000002, 0.5]) == "[8.829, 10.791] × [-0.5, 0.5]"
+    assert [_sig(x) for x in (0.002521, 6.14e-04, 2.46e-12, 0.3127)] == ["0.00252", "0.000614", "2.46e-12", "0.313"]
+    assert _unit(["m", "m"]) == " m" and _unit(["m", "rad"]) == "" and _unit(["", ""]) == ""

@@ -25,7 +25,10 @@ def cmd_list(args) -> int:
             print(f"{name:12s} (not buildable)")
             continue
         print(f"{name:12s} m={s.m} r={s.r}  configs: {', '.join(sorted(cfgs))} (default: {sp.default_config})")
-        print(f"{'':12s} {sp.description}")
+        import textwrap
+
+        for line in textwrap.wrap(sp.description, 88 - 13) or [""]:   # an 88-column terminal (and the docs)
+            print(f"{'':12s} {line}")
     return EXIT_OK
 
 

@@ -21,6 +21,38 @@ def _fmt(x: float) -> str:
     return f"{x:.4g}" if (abs(x) >= 1e-3) else f"{x:.2e}"
 
 
+def _sig(x: float) -> str:
+    """A number of a figure's legend: 3 significant digits, one format for every size (``0.00252``, ``6.14e-05``)."""
+    return "nan" if not np.isfinite(x) else f"{float(x):.3g}"
+
+
+def _plain(v) -> str:
+    """A configuration value as text: numbers at 6 significant digits (``10.791``, not ``10.791000000000002``),
+    numpy scalars as plain numbers (not ``np.float64(1.0)``), lists and mappings element by element."""
+    if isinstance(v, bool | np.bool_):
+        return str(bool(v)).lower()
+    if isinstance(v, int | np.integer):
+        return str(int(v))
+    if isinstance(v, float | np.floating):
+        return f"{float(v):.6g}"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k}: {_plain(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, list | tuple | np.ndarray):
+        return "[" + ", ".join(_plain(x) for x in v) + "]"
+    return str(v)
+
+
+def _box(low, high) -> str:
+    """A box of the configuration as a product of intervals: ``[8.829, 10.791] × [-0.5, 0.5]``."""
+    return " × ".join(f"[{_plain(lo)}, {_plain(hi)}]" for lo, hi in zip(low, high))
+
+
+def _unit(units) -> str:
+    """The unit of an error over the flat output (`` m``), when every component has the same one; else ``""``."""
+    units = set(units or [])
+    return f" {units.pop()}" if len(units) == 1 and "" not in units else ""
+
+
 def _horizon_cell(v: np.ndarray) -> str:
     """A cell ``e(T)`` of the open-loop table over the seeds' errors ``v``: mean ± std of the finite ones; a rollout
     that diverged before ``T`` (a non-finite error, ``null`` in the JSON) is counted, never averaged as NaN."""
@@ -42,7 +74,8 @@ def open_loop_markdown(res: OpenLoopResults) -> str:
         "",
         f"Command: `{res.command}`" if res.command else "",
         "",
-        f"Error e = mean_k ‖y(kτ) − y_ref(kτ)‖ (flat-output units), τ = {cfg.open_loop.dt} s; "
+        f"Error e = mean_k ‖y(kτ) − y_ref(kτ)‖ in {_unit(res.flat_output_units).strip() or 'flat-output units'}, "
+        f"τ = {_plain(cfg.open_loop.dt)} s; "
         f"learned: mean ± std over seeds {res.seeds[0]}…{res.seeds[-1]} ({len(res.seeds)} models).",
         "",
     ]
@@ -97,14 +130,14 @@ def open_loop_markdown(res: OpenLoopResults) -> str:
         "",
         "## Configuration",
         "",
-        f"{cfg.description}",
-        "",
-        f"* parameters: {', '.join(f'{k} = {v}' for k, v in cfg.params.items())}",
-        f"* data: {cfg.data.n_trajectories} trajectories of {cfg.data.duration} s at dt = {cfg.data.dt} s; "
-        f"x0 in [{cfg.data.x0_low}, {cfg.data.x0_high}], u in [{cfg.data.u_low}, {cfg.data.u_high}]",
-        f"* model: hidden {cfg.train.hidden}, {cfg.train.activation}; Adam lr {cfg.train.lr}, weight decay "
-        f"{cfg.train.weight_decay}, batch {cfg.train.batch_size}, {cfg.train.epochs} epochs, validation "
-        f"fraction {cfg.train.val_fraction}, targets `{cfg.train.targets}`",
+        *([cfg.description, ""] if cfg.description else []),
+        *([f"* parameters: {', '.join(f'{k} = {_plain(v)}' for k, v in cfg.params.items())}"] if cfg.params else []),
+        f"* data: {cfg.data.n_trajectories} trajectories of {_plain(cfg.data.duration)} s at dt = "
+        f"{_plain(cfg.data.dt)} s; x0 in {_box(cfg.data.x0_low, cfg.data.x0_high)}, u in "
+        f"{_box(cfg.data.u_low, cfg.data.u_high)}",
+        f"* model: hidden {_plain(cfg.train.hidden)}, {cfg.train.activation}; Adam lr {_plain(cfg.train.lr)}, "
+        f"weight decay {_plain(cfg.train.weight_decay)}, batch {cfg.train.batch_size}, {cfg.train.epochs} epochs, "
+        f"validation fraction {_plain(cfg.train.val_fraction)}, targets `{cfg.train.targets}`",
         "",
         "Figure: `open_loop.png`, made by the command above.",
         "",
@@ -151,20 +184,29 @@ JOINT_COLOURS = plt.get_cmap("tab10").colors
 
 
 def _draw(ax, curves, res, dt: float) -> None:
-    """Draw flat-output paths: a planar flat output as a path in the plane (the paper's figures); otherwise each
-    component against time, one colour per component and one line style per curve, with units on the axis."""
+    """Draw flat-output paths: a planar flat output as a path in the plane (the paper's figures), with the legend
+    below the axes so that it covers neither the paths nor the start; a scalar flat output against time, one colour
+    per curve; otherwise each component against time, one colour per component and one line style per curve.
+    Units on the axes."""
     planar = curves[0][1].shape[1] == 2
     if planar:
         for label, y, style in curves:
             ax.plot(y[:, 0], y[:, 1], label=label, **style)
         yr = curves[0][1]
-        ax.plot(yr[0, 0], yr[0, 1], "ko", ms=4)
+        ax.plot(yr[0, 0], yr[0, 1], "ko", ms=4, label="start")
         ax.set_xlabel(_label(res, 0))
         ax.set_ylabel(_label(res, 1))
         ax.set_aspect("equal", adjustable="datalim")
-        ax.legend(fontsize=8, loc="best")
+        ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=1, frameon=False)
         return
     n = curves[0][1].shape[1]
+    ax.set_xlabel("t (s)")
+    if n == 1:
+        for label, y, style in curves:
+            ax.plot(dt * np.arange(y.shape[0]), y[:, 0], label=label, **style)
+        ax.set_ylabel(_label(res, 0))
+        ax.legend(fontsize=7, loc="best")
+        return
     for _name, y, style in curves:
         style = {k: v for k, v in style.items() if k != "color"}
         t = dt * np.arange(y.shape[0])
@@ -179,7 +221,6 @@ def _draw(ax, curves, res, dt: float) -> None:
     first = ax.legend(handles=styles, fontsize=7, loc="upper left")
     ax.add_artist(first)
     ax.legend(handles=joints, fontsize=7, loc="lower right", ncol=2 if n > 4 else 1)
-    ax.set_xlabel("t (s)")
     units = {u for u in res.flat_output_units if u}
     ax.set_ylabel(f"flat output ({', '.join(sorted(units))})" if units else "flat output")
 
@@ -188,19 +229,20 @@ def open_loop_figure(res: OpenLoopResults, paths: dict, path: Path) -> None:
     """Reference, nominal and learned open-loop paths per reference, like the paper's Figure 2; the learned path
     drawn is one seed's (the seed with the median error), labelled with that seed and its own error."""
     refs = [r.reference for r in res.rows if r.model == "nominal"]
-    fig, axes = plt.subplots(1, len(refs), figsize=(5.2 * len(refs), 4.8), squeeze=False)
+    fig, axes = plt.subplots(1, len(refs), figsize=(5.2 * len(refs), 5.9), squeeze=False)
     err = {(r.reference, r.model): r for r in res.rows}
     dt = res.config.open_loop.dt
     for ax, ref in zip(axes[0], refs):
         seed = int(paths[(ref, "learned-seed")][0])
         lr = err[(ref, "learned")]
         own = lr.errors[res.seeds.index(seed)]
+        u = _unit(res.flat_output_units)
         curves = [
             ("reference", paths[(ref, "reference")], dict(color="k", ls="--", lw=1.5)),
-            (f"nominal (e = {_fmt(err[(ref, 'nominal')].error_mean)})", paths[(ref, "nominal")],
+            (f"nominal (e = {_sig(err[(ref, 'nominal')].error_mean)}{u})", paths[(ref, "nominal")],
              dict(color="tab:red", lw=1.4, ls=":")),
-            (f"learned, seed {seed} (e = {_fmt(own)}; median of {len(lr.errors)} seeds "
-             f"{_fmt(float(np.median(lr.errors)))})", paths[(ref, "learned")], dict(color="tab:blue", lw=1.4)),
+            (f"learned, seed {seed} (e = {_sig(own)}{u}; median of {len(lr.errors)} seeds "
+             f"{_sig(float(np.median(lr.errors)))}{u})", paths[(ref, "learned")], dict(color="tab:blue", lw=1.4)),
         ]
         _draw(ax, curves, res, dt)
         ax.set_title(f"{ref}")
@@ -291,17 +333,18 @@ def closed_loop_markdown(res) -> str:
         "## Configuration",
         "",
         f"* flat controller: flat state from the {cl.flat_state}; "
-        + (f"gains k = {cl.gains}" if cl.gains else f"continuous poles {cl.continuous_poles}" if cl.continuous_poles
-           else f"discrete controller poles {cl.controller_poles}")
-        + (f", observer poles {cl.observer_poles}" if cl.flat_state == "observer" else ""),
-        f"* noise std: measurement {cl.meas_noise_std or 'none'}, input {cl.input_noise_std or 'none'}",
-        f"* nmpc-paper: {cl.nmpc.horizon} steps of {cl.nmpc.dt} s ({cl.nmpc.substeps} RK4 steps each), weights "
-        f"{cl.nmpc.track} on x_1… , R = {cl.nmpc.R} on the raw input, terminal {cl.nmpc.terminal}, IPOPT tol "
-        f"{cl.nmpc.tol}, mu_init {cl.nmpc.mu_init}",
+        + (f"gains k = {_plain(cl.gains)}" if cl.gains else f"continuous poles {_plain(cl.continuous_poles)}"
+           if cl.continuous_poles else f"discrete controller poles {_plain(cl.controller_poles)}")
+        + (f", observer poles {_plain(cl.observer_poles)}" if cl.flat_state == "observer" else ""),
+        f"* noise std: measurement {_plain(cl.meas_noise_std) if cl.meas_noise_std else 'none'}, input "
+        f"{_plain(cl.input_noise_std) if cl.input_noise_std else 'none'}",
+        f"* nmpc-paper: {cl.nmpc.horizon} steps of {_plain(cl.nmpc.dt)} s ({cl.nmpc.substeps} RK4 steps each), "
+        f"weights {_plain(cl.nmpc.track)} on x_1… , R = {_plain(cl.nmpc.R)} on the raw input, terminal "
+        f"{_plain(cl.nmpc.terminal)}, IPOPT tol {_plain(cl.nmpc.tol)}, mu_init {_plain(cl.nmpc.mu_init)}",
         *([f"* nmpc: {cl.nmpc_strong.horizon} steps of {cl.nmpc_strong.dt:g} s ({cl.nmpc_strong.substeps} RK4 steps "
-           f"each), state weights {[round(w, 4) for w in cl.nmpc_strong.state_weights or []]}, input weights "
-           f"{[float(f'{w:.3g}') for w in cl.nmpc_strong.input_weights or []]} relative to u_ref = Ψ̂(jet_ref), "
-           f"terminal {cl.nmpc_strong.terminal:.3g}, warm start {cl.nmpc_strong.warm_start}"]
+           f"each), state weights {_plain([round(w, 4) for w in cl.nmpc_strong.state_weights or []])}, input "
+           f"weights {_plain([float(f'{w:.3g}') for w in cl.nmpc_strong.input_weights or []])} relative to "
+           f"u_ref = Ψ̂(jet_ref), terminal {cl.nmpc_strong.terminal:.3g}, warm start {cl.nmpc_strong.warm_start}"]
           if cl.nmpc_strong is not None else []),
         "",
         "Figure: `closed_loop.png`, made by the command above.",
@@ -336,7 +379,7 @@ def closed_loop_figure(res, paths: dict, path: Path) -> None:
                 e = np.linalg.norm(wrap(y - yr[: y.shape[0]], periods), axis=1)
                 e0 = err[(ref, c)].errors[0]
                 if np.isfinite(e0):
-                    label = f"{c} (e = {_fmt(e0)})"
+                    label = f"{c} (e = {_sig(e0)}{_unit(res.flat_output_units)})"
                 else:  # a diverged run: drawn until it leaves the reference's extent, so the others stay visible
                     span = max(float(np.ptp(yr, axis=0).max()), 1e-9)
                     far = np.flatnonzero(~(e <= span))
@@ -487,7 +530,18 @@ def plan_figure(system, flat_map, result, path: Path, command: str = "") -> None
     x, u = flat_map.state_and_input(jets)
     x = unwrap(x, system.periods(system.state_names))
     xp, up = (np.asarray(a).T for a in system.pf_to_plant().map(t.size)(x.T, u.T))
-    fig, axes = plt.subplots(1, 3, figsize=(16, 4.6))
+    names = system.plant_state_names
+    by_unit: dict[str, list[int]] = {}          # one panel per unit of the plant state: m, m/s, rad, rad/s, …
+    for c, n in enumerate(names):
+        by_unit.setdefault(system.units.get(n, ""), []).append(c)
+    n_panels = 2 + len(by_unit)
+    cols = min(3, n_panels)
+    rows = -(-n_panels // cols)
+    fig, grid = plt.subplots(rows, cols, figsize=(5.4 * cols, 4.2 * rows), squeeze=False)
+    panels = list(grid.flat)
+    for ax in panels[n_panels:]:
+        ax.axis("off")
+    axes = [panels[0], None, panels[n_panels - 1]]
     ys = list(system.substate_names[0])
     ax = axes[0]
     if len(ys) == 2:
@@ -505,14 +559,14 @@ def plan_figure(system, flat_map, result, path: Path, command: str = "") -> None
         ax.legend(fontsize=7)
     ax.set_title("flat output")
     ax.grid(alpha=0.3)
-    ax = axes[1]
-    names = system.plant_state_names
-    for c, n in enumerate(names):
-        ax.plot(t, xp[:, c], color=JOINT_COLOURS[c % 10], lw=1.1, label=f"{n} ({system.units.get(n, '')})")
-    ax.set_xlabel("t (s)")
-    ax.set_title("plant state")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+    for ax, (unit, cols_) in zip(panels[1:], by_unit.items()):
+        for c in cols_:
+            ax.plot(t, xp[:, c], color=JOINT_COLOURS[c % 10], lw=1.1, label=names[c])
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel(f"{', '.join(names[c] for c in cols_)}" + (f" ({unit})" if unit else ""))
+        ax.set_title("plant state" + (f", {unit}" if unit else ""))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
     ax = axes[2]
     lo, hi = system.plant_input_bounds
     for c, n in enumerate(system.plant_input_names):
@@ -529,7 +583,7 @@ def plan_figure(system, flat_map, result, path: Path, command: str = "") -> None
     ax.set_ylabel("input scaled to its bounds (−1 … 1)")
     ax.set_title("plant input (dotted: bounds)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="best")
     fig.suptitle(f"Plan for {system.name} with the {result.model} model: T = {T:.3g} s, cost {result.cost:.4g}, "
                  f"largest bound violation on the fine grid {result.max_relative_violation:.2g} (relative)",
                  fontsize=10)
