@@ -105,6 +105,7 @@ markdown_extensions:
   - pymdownx.snippets:       # --8<-- "path": a file of the repository in a page (the plugin tutorial's package)
       base_path: [.]
       check_paths: true      # a missing file fails the build
+      dedent_subsections: true   # "FILE:NAME" sections dedented: a method is shown as a function
   - pymdownx.arithmatex:
       generic: true
 

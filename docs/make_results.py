@@ -12,7 +12,9 @@ Each RUN_DIR is a folder that ``flatres reproduce … --out RUN_DIR`` wrote: ``o
   controller), a column per run, and a column per source of the configuration's ``paper_figures`` (the paper's
   Table 1 and 2, the published implementation) taken from runs that follow the configuration's protocol
   (``protocol_differences`` empty) — a run that differs from it is listed with its differences instead;
-* a section per run and part: the command that produced it (as its JSON records it), its table and its figure.
+* a section per run and part: the command that produced it (as its JSON records it, with its ``--out`` given as the
+  repository's ``results/NAME``, whatever folder the run wrote into, and wrapped at 88 columns), its table and its
+  figure, which links to the full-size PNG (the page shows it at the width of the text).
 
 Nothing is computed here: every number comes from the JSON and Markdown files of the runs.  The page is written
 atomically (a temporary file and a rename), and the figures are moved into place only once all are copied.
@@ -191,10 +193,67 @@ def _math_accents(markdown: str) -> str:
     return "".join(p if p.startswith("`") else re.sub(r"(\w)([\u0302\u0303\u0304\u0307])", one, p) for p in parts)
 
 
+#: the widest line of a code block on the page
+WIDTH = 88
+
+
+def portable_command(command: str, name: str) -> str:
+    """The run's command with its output folder as the repository's ``results/NAME``: a run made into a scratch
+    folder of some machine is shown as the command a reader of the repository would type."""
+    import shlex
+
+    try:
+        words = shlex.split(command)
+    except ValueError:
+        return command
+    for i, w in enumerate(words):
+        if w == "--out" and i + 1 < len(words):
+            words[i + 1] = f"results/{name}"
+        elif w.startswith("--out="):
+            words[i] = f"--out=results/{name}"
+    return shlex.join(words)
+
+
+def wrap_command(command: str, width: int = WIDTH) -> list[str]:
+    """A command as lines of at most ``width`` columns, broken before an option with a backslash continuation."""
+    pieces: list[str] = []
+    for w in command.split(" "):
+        if pieces and not w.startswith("-"):
+            pieces[-1] += " " + w
+        else:
+            pieces.append(w)
+    lines = [""]
+    for pc in pieces:
+        cand = f"{lines[-1]} {pc}" if lines[-1] else pc
+        if len(cand) + 2 > width and lines[-1].strip():
+            lines.append("    " + pc)
+        else:
+            lines[-1] = cand
+    return [ln + " \\" for ln in lines[:-1]] + lines[-1:]
+
+
+def _shown_dir(arg: str) -> str:
+    """A run folder as the page names it: its path inside the repository, or ``results/NAME`` for a folder
+    elsewhere (a scratch folder of the machine the runs were made on)."""
+    path = Path(arg).resolve()
+    try:
+        return str(path.relative_to(DOCS.parent))
+    except ValueError:
+        return f"results/{path.name}"
+
+
+def _png_size(path: Path) -> tuple[int, int] | None:
+    head = path.read_bytes()[:24]
+    if head[:8] != b"\x89PNG\r\n\x1a\n":
+        return None
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
 def run_section(run: dict, stem: str, title: str) -> list[str]:
     """One run's part: its command, its table (the run's own Markdown, headings demoted) and its figure."""
     res = run["parts"][stem]
-    out = [f"### `{run['name']}`: {title.lower()}", "", "Produced by", "", "```text", res["command"], "```", ""]
+    out = [f"### `{run['name']}`: {title.lower()}", "", "Produced by", "", "```text",
+           *wrap_command(portable_command(res["command"], run["name"])), "```", ""]
     md = run["dir"] / f"{stem}.md"
     if md.is_file():
         body = md.read_text(encoding="utf-8")
@@ -203,7 +262,10 @@ def run_section(run: dict, stem: str, title: str) -> list[str]:
         out += [_math_accents(_demote(body)).rstrip(), ""]
     png = run["dir"] / f"{stem}.png"
     if png.is_file():
-        out += [f"![{title} of {run['name']}](results/{run['name']}/{stem}.png)", ""]
+        src = f"results/{run['name']}/{stem}.png"
+        size = _png_size(png)
+        out += [f"[![{title} of {run['name']}]({src})]({src})", "",
+                "The figure links to its full size" + (f" ({size[0]} × {size[1]} pixels)." if size else "."), ""]
     return out
 
 
@@ -221,7 +283,8 @@ def page(runs: list[dict], argv: list[str]) -> str:
                 "(`docs/make_results.py` takes any number of folders that `flatres reproduce --out` wrote).", ""]
         return "\n".join(out)
     versions = sorted({res.get("flatres_version", "?") for r in runs for res in r["parts"].values()})
-    out += ["Written by", "", "```text", "python docs/make_results.py " + " ".join(argv), "```", "",
+    shown = [_shown_dir(a) for a in argv]
+    out += ["Written by", "", "```text", *wrap_command("python docs/make_results.py " + " ".join(shown)), "```", "",
             f"from {len(runs)} result folder(s) of flatres {', '.join(versions)}. Every number below is in a "
             "run's JSON file, and the command that produced each run is given with it. Errors are "
             "$e = \\operatorname{mean}_k \\lVert y(k\\tau) - y_{\\mathrm{ref}}(k\\tau) \\rVert$ in flat-output units; "

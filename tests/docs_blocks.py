@@ -107,7 +107,8 @@ def _language(info: str) -> str:
 
 def snippet(spec: str, base: Path = ROOT) -> str:
     """The text that ``pymdownx.snippets`` puts for ``--8<-- "spec"``: a whole file, or with ``file:name`` the
-    lines between its ``--8<-- [start:name]`` and ``--8<-- [end:name]`` markers; marker lines are left out."""
+    lines between its ``--8<-- [start:name]`` and ``--8<-- [end:name]`` markers, dedented (``dedent_subsections``
+    in mkdocs.yml: a method of a class is shown, and runs, as a function); marker lines are left out."""
     path, _, section = spec.partition(":")
     lines = (base / path).read_text(encoding="utf-8").splitlines()
     if section:
@@ -119,7 +120,9 @@ def snippet(spec: str, base: Path = ROOT) -> str:
                 continue
             if inside:
                 picked.append(ln)
-        lines = picked
+        import textwrap
+
+        lines = textwrap.dedent("\n".join(picked)).splitlines()
     return "\n".join(ln for ln in lines if not _SECTION.search(ln))
 
 

@@ -57,8 +57,13 @@ def test_page_from_a_tiny_run(tiny_run, tmp_path, capsys):
     text = (docs / "results.md").read_text(encoding="utf-8")
     ol = json.loads((tiny_run / "open_loop.json").read_text())
     cl = json.loads((tiny_run / "closed_loop.json").read_text())
-    # each run's recorded command, its tables and figures
-    assert ol["command"] in text and cl["command"] in text
+    # each run's recorded command, with the repository's results/NAME for its --out, wrapped at 88 columns; its
+    # tables and figures, each linked to its full size
+    for cmd in (ol["command"], cl["command"]):
+        assert "\n".join(mr.wrap_command(mr.portable_command(cmd, "tiny"))) in text
+    assert str(tiny_run) not in text and "--out results/tiny" in text
+    assert all(len(ln) <= 88 for ln in text.split("```text\n", 2)[2].split("```")[0].splitlines())
+    assert "[![Closed loop of tiny](results/tiny/closed_loop.png)](results/tiny/closed_loop.png)" in text
     for name in ("open_loop.md", "open_loop.png", "closed_loop.md", "closed_loop.png"):
         assert (docs / "results" / "tiny" / name).read_bytes() == (tiny_run / name).read_bytes()
     assert "![Open loop of tiny](results/tiny/open_loop.png)" in text
