@@ -8,6 +8,7 @@ theme:
   font: false          # no web fonts fetched from the network; the system fonts are used
   features:
     - navigation.sections
+    - navigation.indexes   # a section's index page is the section's own link (one "API reference", not two)
     - content.code.copy
 
 # the scripts and the example package beside the pages are not pages (the pages include them by snippets)
@@ -72,9 +73,12 @@ plugins:
           # (a dot-folder: mkdocs does not copy it into the site)
           paths: [docs/.api-src]
           options:
-            extensions:                 # reST roles and simple tables of the docstrings, as Markdown
+            extensions:                 # reST roles, tables, literal blocks and formulas of the docstrings
               - docs/.hooks/rst_docstrings.py:RstDocstrings
-            docstring_style: sphinx     # the docstrings are reStructuredText (``code``, :param:-free prose)
+            docstring_style: numpy      # Parameters / Returns / Raises sections, rendered as tables
+            docstring_section_style: table
+            merge_init_into_class: true # a class's signature is its constructor's (a dataclass's fields)
+            show_signature: true
             show_source: false
             show_root_heading: true
             show_root_full_path: true

@@ -117,20 +117,49 @@ class PlantView:
 
 @dataclass(frozen=True)
 class PureFeedbackSystem:
-    """A nominal model in MIMO pure-feedback form (Assumption 1).
+    """A nominal model in MIMO pure-feedback form (Assumption 1, eq. ``flat-PFF``).
 
     ``f_bar[i-1](xs)`` implements ``f̄_i(x_1 … x_{i+1})`` with ``xs = [x_1, …, x_{i+1}]``
     (``x_{r+1} := u``); ``h[k-1](xs, xdot)`` implements ``h_k(x_1 … x_k, ẋ_k)`` of
     Assumption 3 (eq. ``defn-of-g``), ``h_k(x_1 … x_k, f̄_k(x_1 … x_{k+1})) = x_{k+1}``.
-    ``symbolic`` is ``casadi.SX`` for expression graphs or ``casadi.MX`` when a
-    block calls external CasADi Functions (a Callback around numeric code).
+    The dataclass is frozen, and its fields are checked when it is made (a ``ValueError`` names
+    the field).
 
-    ``periodic`` declares the angle coordinates (by name, pure-feedback state, input or plant
-    names) and their periods, for example ``{"theta": 2π}``: the framework unwraps them along
-    references, wraps their errors and costs, and lets learned blocks read them through
-    ``(cos, sin)`` features.  ``singular_sets`` declares where Assumption 2 fails (for example
-    the quadrotor's ``F = 0``), so that references are refused near it and the property suite can
-    place points on it.
+    Parameters
+    ----------
+    name : str
+        The system's name (the plugin's, on the command line).
+    m : int
+        The number of flat outputs, inputs, and entries of every sub-state ``x_i``; ``m ≥ 1``.
+    r : int
+        The number of blocks (the relative degree of the flat output ``y = x_1``); ``r ≥ 1``.
+    f_bar : tuple of callables
+        The ``r`` nominal blocks: ``f_bar[i-1](xs)`` returns ``f̄_i`` (``m`` entries) as a CasADi
+        expression of the list ``xs = [x_1, …, x_{i+1}]`` of sub-states, ``x_{r+1} = u``.
+    h : tuple of callables
+        The ``r`` inverse maps of Assumption 3: ``h[k-1](xs, xdot)`` returns ``x_{k+1}`` from
+        ``xs = [x_1, …, x_k]`` and ``xdot = ẋ_k``.
+    substate_names : tuple of tuples of str
+        ``r`` groups of ``m`` names, one group per sub-state, ``x_1`` first.
+    input_names : tuple of str
+        The ``m`` names of the input ``u``.
+    plant : PlantView or None, default None
+        Where the physical plant sits in the pure-feedback coordinates (a dynamic extension,
+        the paper's Remark 1), with its input bounds; ``None``: the plant is this model, unbounded.
+    symbolic : casadi.SX or casadi.MX, default casadi.SX
+        ``casadi.SX`` for expression graphs, ``casadi.MX`` when a block calls external CasADi
+        Functions (a Callback around numeric code).
+    description : str, default ""
+        One line about the model.
+    units : dict of str to str, default {}
+        The unit of each coordinate, by name (state, input or plant names), for tables and figures.
+    periodic : dict of str to float, default {}
+        The angle coordinates (pure-feedback state, input or plant names) and their periods, for
+        example ``{"theta": 2π}``: the framework unwraps them along references, wraps their errors
+        and costs, and lets learned blocks read them through ``(cos, sin)`` features.
+    singular_sets : tuple of SingularSet, default ()
+        Where Assumption 2 fails (the quadrotor's ``F = 0``), so that references are refused near it
+        and the property suite places points on it.
     """
 
     name: str

@@ -259,3 +259,40 @@ def test_code_blocks_fit_the_page():
             for k, ln in enumerate(b.code.splitlines(), 1) if len(ln) > CODE_WIDTH]
     assert not wide, "\n".join(wide)
     assert sum(len(b.code.splitlines()) for p in pages for b in blocks(p)) > 400   # the test sees the blocks
+
+
+def test_the_api_pages_read_cleanly(site):
+    """The API reference renders numpy sections as parameter tables, literal blocks as code (no stray ``::``),
+    docstring formulas as math, each module's introduction once, and the sidebar names "API reference" once."""
+    api = (site / "api" / "api" / "index.html").read_text(encoding="utf-8")
+    assert "<p>::</p>" not in api and not re.search(r"<p>[^<]*::</p>", api)
+    intro = "The Python workflow of flatres, named after the paper"
+    assert api.count(intro) == 1
+    assert "arithmatex" in api                                     # a docstring formula, typeset
+    system = (site / "api" / "system" / "index.html").read_text(encoding="utf-8")
+    assert 'id="flatres.system.PureFeedbackSystem"' in system
+    assert "doc-section-title" in system and "substate_names" in system and "singular_sets" in system
+    for name in ("f_bar", "periodic", "plant"):                      # a row of the Parameters table per field
+        assert re.search(rf"<td>\s*<code>{name}</code>\s*</td>", system), name
+    page = (site / "math" / "index.html").read_text(encoding="utf-8")
+    nav = page.split('<div class="md-content"', 1)[0]                             # the sidebars, not the page
+    nav = re.sub(r'<label class="md-nav__title".*?</label>', "", nav, flags=re.S)   # the small-screen header
+    assert len(re.findall(r">\s*API reference\s*<", nav)) == 1                     # the section, no page under it
+    assert 'href="../api/api/"' in nav
+
+
+def test_the_docstring_extension():
+    """The griffe extension of the API reference: literal blocks fenced, formulas of code spans as TeX, code left
+    as code."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("rst_docstrings", ROOT / "docs" / ".hooks" / "rst_docstrings.py")
+    hook = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hook)
+    text = hook._literal_blocks("Example::\n\n    import flatres\n    x = 1\n\nAfter.")
+    assert text.splitlines()[:5] == ["Example:", "", "```python", "import flatres", "x = 1"] and "::" not in text
+    assert hook._math("``u = Ψ̂(z, ν)``") == "$u = \\hat{\\Psi }(z, \\nu )$"
+    assert hook._math("``ẋ_p = f_p(x_p, u_p)``") == "$\\dot{x}_p = f_p(x_p, u_p)$"
+    assert hook._math("``y^(r) = ν``, ``F ≤ 0``") == "$y^{(r)} = \\nu$, $F \\le 0$"
+    for code in ("``flat_map.state_and_input``", "``{2: (2,)}``", "``\"θ\"``", "``residual + Δ``"):
+        assert hook._math(code) == code, code
