@@ -213,8 +213,8 @@ def test_license_and_citation_match_the_package():
     yaml = pytest.importorskip("yaml")
     project = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]
     assert project["license"] == "MIT" and project["license-files"] == ["LICENSE"]   # SPDX (setuptools >= 77)
-    assert any(r.startswith("setuptools>=") and int(r.split(">=")[1].split(".")[0]) >= 77
-               for r in tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["build-system"]["requires"])
+    build = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["build-system"]["requires"]
+    assert any(r.startswith("setuptools>=") and int(r.split(">=")[1].split(".")[0]) >= 77 for r in build)
     license_text = (ROOT / "LICENSE").read_text(encoding="utf-8")
     assert license_text.startswith("MIT License") and "Copyright (c) 2026 the flatres developers" in license_text
     cff = yaml.safe_load((ROOT / "CITATION.cff").read_text(encoding="utf-8"))
