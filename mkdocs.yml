@@ -92,6 +92,7 @@ plugins:
 # typesets them in the browser.  KaTeX is shipped in docs/assets/katex (no CDN).
 extra_css:
   - assets/katex/katex.min.css
+  - stylesheets/extra.css   # 88-column code blocks fit the text column
 extra_javascript:
   - assets/katex/katex.min.js
   - assets/katex/contrib/auto-render.min.js
