@@ -99,10 +99,14 @@ def test_every_block_says_what_it_is():
 
 
 def test_bash_blocks_are_command_lists():
+    """Every bash block has commands, and none of them serves forever (the docs test would wait on it)."""
     for page in doc_pages():
         for b in blocks(page):
             if b.lang == "bash":
                 assert commands(b), f"{b.where}: a bash block without a command"
+                for line, cmd, _ in commands(b):
+                    assert not any(s in cmd for s in ("--serve", "mkdocs serve", "http.server")), \
+                        f"{b.where}: line {line} starts a server: show it in a text block"
 
 
 # --------------------------------------------------------------------------- the rule itself
