@@ -8,6 +8,7 @@ theme:
   font: false          # no web fonts fetched from the network; the system fonts are used
   features:
     - navigation.sections
+    - navigation.indexes   # a section's index page is the section's own link (one "API reference", not two)
     - content.code.copy
 
 # the scripts and the example package beside the pages are not pages (the pages include them by snippets)
@@ -72,9 +73,12 @@ plugins:
           # (a dot-folder: mkdocs does not copy it into the site)
           paths: [docs/.api-src]
           options:
-            extensions:                 # reST roles and simple tables of the docstrings, as Markdown
+            extensions:                 # reST roles, tables, literal blocks and formulas of the docstrings
               - docs/.hooks/rst_docstrings.py:RstDocstrings
-            docstring_style: sphinx     # the docstrings are reStructuredText (``code``, :param:-free prose)
+            docstring_style: numpy      # Parameters / Returns / Raises sections, rendered as tables
+            docstring_section_style: table
+            merge_init_into_class: true # a class's signature is its constructor's (a dataclass's fields)
+            show_signature: true
             show_source: false
             show_root_heading: true
             show_root_full_path: true
@@ -88,6 +92,7 @@ plugins:
 # typesets them in the browser.  KaTeX is shipped in docs/assets/katex (no CDN).
 extra_css:
   - assets/katex/katex.min.css
+  - stylesheets/extra.css   # 88-column code blocks fit the text column
 extra_javascript:
   - assets/katex/katex.min.js
   - assets/katex/contrib/auto-render.min.js
@@ -105,6 +110,7 @@ markdown_extensions:
   - pymdownx.snippets:       # --8<-- "path": a file of the repository in a page (the plugin tutorial's package)
       base_path: [.]
       check_paths: true      # a missing file fails the build
+      dedent_subsections: true   # "FILE:NAME" sections dedented: a method is shown as a function
   - pymdownx.arithmatex:
       generic: true
 

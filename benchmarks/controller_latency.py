@@ -38,6 +38,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from flatres.api import resolve_config
+    from flatres.checkpoints import load_checkpoint
     from flatres.config import _parse_value
     from flatres.control.flat import FlatnessController
     from flatres.control.nmpc import NMPC
@@ -46,7 +47,6 @@ def main(argv=None) -> int:
     from flatres.flatmap import compose
     from flatres.plugins import get_system
     from flatres.train import train_residual
-    from flatres.checkpoints import load_checkpoint
 
     plugin = get_system(args.system)
     sets = {}

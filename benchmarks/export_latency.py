@@ -61,6 +61,7 @@ def main(argv=None) -> int:
 
     import torch
 
+    from flatres.checkpoints import load_checkpoint
     from flatres.config import with_overrides
     from flatres.control.export import CFLAGS, export_controller
     from flatres.control.flat import FlatnessController
@@ -68,7 +69,6 @@ def main(argv=None) -> int:
     from flatres.experiments.reproduce import sample_data
     from flatres.plugins import get_system
     from flatres.train import train_residual
-    from flatres.checkpoints import load_checkpoint
 
     torch.set_num_threads(1)
     plugin = get_system(args.system)

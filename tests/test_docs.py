@@ -212,7 +212,9 @@ def test_license_and_citation_match_the_package():
 
     yaml = pytest.importorskip("yaml")
     project = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]
-    assert project["license"] == {"text": "MIT"}
+    assert project["license"] == "MIT" and project["license-files"] == ["LICENSE"]   # SPDX (setuptools >= 77)
+    build = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["build-system"]["requires"]
+    assert any(r.startswith("setuptools>=") and int(r.split(">=")[1].split(".")[0]) >= 77 for r in build)
     license_text = (ROOT / "LICENSE").read_text(encoding="utf-8")
     assert license_text.startswith("MIT License") and "Copyright (c) 2026 the flatres developers" in license_text
     cff = yaml.safe_load((ROOT / "CITATION.cff").read_text(encoding="utf-8"))
@@ -239,3 +241,58 @@ def test_every_code_block_of_a_page_is_one_the_docs_test_sees(site):
         html = html_file.read_text(encoding="utf-8")
         built = re.findall(r'<div class="language-([\w-]+) highlight">', html)
         assert built == [b.lang for b in blocks(md)], md.name
+
+
+#: the widest code line a page may show: wider lines are cut off in the site's code blocks (about 85 columns
+#: are visible at the default width) and wrap in a terminal of 88 columns
+CODE_WIDTH = 88
+
+
+def test_code_blocks_fit_the_page():
+    """Every line of every code block of the pages, of the README and of the files they include (snippets) is at
+    most ``CODE_WIDTH`` columns wide."""
+    from .docs_blocks import blocks
+
+    pages = sorted((ROOT / "docs").glob("*.md")) + sorted((ROOT / "docs" / "tutorials").glob("*.md"))
+    pages.append(ROOT / "README.md")
+    wide = [f"{b.where} (+{k}): {len(ln)} columns: {ln[:60]}…" for p in pages for b in blocks(p)
+            for k, ln in enumerate(b.code.splitlines(), 1) if len(ln) > CODE_WIDTH]
+    assert not wide, "\n".join(wide)
+    assert sum(len(b.code.splitlines()) for p in pages for b in blocks(p)) > 400   # the test sees the blocks
+
+
+def test_the_api_pages_read_cleanly(site):
+    """The API reference renders numpy sections as parameter tables, literal blocks as code (no stray ``::``),
+    docstring formulas as math, each module's introduction once, and the sidebar names "API reference" once."""
+    api = (site / "api" / "api" / "index.html").read_text(encoding="utf-8")
+    assert "<p>::</p>" not in api and not re.search(r"<p>[^<]*::</p>", api)
+    intro = "The Python workflow of flatres, named after the paper"
+    assert api.count(intro) == 1
+    assert "arithmatex" in api                                     # a docstring formula, typeset
+    system = (site / "api" / "system" / "index.html").read_text(encoding="utf-8")
+    assert 'id="flatres.system.PureFeedbackSystem"' in system
+    assert "doc-section-title" in system and "substate_names" in system and "singular_sets" in system
+    for name in ("f_bar", "periodic", "plant"):                      # a row of the Parameters table per field
+        assert re.search(rf"<td>\s*<code>{name}</code>\s*</td>", system), name
+    page = (site / "math" / "index.html").read_text(encoding="utf-8")
+    nav = page.split('<div class="md-content"', 1)[0]                             # the sidebars, not the page
+    nav = re.sub(r'<label class="md-nav__title".*?</label>', "", nav, flags=re.S)   # the small-screen header
+    assert len(re.findall(r">\s*API reference\s*<", nav)) == 1                     # the section, no page under it
+    assert 'href="../api/api/"' in nav
+
+
+def test_the_docstring_extension():
+    """The griffe extension of the API reference: literal blocks fenced, formulas of code spans as TeX, code left
+    as code."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("rst_docstrings", ROOT / "docs" / ".hooks" / "rst_docstrings.py")
+    hook = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hook)
+    text = hook._literal_blocks("Example::\n\n    import flatres\n    x = 1\n\nAfter.")
+    assert text.splitlines()[:5] == ["Example:", "", "```python", "import flatres", "x = 1"] and "::" not in text
+    assert hook._math("``u = Ψ̂(z, ν)``") == "$u = \\hat{\\Psi }(z, \\nu )$"
+    assert hook._math("``ẋ_p = f_p(x_p, u_p)``") == "$\\dot{x}_p = f_p(x_p, u_p)$"
+    assert hook._math("``y^(r) = ν``, ``F ≤ 0``") == "$y^{(r)} = \\nu$, $F \\le 0$"
+    for code in ("``flat_map.state_and_input``", "``{2: (2,)}``", "``\"θ\"``", "``residual + Δ``"):
+        assert hook._math(code) == code, code

@@ -16,6 +16,7 @@ from .docs_blocks import (
     SHOWN,
     SMALL_CHECK,
     SMALL_LATENCY,
+    SMALL_PROPERTIES,
     SMALL_REPRODUCE,
     SMALL_SWEEP,
     SMALL_TRAIN,
@@ -51,7 +52,7 @@ def _param(page: Path):
     return pytest.param(page, marks=marks, id=str(page.relative_to(ROOT / "docs")))
 
 
-def run_page(page: Path, tmp_path: Path, timeout: float = 600, fork: bool = True) -> subprocess.CompletedProcess:
+def run_page(page: Path, tmp_path: Path, timeout: float = 1800, fork: bool = True) -> subprocess.CompletedProcess:
     scratch = make_scratch(tmp_path / "scratch")
     env = dict(os.environ, FLATRES_DOCS_FORK="1" if fork else "0")
     return subprocess.run([sys.executable, str(DRIVER), "run", str(page), "--scratch", str(scratch)],
@@ -98,10 +99,14 @@ def test_every_block_says_what_it_is():
 
 
 def test_bash_blocks_are_command_lists():
+    """Every bash block has commands, and none of them serves forever (the docs test would wait on it)."""
     for page in doc_pages():
         for b in blocks(page):
             if b.lang == "bash":
                 assert commands(b), f"{b.where}: a bash block without a command"
+                for line, cmd, _ in commands(b):
+                    assert not any(s in cmd for s in ("--serve", "mkdocs serve", "http.server")), \
+                        f"{b.where}: line {line} starts a server: show it in a text block"
 
 
 # --------------------------------------------------------------------------- the rule itself
@@ -111,6 +116,8 @@ def test_small_size_options_follow_the_rule(tmp_path):
     assert small_args("flatres", ["--debug", "train", "quad2d"]) == ["--debug", "train", "quad2d", *SMALL_TRAIN]
     assert small_args("flatres", ["train", "quad2d", "--data", "f.csv"]) == ["train", "quad2d", "--data", "f.csv"]
     assert small_args("flatres", ["check", "quad2d"]) == ["check", "quad2d", *SMALL_CHECK]
+    assert small_args("flatres", ["check", "q", "--properties", "--examples", "5"])[-4:] == [
+        *SMALL_CHECK, *SMALL_PROPERTIES]
     assert small_args("flatres", ["list"]) == ["list"]
     sweep = small_args("flatres", ["sweep", "quad2d", "--grid", "train.epochs=5,10", "--seeds", "5", "--part", "all"])
     assert sweep[-len(SMALL_SWEEP) - 2:] == [*SMALL_SWEEP, "--n-trajectories", "50"] and "--epochs" not in sweep

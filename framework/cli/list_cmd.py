@@ -25,10 +25,15 @@ def cmd_list(args) -> int:
             print(f"{name:12s} (not buildable)")
             continue
         print(f"{name:12s} m={s.m} r={s.r}  configs: {', '.join(sorted(cfgs))} (default: {sp.default_config})")
-        print(f"{'':12s} {sp.description}")
+        import textwrap
+
+        for line in textwrap.wrap(sp.description, 88 - 13) or [""]:   # an 88-column terminal (and the docs)
+            print(f"{'':12s} {line}")
     return EXIT_OK
 
 
 def add_parser(sub, common) -> None:
     """The ``list`` subcommand's options."""
-    sub.add_parser("list", help="list registered systems", parents=[common]).set_defaults(fn=cmd_list)
+    sub.add_parser("list", help="list registered systems", parents=[common],
+                   description="List the registered systems (entry-point group flatres) with m, r and their "
+                               "configurations.").set_defaults(fn=cmd_list)
