@@ -102,19 +102,33 @@ CONFIG_FILE_MAX_BYTES = 1 << 24
 
 def load_config_file(plugin: SystemPlugin, path: str | Path) -> ExperimentConfig:
     """A configuration read from a TOML (or JSON) file, validated by the plugin's configuration model; an unknown
-    or mistyped key is refused with its dotted path, and a file that is not a regular text file of at most
-    :data:`CONFIG_FILE_MAX_BYTES` (a checkpoint, a folder, a device) is refused naming ``--config-file`` and the
-    file."""
+    or mistyped key is refused with its dotted path, and a file that is not a text file or stream (a pipe,
+    ``/dev/stdin``) of at most :data:`CONFIG_FILE_MAX_BYTES` (a checkpoint, a folder, a block device) is refused
+    naming ``--config-file`` and the file."""
+    import stat
+
     from .config import config_from_text
 
     p = Path(path)
-    if str(p) != "-" and p.exists() and not p.is_file():
-        raise UsageError(f"--config-file {path}: not a regular file; expected a TOML or JSON configuration")
+    if str(p) != "-" and p.exists():
+        mode = p.stat().st_mode
+        # a regular file, or a stream (a pipe, /dev/stdin): read at most one byte beyond the limit
+        if not (stat.S_ISREG(mode) or stat.S_ISFIFO(mode) or stat.S_ISCHR(mode)):
+            raise UsageError(f"--config-file {path}: not a regular file or a stream; expected a TOML or JSON "
+                             "configuration")
     if str(p) != "-" and p.is_file() and p.stat().st_size > CONFIG_FILE_MAX_BYTES:
         raise UsageError(f"--config-file {path}: {p.stat().st_size} bytes, more than a configuration holds (at most "
                          f"{CONFIG_FILE_MAX_BYTES}); expected a TOML or JSON configuration")
     try:
-        text = p.read_bytes().decode("utf-8") if str(p) != "-" else sys.stdin.read()
+        if str(p) == "-":
+            raw = sys.stdin.buffer.read(CONFIG_FILE_MAX_BYTES + 1)
+        else:
+            with open(p, "rb") as fh:
+                raw = fh.read(CONFIG_FILE_MAX_BYTES + 1)
+        if len(raw) > CONFIG_FILE_MAX_BYTES:
+            raise UsageError(f"--config-file {path}: more than {CONFIG_FILE_MAX_BYTES} bytes, more than a "
+                             "configuration holds; expected a TOML or JSON configuration")
+        text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
         raise UsageError(f"--config-file {path}: not a text file (invalid UTF-8 at byte {e.start}); expected a TOML "
                          "or JSON configuration, as `flatres config show` writes") from None

@@ -145,7 +145,7 @@ def test_the_network_is_budgeted_from_the_configuration(quad, capsys):
         assert network_parameters(s, c) == sum(t.numel() for t in net.module.parameters()), name
     assert main(["check", "quad2d", "--set", "train.hidden=[100000, 100000]"]) == 2
     assert "the network of train.hidden = [100000, 100000] needs about" in _one_error(capsys)
-    assert main(["config", "show", "quad2d", "--set", "train.hidden=[1e9]", "--memory-budget", "1e6"]) == 0
+    assert main(["check", "quad2d", "--points", "10", "--set", "train.hidden=[1e9]", "--memory-budget", "1e6"]) == 0
     capsys.readouterr()
 
 
