@@ -2,13 +2,13 @@
 
 ```python
 import flatres
-quad = flatres.system("quad2d", config="paper", overrides={"train.epochs": 5})
-data = quad.simulate(seed=0)                  # plant data (Section 5), or quad.load_data("run.csv")
-residual, report = quad.fit(data, seed=0)     # Δ̂_Θ, lower-triangular (Definition 1)
-flat_map = quad.compose(residual)             # (Φ̂, Ψ̂) of f̄ + Δ̂ (Theorem 3)
-[ol] = quad.open_loop(residual, reference="circle")            # Section 6.1
-run = quad.closed_loop(residual, reference="circle")           # Section 6.2, flatness controller
-results = quad.reproduce("open-loop", seeds=2, out="results/q")  # open_loop.json/.md/.png
+quad = flatres.system("quad2d", "paper", overrides={"train.epochs": 5})
+data = quad.simulate(seed=0)             # plant data (Section 5); or quad.load_data(path)
+residual, report = quad.fit(data, seed=0)  # Δ̂_Θ, lower-triangular (Definition 1)
+flat_map = quad.compose(residual)        # (Φ̂, Ψ̂) of f̄ + Δ̂ (Theorem 3)
+[ol] = quad.open_loop(residual, reference="circle")   # Section 6.1
+run = quad.closed_loop(residual, reference="circle")  # Section 6.2, flatness control
+results = quad.reproduce("open-loop", seeds=2, out="results/q")  # open_loop.*
 ```
 
 Every result is the pydantic model (or dataclass) that the command line writes.
