@@ -3,7 +3,7 @@
 ```python
 import flatres
 quad = flatres.system("quad2d", "paper", overrides={"train.epochs": 5})
-data = quad.simulate(seed=0)             # plant data (Section 5); or quad.load_data(path)
+data = quad.simulate(seed=0)        # plant data (Section 5); or quad.load_data(path)
 residual, report = quad.fit(data, seed=0)  # Δ̂_Θ, lower-triangular (Definition 1)
 flat_map = quad.compose(residual)        # (Φ̂, Ψ̂) of f̄ + Δ̂ (Theorem 3)
 [ol] = quad.open_loop(residual, reference="circle")   # Section 6.1
