@@ -355,10 +355,10 @@ def references(draw, system: PureFeedbackSystem, flat_map, box: Box, durations: 
 
             rep = check_reference(flat_map, ref, model=model)
             if not rep.ok:
-                model = [f for f in rep.failures if f.condition in MODEL_CONDITIONS]
-                if model:
+                bugs = [f for f in rep.failures if f.condition in MODEL_CONDITIONS]
+                if bugs:
                     hint = " (an angle not declared in PureFeedbackSystem.periodic?)" if any(
-                        f.condition == "branch-jump" for f in model) else ""
+                        f.condition == "branch-jump" for f in bugs) else ""
                     raise FlatMapFailsInRegion(
                         f"(Φ̂, Ψ̂) fail along a reference that stays inside check_region: {rep.message()}{hint}; "
                         f"the reference: {ref.description}")
