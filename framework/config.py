@@ -331,14 +331,30 @@ class ClosedLoopConfig(_Strict):
     #: RK4 steps of the true plant per control period ("auto": from its stiffness along the references)
     plant_substeps: Substeps = "auto"
     sensor_faults: list[SensorFault] = []
+    #: the flatness controller's design: ``"lqg"`` (sampled-data LQR gains and a Kalman filter from the noise
+    #: model, :func:`flatres.control.design.lqg_design`; nothing to tune) or ``"paper"`` (the gains or poles
+    #: above and the Luenberger observer, as the paper's Section 6).  With ``"paper"`` the rows ``flat-lqg``
+    #: (learned) and the true model's ``flat-lqg`` add the LQG design beside it
+    design: Literal["lqg", "paper"] = "lqg"
+    #: the LQG design's bandwidth ω in rad/s (``None``: the largest that the inputs' headroom admits)
+    bandwidth: float | None = Field(None, gt=0)
+    #: the computation delay in s between the measurement and the new input (simulated, and compensated by the
+    #: LQG design); ``0 ≤ delay < dt``
+    delay: float = Field(0.0, ge=0)
+    #: also run the fast NMPC (row ``nmpc-fast``: the strong NMPC's problem with Fatrop)
+    fast_nmpc: bool = True
 
     @model_validator(mode="after")
     def _one_gain_source(self) -> "ClosedLoopConfig":
         n = sum(x is not None for x in (self.gains, self.continuous_poles, self.controller_poles))
-        if n != 1:
-            raise ValueError("give exactly one of gains, continuous_poles or controller_poles")
-        if self.flat_state == "observer" and self.observer_poles is None:
+        if self.design == "paper" and n != 1:
+            raise ValueError("design 'paper': give exactly one of gains, continuous_poles or controller_poles")
+        if n > 1:
+            raise ValueError("give at most one of gains, continuous_poles or controller_poles")
+        if self.design == "paper" and self.flat_state == "observer" and self.observer_poles is None:
             raise ValueError("flat_state 'observer' needs observer_poles")
+        if self.delay >= self.dt:
+            raise ValueError(f"delay = {self.delay:g} s: the computation delay must be shorter than dt = {self.dt:g} s")
         if any(s < 0 for s in self.meas_noise_std + self.input_noise_std):
             raise ValueError("noise standard deviations must be non-negative")
         return self

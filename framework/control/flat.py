@@ -71,6 +71,8 @@ class FlatnessController:
             raise ValueError(f"unknown flat-state source {source!r}; expected 'observer' or 'forward-map'")
         if on_nonfinite not in ("raise", "hold"):
             raise ValueError(f"unknown non-finite policy {on_nonfinite!r}; expected 'raise' or 'hold'")
+        if design.kind == "lqg" and source != "observer":
+            raise ValueError("the LQG design estimates the flat state with its Kalman filter: use source='observer'")
         if source == "observer":
             if design.L is None:
                 raise ValueError("the observer needs observer poles (design.L is None)")
@@ -88,6 +90,9 @@ class FlatnessController:
         else:
             self._call, self.backend_used = fast_function(self.step_function, backend)
         self.state = np.zeros(self.step_function.nnz_in(1))
+        #: the reference jet of update ``k`` is evaluated at ``t_k + ref_offset`` (the middle of the hold interval
+        #: for the LQG design)
+        self.ref_offset = design.ref_offset
         self._meas_shape = (self.step_function.nnz_in(0),)
         self._ref_shape = (self.step_function.nnz_in(2),)
         self._ready = False  # reset() has set the controller state (the exported C returns status 8 before it)
@@ -113,6 +118,8 @@ class FlatnessController:
         return [j for j in range(s.n) if j not in have]
 
     def _build(self) -> ca.Function:
+        if self.design.kind == "lqg":
+            return self._build_lqg()
         s, d, fm = self.system, self.design, self.flat_map
         m, r = s.m, s.r
         sym = s.symbolic
@@ -188,6 +195,84 @@ class FlatnessController:
                 pass  # external Functions cannot be expanded; keep the MX graph
         return f
 
+    def _build_lqg(self) -> ca.Function:
+        """The sampled-data update of the LQG design (:func:`flatres.control.design.lqg_design`), one Function.
+
+        State ``[ẑ⁻; ν_prev; u_prev]``: the predicted flat state at ``t_k``, the chain input and the plant input
+        held since the last update.  With ``δ`` the computation delay and the reference jet ``ref`` evaluated at
+        the middle ``t_m = t_k + δ + dt/2`` of the interval the new input is held over:
+
+        1. ``ζ`` = the measured derivatives of ``(meas, u_prev)``; ``ẑ = ẑ⁻ + L (ζ − C ẑ⁻)`` (Kalman, current);
+        2. ``ẑ_δ = A_δ ẑ + B_δ ν_prev`` (the chain over the delay, under the input still held);
+        3. ``z_ref(t_k + δ) = A_{−dt/2} z_ref(t_m) + B_{−dt/2} y_ref^(r)(t_m)`` (the reference at the interval's start);
+        4. ``ν = y_ref^(r)(t_m) − K (ẑ_δ − z_ref(t_k + δ))``: the feed-forward of the hold interval;
+        5. ``u = Ψ̂(z_m, ν)`` at the predicted middle ``z_m = A_{dt/2} ẑ_δ + B_{dt/2} ν`` (Theorem 3's flat map, read
+           through the plant view and clipped);
+        6. ``ẑ⁻ ← A_{dt−δ} ẑ_δ + B_{dt−δ} ν`` (the exact discrete chain)."""
+        s, d, fm = self.system, self.design, self.flat_map
+        m, r = s.m, s.r
+        sym = s.symbolic
+        n_xp = s.plant.n_x if s.plant else s.n
+        lo, hi = s.plant_input_bounds
+        n_up = lo.size
+        meas = sym.sym("meas", n_xp)
+        ref = sym.sym("ref", (r + 1) * m)
+        st = sym.sym("state", r * m + m + n_up)
+        zpred, nu_prev, u_prev = st[: r * m], st[r * m: r * m + m], st[r * m + m:]
+        z_mid_ref, nu_ff = ref[: r * m], ref[r * m:]
+        to_plant = s.pf_to_plant()
+        y_periods = s.periods(list(s.substate_names[0]))
+
+        def wrap_y(e):
+            if not y_periods.any():
+                return e
+            parts = [ca_wrap(e[c], y_periods[c]) if y_periods[c] > 0 else e[c] for c in range(m)]
+            return ca.vertcat(*parts, e[m:]) if e.numel() > m else ca.vertcat(*parts)
+
+        def M(a):
+            return ca.DM(np.asarray(a, float))
+
+        q = self.measured_depth(s)
+        # the plant inputs that are pure-feedback states (the quadrotor's thrust) enter the measured derivatives at
+        # the model's value at t_k, Φ̂(ẑ⁻): the input held since t_{k-1} is the previous interval's, not the chain's
+        u_obs = u_prev
+        if s.plant is not None and any(kind == "x" for kind, _ in s.plant.input_source):
+            x_model = fm.phi(zpred)
+            u_obs = ca.vertcat(*[x_model[j] if kind == "x" else u_prev[a]
+                                 for a, (kind, j) in enumerate(s.plant.input_source)])
+        obs = s.observe()(meas, u_obs)
+        zeta = measured_jet(s, self.residual, s.observable_depth)(obs)[: q * m]
+        zhat = zpred + ca.mtimes(M(d.L), wrap_y(zeta - ca.mtimes(M(d.C), zpred)))
+        Ad, Bd = d.flow(d.delay)
+        z_del = ca.mtimes(M(Ad), zhat) + ca.mtimes(M(Bd), nu_prev) if d.delay > 0 else zhat
+        Ab, Bb = d.flow(-d.dt / 2)
+        z_ref = ca.mtimes(M(Ab), z_mid_ref) + ca.mtimes(M(Bb), nu_ff)
+        nu = nu_ff - ca.mtimes(M(d.K), wrap_y(z_del - z_ref))
+        Ah, Bh = d.flow(d.dt / 2)
+        z_mid = ca.mtimes(M(Ah), z_del) + ca.mtimes(M(Bh), nu)
+        x_cmd, u_pf = fm.flat(ca.vertcat(z_mid, nu))
+        _, up = to_plant(x_cmd, u_pf)
+        up_sat = ca.fmin(ca.fmax(up, ca.DM(lo)), ca.DM(hi))
+        n_sat = ca.if_else(ca.sum1(up < ca.DM(lo)) + ca.sum1(up > ca.DM(hi)) > 0, 1, 0)
+        Ar, Br = d.flow(d.dt - d.delay)
+        z_next = ca.mtimes(M(Ar), z_del) + ca.mtimes(M(Br), nu)
+        st_next = ca.vertcat(z_next, nu, up_sat)
+
+        def not_all_finite(v):
+            return ca.if_else(ca.sum1(ca.fabs(v) < ca.inf) < v.numel(), 1, 0)
+
+        status = (not_all_finite(meas) + 2 * not_all_finite(ref)
+                  + 4 * not_all_finite(ca.vertcat(up, st_next)))
+        f = ca.Function(f"{s.name}_flat_lqg_step", [meas, st, ref], [up_sat, st_next, n_sat, nu, status],
+                        ["meas", "state", "ref"], ["u", "state_next", "n_sat", "nu", "status"])
+        self._diagnostic = ca.Function("nonfinite_diagnostic", [meas, st, ref], [up, st_next])
+        if sym is ca.MX:
+            try:
+                f = f.expand()
+            except RuntimeError:
+                pass
+        return f
+
     # ------------------------------------------------------------------ run time
     def reset(self, ref_jet0: np.ndarray) -> None:
         """Initialise on the reference at ``t = 0``: ``ẑ = z_ref(0)`` (observer) or the extension
@@ -198,6 +283,19 @@ class FlatnessController:
         if ref_jet0.size != (r + 1) * m:
             raise ValueError(f"reference jet has {ref_jet0.size} entries, expected (r+1) m = {(r + 1) * m}")
         x0, u0 = self.flat_map.state_and_input(ref_jet0)
+        if self.design.kind == "lqg":
+            _, up0 = self.system.pf_to_plant()(x0[0], u0[0])
+            lo, hi = self.system.plant_input_bounds
+            up0 = np.clip(np.asarray(up0, float).ravel(), lo, hi)
+            # the reference at t = 0 from the jet at the first interval's middle, as the update reconstructs it
+            Ab, Bb = self.design.flow(-self.design.ref_offset)
+            z0 = Ab @ ref_jet0[: r * m] + Bb @ ref_jet0[r * m:]
+            self.state = np.concatenate([z0, ref_jet0[r * m:], up0])
+            self._u_last = up0.copy()
+            self.saturations = self.updates = self.nonfinite_events = 0
+            self.last_clipped = False
+            self._ready = True
+            return
         if self.source == "observer":
             self.state = ref_jet0[: r * m].copy()
         else:
@@ -215,6 +313,10 @@ class FlatnessController:
     def state_names(self) -> list[str]:
         """Names of the controller state: the flat-state estimate ``ẑ = (y … y^(r−1))`` (observer) or the
         dynamic-extension states (forward map)."""
+        if self.design.kind == "lqg":
+            ys = self.system.substate_names[0]
+            return (self.flat_map.jet_names(self.system.r - 1) + [f"{n}^({self.system.r}) held" for n in ys]
+                    + [f"{n} held" for n in self.system.plant_input_names])
         if self.source == "observer":
             return self.flat_map.jet_names(self.system.r - 1)
         return [self.system.state_names[j] for j in self.ext_index]

@@ -26,10 +26,16 @@ def chain_discrete(r: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold discretisation ``expm([[A_c, B_c], [0, 0]] dt)`` of one axis of the chain."""
     if not dt > 0:
         raise ValueError(f"sampling time must be positive, got {dt}")
+    return chain_flow(r, dt)
+
+
+def chain_flow(r: int, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(A_h, B_h)`` of one axis: the chain's exact flow over a signed time ``h`` with ``ν`` held,
+    ``z(t + h) = A_h z(t) + B_h ν`` (``h = 0``: the identity; ``h < 0``: back in time)."""
     A, B = chain_continuous(r)
     M = np.zeros((r + 1, r + 1))
     M[:r, :r], M[:r, r:] = A, B
-    E = scipy.linalg.expm(M * dt)
+    E = scipy.linalg.expm(M * h)
     return E[:r, :r], E[:r, r:]
 
 
@@ -64,12 +70,35 @@ def observer_gain(A: np.ndarray, C: np.ndarray, poles: Sequence[float]) -> np.nd
     return scipy.signal.place_poles(A.T, C.T, p).gain_matrix.T
 
 
+def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The discrete LQR ``ν = −K z`` minimising ``Σ zᵀQz + νᵀRν`` on ``z⁺ = A z + B ν``: ``(K, P)`` with ``P`` the
+    stabilising solution of the discrete algebraic Riccati equation (``scipy.linalg.solve_discrete_are``)."""
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    return K, P
+
+
+def kalman_gain(A: np.ndarray, C: np.ndarray, W: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The steady-state Kalman filter of ``z⁺ = A z + B ν + w``, ``ζ = C z + v`` (``cov w = W``, ``cov v = V``) in
+    current-estimate form ``ẑ = ẑ⁻ + L (ζ − C ẑ⁻)``, ``ẑ⁻⁺ = A ẑ + B ν``: ``(L, P⁻)`` with ``P⁻`` the predicted
+    error covariance (the dual Riccati equation) and ``L = P⁻Cᵀ(C P⁻ Cᵀ + V)⁻¹``."""
+    P = scipy.linalg.solve_discrete_are(A.T, C.T, W, V)
+    L = np.linalg.solve(C @ P @ C.T + V, C @ P).T
+    return L, P
+
+
 @dataclass(frozen=True)
 class ChainDesign:
     """The matrices of the flat controller and observer for ``m`` axes, chain length ``r``, period ``dt``.
 
     ``K`` (``m × r m``): ``ν = y_ref^(r) − K (z − z_ref)``; ``A, B`` the exact discrete chain;
     ``C`` selects the measured derivatives ``y … y^(q-1)``; ``L`` the observer gain (or ``None``).
+
+    ``kind``: ``"paper"`` (today's design: gains or poles, a Luenberger observer fed with the input just computed,
+    the feed-forward at the sample instant) or ``"lqg"`` (:func:`flatres.control.design.lqg_design`: LQR gains and a
+    steady-state Kalman filter in current-estimate form, the feed-forward and the flat map at the middle of the
+    hold interval, the computation delay ``delay`` compensated).  For ``"lqg"``, ``Q, R`` are the LQR weights and
+    ``P`` the Riccati solution (the terminal cost of ``flat-mpc``), ``info`` what the design chose and why.
     """
 
     m: int
@@ -80,6 +109,28 @@ class ChainDesign:
     B: np.ndarray
     C: np.ndarray
     L: np.ndarray | None
+    kind: str = "paper"
+    delay: float = 0.0
+    Q: np.ndarray | None = None
+    R: np.ndarray | None = None
+    P: np.ndarray | None = None
+    info: dict | None = None
+
+    def flow(self, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(A_h, B_h)`` of the ``m``-axis chain over a signed time ``h`` with ``ν`` held (:func:`chain_flow`)."""
+        A1, B1 = chain_flow(self.r, h)
+        I = np.eye(self.m)
+        return np.kron(A1, I), np.kron(B1, I)
+
+    @property
+    def ref_offset(self) -> float:
+        """The time after ``t_k`` at which the controller's reference jet is evaluated: ``0`` (``"paper"``), the
+        middle ``delay + dt/2`` of the interval the new input is held over (``"lqg"``)."""
+        return self.delay + self.dt / 2 if self.kind == "lqg" else 0.0
+
+    def closed_loop_poles(self) -> np.ndarray:
+        """The eigenvalues of ``A − B K`` (the state-feedback part of the loop, per step)."""
+        return np.linalg.eigvals(self.A - self.B @ self.K)
 
     @staticmethod
     def build(m: int, r: int, dt: float, *, gains: Sequence[float] | None = None,

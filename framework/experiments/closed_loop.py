@@ -74,7 +74,7 @@ def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangu
                          reference: Reference, dt: float, x0: np.ndarray, *, meas_noise_std=(),
                          input_noise_std=(), seed: int = 0, plant=None,
                          sensor: Callable[[int, np.ndarray], np.ndarray] | None = None,
-                         substeps: int = 1) -> ClosedLoopRun:
+                         substeps: int = 1, delay: float = 0.0) -> ClosedLoopRun:
     """Run ``controller(meas, step_args[k])`` at every ``t_k = k dt`` on the true plant (ZOH, RK4; Section 6.2).
 
     ``step_args[k]`` is what the controller needs besides the measurement at step ``k`` (the
@@ -84,6 +84,8 @@ def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangu
     NaN samples).  The controller's ``last_clipped`` and ``nonfinite_events`` attributes, when it
     has them, enter the saturation count and the run's ``nonfinite_events``.  The plant is integrated
     with ``substeps`` RK4 steps per control period (a stiff plant: :func:`flatres.integration.choose_substeps`).
+    ``delay`` (s, below ``dt``): the computation delay; the input of step ``k`` reaches the plant at
+    ``t_k + delay`` and the previous one is held until then.
     """
     K = int(round(reference.duration / dt))
     if len(step_args) < K:
@@ -91,7 +93,18 @@ def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangu
     f = plant if plant is not None else system.plant_dynamics(true_residual)
     from ..control.fast import BufferCall
 
-    step = BufferCall(rk4_step(f, dt, substeps))
+    if not 0.0 <= delay < dt:
+        raise ValueError(f"computation delay {delay:g} s: expected 0 ≤ delay < dt = {dt:g} s")
+    if delay > 0:
+        first = BufferCall(rk4_step(f, delay, max(1, int(np.ceil(substeps * delay / dt)))))
+        rest = BufferCall(rk4_step(f, dt - delay, max(1, int(np.ceil(substeps * (dt - delay) / dt)))))
+
+        def step(x, u, held=[None]):  # noqa: B006 (the input still held during the delay)
+            x = first(x, held[0] if held[0] is not None else u)[0].copy()
+            held[0] = u.copy()
+            return rest(x, u)
+    else:
+        step = BufferCall(rk4_step(f, dt, substeps))
     n_x = f.size1_in(0)
     lo, hi = system.plant_input_bounds
     rng = np.random.default_rng(seed)
@@ -162,15 +175,26 @@ def fault_sensor(system: PureFeedbackSystem, cl: ClosedLoopConfig):
     return sensor
 
 
-def flat_design(system: PureFeedbackSystem, cl: ClosedLoopConfig, dt: float | None = None) -> ChainDesign:
-    """The chain design of a closed-loop configuration for eq. ``flat-controller-gain`` (gains or poles; observer
-    measuring what the plant gives).
+def flat_design(system: PureFeedbackSystem, cl: ClosedLoopConfig, dt: float | None = None, *,
+                kind: str | None = None, residual=None, references: Sequence = (), flat_map=None,
+                warn=None) -> ChainDesign:
+    """The chain design of a closed-loop configuration for eq. ``flat-controller-gain``: ``kind`` (default
+    ``cl.design``) ``"paper"`` — the configured gains or poles and a Luenberger observer measuring what the plant
+    gives — or ``"lqg"`` — :func:`flatres.control.design.lqg_design` for the model ``residual`` (its flat map
+    ``flat_map`` when composed already) along ``references``.
 
     Refused up front (:class:`~flatres.errors.UsageError`) when the design is not well defined in float64 at the
     period: gains ``K`` with ``max |K| · ε ≥ 1`` (``ε`` the machine epsilon) feed back the rounding of the flat
     state's last bit as more than one unit of ``y^(r)`` — discrete poles given per step of another period do this
     at a period far shorter (the quadrotor's poles at ``dt = 1e-6`` s: gains of 4e16, and a NaN input)."""
     dt = dt if dt is not None else cl.dt
+    kind = kind or cl.design
+    if kind not in ("paper", "lqg"):
+        raise ValueError(f"unknown flatness controller design {kind!r}; expected 'paper' or 'lqg'")
+    if kind == "lqg":
+        from ..control.design import lqg_design
+
+        return lqg_design(system, cl, residual, references, flat_map=flat_map, dt=dt, warn=warn)
     d = ChainDesign.build(
         system.m, system.r, dt, gains=cl.gains, continuous_poles=cl.continuous_poles,
         discrete_poles=cl.controller_poles, n_measured=FlatnessController.measured_depth(system),
@@ -192,18 +216,35 @@ def flat_design(system: PureFeedbackSystem, cl: ClosedLoopConfig, dt: float | No
 
 def run_flat(system, residual, true_residual, reference, cl: ClosedLoopConfig, x0, seed: int,
              backend: str | None = None, plant=None, sensor=None, substeps: int = 1,
-             flat_map=None) -> tuple[ClosedLoopRun, str]:
+             flat_map=None, design: str | ChainDesign | None = None) -> tuple[ClosedLoopRun, str]:
     """The flatness controller of Section 6 with ``residual`` (None: nominal) on the true plant; ``flat_map``: the
-    flat map of ``system`` and ``residual`` when it is already composed (Theorem 3; not composed again)."""
-    ctrl = FlatnessController(system, residual, flat_design(system, cl), cl.flat_state, backend or cl.backend,
-                              on_nonfinite=cl.on_nonfinite, flat_map=flat_map)
+    flat map of ``system`` and ``residual`` when it is already composed (Theorem 3; not composed again);
+    ``design``: a :class:`ChainDesign`, or its kind (``"paper"``, ``"lqg"``; default ``cl.design``).  The run's
+    ``build_info`` holds the design's choices (:func:`design_record`)."""
+    fm = flat_map if flat_map is not None else compose(system, residual)
+    d = design if isinstance(design, ChainDesign) else flat_design(
+        system, cl, kind=design, residual=residual, references=[reference], flat_map=fm)
+    source = "observer" if d.kind == "lqg" else cl.flat_state
+    ctrl = FlatnessController(system, residual, d, source, backend or cl.backend,
+                              on_nonfinite=cl.on_nonfinite, flat_map=fm)
     K = int(round(reference.duration / cl.dt))
-    jets = reference.jet(cl.dt * np.arange(K), system.r)
+    jets = reference.jet(cl.dt * np.arange(K) + ctrl.ref_offset, system.r)
     ctrl.reset(jets[0])
     run = simulate_closed_loop(system, true_residual, ctrl, jets, reference, cl.dt, x0,
                                meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed,
-                               plant=plant, sensor=sensor or fault_sensor(system, cl), substeps=substeps)
+                               plant=plant, sensor=sensor or fault_sensor(system, cl), substeps=substeps,
+                               delay=cl.delay)
+    run.build_info = design_record(d)
     return run, ctrl.backend_used
+
+
+def design_record(d: ChainDesign) -> dict:
+    """What a flatness controller's design chose, for ``closed_loop.json``: its kind and, for the LQG design, the
+    bandwidth, the predicted spreads and the closed-loop pole radii (:func:`flatres.control.design.lqg_design`)."""
+    rec = {"design": d.kind, "gains": np.asarray(d.K).tolist()}
+    if d.info:
+        rec.update({k: v for k, v in d.info.items() if k != "scaled"})
+    return rec
 
 
 def run_nmpc(system, residual, true_residual, reference, cl: ClosedLoopConfig, x0, u0, seed: int,
