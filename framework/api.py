@@ -508,8 +508,10 @@ class Experiment:
 
         cl = self._closed_loop_config()
         res, fm = self._flat_map(residual, flat_map)
-        return FlatnessController(self.model, res, design if design is not None else flat_design(self.model, cl),
-                                  source or cl.flat_state, backend or cl.backend,
+        if design is None:
+            design = flat_design(self.model, cl, residual=res, references=self.references(), flat_map=fm)
+        return FlatnessController(self.model, res, design,
+                                  source or ("observer" if design.kind == "lqg" else cl.flat_state), backend or cl.backend,
                                   on_nonfinite=on_nonfinite or cl.on_nonfinite, flat_map=fm)
 
     def nmpc(self, residual=None, *, config=None, jit: bool | None = None, on_nonfinite: str | None = None,

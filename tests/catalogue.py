@@ -213,7 +213,7 @@ def _policy(tmp):
     from flatres.experiments.closed_loop import flat_design
 
     _, c, s = _quad()
-    FlatnessController(s, None, flat_design(s, c.closed_loop), "observer", "buffer", on_nonfinite="maybe")
+    FlatnessController(s, None, flat_design(s, c.closed_loop, kind="paper"), "observer", "buffer", on_nonfinite="maybe")
 
 
 def _dataset_nan(tmp):
@@ -464,7 +464,7 @@ def _api_flat_map_other_residual(tmp):
     from flatres.flatmap import compose
 
     p, c, s = _quad()
-    FlatnessController(s, None, flat_design(s, c.closed_loop), flat_map=compose(s, p.true_residual(c)))
+    FlatnessController(s, None, flat_design(s, c.closed_loop, kind="paper"), flat_map=compose(s, p.true_residual(c)))
 
 
 def _api_tiny_dt(tmp):

@@ -145,7 +145,7 @@ def test_a_controller_refuses_a_flat_map_of_another_model():
     from flatres.experiments.closed_loop import flat_design
 
     quad, uni = flatres.system("quad2d"), flatres.system("unicycle")
-    design = flat_design(quad.model, quad.config.closed_loop)
+    design = flat_design(quad.model, quad.config.closed_loop, kind="paper")
     with pytest.raises(flatres.errors.UsageError, match="the flat map of another model"):
         FlatnessController(quad.model, None, design, backend="buffer", flat_map=uni.compose())
     fm = quad.compose()

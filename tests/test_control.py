@@ -62,7 +62,7 @@ def test_bad_designs_are_refused(kw, match):
 def test_compiled_and_interpreted_controllers_agree():
     p, cfg, s = quad()
     res = random_residual(s, seed=4, scale=0.02)
-    d = flat_design(s, cfg.closed_loop)
+    d = flat_design(s, cfg.closed_loop, kind="paper")
     ref = p.references(cfg)[1]
     jets = ref.jet(0.01 * np.arange(60), s.r)
     for source in ("observer", "forward-map"):

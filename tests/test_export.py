@@ -49,14 +49,17 @@ class Case:
     residual: object
     jets: np.ndarray
     meas: np.ndarray
+    kind: str = "paper"
 
     def controller(self, backend: str = "function", on_nonfinite: str = "hold") -> FlatnessController:
         cl = self.cfg.closed_loop
-        return FlatnessController(self.system, self.residual, flat_design(self.system, cl), cl.flat_state, backend,
-                                  on_nonfinite=on_nonfinite)
+        d = flat_design(self.system, cl, kind=self.kind, residual=self.residual,
+                        references=self.plugin.references(self.cfg))
+        return FlatnessController(self.system, self.residual, d, "observer" if d.kind == "lqg" else cl.flat_state,
+                                  backend, on_nonfinite=on_nonfinite)
 
 
-def _case(name: str, config: str | None = None, sets: dict | None = None, residual=None) -> Case:
+def _case(name: str, config: str | None = None, sets: dict | None = None, residual=None, kind: str = "paper") -> Case:
     """The circle of ``name`` for ``K`` updates, measured in a closed loop of the Python controller (noise and
     the true plant of the configuration), with a random residual of seed 0."""
     plugin = get_system(name)
@@ -69,7 +72,7 @@ def _case(name: str, config: str | None = None, sets: dict | None = None, residu
     ref = next(r for r in plugin.references(cfg) if r.name == "circle")
     ref = dataclasses.replace(ref, duration=K * cl.dt)
     jets = ref.jet(cl.dt * np.arange(K), system.r)
-    case = Case(plugin, cfg, system, res, jets, np.empty(0))
+    case = Case(plugin, cfg, system, res, jets, np.empty(0), kind)
     rec = case.controller()
     rec.reset(jets[0])
     xp0, _ = system.pf_to_plant()(*rec.flat_map.flat(jets[0]))
@@ -134,7 +137,7 @@ def test_the_init_function_is_reset(name, sets):
     cfg = with_overrides(plugin.config(None), sets) if sets else plugin.config(None)
     system = plugin.build(cfg)
     cl = cfg.closed_loop
-    ctrl = FlatnessController(system, random_residual(system), flat_design(system, cl), cl.flat_state, "function")
+    ctrl = FlatnessController(system, random_residual(system), flat_design(system, cl, kind="paper"), cl.flat_state, "function")
     jet0 = plugin.references(cfg)[0].jet(0.7, system.r)[0]
     ctrl.reset(jet0)
     st0, u_hold, status = init_function(ctrl)(jet0)
@@ -264,7 +267,7 @@ def test_the_c_interface(tmp_path):
     cfg = with_overrides(case.config(None), {"closed_loop.flat_state": "forward-map"})
     system = case.build(cfg)
     cl = cfg.closed_loop
-    ctrl = FlatnessController(system, random_residual(system), flat_design(system, cl), cl.flat_state, "function")
+    ctrl = FlatnessController(system, random_residual(system), flat_design(system, cl, kind="paper"), cl.flat_state, "function")
     ex = export_controller(ctrl, tmp_path, prefix="uni")
     ex.build()
     export_controller(ctrl, tmp_path, prefix="uni")  # again: the harness built from the first is stale
@@ -331,9 +334,10 @@ def test_export_command_writes_a_folder_that_make_builds(tmp_path, capsys):
     assert "#define FLATRES_UNICYCLE_ON_NONFINITE_DEFAULT FLATRES_UNICYCLE_HOLD" in header
     subprocess.run(["make", "-s", f"CC={CC}"], cwd=out, check=True, capture_output=True)
     ex = ExportedController.load(out)
-    assert (ex.n_meas, ex.n_ref, ex.n_u, ex.n_state, ex.on_nonfinite) == (4, 6, 2, 4, "hold")
+    # the LQG design (the default): the predicted flat state (4), the held chain input (2) and plant input (2)
+    assert (ex.n_meas, ex.n_ref, ex.n_u, ex.n_state, ex.on_nonfinite) == (4, 6, 2, 8, "hold")
     res, _ = load_checkpoint(ckpt)
-    case = _case("unicycle", None, {"closed_loop.on_nonfinite": "hold"}, residual=res)
+    case = _case("unicycle", None, {"closed_loop.on_nonfinite": "hold"}, residual=res, kind="lqg")
     case.meas[5, 3] = np.inf
     out_c = ex.run(case.jets[0], case.meas, case.jets)  # the exported default: hold
     _, U, S, _, _ = _python(case.controller(on_nonfinite="hold"), case.jets, case.meas)

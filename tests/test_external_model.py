@@ -165,7 +165,7 @@ def test_flatness_controller_on_the_callback_arm(arms, source):
     plugin, cfg, sym, ext, _ = arms
     res = random_residual(sym, seed=6, scale=0.02)
     cl = cfg.closed_loop.model_copy(update={"flat_state": source})
-    design = flat_design(sym, cl)
+    design = flat_design(sym, cl, kind="paper")
     a = FlatnessController(sym, res, design, source, backend="c")
     b = FlatnessController(ext, res, design, source, backend="c")
     assert b.backend_used.startswith("interpreted"), b.backend_used  # no C code for a Callback

@@ -69,8 +69,9 @@ def test_hold_is_recorded_as_nonfinite_events_in_the_closed_loop_json(quad, tmp_
     run_closed_loop("quad2d", small, 1, 0, tmp_path, jobs=1)
     res = json.loads((tmp_path / "closed_loop.json").read_text())
     events = {(r["reference"], r["controller"]): r["nonfinite_events"] for r in res["rows"]}
-    assert events == {("circle", "flat-learned"): 1, ("circle", "flat-nominal"): 1,
-                      ("lemniscate", "flat-learned"): 1, ("lemniscate", "flat-nominal"): 1}
+    # the paper's design (flat-learned, flat-nominal) and the LQG design beside it (flat-lqg)
+    assert events == {(ref, c): 1 for ref in ("circle", "lemniscate") for c in ("flat-learned", "flat-nominal",
+                                                                                 "flat-lqg")}
     assert "non-finite events" in (tmp_path / "closed_loop.md").read_text()
 
 
@@ -81,7 +82,7 @@ def test_saturation_counts_every_kind_of_clipping(quad):
 
     plugin, cfg, system = quad
     cl = cfg.closed_loop.model_copy(update={"flat_state": "forward-map"})
-    ctrl = FlatnessController(system, None, flat_design(system, cl), "forward-map", "buffer")
+    ctrl = FlatnessController(system, None, flat_design(system, cl, kind="paper"), "forward-map", "buffer")
     ref = plugin.references(cfg)[0]
     jet = ref.jet(0.0, system.r)[0]
     ctrl.reset(jet)

@@ -30,12 +30,15 @@ def cmd_export(args) -> int:
     check_compatible(meta, plugin, cfg, f"--checkpoint {args.checkpoint}", system)
     out = _prepare_out(args.out)
     check_export_folder(out, args.force)  # before anything is built: the user's main.c or Makefile stay
-    ctrl = FlatnessController(system, res, flat_design(system, cl), cl.flat_state, "function",
+    design = flat_design(system, cl, residual=res, references=plugin.references(cfg))
+    ctrl = FlatnessController(system, res, design, "observer" if design.kind == "lqg" else cl.flat_state, "function",
                               on_nonfinite=cl.on_nonfinite)
     exported = export_controller(ctrl, out, prefix=prefix,
                                  provenance={"configuration": cfg.name,
                                              **checkpoint_provenance(args.checkpoint, meta),
-                                             "flat state": cl.flat_state, "on_nonfinite": cl.on_nonfinite},
+                                             "design": design.kind,
+                                             "flat state": cl.flat_state if design.kind == "paper" else "kalman",
+                                             "on_nonfinite": cl.on_nonfinite},
                                  force=args.force)
     print(json.dumps({"out": str(out), "files": [p.name for p in exported.files],
                       "compile": " ".join(exported.compile_command()), "prefix": exported.prefix,

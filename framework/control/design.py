@@ -100,9 +100,12 @@ def _jacobians(system: PureFeedbackSystem, residual, fm: FlatMap, jets: np.ndarr
     _, u_plant = to_plant(xc, uc)
     J_u = ca.Function("J_u", [jet], [ca.jacobian(u_plant, jet)])
     A_p = ca.Function("A_p", [xp, up], [ca.jacobian(f(xp, up), xp)])
-    X, U = fm.state_and_input(jets)
+    x, u = fm.flat.map(jets.shape[0])(jets.T)
+    X, U = np.asarray(x).T, np.asarray(u).T
     rows = []
     for jt, x, u in zip(jets, X, U):
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
+            continue
         xpv, upv = (np.asarray(v, float).ravel() for v in to_plant(x, u))
         Ju = np.asarray(J_u(jt))
         modes = np.linalg.eigvals(np.asarray(A_p(xpv, upv)))
@@ -186,7 +189,12 @@ def lqg_design(system: PureFeedbackSystem, cl, residual=None, references: Sequen
         raise ValueError(f"closed_loop.delay = {delay:g} s: the computation delay must be in [0, dt = {dt:g}) s")
     fm = flat_map if flat_map is not None else compose(s, residual)
     jets = _points(s, fm, references)
-    rows = _jacobians(s, residual, fm, jets, dt)
+    rows = [row for row in _jacobians(s, residual, fm, jets, dt)
+            if all(np.all(np.isfinite(a)) for a in row[:5])]
+    if not rows:
+        where = "the zero jet (no references given)" if not references else "every point of the references"
+        raise ValueError(f"{s.name}: the flat map or the measured derivatives are not finite at {where}; the LQG "
+                         "design linearises along the references: pass references away from the singular set")
     n_xp = rows[0][0].shape[1]
     lo, hi = s.plant_input_bounds
     sx = np.asarray(cl.meas_noise_std, float) if len(cl.meas_noise_std) else np.zeros(n_xp)

@@ -72,13 +72,17 @@ def init_function(controller) -> ca.Function:
     m, r, sym = s.m, s.r, s.symbolic
     ref = sym.sym("ref_jet0", (r + 1) * m)
     x0, u0 = fm.flat(ref)
-    if controller.source == "observer":
+    _, up0 = s.pf_to_plant()(x0, u0)
+    lo, hi = s.plant_input_bounds
+    if controller.design.kind == "lqg":  # [ẑ⁻; ν_prev; u_prev], as FlatnessController.reset
+        Ab, Bb = controller.design.flow(-controller.design.ref_offset)
+        z0 = ca.mtimes(ca.DM(Ab), ref[: r * m]) + ca.mtimes(ca.DM(Bb), ref[r * m:])
+        st0 = ca.vertcat(z0, ref[r * m:], ca.fmin(ca.fmax(up0, ca.DM(lo)), ca.DM(hi)))
+    elif controller.source == "observer":
         st0 = ref[: r * m]
     else:
         ext = controller.ext_index
         st0 = ca.vertcat(*[x0[j] for j in ext]) if ext else sym(0, 1)
-    _, up0 = s.pf_to_plant()(x0, u0)
-    lo, hi = s.plant_input_bounds
     u_hold = ca.fmin(ca.fmax(up0, ca.DM(lo)), ca.DM(hi))
     status = 2 * _not_all_finite(ref) + 4 * _not_all_finite(ca.vertcat(st0, up0))
     f = ca.Function(f"{s.name}_flat_{controller.source.replace('-', '_')}_init", [ref],
@@ -408,7 +412,14 @@ def export_controller(controller, out_dir: str | Path, prefix: str | None = None
     r, m = s.r, s.m
     n_meas, n_state, n_ref, n_u = (step.nnz_in(0), step.nnz_in(1), step.nnz_in(2), step.nnz_out(0))
     jet = controller.flat_map.jet_names()
-    if controller.source == "observer":
+    if controller.design.kind == "lqg":
+        source_text = ("the sampled-data LQG design: a steady-state Kalman filter on the chain, the feed-forward "
+                       f"and the flat map at the middle of the hold interval; ref_jet is the reference jet at "
+                       f"t_k + {controller.design.ref_offset!r} s")
+        state_names = controller.state_names
+        state_text = "the predicted flat state and the held inputs: " + ", ".join(state_names)
+        init_text = "z_hat from the reference jet at the first interval's middle, the held inputs from Psi_hat"
+    elif controller.source == "observer":
         source_text = "a Luenberger observer on the chain (it measures what the plant state determines)"
         state_names = jet[: r * m]
         state_text = "the observer's estimate z_hat = (y, ..., y^(r-1)): " + ", ".join(state_names)

@@ -550,8 +550,13 @@ def strong_config(system: PureFeedbackSystem, closed_loop, references, residual=
 
     cl = closed_loop
     m, r = system.m, system.r
-    d = ChainDesign.build(m, r, cl.dt, gains=cl.gains, continuous_poles=cl.continuous_poles,
-                          discrete_poles=cl.controller_poles)
+    if any(g is not None for g in (cl.gains, cl.continuous_poles, cl.controller_poles)):
+        d = ChainDesign.build(m, r, cl.dt, gains=cl.gains, continuous_poles=cl.continuous_poles,
+                              discrete_poles=cl.controller_poles)
+    else:  # no hand-placed poles: the time scales of the LQG design (flatres.control.design)
+        from .design import lqg_design
+
+        d = lqg_design(system, cl, residual if is_lower_triangular(residual) else None, references)
     z = np.linalg.eigvals(d.A - d.B @ d.K).astype(complex)
     rate = -(np.log(np.where(np.abs(z) > 0, z, 1e-300)) / cl.dt).real
     tau = 1.0 / max(float(rate.min()), 1e-6)

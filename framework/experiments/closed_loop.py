@@ -44,11 +44,14 @@ from .executor import job_threads
 from .reproduce import run_seed_jobs, trained_model, write_atomic
 from .results import Measure
 
-#: the closed-loop controllers: the flatness controller with the nominal and the learned model, the paper's NMPC
-#: and the strong NMPC (both on the learned model)
-CONTROLLERS = ("flat-nominal", "flat-learned", "nmpc-paper", "nmpc")
+#: the closed-loop controllers: the flatness controller of the configured design (``closed_loop.design``) with the
+#: nominal and the learned model; with the paper's design, the LQG design beside it (``flat-lqg``, learned model);
+#: the linear MPC on the flat chain (``flat-mpc``, learned); the paper's NMPC, the strong NMPC and the strong
+#: NMPC's problem with a fast solver (``nmpc-fast``), all on the learned model
+CONTROLLERS = ("flat-nominal", "flat-learned", "flat-lqg", "flat-mpc", "nmpc-paper", "nmpc", "nmpc-fast")
 #: the same controllers with the true model (``true_model_rows``)
-TRUE_CONTROLLERS = {"true:flat": "flat-true", "true:nmpc-paper": "nmpc-paper", "true:nmpc": "nmpc"}
+TRUE_CONTROLLERS = {"true:flat": "flat-true", "true:flat-lqg": "flat-lqg", "true:flat-mpc": "flat-mpc",
+                    "true:nmpc-paper": "nmpc-paper", "true:nmpc": "nmpc", "true:nmpc-fast": "nmpc-fast"}
 
 
 @dataclass
@@ -308,7 +311,8 @@ class ClosedLoopRow(BaseModel):
     ood_first_t: float | None = None
     ood_where: str | None = None
     #: NMPC: the solver's build time (s; the longest over the seeds' processes, a solver reused within a
-    #: process costs nothing) and how it was built (Hessian, jit)
+    #: process costs nothing) and how it was built (Hessian, jit); a flatness controller: its design (kind, gains,
+    #: and for the LQG design the bandwidth and the predicted spreads, :func:`design_record`), of the first seed
     build_time_s: float | None = None
     build: dict | None = None
     #: the seeds whose plant state became non-finite (their ``errors`` are null) and when, in seconds
@@ -379,6 +383,12 @@ def _seed_job(args):
                                              flat_map=fm)
         cell["flat-nominal"], _ = kept(run_flat, system, None, true, ref, cl, x0, seed, plant=plant, substeps=S,
                                        flat_map=nominal)
+        if cl.design == "paper":  # the LQG design beside the paper's
+            cell["flat-lqg"], _ = kept(run_flat, system, res, true, ref, cl, x0, seed, plant=plant, substeps=S,
+                                       flat_map=fm, design="lqg")
+        if true_fm is not None and cl.design == "paper":
+            cell["true:flat-lqg"], _ = kept(run_flat, system, true, true, ref, cl, x0, seed, plant=plant,
+                                            substeps=S, flat_map=true_fm, design="lqg")
         if run_nmpc_too:
             def strong_for(model, model_fm, ref=ref):  # the strong NMPC, with the sub-steps its model needs
                 if cl.nmpc_strong is None:
@@ -448,7 +458,7 @@ def _row(ref: str, name: str, cells: list, backend: str, ood: list | None = None
                          saturations=int(sum(c[3] for c in cells)),
                          solver_failures=None if fails[0] is None else int(sum(fails)), backend=backend,
                          nonfinite_events=int(sum(c[6] for c in cells)),
-                         build_time_s=max(b["build_time_s"] for b in fresh) if fresh else None,
+                         build_time_s=max((b["build_time_s"] for b in fresh if "build_time_s" in b), default=None),
                          build=fresh[0] if fresh else None, diverged=len(gone), diverged_at_s=gone,
                          **aggregate(ood or []))
 

@@ -311,13 +311,14 @@ def closed_loop_markdown(res) -> str:
     if flat:
         tf = np.median([r.time_per_update_s.median for r in flat])
         parts = []
-        for name in ("nmpc-paper", "nmpc"):
+        for name in ("nmpc-paper", "nmpc", "nmpc-fast", "flat-mpc"):
             rs = [r for r in res.rows if r.controller == name]
             if rs:
                 tn = np.median([r.time_per_update_s.median for r in rs])
                 parts.append(f"{name} {_us(tn)} (ratio to flatness {tn / tf:.0f})")
         if parts:
             lines.append(f"Median time per update: learned flatness controller {_us(tf)}; " + "; ".join(parts) + ".")
+    lines += _against_nmpc(res)
     timing = [pf for pf in paper_figures if pf.model.startswith("time:")]
     if timing:
         lines.append("For comparison: " + "; ".join(
@@ -332,10 +333,16 @@ def closed_loop_markdown(res) -> str:
         "",
         "## Configuration",
         "",
-        f"* flat controller: flat state from the {cl.flat_state}; "
-        + (f"gains k = {_plain(cl.gains)}" if cl.gains else f"continuous poles {_plain(cl.continuous_poles)}"
-           if cl.continuous_poles else f"discrete controller poles {_plain(cl.controller_poles)}")
-        + (f", observer poles {_plain(cl.observer_poles)}" if cl.flat_state == "observer" else ""),
+        (f"* flat controller: the paper's design, flat state from the {cl.flat_state}; "
+         + (f"gains k = {_plain(cl.gains)}" if cl.gains else f"continuous poles {_plain(cl.continuous_poles)}"
+            if cl.continuous_poles else f"discrete controller poles {_plain(cl.controller_poles)}")
+         + (f", observer poles {_plain(cl.observer_poles)}" if cl.flat_state == "observer" else "")
+         + "; `flat-lqg`: the sampled-data LQG design"
+         if cl.design == "paper" else
+         "* flat controller: the sampled-data LQG design (LQR gains and a Kalman filter from the noise model, the "
+         "feed-forward and the flat map at the middle of the hold interval; bandwidth "
+         + (f"{cl.bandwidth:g} rad/s" if cl.bandwidth else "chosen per model, in the JSON rows' `build`") + ")")
+        + (f"; computation delay {cl.delay:g} s" if cl.delay else ""),
         f"* noise std: measurement {_plain(cl.meas_noise_std) if cl.meas_noise_std else 'none'}, input "
         f"{_plain(cl.input_noise_std) if cl.input_noise_std else 'none'}",
         f"* nmpc-paper: {cl.nmpc.horizon} steps of {_plain(cl.nmpc.dt)} s ({cl.nmpc.substeps} RK4 steps each), "
@@ -353,6 +360,28 @@ def closed_loop_markdown(res) -> str:
     return "\n".join(lines)
 
 
+def _against_nmpc(res) -> list[str]:
+    """Lines comparing the best flatness controller (the LQG design's row) and ``flat-mpc`` with the best NMPC on the
+    same model, in the same run: the ratios of their mean errors (the issue's "as accurate as" is a ratio)."""
+    design = res.config.closed_loop.design if res.config.closed_loop else "lqg"
+    out = []
+    for label, rows, flat_name in (("learned", res.rows, "flat-lqg" if design == "paper" else "flat-learned"),
+                                   ("true", res.true_model_rows, "flat-lqg" if design == "paper" else "flat-true")):
+        parts = []
+        for ref in dict.fromkeys(r.reference for r in rows):
+            here = {r.controller: r for r in rows if r.reference == ref and np.isfinite(r.error_mean)}
+            nm = [r for c, r in here.items() if c.startswith("nmpc")]
+            if not nm:
+                continue
+            best = min(nm, key=lambda r: r.error_mean)
+            for c in (flat_name, "flat-mpc"):
+                if c in here:
+                    parts.append(f"{ref}: {c} / {best.controller} = {here[c].error_mean / best.error_mean:.3g}")
+        if parts:
+            out.append(f"Against the best NMPC, {label} model (error ratio): " + "; ".join(parts) + ".")
+    return out
+
+
 def closed_loop_figure(res, paths: dict, path: Path) -> None:
     """Tracked paths of seed 0 per reference (like the paper's Figure 3), the tracking error over time of each
     controller (log scale), and the compute time per update."""
@@ -361,7 +390,8 @@ def closed_loop_figure(res, paths: dict, path: Path) -> None:
     fig, axes = plt.subplots(2, n + 1, figsize=(5.0 * (n + 1), 8.4), squeeze=False,
                              gridspec_kw={"height_ratios": [1.4, 1.0]})
     colors = {"flat-nominal": "tab:red", "flat-learned": "tab:blue", "nmpc": "tab:green", "flat-true": "tab:purple",
-              "nmpc-paper": "tab:olive", "nmpc-agnostic": "tab:brown"}
+              "nmpc-paper": "tab:olive", "nmpc-agnostic": "tab:brown", "flat-lqg": "tab:cyan", "flat-mpc": "tab:pink",
+              "nmpc-fast": "tab:gray"}
     styles = {"flat-nominal": ":", "flat-learned": "-", "nmpc": "-.", "flat-true": "--",
               "nmpc-paper": (0, (3, 1, 1, 1))}
     err = {(r.reference, r.controller): r for r in res.rows}

@@ -572,7 +572,8 @@ def _rows(plugin, settings, configs, keys, results, parts, seeds) -> list[SweepR
                     cells = [r[ref][name] for r in per_seed if name in r[ref]]
                     if not cells:
                         continue
-                    learned = name in ("flat-learned", "nmpc")  # the rows that use the learned model
+                    # the rows that use the learned model
+                    learned = name in ("flat-learned", "flat-lqg", "flat-mpc", "nmpc", "nmpc-fast")
                     ood = _reports(r[ref].get("ood") for r in per_seed if name in r[ref]) if learned else None
                     row = _row(ref, label, cells, cells[0][5] if "nmpc" in name else backend, ood)
                     rows.append(SweepRow(

@@ -167,14 +167,14 @@ class Quad2D(SystemPlugin):
                 "paper", "settings of the published implementation, which produced the paper's tables",
                 5000, 0.3, 0.9 * G, 1.1 * G, "x", "rk4",
                 ClosedLoopConfig(
-                    controller_poles=CONTROLLER_POLES, observer_poles=OBSERVER_POLES, **NOISE,
+                    design="paper", controller_poles=CONTROLLER_POLES, observer_poles=OBSERVER_POLES, **NOISE,
                     nmpc=NMPCConfig(horizon=20, dt=0.01, substeps=1, track=[1.0, 1.0], R=1e-3),
                 )),
             "paper-text": _config(
                 "paper-text", "settings as the paper's text describes them", 3000, 0.5, 8.98, 10.98,
                 "isotropic", "euler",
                 ClosedLoopConfig(
-                    gains=[3.96, 12.08, 13.16, 6.03], observer_poles=OBSERVER_POLES, **NOISE,
+                    design="paper", gains=[3.96, 12.08, 13.16, 6.03], observer_poles=OBSERVER_POLES, **NOISE,
                     nmpc=NMPCConfig(horizon=100, dt=0.01, substeps=1, track=[1.0], R=1e-3, terminal=1.0),
                 )),
             "body-drag": _body_drag(),

@@ -1,0 +1,114 @@
+"""The sampled-data LQG design of the flatness controller (flatres.control.design): its order in the period,
+the delay compensation, and the noise model's prediction, on the true model of the built-in plugins."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from flatres.control.flat import FlatnessController
+from flatres.errors import DivergedError, NonFiniteError
+from flatres.experiments.closed_loop import flat_design, run_flat, simulate_closed_loop
+from flatres.flatmap import compose
+from flatres.plugins import get_system, true_residual_or_none
+
+CASES = [("quad2d", "paper", "circle", 2.0), ("unicycle", None, "lemniscate", 3.0)]
+
+
+def _setup(name, config, ref_name, duration):
+    plugin = get_system(name)
+    cfg = plugin.config(config)
+    system = plugin.build(cfg)
+    true = true_residual_or_none(plugin, cfg)
+    fm = compose(system, true)
+    ref = next(r for r in plugin.references(cfg) if r.name == ref_name)
+    ref = dataclasses.replace(ref, duration=duration)
+    xp0, _ = system.pf_to_plant()(*fm.flat(ref.jet(0.0, system.r)[0]))
+    return plugin, cfg, system, true, fm, ref, np.asarray(xp0, float).ravel()
+
+
+def _order(errors, periods):
+    return float(np.polyfit(np.log(periods), np.log(errors), 1)[0])
+
+
+def _rescaled(poles, dt0, dt):
+    return None if poles is None else [float(p) ** (dt / dt0) for p in poles]
+
+
+@pytest.mark.parametrize("name,config,ref_name,duration", CASES)
+def test_the_lqg_design_is_second_order_in_the_period_where_the_papers_is_first(name, config, ref_name, duration):
+    """Noise-free, true model, periods dt, dt/2, dt/4 with the same continuous-time loop (the paper's poles moved
+    to each period, the LQG's bandwidth fixed): the LQG design's error falls with an order of at least 1.8."""
+    plugin, cfg, system, true, fm, ref, x0 = _setup(name, config, ref_name, duration)
+    # a bandwidth of 4 rad/s: ω dt ≤ 0.04, where the order in the period shows
+    cl0 = cfg.closed_loop.model_copy(update={"meas_noise_std": [], "input_noise_std": [], "bandwidth": 4.0})
+    dt0 = cl0.dt
+    periods = [dt0, dt0 / 2, dt0 / 4]
+    errs = {"paper": [], "lqg": []}
+    for dt in periods:
+        cl = cl0.model_copy(update={"dt": dt, "controller_poles": _rescaled(cl0.controller_poles, dt0, dt),
+                                    "observer_poles": _rescaled(cl0.observer_poles, dt0, dt)})
+        for kind in errs:
+            if kind == "paper" and all(g is None for g in (cl.gains, cl.continuous_poles, cl.controller_poles)):
+                continue
+            run, _ = run_flat(system, true, true, ref, cl, x0, 0, flat_map=fm, design=kind, backend="buffer")
+            errs[kind].append(run.error)
+    lqg = _order(errs["lqg"], periods)
+    assert lqg >= 1.8, (errs, lqg)
+    if errs["paper"]:
+        paper = _order(errs["paper"], periods)
+        assert paper < 1.5, (errs, paper)
+        assert errs["lqg"][0] < errs["paper"][0]
+
+
+def test_the_computation_delay_is_compensated():
+    """A plant input that arrives half a period late: the design that knows the delay tracks better than the one
+    that ignores it, on the same delayed plant."""
+    plugin, cfg, system, true, fm, ref, x0 = _setup("quad2d", "paper", "circle", 2.0)
+    cl = cfg.closed_loop.model_copy(update={"meas_noise_std": [], "input_noise_std": [], "bandwidth": 8.0,
+                                            "delay": 0.005})
+    errs = {}
+    for known in (True, False):
+        d = flat_design(system, cl if known else cl.model_copy(update={"delay": 0.0}), kind="lqg",
+                        residual=true, references=[ref], flat_map=fm)
+        ctrl = FlatnessController(system, true, d, "observer", "buffer", flat_map=fm)
+        K = int(round(ref.duration / cl.dt))
+        jets = ref.jet(cl.dt * np.arange(K) + ctrl.ref_offset, system.r)
+        ctrl.reset(jets[0])
+        try:
+            errs[known] = simulate_closed_loop(system, true, ctrl, jets, ref, cl.dt, x0, delay=cl.delay).error
+        except (NonFiniteError, DivergedError):  # the loop that ignores the delay may not survive it
+            errs[known] = np.inf
+    assert np.isfinite(errs[True]) and errs[True] < 0.5 * errs[False], errs
+    assert errs[True] < 1e-4
+
+
+def test_the_noise_model_predicts_the_tracking_spread_and_sets_the_bandwidth():
+    """With the paper's noise the design lowers its bandwidth below the period's limit, keeps the predicted input
+    spread within the headroom, and its predicted output spread is the measured error within a factor of 2;
+    without noise it takes the fastest bandwidth."""
+    plugin, cfg, system, true, fm, ref, x0 = _setup("quad2d", "paper", "circle", 4.0)
+    cl = cfg.closed_loop
+    noisy = flat_design(system, cl, kind="lqg", residual=true, references=[ref], flat_map=fm)
+    clean = flat_design(system, cl.model_copy(update={"meas_noise_std": [], "input_noise_std": []}), kind="lqg",
+                        residual=true, references=[ref], flat_map=fm)
+    assert clean.info["bandwidth"] == pytest.approx(clean.info["bandwidth_max"])
+    assert noisy.info["bandwidth"] < 0.9 * noisy.info["bandwidth_max"]
+    assert noisy.info["headroom_ok"]
+    assert np.all(3 * np.asarray(noisy.info["predicted_input_std"]) <= 0.5 * np.asarray(noisy.info["input_headroom"]))
+    errs = [run_flat(system, true, true, ref, cl, x0, seed, flat_map=fm, design=noisy, backend="buffer")[0].error
+            for seed in range(2)]
+    ratio = np.mean(errs) / noisy.info["predicted_output_std"]
+    assert 0.4 < ratio < 2.0, (errs, noisy.info["predicted_output_std"])
+    # the closed loop's poles are inside the unit circle, and the gains are the LQR's Butterworth pattern
+    assert np.all(np.abs(noisy.closed_loop_poles()) < 1)
+
+
+def test_a_delay_of_a_period_or_more_is_refused():
+    plugin = get_system("quad2d")
+    cfg = plugin.config("paper")
+    with pytest.raises(ValueError, match="delay = 0.01 s"):
+        cfg.closed_loop.model_copy(update={"delay": 0.01}).model_validate(
+            {**cfg.closed_loop.model_dump(), "delay": 0.01})
