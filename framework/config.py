@@ -263,7 +263,12 @@ class NMPCConfig(_Strict):
     the stage Function and its derivatives to C (``"on"``), interpret them (``"off"``), or ``"auto"``: compile
     when the expressions to compile are at most ``jit_max_size`` SX instructions, with ``-O0`` above
     :data:`flatres.control.nmpc.JIT_FULL_OPT_MAX` of them, so that the C build stays bounded;
-    ``jit_opt_level``: the C compiler's ``-O`` level (``"on"``, and ``"auto"`` for small expressions)."""
+    ``jit_opt_level``: the C compiler's ``-O`` level (``"on"``, and ``"auto"`` for small expressions).
+
+    ``solver``: IPOPT's interior point (``"ipopt"``, the default), Fatrop's structure-exploiting interior point
+    for optimal control (``"fatrop"``), or a real-time iteration (``"sqp-rti"``: one SQP step per update, one QP
+    warm-started from the shifted plan); ``"fatrop"`` needs ``hessian = "exact"``, ``"sqp-rti"`` ``"exact"`` or
+    ``"gauss-newton"``."""
 
     horizon: int = Field(20, gt=0)
     dt: float = Field(0.01, gt=0)
@@ -289,6 +294,8 @@ class NMPCConfig(_Strict):
     #: (overrides the scalar ``R``)
     state_weights: list[float] | None = None
     input_weights: list[float] | None = None
+    #: the NLP solver (:class:`flatres.control.nmpc.NMPC`): ``"ipopt"``, ``"fatrop"`` or ``"sqp-rti"``
+    solver: Literal["ipopt", "fatrop", "sqp-rti"] = "ipopt"
 
     @field_validator("track")
     @classmethod
@@ -296,6 +303,17 @@ class NMPCConfig(_Strict):
         if not v or any(w < 0 for w in v):
             raise ValueError(f"track needs at least one non-negative weight, got {v}")
         return v
+
+    @model_validator(mode="after")
+    def _solver_hessian(self) -> "NMPCConfig":
+        if self.solver == "fatrop" and self.hessian != "exact":
+            raise ValueError(f"solver = 'fatrop' needs hessian 'exact', got {self.hessian!r} (CasADi's Fatrop "
+                             "interface takes no Hessian of its own and has no quasi-Newton one)")
+        if self.solver == "sqp-rti" and self.hessian == "limited-memory":
+            raise ValueError("solver = 'sqp-rti' needs hessian 'exact' or 'gauss-newton', got 'limited-memory' "
+                             "(the real-time iteration's one step would start L-BFGS from the identity at every "
+                             "update)")
+        return self
 
 
 class SensorFault(_Strict):
