@@ -34,6 +34,19 @@ sub-steps: 5.1 million SX instructions inlined, interpreted at about 5 s per upd
 ``jit = "auto"`` the expressions the chosen Hessian needs are compiled when they hold at most ``jit_max_size``
 SX instructions (with ``-O0`` above :data:`JIT_FULL_OPT_MAX`), otherwise interpreted.  The build time (the
 solver's construction, including any C compilation) and the choices made are kept in :attr:`NMPC.build_info`.
+
+**Solvers** (``NMPCConfig.solver``; the same NLP, the same warm start from the shifted plan and multipliers):
+``"ipopt"`` (the default, as described above); ``"fatrop"``, Fatrop's interior point (Vanroye et al., IROS 2023),
+which factorises the KKT system stage by stage with a Riccati recursion — the stages are detected from the order
+of the decision vector ``x_0, u_0, …, x_N`` and of the equality constraints (``structure_detection = "auto"``),
+and it needs the exact Hessian; ``"sqp-rti"``, the real-time iteration (Diehl, Bock, Schlöder 2005): CasADi's
+``sqpmethod`` with one iteration and a full step, that is one QP (:data:`RTI_QPSOL`) per update linearised at
+the shifted previous plan, with the exact Hessian (regularised) or the Gauss-Newton one.  The real-time
+iteration stops after its step by design (status ``Maximum_Iterations_Exceeded``): that is its success; a QP
+that fails (status :data:`RTI_QP_FAILED`) is a failed solve, as an IPOPT or Fatrop failure is.  On quad2d's
+strong NMPC (circle, 500 updates, nominal model, compiled stage) the median update was 1.61 ms with IPOPT,
+1.15 ms with Fatrop and 0.65 ms with the real-time iteration, at tracking errors of 3.55e-4, 3.55e-4 and
+3.54e-4 m (``docs/control.md``, "Solvers").
 """
 
 from __future__ import annotations
@@ -67,13 +80,34 @@ JIT_FULL_OPT_MAX = 200_000
 #: an arm's 0.5 s horizon
 STRONG_MAX_STEPS = 50
 
+#: the QP solver of ``NMPCConfig.solver = "sqp-rti"`` (one QP per control update).  Measured on quad2d's strong
+#: NMPC (20 steps, 166 variables; circle, nominal model, interpreted, 300 updates, 2-core machine shared): qrqp
+#: (sparse active set) 0.54 ms per update, tracking error 3.52e-4 m, as IPOPT's; osqp 0.61 ms but 1.41e-3 m (ADMM
+#: to its default accuracy, four times IPOPT's error); daqp 2.8-5.4 ms (dense); hpipm refused: CasADi's interface
+#: needs the constraint rows stage by stage (``x_1 − F_0``, then ``x_0 − ξ``, …) and, in that order, its QP failed
+#: on the first update.
+RTI_QPSOL = "qrqp"
+
+#: the status recorded in :attr:`NMPC.statuses` when the real-time iteration's QP fails
+RTI_QP_FAILED = "QP_Failed"
+
+#: the options of each QP solver :data:`RTI_QPSOL` can name
+RTI_QPSOL_OPTIONS: dict[str, dict] = {
+    "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
+    "osqp": {"osqp": {"verbose": False}},
+    "daqp": {},
+}
+
 #: solvers built in this process, by architecture (the weights of a learned residual are parameters), with
 #: their build information
 _SOLVERS: dict[str, tuple[ca.Function, dict]] = {}
 
 
 class NMPC:
-    """Multiple-shooting NMPC with IPOPT for any system with a plant view (Section 6 baseline).
+    """Multiple-shooting NMPC for any system with a plant view (Section 6 baseline), solved by IPOPT, Fatrop or
+    a real-time iteration (``NMPCConfig.solver``; the module docstring's "Solvers").  Every solve's status and
+    iteration count are kept in :attr:`statuses` and :attr:`iterations`, failed solves counted in
+    :attr:`failures`; :attr:`build_info` names the solver (and the real-time iteration's QP solver).
 
     ``flat_map``: the flat map of the references' model (``residual``, or the nominal one for a residual beyond
     Definition 1) when the caller has composed it already (the same objects), else it is composed here.  A solve
@@ -177,7 +211,8 @@ class NMPC:
                                                 r_stage)
         if jit_opts and per_substep:
             jit_reason += f" (one RK4 sub-step of {c.substeps}, called {c.substeps} times per step)"
-        self.backend = f"IPOPT, multiple shooting, {c.hessian} Hessian, " + (
+        solver_label = {"ipopt": "IPOPT", "fatrop": "Fatrop", "sqp-rti": f"SQP-RTI ({RTI_QPSOL} QP)"}[c.solver]
+        self.backend = f"{solver_label}, multiple shooting, {c.hessian} Hessian, " + (
             f"stage Function compiled to C (jit, -O{self._jit_level})" if jit_opts else "interpreted")
         lo, hi = s.plant_input_bounds
         xlo, xhi = np.full(nx, -np.inf), np.full(nx, np.inf)
@@ -198,7 +233,7 @@ class NMPC:
         key_opts = {k: v for k, v in jit_opts.items() if k != "jit_options"}
         key_opts["jit_flags"] = jit_opts.get("jit_options", {}).get("flags")  # not the per-build folder
         key = hashlib.sha256((stage.serialize() + term.serialize() + c.model_dump_json()
-                              + repr(key_opts)).encode()).hexdigest()
+                              + repr(key_opts) + (RTI_QPSOL if c.solver == "sqp-rti" else "")).encode()).hexdigest()
         if key in _SOLVERS:
             self.solver, info = _SOLVERS[key]
             self.build_info = {**info, "reused": True, "setup_time_s": time.perf_counter() - t_start}
@@ -271,10 +306,17 @@ class NMPC:
             opts["hess_lag"] = ca.Function("nlp_hess_l", [w, p, lam_f, lam_g],
                                            [ca.triu(2 * lam_f * ca.mtimes(Jr.T, Jr))],
                                            ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+        plugin = "ipopt"
+        if c.solver != "ipopt":  # the same NLP, another solver (module docstring, "Solvers")
+            gn = None
+            if c.hessian == "gauss-newton":  # sqpmethod takes the whole symmetric matrix, not its upper triangle
+                gn = ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [2 * lam_f * ca.mtimes(Jr.T, Jr)],
+                                 ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+            plugin, opts = _other_solver_options(c, gn, expand=not jit_opts, n_g=g.numel())
         if log is not None:
             os.environ["JITCACHE_LOG"] = log
         try:
-            self.solver = ca.nlpsol("nmpc", "ipopt", {"x": w, "f": J, "g": g, "p": p}, opts)
+            self.solver = ca.nlpsol("nmpc", plugin, {"x": w, "f": J, "g": g, "p": p}, opts)
         finally:
             os.environ.pop("JITCACHE_LOG", None)
         cache = _read_cache_log(log)
@@ -283,7 +325,8 @@ class NMPC:
 
             shutil.rmtree(self._jit_tmp, ignore_errors=True)
 
-        info = {"hessian": c.hessian, "horizon": c.horizon, "dt": c.dt, "substeps": c.substeps,
+        info = {"solver": c.solver, "qpsol": RTI_QPSOL if c.solver == "sqp-rti" else None,
+                "hessian": c.hessian, "horizon": c.horizon, "dt": c.dt, "substeps": c.substeps,
                 "jit": bool(jit_opts), "jit_reason": jit_reason,
                 "jit_opt_level": self._jit_level if jit_opts else None,
                 "build_time_s": time.perf_counter() - t_start, "reused": False, "jit_cache": cache}
@@ -462,14 +505,25 @@ class NMPC:
             self._w0 = np.concatenate([prev[S:], prev[-S:]])
             return np.clip(prev[nx : nx + self.nu].copy(), *self.system.plant_input_bounds)
         p = np.concatenate([meas, ref_window[:, : self.n_ref].ravel(), self.theta_val])
-        sol = self.solver(x0=self._w0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0.0, ubg=0.0,
-                          lam_x0=self._lam_x, lam_g0=self._lam_g)
-        st = self.solver.stats()
+        rti = self.cfg.solver == "sqp-rti"
+        try:
+            sol = self.solver(x0=self._w0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0.0, ubg=0.0,
+                              lam_x0=self._lam_x, lam_g0=self._lam_g)
+        except RuntimeError as e:  # the real-time iteration's QP failed (the QP solver raises): a failed solve
+            if not rti or "conic process failed" not in str(e):
+                raise
+            sol, st = None, {"return_status": RTI_QP_FAILED, "iter_count": 0, "success": False}
+        else:
+            st = self.solver.stats()
         status = st.get("return_status", "unknown")
+        if not isinstance(status, str):  # Fatrop's is a number; its unified status says what it means
+            status = str(st.get("unified_return_status", status))
         self.statuses.append(status)
         self.iterations.append(int(st.get("iter_count", -1)))
-        w = np.asarray(sol["x"]).ravel()
-        ok = bool(st.get("success", False)) and np.all(np.isfinite(w))
+        w = np.asarray(sol["x"]).ravel() if sol is not None else np.full(self._w0.shape, np.nan)
+        # the real-time iteration stops after its one step by design: that step (its QP solved) is its success
+        done = bool(st.get("success", False)) or (rti and status == "Maximum_Iterations_Exceeded")
+        ok = done and np.all(np.isfinite(w))
         S, nx = self.stride, self.nx
         if ok:
             u0 = w[nx : nx + self.nu].copy()
@@ -496,6 +550,36 @@ class NMPC:
         u0 = prev[nx : nx + self.nu].copy()
         self._w0 = np.concatenate([prev[S:], prev[-S:]])
         return np.clip(u0, *self.system.plant_input_bounds)
+
+
+def _other_solver_options(c: NMPCConfig, gauss_newton: ca.Function | None, expand: bool,
+                          n_g: int) -> tuple[str, dict]:
+    """The ``nlpsol`` plugin and options of ``NMPCConfig.solver`` ``"fatrop"`` or ``"sqp-rti"`` for the NMPC's
+    multiple-shooting NLP (the module docstring's "Solvers"); ``gauss_newton``: the Gauss-Newton Hessian of the
+    Lagrangian, or ``None`` for the exact one; ``expand``: the NLP's MX graph is expanded to SX (not with compiled
+    Functions in it); ``n_g``: the number of constraints (all equalities).
+
+    * Fatrop (Vanroye et al., "FATROP: A fast constrained optimal control problem solver for robot trajectory
+      optimization and control", IROS 2023): its stage structure is detected from the decision vector's order
+      ``x_0, u_0, x_1, …, x_N`` and the constraints' ``x_0 − ξ``, ``x_{k+1} − F(x_k, u_k)``; warm-started from
+      the shifted plan with the same small barrier parameter and bound push as IPOPT.
+    * The real-time iteration (Diehl, Bock, Schlöder, "A real-time iteration scheme for nonlinear optimization in
+      optimal feedback control", SIAM J. Control Optim. 43(5), 2005): ``sqpmethod`` with one iteration and a full
+      step (no line search), the QP solver :data:`RTI_QPSOL`, the exact Hessian regularised to be positive
+      definite or the Gauss-Newton one."""
+    common = {"print_time": False, "expand": expand}
+    if c.solver == "fatrop":  # the exact Hessian only (NMPCConfig refuses the others)
+        return "fatrop", {**common, "structure_detection": "auto", "equality": [True] * n_g, "fatrop": {
+            "print_level": 0, "max_iter": c.max_iter, "tol": c.tol, "mu_init": c.mu_init,
+            "bound_push": 1e-9, "bound_frac": 1e-9}}
+    if c.solver == "sqp-rti":
+        if gauss_newton is not None:
+            common["hess_lag"] = gauss_newton
+        return "sqpmethod", {**common, "qpsol": RTI_QPSOL, "qpsol_options": dict(RTI_QPSOL_OPTIONS[RTI_QPSOL]),
+                             "max_iter": 1, "max_iter_ls": 0, "print_header": False, "print_iteration": False,
+                             "print_status": False, "error_on_fail": False, "hessian_approximation": "exact",
+                             **({"convexify_strategy": "regularize"} if c.hessian == "exact" else {})}
+    raise ValueError(f"NMPC solver {c.solver!r}; expected 'ipopt', 'fatrop' or 'sqp-rti'")
 
 
 def _with_jacobian(f: ca.Function, level: int) -> tuple[ca.Function, bool]:
