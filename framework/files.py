@@ -43,7 +43,7 @@ from .errors import FlatresError, UsageError
 
 #: the result families a run writes into ``--out``: each is ``NAME.json``, ``NAME.md``, ``NAME.png`` and
 #: possibly more files named ``NAME.*``; ``NAME.json`` records the configuration under the key ``config``.
-RESULT_FAMILIES = ("open_loop", "closed_loop", "planning", "curves", "sweep", "baselines")
+RESULT_FAMILIES = ("open_loop", "closed_loop", "planning", "curves", "sweep", "baselines", "controller_gap")
 
 LOCK_NAME = ".flatres.lock"
 STALE_DIR = "stale"
@@ -618,6 +618,7 @@ FAMILY_SETTINGS = {
                   "paper_figures"),
     "closed_loop": ("system", "name", "params", "residual", "data", "train", "references", "closed_loop",
                     "paper_figures"),
+    "controller_gap": ("system", "name", "params", "residual", "data", "train", "references", "closed_loop"),
 }
 #: sections that a family not in :data:`FAMILY_SETTINGS` does not depend on
 FAMILY_IGNORES = {"planning": ("description", "curves"), "baselines": ("description", "curves"),

@@ -69,7 +69,7 @@ def cmd_reproduce(args) -> int:
     jobs = args.jobs or default_jobs()
     if args.nmpc_seeds is not None and args.nmpc_seeds > args.seeds:
         raise UsageError(f"--nmpc-seeds must be between 0 and --seeds = {args.seeds}, got {args.nmpc_seeds}")
-    if args.part in ("closed-loop", "all", "baselines") and cfg.closed_loop is None:
+    if args.part in ("closed-loop", "all", "baselines", "controller-gap") and cfg.closed_loop is None:
         raise UsageError(f"configuration {cfg.name} of {plugin.name} has no closed_loop settings; "
                          "use --part open-loop")
     _check_steps(cfg, args.part)
@@ -82,7 +82,7 @@ def cmd_reproduce(args) -> int:
     nmpc_n = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
     require_budget(f"--seeds {args.seeds}", estimate_seeds(
         system, cfg, args.seeds, open_loop=args.part in ("open-loop", "all", "curves", "planning"),
-        closed_loop=args.part in ("closed-loop", "all", "baselines")), args,
+        closed_loop=args.part in ("closed-loop", "all", "baselines", "controller-gap")), args,
         "use fewer --seeds (or a shorter --duration)")
     out = _prepare_out(args.out)
     command = command_line()
@@ -91,7 +91,7 @@ def cmd_reproduce(args) -> int:
     bad, failures = [], []
     with stop_on_sigterm("flatres"), RunLock(out, command):
         run = {"seeds": list(range(args.seeds))}
-        if args.part in ("closed-loop", "all", "baselines"):
+        if args.part in ("closed-loop", "all", "baselines", "controller-gap"):
             run["nmpc_seeds"] = list(range(nmpc_n))
         moved = retire_stale(out, PART_FILES[args.part], cfg.model_dump_json(), run,
                              say=lambda line: print(f"flatres: {line}", file=sys.stderr))
@@ -131,6 +131,14 @@ def cmd_reproduce(args) -> int:
                                   threads=args.threads, executor=ex)
                 print((out / "baselines.md").read_text())
                 print(f"wrote {out / 'baselines.json'}, {out / 'baselines.md'}, {out / 'baselines.png'}")
+            if args.part == "controller-gap":
+                from ..experiments.controller_gap import run_controller_gap
+
+                with all_or_none(out, ["controller_gap"]):
+                    run_controller_gap(plugin.name, cfg, args.seeds, nmpc_n, out, jobs=jobs, command=command,
+                                       threads=args.threads, executor=ex)
+                print((out / "controller_gap.md").read_text())
+                print(f"wrote {out / 'controller_gap.json'}, {out / 'controller_gap.md'}")
             if args.part == "planning":
                 from ..experiments.planning import run_planning
 
@@ -168,12 +176,13 @@ def add_parser(sub, common) -> None:
     add_system(p)
     g = group(p, "evaluation")
     g.add_argument("--part", metavar="PART", required=True,
-                   choices=["open-loop", "closed-loop", "all", "planning", "curves", "baselines"],
+                   choices=["open-loop", "closed-loop", "all", "planning", "curves", "baselines", "controller-gap"],
                    help="open-loop (Table 1), closed-loop (Table 2), both on one set of trained models, planning "
                         "(plans with each model executed on the true plant), curves (the learned open-loop error "
                         "against the number of trajectories and against measurement noise; the configuration's "
-                        "curves settings), or baselines (the lower-triangular model against a structure-agnostic "
-                        "one: one-step, open- and closed-loop errors, time per update, planning)")
+                        "curves settings), baselines (the lower-triangular model against a structure-agnostic "
+                        "one: one-step, open- and closed-loop errors, time per update, planning), or controller-gap "
+                        "(where the flatness controller's error goes: model, noise, sample-and-hold, gains)")
     g.add_argument("--seeds", type=_count(1), default=None, metavar="N",
                    help=f"train and evaluate seeds 0 … N-1 (default: {DEFAULT_SEEDS}, a run of minutes, or 5 for "
                         "--part curves; the paper's protocol is --seeds 30)")

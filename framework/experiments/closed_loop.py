@@ -407,6 +407,9 @@ def _seed_job(args):
             if strong is not None:
                 cell["nmpc"] = kept(run_nmpc, system, res, true, ref, strong, x0, u0, seed, plant=plant, substeps=S,
                                     flat_map=fm)
+                if cl.fast_nmpc:
+                    cell["nmpc-fast"] = kept(run_nmpc, system, res, true, ref, fast_nmpc_config(strong), x0, u0,
+                                             seed, plant=plant, substeps=S, flat_map=fm)
             if true is not None:
                 cell["true:nmpc-paper"] = kept(run_nmpc, system, true, true, ref, paper_for(true, true_ref_map), x0,
                                                u0, seed, plant=plant, substeps=S, flat_map=true_ref_map)
@@ -414,6 +417,9 @@ def _seed_job(args):
                 if strong_true is not None:
                     cell["true:nmpc"] = kept(run_nmpc, system, true, true, ref, strong_true, x0, u0, seed,
                                              plant=plant, substeps=S, flat_map=true_ref_map)
+                    if cl.fast_nmpc:
+                        cell["true:nmpc-fast"] = kept(run_nmpc, system, true, true, ref, fast_nmpc_config(strong_true),
+                                                      x0, u0, seed, plant=plant, substeps=S, flat_map=true_ref_map)
                 if true_fm is not None:  # beyond Definition 1 the true model has no flatness controller
                     cell["true:flat"], _ = kept(run_flat, system, true, true, ref, cl, x0, seed, plant=plant,
                                                 substeps=S, flat_map=true_fm)
@@ -423,6 +429,19 @@ def _seed_job(args):
         out[ref.name]["backend"] = backend
         out[ref.name]["ood"] = along_reference(res, fm, ref, cl.dt)
     return seed, out, acc
+
+
+#: the fast NMPC's solver (row ``nmpc-fast``): a real-time iteration (one SQP step with the qrqp QP solver per
+#: update, warm-started from the shifted plan) measured fastest at the strong NMPC's accuracy on quad2d
+#: (``docs/control.md``, "Solvers")
+FAST_NMPC_SOLVER = "sqp-rti"
+
+
+def fast_nmpc_config(cl: ClosedLoopConfig) -> ClosedLoopConfig:
+    """The closed-loop configuration whose NMPC is ``cl.nmpc`` (the strong one) with :data:`FAST_NMPC_SOLVER`: the
+    same problem, the fastest solver a careful user would build (row ``nmpc-fast``)."""
+    hess = "gauss-newton" if cl.nmpc.hessian == "limited-memory" else cl.nmpc.hessian  # one step: no L-BFGS
+    return cl.model_copy(update={"nmpc": cl.nmpc.model_copy(update={"solver": FAST_NMPC_SOLVER, "hessian": hess})})
 
 
 def with_strong_nmpc(system, config: ExperimentConfig, references) -> ExperimentConfig:
