@@ -359,8 +359,10 @@ class ClosedLoopConfig(_Strict):
     #: the computation delay in s between the measurement and the new input (simulated, and compensated by the
     #: LQG design); ``0 ≤ delay < dt``
     delay: float = Field(0.0, ge=0)
-    #: also run the fast NMPC (row ``nmpc-fast``: the strong NMPC's problem with Fatrop)
+    #: also run the fast NMPC (row ``nmpc-fast``: the strong NMPC's problem with a real-time iteration)
     fast_nmpc: bool = True
+    #: also run ``flat-mpc`` (the linear MPC on the flat chain, :mod:`flatres.control.flat_mpc`) on the NMPC's seeds
+    flat_mpc: bool = True
 
     @model_validator(mode="after")
     def _one_gain_source(self) -> "ClosedLoopConfig":

@@ -267,5 +267,8 @@ def lqg_design(system: PureFeedbackSystem, cl, residual=None, references: Sequen
         msg = (f"{s.name}: the plant's fastest mode ({fastest:.4g} 1/s) is {fastest * dt:.3g} times the control "
                f"rate; the flat chain covers it, but a model error there is not seen between samples")
         (warn or (lambda t: warnings.warn(t, stacklevel=2)))(msg)
-    return ChainDesign(m, r, dt, K, A, B, np.eye(r * m)[: q * m], L, kind="lqg", delay=delay, Q=Qb, R=Rb, P=Pb,
+    # the LQR weights in the plant's units (ν = ω^r ν̄, z̄ = T z): the same optimiser, for flat-mpc's QP
+    Q = omega ** (2 * r) * T @ Qb @ T
+    P = omega ** (2 * r) * T @ Pb @ T
+    return ChainDesign(m, r, dt, K, A, B, np.eye(r * m)[: q * m], L, kind="lqg", delay=delay, Q=Q, R=Rb, P=P,
                        info=info)

@@ -44,6 +44,10 @@ from .fast import fast_function
 from .linear import ChainDesign
 
 FlatSource = Literal["observer", "forward-map"]
+#: flat-mpc's QP solver inside the update: CasADi's own active-set ``qrqp``, whose C code generation needs no
+#: external headers (the update stays one generated C function; DAQP's needs ``daqp/api.h``, not installed with the
+#: CasADi wheel)
+FLAT_MPC_QP = "qrqp"
 
 
 class FlatnessController:
@@ -63,7 +67,7 @@ class FlatnessController:
 
     def __init__(self, system: PureFeedbackSystem, residual: LowerTriangularResidual | None, design: ChainDesign,
                  source: FlatSource = "observer", backend: str = "c", on_nonfinite: str = "raise",
-                 flat_map: FlatMap | None = None):
+                 flat_map: FlatMap | None = None, mpc_horizon: int | None = None):
         if (design.m, design.r) != (system.m, system.r):
             raise ValueError(f"design is for m={design.m}, r={design.r}; system {system.name} has "
                              f"m={system.m}, r={system.r}")
@@ -79,6 +83,10 @@ class FlatnessController:
             if design.C.shape[0] != self.measured_depth(system) * system.m:
                 raise ValueError(f"the design measures {design.C.shape[0] // system.m} derivatives; the plant "
                                  f"of {system.name} determines {self.measured_depth(system)}")
+        if mpc_horizon is not None and (design.kind != "lqg" or mpc_horizon < 1):
+            raise ValueError(f"flat-mpc needs the LQG design and a horizon of at least 1 step, got design "
+                             f"{design.kind!r} and mpc_horizon = {mpc_horizon}")
+        self.mpc_horizon = mpc_horizon
         self.system, self.residual, self.design, self.source = system, residual, design, source
         self.on_nonfinite = on_nonfinite
         self.flat_map = checked_flat_map(flat_map, system, residual, "FlatnessController") if flat_map is not None \
@@ -211,15 +219,16 @@ class FlatnessController:
         6. ``ẑ⁻ ← A_{dt−δ} ẑ_δ + B_{dt−δ} ν`` (the exact discrete chain)."""
         s, d, fm = self.system, self.design, self.flat_map
         m, r = s.m, s.r
-        sym = s.symbolic
+        N = self.mpc_horizon
+        sym = ca.MX if N else s.symbolic  # the QP solver is a conic Function: MX
         n_xp = s.plant.n_x if s.plant else s.n
         lo, hi = s.plant_input_bounds
         n_up = lo.size
         meas = sym.sym("meas", n_xp)
-        ref = sym.sym("ref", (r + 1) * m)
+        ref = sym.sym("ref", (r + 1) * m * (N or 1))
         st = sym.sym("state", r * m + m + n_up)
         zpred, nu_prev, u_prev = st[: r * m], st[r * m: r * m + m], st[r * m + m:]
-        z_mid_ref, nu_ff = ref[: r * m], ref[r * m:]
+        z_mid_ref, nu_ff = ref[: r * m], ref[r * m: (r + 1) * m]
         to_plant = s.pf_to_plant()
         y_periods = s.periods(list(s.substate_names[0]))
 
@@ -247,7 +256,15 @@ class FlatnessController:
         z_del = ca.mtimes(M(Ad), zhat) + ca.mtimes(M(Bd), nu_prev) if d.delay > 0 else zhat
         Ab, Bb = d.flow(-d.dt / 2)
         z_ref = ca.mtimes(M(Ab), z_mid_ref) + ca.mtimes(M(Bb), nu_ff)
-        nu = nu_ff - ca.mtimes(M(d.K), wrap_y(z_del - z_ref))
+        if N:  # flat-mpc: the first move of the QP over the chain (flatres.control.flat_mpc)
+            from .flat_mpc import FlatChainMPC
+
+            self.mpc = FlatChainMPC(s, fm, d.A, d.B, d.Q, d.R, N, d.dt, lo, hi, to_plant, P=d.P, solver=FLAT_MPC_QP)
+            W = ca.reshape(ref, (r + 1) * m, N)
+            Zr = ca.mtimes(M(Ab), W[: r * m, :]) + ca.mtimes(M(Bb), W[r * m:, :])
+            nu = self.mpc.solve(wrap_y(z_del - z_ref), Zr, W[r * m:, :])[0]
+        else:
+            nu = nu_ff - ca.mtimes(M(d.K), wrap_y(z_del - z_ref))
         Ah, Bh = d.flow(d.dt / 2)
         z_mid = ca.mtimes(M(Ah), z_del) + ca.mtimes(M(Bh), nu)
         x_cmd, u_pf = fm.flat(ca.vertcat(z_mid, nu))
@@ -263,10 +280,11 @@ class FlatnessController:
 
         status = (not_all_finite(meas) + 2 * not_all_finite(ref)
                   + 4 * not_all_finite(ca.vertcat(up, st_next)))
-        f = ca.Function(f"{s.name}_flat_lqg_step", [meas, st, ref], [up_sat, st_next, n_sat, nu, status],
+        f = ca.Function(f"{s.name}_flat_{'mpc' if N else 'lqg'}_step", [meas, st, ref],
+                        [up_sat, st_next, n_sat, nu, status],
                         ["meas", "state", "ref"], ["u", "state_next", "n_sat", "nu", "status"])
         self._diagnostic = ca.Function("nonfinite_diagnostic", [meas, st, ref], [up, st_next])
-        if sym is ca.MX:
+        if sym is ca.MX and not N:
             try:
                 f = f.expand()
             except RuntimeError:
@@ -280,6 +298,8 @@ class FlatnessController:
         ``Ψ̂(jet_ref(0))`` read through the plant view."""
         ref_jet0 = np.asarray(ref_jet0, float).ravel()
         r, m = self.system.r, self.system.m
+        if self.mpc_horizon and ref_jet0.size == (r + 1) * m * self.mpc_horizon:
+            ref_jet0 = ref_jet0[: (r + 1) * m]  # flat-mpc: the window's first jet
         if ref_jet0.size != (r + 1) * m:
             raise ValueError(f"reference jet has {ref_jet0.size} entries, expected (r+1) m = {(r + 1) * m}")
         x0, u0 = self.flat_map.state_and_input(ref_jet0)

@@ -43,11 +43,12 @@ qpoases and osqp, solved every test QP to the 1e-8 level of the unconstrained op
 exception) on non-finite data, which the LQR fallback catches; qpoases hot-starts itself but was slower, osqp
 (first order) is accurate only to its tolerance (1e-3 relative by default)."""
 
-QP_SOLVERS = ("daqp", "qpoases", "osqp")
+QP_SOLVERS = ("daqp", "qrqp", "qpoases", "osqp")
 """The plugins :class:`FlatChainMPC` accepts (each configured here for accuracy and for no printing)."""
 
 _SOLVER_OPTIONS: dict[str, dict] = {
     "daqp": {},
+    "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
     "qpoases": {"printLevel": "none", "sparse": False},
     "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000, "polish": True},
              "warm_start_primal": True, "warm_start_dual": True},

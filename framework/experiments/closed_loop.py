@@ -219,19 +219,28 @@ def flat_design(system: PureFeedbackSystem, cl: ClosedLoopConfig, dt: float | No
 
 def run_flat(system, residual, true_residual, reference, cl: ClosedLoopConfig, x0, seed: int,
              backend: str | None = None, plant=None, sensor=None, substeps: int = 1,
-             flat_map=None, design: str | ChainDesign | None = None) -> tuple[ClosedLoopRun, str]:
+             flat_map=None, design: str | ChainDesign | None = None,
+             mpc_horizon: int | None = None) -> tuple[ClosedLoopRun, str]:
     """The flatness controller of Section 6 with ``residual`` (None: nominal) on the true plant; ``flat_map``: the
     flat map of ``system`` and ``residual`` when it is already composed (Theorem 3; not composed again);
     ``design``: a :class:`ChainDesign`, or its kind (``"paper"``, ``"lqg"``; default ``cl.design``).  The run's
-    ``build_info`` holds the design's choices (:func:`design_record`)."""
+    ``build_info`` holds the design's choices (:func:`design_record`).  ``mpc_horizon``: ``flat-mpc`` (the LQG design's
+    estimate and feed-forward, ``ν`` from the QP over the chain, :mod:`flatres.control.flat_mpc`) with this many
+    steps; ``0`` derives it from the bandwidth (:func:`flat_mpc_horizon`)."""
     fm = flat_map if flat_map is not None else compose(system, residual)
     d = design if isinstance(design, ChainDesign) else flat_design(
         system, cl, kind=design, residual=residual, references=[reference], flat_map=fm)
     source = "observer" if d.kind == "lqg" else cl.flat_state
+    N = None if mpc_horizon is None else (mpc_horizon or flat_mpc_horizon(d))
     ctrl = FlatnessController(system, residual, d, source, backend or cl.backend,
-                              on_nonfinite=cl.on_nonfinite, flat_map=fm)
+                              on_nonfinite=cl.on_nonfinite, flat_map=fm, mpc_horizon=N)
     K = int(round(reference.duration / cl.dt))
-    jets = reference.jet(cl.dt * np.arange(K) + ctrl.ref_offset, system.r)
+    t = cl.dt * np.arange(K) + ctrl.ref_offset
+    if N:  # the reference jets of the N hold intervals ahead, one after the other
+        tw = t[:, None] + cl.dt * np.arange(N)[None, :]
+        jets = reference.jet(tw.ravel(), system.r).reshape(K, -1)
+    else:
+        jets = reference.jet(t, system.r)
     ctrl.reset(jets[0])
     run = simulate_closed_loop(system, true_residual, ctrl, jets, reference, cl.dt, x0,
                                meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed,
@@ -239,6 +248,18 @@ def run_flat(system, residual, true_residual, reference, cl: ClosedLoopConfig, x
                                delay=cl.delay)
     run.build_info = design_record(d)
     return run, ctrl.backend_used
+
+
+#: flat-mpc's horizon: this many time constants ``1/ω`` of the LQG design, within :data:`FLAT_MPC_STEPS` steps
+FLAT_MPC_TIME_CONSTANTS = 3.0
+FLAT_MPC_STEPS = (5, 30)
+
+
+def flat_mpc_horizon(d: ChainDesign) -> int:
+    """``flat-mpc``'s horizon in steps for the LQG design ``d``: :data:`FLAT_MPC_TIME_CONSTANTS` ``/ ω`` seconds."""
+    omega = float((d.info or {}).get("bandwidth", 1.0 / d.dt))
+    lo, hi = FLAT_MPC_STEPS
+    return int(np.clip(np.ceil(FLAT_MPC_TIME_CONSTANTS / (omega * d.dt)), lo, hi))
 
 
 def design_record(d: ChainDesign) -> dict:
@@ -389,6 +410,12 @@ def _seed_job(args):
         if true_fm is not None and cl.design == "paper":
             cell["true:flat-lqg"], _ = kept(run_flat, system, true, true, ref, cl, x0, seed, plant=plant,
                                             substeps=S, flat_map=true_fm, design="lqg")
+        if run_nmpc_too and cl.flat_mpc:  # the linear MPC on the flat chain, beside the NMPCs
+            cell["flat-mpc"], _ = kept(run_flat, system, res, true, ref, cl, x0, seed, plant=plant, substeps=S,
+                                       flat_map=fm, design="lqg", mpc_horizon=0)
+            if true_fm is not None:
+                cell["true:flat-mpc"], _ = kept(run_flat, system, true, true, ref, cl, x0, seed, plant=plant,
+                                                substeps=S, flat_map=true_fm, design="lqg", mpc_horizon=0)
         if run_nmpc_too:
             def strong_for(model, model_fm, ref=ref):  # the strong NMPC, with the sub-steps its model needs
                 if cl.nmpc_strong is None:
