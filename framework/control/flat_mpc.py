@@ -25,6 +25,7 @@ import scipy.linalg
 
 from ..flatmap import FlatMap, checked_flat_map
 from ..system import PureFeedbackSystem
+from .fast import compile_c
 from .linear import chain_discrete
 
 SLACK_PENALTY = 1e6
@@ -37,11 +38,15 @@ SLACK_QUADRATIC = 1.0
 active-set solvers need) and changes nothing while the constraints hold (``s = 0``)."""
 
 QP_SOLVER = "daqp"
-"""The ``ca.conic`` plugin used by default.  Measured on quad2d (m = 2, r = 4, N = 10 and 20, 2-core machine,
-CasADi 3.8.2; script ``/work/scratch/flat_mpc_bench.py``): daqp (dual active set) was the fastest of daqp,
-qpoases and osqp, solved every test QP to the 1e-8 level of the unconstrained optimum, and returns NaN (not an
-exception) on non-finite data, which the LQR fallback catches; qpoases hot-starts itself but was slower, osqp
-(first order) is accurate only to its tolerance (1e-3 relative by default)."""
+"""The ``ca.conic`` plugin used by default.  Measured on quad2d (m = 2, r = 4, hover, Q = I, R = 1e-2 I, the QP data
+compiled, the conic interpreted; median µs per call of a Function wrapping :meth:`FlatChainMPC.nu`, 2-core machine,
+CasADi 3.8.2, ``/work/scratch/flat_mpc_bench.py``): with ``|τ| ≤ 0.02`` binding, daqp 160 (N = 10) and 613
+(N = 20), qpoases 143 and 445, osqp 12 900 and 83 000 (and off by up to 6e-6); with no row binding all three skip
+the QP (8–20 µs; the LQR move costs 1–2 µs).  daqp is the default: it agrees with the unconstrained optimum to
+1e-8, keeps no state between calls (qpOASES hot-starts from its previous call, which makes it the fastest when
+binding but makes the result depend on the call history, and it prints its banner), and returns NaN rather than
+raising on a breakdown, which the LQR fallback catches.  None of the three can be code-generated here (CasADi's
+wheel ships no daqp/qpOASES headers), so the outer Function stays interpreted."""
 
 QP_SOLVERS = ("daqp", "qpoases", "osqp")
 """The plugins :class:`FlatChainMPC` accepts (each configured here for accuracy and for no printing)."""
@@ -148,13 +153,17 @@ class FlatChainMPC:
       ``P``: the terminal weight, by default the DARE solution (then the unconstrained move is the LQR move);
     * ``lo``, ``hi``: limits of the *plant* input (``n_u`` entries each, ``±inf`` for none), and ``to_plant``:
       ``(x_pf, u_pf) -> (x_plant, u_plant)`` as ``system.pf_to_plant()`` returns it;
-    * ``solver``: one of :data:`QP_SOLVERS` (default :data:`QP_SOLVER`).
+    * ``solver``: one of :data:`QP_SOLVERS` (default :data:`QP_SOLVER`); ``compile_data``: the QP data (linearisation
+      and condensing, an SX Function) as generated C through :func:`flatres.control.fast.compile_c` (falls back to
+      interpreted; :attr:`data_backend` says which).
 
     The plant input along the reference, ``u(z, ν) = to_plant(Φ̂(z), Ψ̂(z, ν))``, is linearised with
     ``casadi.jacobian`` at each knot; the rows ``lo ≤ u_k ≤ hi`` for ``k = 0 … N−1`` (only the entries with a
-    finite limit) become ``lo − c_k ≤ G_k V + s⁺_k − s⁻_k ≤ hi − c_k`` with ``s^± ≥ 0`` penalised by
-    ``SLACK_PENALTY · Σ s + ½ SLACK_QUADRATIC ‖s‖²``.  The error ``e0`` is taken as given: angle entries of the
-    flat output must be wrapped by the caller.  The solver is built once, here; :meth:`nu` only calls it.
+    finite limit) become ``G_k V − s_k ≤ hi − c_k`` and ``G_k V + s_k ≥ lo − c_k`` with one slack ``s_k ≥ 0``
+    per row, penalised by ``SLACK_PENALTY · Σ s + ½ SLACK_QUADRATIC ‖s‖²``.  When the unconstrained optimum
+    ``V = −H⁻¹ F e0`` satisfies every row it is the QP's solution (with ``s = 0``) and the solver is not called
+    (a short-circuit ``if_else``): the common tracking case costs no QP.  The error ``e0`` is taken as given: angle
+    entries of the flat output must be wrapped by the caller.  The solver is built once, here; :meth:`nu` only calls it.
 
     Attributes: ``K`` (LQR gain, ``m × r m``), ``P``, ``qp`` (:class:`CondensedQP`), ``solver`` (the conic Function,
     or ``None`` when no plant input has a finite limit: then the move is the closed-form unconstrained one),
@@ -163,7 +172,7 @@ class FlatChainMPC:
     """
 
     def __init__(self, system: PureFeedbackSystem, flat_map: FlatMap, A, B, Q, R, N: int, dt: float, lo, hi,
-                 to_plant: Callable, P=None, solver: str | None = None):
+                 to_plant: Callable, P=None, solver: str | None = None, compile_data: bool = False):
         global conic_builds
         fm = checked_flat_map(flat_map, system, flat_map.residual if isinstance(flat_map, FlatMap) else None,
                               "FlatChainMPC")
@@ -217,7 +226,7 @@ class FlatChainMPC:
         Nn = self.N
         n_v = Nn * m
         n_s = Nn * self.n_con
-        self.n_w = n_v + 2 * n_s
+        self.n_w = n_v + n_s
 
         # the QP data as one Function of the error and the reference window (built once)
         e0 = sym.sym("e0", n_e)
@@ -241,14 +250,15 @@ class FlatChainMPC:
                 ubs.append(ca.DM(hi[idx]) - ca.mtimes(sel, ck))
             G = ca.vertcat(*rows)
             I_s = ca.DM.eye(n_s)
-            Aw_ = ca.horzcat(G, I_s, -I_s)
-            g = ca.vertcat(g_v, SLACK_PENALTY * ca.DM.ones(2 * n_s))
-            lba, uba = ca.vertcat(*lbs), ca.vertcat(*ubs)
+            Aw_ = ca.vertcat(ca.horzcat(G, -I_s), ca.horzcat(G, I_s))
+            g = ca.vertcat(g_v, SLACK_PENALTY * ca.DM.ones(n_s))
+            lba = ca.vertcat(-ca.inf * ca.DM.ones(n_s), *lbs)
+            uba = ca.vertcat(*ubs, ca.inf * ca.DM.ones(n_s))
             # the constraint matrix as a dense pattern: the solver's sparsity must not depend on structural zeros
             # of one reference's Jacobians
             Aw_ = ca.densify(Aw_)
             # non-finite data would make the conic Function raise (CasADi checks lba ≤ uba): such a QP is replaced
-            # by a trivial one (zero cost and rows, 0 ≤ s⁺ − s⁻ ≤ 0) and flagged, and the caller falls back to LQR
+            # by a trivial one (zero cost and rows, 0 ≤ ±s ≤ 0) and flagged, and the caller falls back to LQR
             ok = ca.sum1(ca.fabs(ca.vertcat(e0, ca.vec(U), ca.vec(Jz), ca.vec(Jn))) < ca.inf) \
                 >= n_e + U.numel() + Jz.numel() + Jn.numel()
             g = ca.if_else(ok, g, ca.DM.zeros(g.shape))
@@ -257,9 +267,12 @@ class FlatChainMPC:
             uba = ca.if_else(ok, uba, ca.DM.zeros(uba.shape))
             self.qp_data = ca.Function("flat_mpc_qp_data", [e0, Zr, Vr], [g, Aw_, lba, uba, ok],
                                        ["e0", "z_ref", "nu_ref"], ["g", "a", "lba", "uba", "ok"])
-            Hw = scipy.linalg.block_diag(H, SLACK_QUADRATIC * np.eye(2 * n_s))
+            self.data_backend = "interpreted"
+            if compile_data:  # the QP data as generated C (the conic itself cannot be code-generated here)
+                self.qp_data, self.data_backend = compile_c(self.qp_data)
+            Hw = scipy.linalg.block_diag(H, SLACK_QUADRATIC * np.eye(n_s))
             self._H = ca.DM(Hw)
-            self._lbx = ca.DM(np.r_[np.full(n_v, -np.inf), np.zeros(2 * n_s)])
+            self._lbx = ca.DM(np.r_[np.full(n_v, -np.inf), np.zeros(n_s)])
             opts = dict(_SOLVER_OPTIONS[name])
             opts["error_on_fail"] = False
             self.solver = ca.conic("flat_mpc_qp", name, {"h": self._H.sparsity(), "a": Aw_.sparsity()}, opts)
@@ -283,8 +296,20 @@ class FlatChainMPC:
             fallback = ca.MX(0)
         else:
             g, a, lba, uba, data_ok = self.qp_data(e0, Zr, Vr)
-            sol = self.solver(h=self._H, g=g, a=a, lba=lba, uba=uba, lbx=self._lbx, x0=w0)
-            w = sol["x"]
+            n_s = self.n_w - Nn * m
+            w_unc = ca.vertcat(ca.mtimes(ca.DM(-np.linalg.solve(self.qp.H, self.qp.F)), e0), ca.MX.zeros(n_s))
+            rows = ca.mtimes(a, w_unc)
+            # the unconstrained optimum is feasible (a NaN compares false: infeasible, and the QP path decides)
+            free = ca.logic_and(data_ok, ca.sum1(ca.logic_and(rows >= lba, rows <= uba)) >= rows.numel())
+            x = ca.MX.sym("x", self.n_w)
+            gs, as_, ls, us = (ca.MX.sym(nm, v.sparsity())
+                               for nm, v in (("g", g), ("a", a), ("lba", lba), ("uba", uba)))
+            take = ca.Function("take_unconstrained", [x, w0, gs, as_, ls, us], [x])
+            qp = ca.Function("solve_qp", [x, w0, gs, as_, ls, us],
+                             [self.solver(h=self._H, g=gs, a=as_, lba=ls, uba=us, lbx=self._lbx, x0=w0)["x"]])
+            # short-circuit: the solver is evaluated only when some row of the unconstrained optimum is violated
+            branch = ca.Function.if_else("flat_mpc_branch", take, qp)
+            w = branch(free, w_unc, w0, g, a, lba, uba)
             dnu = w[:m]
             # a NaN compares false: ok is 0 unless the data and every entry of the solution are finite
             ok = ca.logic_and(data_ok, ca.sum1(ca.fabs(w) < ca.inf) >= self.n_w)
@@ -319,7 +344,7 @@ class FlatChainMPC:
         (``r m``) and the reference window ``z_ref_seq`` (``r m × N``, column ``k`` = ``z_ref(t_k)``, or its
         ``N r m`` column-major stacking) and ``nu_ref_seq`` (``m × N``, column ``k`` = ``y_ref^(r)(t_k)``).
 
-        ``w0`` (``n_w`` entries, default zeros): the initial guess of the QP variables ``[V; s⁺; s⁻]``, e.g. the
+        ``w0`` (``n_w`` entries, default zeros): the initial guess of the QP variables ``[V; s]``, e.g. the
         previous solution ``w`` shifted (used by osqp; daqp and qpOASES take no primal guess through CasADi).
         ``status``: ``0`` solved; ``1`` the QP solution was not finite and ``ν_0`` is the unconstrained LQR move
         ``ν_ref,0 − K e0`` instead; ``+ 2`` the returned ``ν_0`` is itself not finite (a non-finite ``e0`` or
