@@ -82,6 +82,10 @@ def test_inactive_constraints_give_the_lqr_move(quad):
     assert int(status) == 0
     assert np.abs(np.asarray(w)[mpc.N * M:]).max() < 1e-9  # no slack
     assert np.allclose(np.asarray(nu).ravel(), Vr[:, 0] - mpc.K @ e0, rtol=0, atol=1e-8)
+    # the same through the QP solver itself (solve() skips it when the unconstrained optimum is feasible)
+    g, a, lba, uba, ok = mpc.qp_data(e0, Zr, Vr)
+    x = np.asarray(mpc.solver(h=mpc._H, g=g, a=a, lba=lba, uba=uba, lbx=mpc._lbx)["x"]).ravel()
+    assert int(ok) == 1 and np.allclose(x[:M], -mpc.K @ e0, rtol=0, atol=1e-8)
 
 
 def _linearised_input(quad, z, nu_ref, nu):
