@@ -345,7 +345,8 @@ class FlatChainMPC:
         ``N r m`` column-major stacking) and ``nu_ref_seq`` (``m × N``, column ``k`` = ``y_ref^(r)(t_k)``).
 
         ``w0`` (``n_w`` entries, default zeros): the initial guess of the QP variables ``[V; s]``, e.g. the
-        previous solution ``w`` shifted (used by osqp; daqp and qpOASES take no primal guess through CasADi).
+        previous solution ``w`` shifted (the conic's ``x0``: osqp warm-starts from it;
+        daqp was not faster with it when measured; qpOASES hot-starts from its own previous call).
         ``status``: ``0`` solved; ``1`` the QP solution was not finite and ``ν_0`` is the unconstrained LQR move
         ``ν_ref,0 − K e0`` instead; ``+ 2`` the returned ``ν_0`` is itself not finite (a non-finite ``e0`` or
         reference).  Works on MX symbols (one call node of :attr:`function`) and on numbers (DM results).
