@@ -40,7 +40,7 @@ def errors(name: str, config: str | None, bandwidth: float, duration: float, div
     out = {"paper": [], "lqg": []}
     has_paper = any(g is not None for g in (cl0.gains, cl0.continuous_poles, cl0.controller_poles))
     for dt in periods:
-        def moved(p):
+        def moved(p, dt=dt):
             return None if p is None else [float(z) ** (dt / dt0) for z in p]
 
         cl = cl0.model_copy(update={"dt": dt, "controller_poles": moved(cl0.controller_poles),

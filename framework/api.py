@@ -511,7 +511,8 @@ class Experiment:
         if design is None:
             design = flat_design(self.model, cl, residual=res, references=self.references(), flat_map=fm)
         return FlatnessController(self.model, res, design,
-                                  source or ("observer" if design.kind == "lqg" else cl.flat_state), backend or cl.backend,
+                                  source or ("observer" if design.kind == "lqg" else cl.flat_state),
+                                  backend or cl.backend,
                                   on_nonfinite=on_nonfinite or cl.on_nonfinite, flat_map=fm)
 
     def nmpc(self, residual=None, *, config=None, jit: bool | None = None, on_nonfinite: str | None = None,

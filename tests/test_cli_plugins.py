@@ -170,16 +170,20 @@ def test_reproduce_closed_loop_and_all(tmp_path, capsys, monkeypatch):
     res = json.loads((out / "closed_loop.json").read_text())
     assert res["system"] == "quad2d" and res["part"] == "closed-loop" and res["config"]["name"] == "paper"
     rows = {(r["reference"], r["controller"]): r for r in res["rows"]}
-    controllers = ("flat-nominal", "flat-learned", "nmpc-paper", "nmpc")
+    # the paper's design (flat-nominal, flat-learned), the LQG design beside it, flat-mpc and the NMPCs
+    controllers = ("flat-nominal", "flat-learned", "flat-lqg", "flat-mpc", "nmpc-paper", "nmpc", "nmpc-fast")
     assert set(rows) == {(ref, c) for ref in ("circle", "lemniscate") for c in controllers}
     for (_ref, c), row in rows.items():
-        assert row["n_seeds"] == (1 if c.startswith("nmpc") else 2)
+        assert row["n_seeds"] == (1 if c.startswith("nmpc") or c == "flat-mpc" else 2)
         t = row["time_per_update_s"]
         assert 0 < t["median"] <= t["p95"] and t["mean"] > 0 and t["std"] >= 0
         assert row["saturations"] >= 0
         assert (row["solver_failures"] is not None) == c.startswith("nmpc")
         assert np.isfinite(row["error_mean"]) and row["error_std"] >= 0
-    assert {r["controller"] for r in res["true_model_rows"]} == {"flat-true", "nmpc-paper", "nmpc"}
+    assert {r["controller"] for r in res["true_model_rows"]} == {"flat-true", "flat-lqg", "flat-mpc", "nmpc-paper",
+                                                                 "nmpc", "nmpc-fast"}
+    lqg = rows[("circle", "flat-lqg")]["build"]
+    assert lqg["design"] == "lqg" and 0 < lqg["bandwidth"] <= lqg["bandwidth_max"]
     strong = res["config"]["closed_loop"]["nmpc_strong"]  # derived in time units, recorded with the results
     assert strong["input_reference"] and strong["warm_start"] == "flat" and strong["horizon"] * strong["dt"] >= 0.5
     assert (out / "closed_loop.png").read_bytes()[:4] == b"\x89PNG"

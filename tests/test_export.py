@@ -137,7 +137,8 @@ def test_the_init_function_is_reset(name, sets):
     cfg = with_overrides(plugin.config(None), sets) if sets else plugin.config(None)
     system = plugin.build(cfg)
     cl = cfg.closed_loop
-    ctrl = FlatnessController(system, random_residual(system), flat_design(system, cl, kind="paper"), cl.flat_state, "function")
+    ctrl = FlatnessController(system, random_residual(system), flat_design(system, cl, kind="paper"), cl.flat_state,
+                              "function")
     jet0 = plugin.references(cfg)[0].jet(0.7, system.r)[0]
     ctrl.reset(jet0)
     st0, u_hold, status = init_function(ctrl)(jet0)
@@ -267,7 +268,8 @@ def test_the_c_interface(tmp_path):
     cfg = with_overrides(case.config(None), {"closed_loop.flat_state": "forward-map"})
     system = case.build(cfg)
     cl = cfg.closed_loop
-    ctrl = FlatnessController(system, random_residual(system), flat_design(system, cl, kind="paper"), cl.flat_state, "function")
+    ctrl = FlatnessController(system, random_residual(system), flat_design(system, cl, kind="paper"), cl.flat_state,
+                              "function")
     ex = export_controller(ctrl, tmp_path, prefix="uni")
     ex.build()
     export_controller(ctrl, tmp_path, prefix="uni")  # again: the harness built from the first is stale

@@ -112,3 +112,30 @@ def test_a_delay_of_a_period_or_more_is_refused():
     with pytest.raises(ValueError, match="delay = 0.01 s"):
         cfg.closed_loop.model_copy(update={"delay": 0.01}).model_validate(
             {**cfg.closed_loop.model_dump(), "delay": 0.01})
+
+
+def test_flat_mpc_without_active_limits_is_the_lqg_design():
+    """``flat-mpc`` (the QP over the chain with the LQR weights and the Riccati terminal cost) makes the LQG
+    design's move when no input limit binds: the same closed loop, to rounding."""
+    plugin, cfg, system, true, fm, ref, x0 = _setup("quad2d", "paper", "circle", 0.5)
+    cl = cfg.closed_loop
+    lqg, _ = run_flat(system, true, true, ref, cl, x0, 0, flat_map=fm, design="lqg", backend="buffer")
+    mpc, _ = run_flat(system, true, true, ref, cl, x0, 0, flat_map=fm, design="lqg", backend="buffer",
+                      mpc_horizon=8)
+    np.testing.assert_allclose(mpc.inputs, lqg.inputs, rtol=0, atol=1e-9)
+    assert mpc.error == pytest.approx(lqg.error, rel=1e-9)
+
+
+def test_flat_mpc_keeps_a_binding_torque_limit_where_the_lqg_design_clips():
+    """With a start 0.1 m off the reference the LQG move exceeds the torque limit; flat-mpc plans within the
+    limits mapped through the flat map: it clips far less often, and tracks better."""
+    plugin, cfg, system, true, fm, ref, x0 = _setup("quad2d", "paper", "circle", 1.0)
+    cl = cfg.closed_loop
+    x0 = x0.copy()
+    x0[0] += 0.1
+    lqg, _ = run_flat(system, true, true, ref, cl, x0, 0, flat_map=fm, design="lqg", backend="buffer")
+    mpc, _ = run_flat(system, true, true, ref, cl, x0, 0, flat_map=fm, design="lqg", backend="buffer",
+                      mpc_horizon=10)
+    assert lqg.saturations > 20
+    assert mpc.saturations < lqg.saturations / 4
+    assert mpc.error < lqg.error

@@ -83,7 +83,8 @@ def test_the_sweep_has_a_row_per_setting_reference_and_model(local_sweep):
     refs = ["circle", "lemniscate"]
     got = {(r["setting"]["train.epochs"], r["part"], r["reference"], r["name"]) for r in res["rows"]}
     want = {(e, "open-loop", ref, m) for e in (1, 2) for ref in refs for m in ("nominal", "true", "learned")}
-    want |= {(e, "closed-loop", ref, c) for e in (1, 2) for ref in refs for c in ("flat-nominal", "flat-learned")}
+    want |= {(e, "closed-loop", ref, c) for e in (1, 2) for ref in refs
+             for c in ("flat-nominal", "flat-learned", "flat-lqg")}
     assert got == want and len(res["rows"]) == len(want)
     # the two settings train different models, and the learned rows name them
     k1, k2 = res["training_keys"]

@@ -149,7 +149,11 @@ def _design_at(m, r, q, dt, omega, V, W, speed):
     # process-noise floor: a held ν̄ noise that makes the filter ESTIMATOR_SPEED times as fast as the controller
     # on the flat output's measurement (continuous intensities s² h against v_y h: bandwidth (s²/v_y)^(1/2r))
     Wf = Wb / v_y + Bb @ Bb.T * speed ** (2 * r)
-    Lb, _ = kalman_gain(Ab, C, 0.5 * (Wf + Wf.T), 0.5 * (Vf + Vf.T))
+    with warnings.catch_warnings():  # an ill-conditioned Riccati solve: the gain is checked by the caller's loop
+        warnings.simplefilter("ignore", scipy.linalg.LinAlgWarning)
+        Lb, _ = kalman_gain(Ab, C, 0.5 * (Wf + Wf.T), 0.5 * (Vf + Vf.T))
+    if not np.all(np.isfinite(Lb)):
+        raise np.linalg.LinAlgError("non-finite Kalman gain")
     return Ab, Bb, C, Kb, Pb, Lb, Qb, Rb, T, Tq, Vb, Wb
 
 
@@ -166,7 +170,11 @@ def _spread(Ab, Bb, C, Kb, Lb, Vb, Wb):
     N = scipy.linalg.block_diag(Wb, Vb)
     if np.max(np.abs(np.linalg.eigvals(F))) >= 1:
         return None
-    S = scipy.linalg.solve_discrete_lyapunov(F, G @ N @ G.T)
+    with warnings.catch_warnings():  # an ill-conditioned Lyapunov solve: the result is checked below
+        warnings.simplefilter("ignore", scipy.linalg.LinAlgWarning)
+        S = scipy.linalg.solve_discrete_lyapunov(F, G @ N @ G.T)
+    if not np.all(np.isfinite(S)):
+        return None
     return S, Ge
 
 
@@ -256,7 +264,8 @@ def lqg_design(system: PureFeedbackSystem, cl, residual=None, references: Sequen
     A, B = np.kron(chain_flow(r, dt)[0], np.eye(m)), np.kron(chain_flow(r, dt)[1], np.eye(m))
     K = omega ** r * Kb @ T
     L = np.linalg.inv(T) @ Lb @ Tq
-    info = {"bandwidth": omega, "estimator_speed": speed, "bandwidth_max": omega_max, "bandwidth_fixed": fixed is not None,
+    info = {"bandwidth": omega, "estimator_speed": speed, "bandwidth_max": omega_max,
+            "bandwidth_fixed": fixed is not None,
             "headroom_ok": ok, "predicted_input_std": sigma_u.tolist(), "input_headroom": headroom.tolist(),
             "predicted_output_std": sigma_y, "fastest_plant_mode": fastest,
             "estimator_poles": np.abs(np.linalg.eigvals(Ab - Ab @ Lb @ C)).tolist(),

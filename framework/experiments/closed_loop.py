@@ -458,17 +458,22 @@ def _seed_job(args):
     return seed, out, acc
 
 
-#: the fast NMPC's solver (row ``nmpc-fast``): a real-time iteration (one SQP step with the qrqp QP solver per
-#: update, warm-started from the shifted plan) measured fastest at the strong NMPC's accuracy on quad2d
-#: (``docs/control.md``, "Solvers")
-FAST_NMPC_SOLVER = "sqp-rti"
+#: the fast NMPC's solver (row ``nmpc-fast``): Fatrop, the structure-exploiting interior-point OCP solver, on the
+#: strong NMPC's problem (its accuracy is IPOPT's; the real-time iteration ``sqp-rti`` is faster on quad2d but
+#: failed on most updates of a third-party flexible joint whose torques are in mN m, so it is a benchmark row,
+#: ``benchmarks/controller_latency.py``, not the default).  A strong NMPC without the exact Hessian (Fatrop needs
+#: it) takes the real-time iteration with its Hessian (Gauss-Newton for a limited-memory one).
+FAST_NMPC_SOLVER = "fatrop"
 
 
 def fast_nmpc_config(cl: ClosedLoopConfig) -> ClosedLoopConfig:
     """The closed-loop configuration whose NMPC is ``cl.nmpc`` (the strong one) with :data:`FAST_NMPC_SOLVER`: the
-    same problem, the fastest solver a careful user would build (row ``nmpc-fast``)."""
-    hess = "gauss-newton" if cl.nmpc.hessian == "limited-memory" else cl.nmpc.hessian  # one step: no L-BFGS
-    return cl.model_copy(update={"nmpc": cl.nmpc.model_copy(update={"solver": FAST_NMPC_SOLVER, "hessian": hess})})
+    same problem, the fastest robust solver a careful user would build (row ``nmpc-fast``)."""
+    if cl.nmpc.hessian == "exact":
+        upd = {"solver": FAST_NMPC_SOLVER}
+    else:  # one SQP step per update: no L-BFGS history
+        upd = {"solver": "sqp-rti", "hessian": "gauss-newton"}
+    return cl.model_copy(update={"nmpc": cl.nmpc.model_copy(update=upd)})
 
 
 def with_strong_nmpc(system, config: ExperimentConfig, references) -> ExperimentConfig:

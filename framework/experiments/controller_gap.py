@@ -21,7 +21,6 @@ The terms are the shares of the configured error that each step removes:
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 from typing import Literal
 
