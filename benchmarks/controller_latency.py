@@ -1,4 +1,4 @@
-"""Per-update latency of the learned flatness controller and of the NMPC, on the same state sequence.
+"""Per-update latency of the learned flatness controllers and of the NMPCs, on the same state sequence.
 
     python benchmarks/controller_latency.py [--system quad2d] [--config paper] [--checkpoint PATH] [--steps N]
                                             [--set KEY=VALUE ...] [--json PATH]
@@ -6,8 +6,12 @@
 A closed loop of the learned flatness controller on the first reference records the
 sequence of measured states; every controller is then replayed on that same sequence
 (the NMPC warm-starts along it as it would in closed loop) and its wall time per update
-is measured with ``time.perf_counter_ns`` around the call.  Prints medians, 95th
-percentiles and the ratio to the flatness controller measured in this same run.
+is measured with ``time.perf_counter_ns`` around the call.  The flatness controllers: the paper's design (when
+the configuration gives its gains or poles; today's controller, the baseline of the ratios) and the sampled-data
+LQG design, in generated C and interpreted, and ``flat-mpc`` (the QP over the chain) in generated C.  The NMPCs:
+the paper's and the strong one with IPOPT, and the strong one's problem with Fatrop and with the real-time
+iteration (``sqp-rti``), each with its solver failures.  Prints medians, 95th percentiles, the ratio to the first
+row and to the LQG design in C, measured in this same run, and which NMPC was the fastest.
 Without ``--checkpoint`` a model is trained with seed 0 first (the latency does not
 depend on the weights' values, only on the architecture).  ``--set KEY=VALUE`` changes one setting
 of the configuration by its dotted key, as on the command line (``--set closed_loop.nmpc.horizon=50``,
@@ -76,17 +80,20 @@ def main(argv=None) -> int:
     xp0, up0 = system.pf_to_plant()(*fm.flat(jets[0]))
     x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
 
-    # 1. record the measured states of a closed loop with the learned flatness controller
+    # 1. record the measured states of a closed loop with the learned flatness controller (the configured design)
     meas_log = []
-    rec = FlatnessController(system, res, flat_design(system, cl), cl.flat_state, "c")
-    rec.reset(jets[0])
+    design = flat_design(system, cl, residual=res, references=[ref], flat_map=fm)
+    rec = FlatnessController(system, res, design, "observer" if design.kind == "lqg" else cl.flat_state, "c",
+                             flat_map=fm)
+    rec_jets = ref.jet(cl.dt * np.arange(K) + rec.ref_offset, system.r)
+    rec.reset(rec_jets[0])
 
     def recording(meas, jet):
         meas_log.append(meas.copy())
         return rec(meas, jet)
 
     short = ref.__class__(ref.name, ref.m, K * cl.dt, ref.expr, ref.description)
-    simulate_closed_loop(system, true, recording, jets, short, cl.dt, x0, meas_noise_std=cl.meas_noise_std,
+    simulate_closed_loop(system, true, recording, rec_jets, short, cl.dt, x0, meas_noise_std=cl.meas_noise_std,
                          input_noise_std=cl.input_noise_std, seed=0)
     meas_log = np.array(meas_log)
 
@@ -100,39 +107,73 @@ def main(argv=None) -> int:
             ts[k] = clock() - t0
         return ts
 
-    results = {}
-    labels = {"c": "generated C, buffer API", "buffer": "interpreted, buffer API", "function": "interpreted, call"}
-    for backend, label in labels.items():
-        c = FlatnessController(system, res, flat_design(system, cl), cl.flat_state, backend)
-        if backend == "c" and not c.backend_used.startswith("generated C"):
-            label = c.backend_used
-        c.reset(jets[0])
-        results[f"flat-learned [{label}]"] = replay(c, jets)
-    from flatres.experiments.closed_loop import with_strong_nmpc
+    from flatres.experiments.closed_loop import fast_nmpc_config, flat_mpc_horizon, with_strong_nmpc
 
-    strong = with_strong_nmpc(system, cfg, [ref]).closed_loop.nmpc_strong
+    results = {}
+    labels = {"c": "generated C, buffer API", "buffer": "interpreted, buffer API"}
+    has_paper = any(g is not None for g in (cl.gains, cl.continuous_poles, cl.controller_poles))
+    lqg = flat_design(system, cl, kind="lqg", residual=res, references=[ref], flat_map=fm)
+    designs = ([("flat (paper design)", flat_design(system, cl, kind="paper"))] if has_paper else []) \
+        + [("flat (LQG design)", lqg)]
+    lqg_row = None
+    for name, d in designs:
+        for backend, label in labels.items():
+            c = FlatnessController(system, res, d, "observer" if d.kind == "lqg" else cl.flat_state, backend,
+                                   flat_map=fm)
+            if backend == "c" and not c.backend_used.startswith("generated C"):
+                label = c.backend_used
+            js = ref.jet(cl.dt * np.arange(K) + c.ref_offset, system.r)
+            c.reset(js[0])
+            row = f"{name} [{label}]"
+            results[row] = replay(c, js)
+            if d.kind == "lqg" and backend == "c":
+                lqg_row = row
+    N_mpc = flat_mpc_horizon(lqg)
+    c = FlatnessController(system, res, lqg, "observer", "c", flat_map=fm, mpc_horizon=N_mpc)
+    tw = (cl.dt * np.arange(K) + c.ref_offset)[:, None] + cl.dt * np.arange(N_mpc)[None, :]
+    js = ref.jet(tw.ravel(), system.r).reshape(K, -1)
+    c.reset(js[0])
+    results[f"flat-mpc [{N_mpc} steps; {c.backend_used.split(' (')[0]}]"] = replay(c, js)
+    strong = with_strong_nmpc(system, cfg, [ref]).closed_loop
+    strong_cl = strong.model_copy(update={"nmpc": strong.nmpc_strong})
     failures = {}
-    for label, ncfg in (("nmpc-paper", cl.nmpc), ("nmpc (strong)", strong)):
+    nmpc_rows = []
+    fatrop = fast_nmpc_config(strong_cl).nmpc
+    rti = strong.nmpc_strong.model_copy(update={"solver": "sqp-rti", "hessian": "gauss-newton"
+                                                if strong.nmpc_strong.hessian == "limited-memory"
+                                                else strong.nmpc_strong.hessian})
+    for label, ncfg in (("nmpc-paper", cl.nmpc), ("nmpc (strong, IPOPT)", strong.nmpc_strong),
+                        (f"nmpc-fast ({fatrop.solver})", fatrop), ("nmpc (strong, sqp-rti)", rti)):
         nmpc = NMPC(system, res, ncfg)
         N = ncfg.horizon
         t = np.arange(K)[:, None] * cl.dt + np.arange(N + 1)[None, :] * ncfg.dt
         windows = nmpc.reference_windows(ref, t, start=x0)
         nmpc.reset(x0, u0, windows[0])
-        results[f"{label} [{N} steps of {ncfg.dt:g} s; {nmpc.backend}]"] = replay(nmpc, windows)
+        row = f"{label} [{N} steps of {ncfg.dt:g} s; {nmpc.backend}]"
+        results[row] = replay(nmpc, windows)
         failures[label] = nmpc.failures
+        nmpc_rows.append(row)
     base = next(iter(results))
     base_med = np.median(results[base])
     print(f"{args.system} ({cfg.name}), reference {ref.name}, {K} updates on the same state sequence")
-    print(f"{'controller':100s} {'median':>10s} {'p95':>10s} {'ratio':>9s}")
+    lqg_med = np.median(results[lqg_row])
+    print(f"{args.system} ({cfg.name}), reference {ref.name}, {K} updates on the same state sequence")
+    print(f"{'controller':100s} {'median':>10s} {'p95':>10s} {'/first':>9s} {'/LQG C':>9s}")
     table = {}
     for name, ts in results.items():
         st = TimingStats.of(ts)
-        table[name] = st.model_dump() | {"ratio_to_flat_c": float(np.median(ts) / base_med)}
-        print(f"{name:100s} {st.median * 1e6:8.2f}µs {st.p95 * 1e6:8.2f}µs {np.median(ts) / base_med:9.1f}")
+        table[name] = st.model_dump() | {"ratio_to_first": float(np.median(ts) / base_med),
+                                         "ratio_to_lqg_c": float(np.median(ts) / lqg_med)}
+        print(f"{name:100s} {st.median * 1e6:8.2f}µs {st.p95 * 1e6:8.2f}µs {np.median(ts) / base_med:9.2f} "
+              f"{np.median(ts) / lqg_med:9.1f}")
     print("NMPC solver failures: " + ", ".join(f"{k} {v}" for k, v in failures.items()))
+    fastest = min(nmpc_rows, key=lambda r: np.median(results[r]))
+    print(f"fastest NMPC: {fastest.split(' [')[0]}, {np.median(results[fastest]) / lqg_med:.0f} times the LQG "
+          "flatness controller's update (generated C)")
     if args.json:
         Path(args.json).write_text(json.dumps({"system": args.system, "config": cfg.name, "updates": K,
-                                               "controllers": table}, indent=2))
+                                               "controllers": table, "solver_failures": failures,
+                                               "fastest_nmpc": fastest}, indent=2))
     return 0
 
 

@@ -385,6 +385,15 @@ def _seed_job(args):
     start_map = true_fm if true_fm is not None else nominal
     true_ref_map = true_fm if true_fm is not None else nominal  # the NMPC's references on the true model
     out = {}
+    # each model's controllers are designed once, along all the references (the LQG design linearises along them)
+    refs = plugin.references(config)
+    designs = {}
+
+    def design_for(model, model_fm, kind=None):
+        key = (id(model_fm), kind or cl.design)
+        if key not in designs:
+            designs[key] = flat_design(system, cl, kind=kind, residual=model, references=refs, flat_map=model_fm)
+        return designs[key]
 
     def kept(run_fn, *a, **kw):
         """The run, or, when its plant diverged, what was simulated up to then (its row reports the divergence)."""
@@ -396,26 +405,27 @@ def _seed_job(args):
             print(f"flatres: warning: seed {seed}: {e}", file=sys.stderr)
             return (e.run, "") if run_fn is run_flat else e.run
 
-    for ref in plugin.references(config):
+    for ref in refs:
         xp0, up0 = system.pf_to_plant()(*start_map.flat(ref.jet(0.0, system.r)[0]))
         x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
         cell = {}
         cell["flat-learned"], backend = kept(run_flat, system, res, true, ref, cl, x0, seed, plant=plant, substeps=S,
-                                             flat_map=fm)
+                                             flat_map=fm, design=design_for(res, fm))
         cell["flat-nominal"], _ = kept(run_flat, system, None, true, ref, cl, x0, seed, plant=plant, substeps=S,
-                                       flat_map=nominal)
+                                       flat_map=nominal, design=design_for(None, nominal))
         if cl.design == "paper":  # the LQG design beside the paper's
             cell["flat-lqg"], _ = kept(run_flat, system, res, true, ref, cl, x0, seed, plant=plant, substeps=S,
-                                       flat_map=fm, design="lqg")
+                                       flat_map=fm, design=design_for(res, fm, "lqg"))
         if true_fm is not None and cl.design == "paper":
             cell["true:flat-lqg"], _ = kept(run_flat, system, true, true, ref, cl, x0, seed, plant=plant,
-                                            substeps=S, flat_map=true_fm, design="lqg")
+                                            substeps=S, flat_map=true_fm, design=design_for(true, true_fm, "lqg"))
         if run_nmpc_too and cl.flat_mpc:  # the linear MPC on the flat chain, beside the NMPCs
             cell["flat-mpc"], _ = kept(run_flat, system, res, true, ref, cl, x0, seed, plant=plant, substeps=S,
-                                       flat_map=fm, design="lqg", mpc_horizon=0)
+                                       flat_map=fm, design=design_for(res, fm, "lqg"), mpc_horizon=0)
             if true_fm is not None:
                 cell["true:flat-mpc"], _ = kept(run_flat, system, true, true, ref, cl, x0, seed, plant=plant,
-                                                substeps=S, flat_map=true_fm, design="lqg", mpc_horizon=0)
+                                                substeps=S, flat_map=true_fm, design=design_for(true, true_fm, "lqg"),
+                                                mpc_horizon=0)
         if run_nmpc_too:
             def strong_for(model, model_fm, ref=ref):  # the strong NMPC, with the sub-steps its model needs
                 if cl.nmpc_strong is None:
@@ -449,7 +459,7 @@ def _seed_job(args):
                                                       x0, u0, seed, plant=plant, substeps=S, flat_map=true_ref_map)
                 if true_fm is not None:  # beyond Definition 1 the true model has no flatness controller
                     cell["true:flat"], _ = kept(run_flat, system, true, true, ref, cl, x0, seed, plant=plant,
-                                                substeps=S, flat_map=true_fm)
+                                                substeps=S, flat_map=true_fm, design=design_for(true, true_fm))
         out[ref.name] = {k: (v.error, v.path.tolist() if seed == 0 else None, v.times_ns.tolist(), v.saturations,
                              v.solver_failures, v.backend, v.nonfinite_events, v.build_info, v.diverged_at)
                          for k, v in cell.items()}

@@ -6,9 +6,11 @@ configuration's design ``closed_loop.design``) on every reference and seed, the 
 
 * ``configured`` — the learned model, the configured noise and period (what ``closed-loop`` reports);
 * ``true-model`` — the same with the true residual in the controller (the learned model's share);
-* ``no-noise`` — the true model without measurement and input noise (the noise's share);
-* ``period/10`` — the true model, no noise, a tenth of the control period (the sample-and-hold's share; what is
-  left is the floor of the design's continuous-time loop);
+* ``no-noise`` — the true model without measurement and input noise (the noise's share; the same design: the
+  LQG design keeps the bandwidth it chose for the noise);
+* ``period/10`` — the true model, no noise, a tenth of the control period (the sample-and-hold's share; the paper's
+  discrete poles moved to the shorter period, ``z ↦ z^(1/10)``; what is left is the floor of the design's
+  continuous-time loop);
 * ``lqg`` — the true model and the noise, with the sampled-data LQG design (``flatres.control.design``) in place of
   the configured one (the gains' share: how much an LQR-optimal design with a Kalman filter removes);
 * ``nmpc`` — the strong NMPC with the true model and the noise, the target (first ``--nmpc-seeds`` seeds).
@@ -67,7 +69,7 @@ def _seed_job(args):
     system_name, config_json, seed, with_nmpc, models_dir, threads = args
     import torch
 
-    from .closed_loop import fast_nmpc_config, run_flat, run_nmpc, with_strong_nmpc  # noqa: F401
+    from .closed_loop import flat_design, run_flat, run_nmpc
 
     torch.set_num_threads(threads)
     config = ExperimentConfig.model_validate_json(config_json)
@@ -78,12 +80,22 @@ def _seed_job(args):
     cl = config.closed_loop
     res, _, _ = trained_model(system_name, config, seed, Path(models_dir) if models_dir else None)
     fm, true_fm = compose(system, res), compose(system, true)
+    # the same design without noise and at a tenth of the period: the paper's discrete poles moved to the shorter
+    # period (z ↦ z^(1/10), the same continuous-time loop), the LQG design's bandwidth held at the configured one's
+    refs = plugin.references(config)
     quiet = cl.model_copy(update={"meas_noise_std": [], "input_noise_std": []})
-    fine = quiet.model_copy(update={"dt": cl.dt / FINE, "delay": cl.delay / FINE})
-    if fine.nmpc_strong is not None:
-        fine = fine.model_copy(update={"nmpc_strong": None})
+    if cl.design == "lqg":
+        d = flat_design(system, cl, residual=true, references=refs, flat_map=true_fm)
+        quiet = quiet.model_copy(update={"bandwidth": d.info["bandwidth"]})
+
+    def moved(p):
+        return None if p is None else [float(z) ** (1.0 / FINE) for z in p]
+
+    fine = quiet.model_copy(update={"dt": cl.dt / FINE, "delay": cl.delay / FINE,
+                                    "controller_poles": moved(cl.controller_poles),
+                                    "observer_poles": moved(cl.observer_poles)})
     out = {}
-    for ref in plugin.references(config):
+    for ref in refs:
         xp0, up0 = system.pf_to_plant()(*true_fm.flat(ref.jet(0.0, system.r)[0]))
         x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
         e = {}
