@@ -139,3 +139,28 @@ def test_flat_mpc_keeps_a_binding_torque_limit_where_the_lqg_design_clips():
     assert lqg.saturations > 20
     assert mpc.saturations < lqg.saturations / 4
     assert mpc.error < lqg.error
+
+
+def test_the_controller_gap_part_writes_its_breakdown(tmp_path, capsys, monkeypatch):
+    """``flatres reproduce quad2d --part controller-gap``: a JSON and a table whose shares of the configured error
+    add up (model + noise + sample-and-hold + floor = 1), on a tiny model."""
+    import json
+
+    from flatres.cli import main
+
+    monkeypatch.setenv("FLATRES_NMPC_JIT", "0")
+    out = tmp_path / "gap"
+    assert main(["reproduce", "quad2d", "--part", "controller-gap", "--seeds", "1", "--nmpc-seeds", "0",
+                 "--n-trajectories", "60", "--epochs", "1", "--duration", "3", "--jobs", "1",
+                 "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "where the flatness controller's error goes" in printed
+    res = json.loads((out / "controller_gap.json").read_text())
+    assert res["part"] == "controller-gap" and res["design"] == "paper"
+    assert {r["reference"] for r in res["rows"]} == {"circle", "lemniscate"}
+    for r in res["rows"]:
+        t = r["terms"]
+        assert t["model"] + t["noise"] + t["sample-hold"] + t["floor"] == pytest.approx(1.0)
+        assert set(r["errors"]) == {"configured", "true-model", "no-noise", "period/10", "lqg"}
+        assert r["errors"]["lqg"] < r["errors"]["true-model"]  # the LQG design removes most of the paper's error
+    assert (out / "controller_gap.md").read_text().startswith("# quad2d (paper)")
