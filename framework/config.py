@@ -361,6 +361,10 @@ class ClosedLoopConfig(_Strict):
     delay: float = Field(0.0, ge=0)
     #: also run the fast NMPC (row ``nmpc-fast``: the strong NMPC's problem with a real-time iteration)
     fast_nmpc: bool = True
+    #: the LQG design's integral action on the flat output's error (``ν −= K_ι ∫ (y − y_ref) dt``, the LQR of the
+    #: chain extended by the integral; frozen while the input is clipped): it rejects what a model error adds as a
+    #: slowly varying disturbance
+    integral: bool = True
     #: also run ``flat-mpc`` (the linear MPC on the flat chain, :mod:`flatres.control.flat_mpc`) on the NMPC's seeds
     flat_mpc: bool = True
 

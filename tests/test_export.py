@@ -336,8 +336,9 @@ def test_export_command_writes_a_folder_that_make_builds(tmp_path, capsys):
     assert "#define FLATRES_UNICYCLE_ON_NONFINITE_DEFAULT FLATRES_UNICYCLE_HOLD" in header
     subprocess.run(["make", "-s", f"CC={CC}"], cwd=out, check=True, capture_output=True)
     ex = ExportedController.load(out)
-    # the LQG design (the default): the predicted flat state (4), the held chain input (2) and plant input (2)
-    assert (ex.n_meas, ex.n_ref, ex.n_u, ex.n_state, ex.on_nonfinite) == (4, 6, 2, 8, "hold")
+    # the LQG design (the default): the predicted flat state (4), the held chain input (2) and plant input (2), the
+    # integral of the flat output's error (2)
+    assert (ex.n_meas, ex.n_ref, ex.n_u, ex.n_state, ex.on_nonfinite) == (4, 6, 2, 10, "hold")
     res, _ = load_checkpoint(ckpt)
     case = _case("unicycle", None, {"closed_loop.on_nonfinite": "hold"}, residual=res, kind="lqg")
     case.meas[5, 3] = np.inf

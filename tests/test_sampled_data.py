@@ -116,9 +116,10 @@ def test_a_delay_of_a_period_or_more_is_refused():
 
 def test_flat_mpc_without_active_limits_is_the_lqg_design():
     """``flat-mpc`` (the QP over the chain with the LQR weights and the Riccati terminal cost) makes the LQG
-    design's move when no input limit binds: the same closed loop, to rounding."""
+    design's move (without integral action, which the QP does not have) when no input limit binds: the same
+    closed loop, to rounding."""
     plugin, cfg, system, true, fm, ref, x0 = _setup("quad2d", "paper", "circle", 0.5)
-    cl = cfg.closed_loop
+    cl = cfg.closed_loop.model_copy(update={"integral": False})
     lqg, _ = run_flat(system, true, true, ref, cl, x0, 0, flat_map=fm, design="lqg", backend="buffer")
     mpc, _ = run_flat(system, true, true, ref, cl, x0, 0, flat_map=fm, design="lqg", backend="buffer",
                       mpc_horizon=8)

@@ -130,6 +130,17 @@ def _axis_lqr(r: int, h: float):
     return A1, B1, K1, P1, Q1, R1
 
 
+@functools.lru_cache(maxsize=512)
+def _axis_lqr_integral(r: int, h: float):
+    """One axis with integral action at the step ``h = ω dt``: the chain of ``r + 1`` integrators
+    ``(ῑ, ȳ, …, ȳ^(r−1))`` with ``ῑ' = ȳ`` and the weight on ``ῑ²`` (the continuous cost ``∫ ῑ² + ν̄² dτ``):
+    ``(K̄_ι, K̄)``, the gain on the integral and on the chain."""
+    A1, B1 = chain_flow(r + 1, h)
+    Q1 = np.diag(np.r_[1.0, np.zeros(r)]) * h + 1e-12 * np.eye(r + 1)
+    K1, _ = lqr_gain(A1, B1, Q1, np.eye(1) * h)
+    return K1[:, :1], K1[:, 1:]
+
+
 def _design_at(m, r, q, dt, omega, V, W, speed):
     """LQR and Kalman gains at bandwidth ``ω`` (scaled design; the returned matrices are in the plant's units)."""
     h = omega * dt
@@ -276,8 +287,14 @@ def lqg_design(system: PureFeedbackSystem, cl, residual=None, references: Sequen
         msg = (f"{s.name}: the plant's fastest mode ({fastest:.4g} 1/s) is {fastest * dt:.3g} times the control "
                f"rate; the flat chain covers it, but a model error there is not seen between samples")
         (warn or (lambda t: warnings.warn(t, stacklevel=2)))(msg)
+    Ki = None
+    if getattr(cl, "integral", False):  # ν̄ = −K̄_ι ῑ − K̄ z̄ with ῑ = ω ι: K_ι = ω^(r+1) K̄_ι, K = ω^r K̄ T
+        Kib, Kzb = _axis_lqr_integral(r, omega * dt)
+        Ki = np.kron(Kib, np.eye(m)) * omega ** (r + 1)
+        K = omega ** r * np.kron(Kzb, np.eye(m)) @ T
+        info["integral"] = True
     # the LQR weights in the plant's units (ν = ω^r ν̄, z̄ = T z): the same optimiser, for flat-mpc's QP
     Q = omega ** (2 * r) * T @ Qb @ T
     P = omega ** (2 * r) * T @ Pb @ T
     return ChainDesign(m, r, dt, K, A, B, np.eye(r * m)[: q * m], L, kind="lqg", delay=delay, Q=Q, R=Rb, P=P,
-                       info=info)
+                       info=info, Ki=Ki)

@@ -77,7 +77,8 @@ def init_function(controller) -> ca.Function:
     if controller.design.kind == "lqg":  # [ẑ⁻; ν_prev; u_prev], as FlatnessController.reset
         Ab, Bb = controller.design.flow(-controller.design.ref_offset)
         z0 = ca.mtimes(ca.DM(Ab), ref[: r * m]) + ca.mtimes(ca.DM(Bb), ref[r * m:])
-        st0 = ca.vertcat(z0, ref[r * m:], ca.fmin(ca.fmax(up0, ca.DM(lo)), ca.DM(hi)))
+        st0 = ca.vertcat(z0, ref[r * m:], ca.fmin(ca.fmax(up0, ca.DM(lo)), ca.DM(hi)),
+                         sym.zeros(m if controller.integral else 0))
     elif controller.source == "observer":
         st0 = ref[: r * m]
     else:

@@ -87,6 +87,8 @@ class FlatnessController:
             raise ValueError(f"flat-mpc needs the LQG design and a horizon of at least 1 step, got design "
                              f"{design.kind!r} and mpc_horizon = {mpc_horizon}")
         self.mpc_horizon = mpc_horizon
+        #: integral action (the LQG design's ``Ki``); flat-mpc's QP is over the chain without it
+        self.integral = design.Ki is not None and not mpc_horizon
         self.system, self.residual, self.design, self.source = system, residual, design, source
         self.on_nonfinite = on_nonfinite
         self.flat_map = checked_flat_map(flat_map, system, residual, "FlatnessController") if flat_map is not None \
@@ -216,7 +218,10 @@ class FlatnessController:
         4. ``ν = y_ref^(r)(t_m) − K (ẑ_δ − z_ref(t_k + δ))``: the feed-forward of the hold interval;
         5. ``u = Ψ̂(z_m, ν)`` at the predicted middle ``z_m = A_{dt/2} ẑ_δ + B_{dt/2} ν`` (Theorem 3's flat map, read
            through the plant view and clipped);
-        6. ``ẑ⁻ ← A_{dt−δ} ẑ_δ + B_{dt−δ} ν`` (the exact discrete chain)."""
+        6. ``ẑ⁻ ← A_{dt−δ} ẑ_δ + B_{dt−δ} ν`` (the exact discrete chain).
+
+        With integral action (``design.Ki``) the state also holds ``ι = ∫ (y − y_ref) dt`` (rectangle rule at the
+        estimate, frozen while the input is clipped: anti-windup) and ``ν −= K_ι ι``."""
         s, d, fm = self.system, self.design, self.flat_map
         m, r = s.m, s.r
         N = self.mpc_horizon
@@ -226,8 +231,10 @@ class FlatnessController:
         n_up = lo.size
         meas = sym.sym("meas", n_xp)
         ref = sym.sym("ref", (r + 1) * m * (N or 1))
-        st = sym.sym("state", r * m + m + n_up)
-        zpred, nu_prev, u_prev = st[: r * m], st[r * m: r * m + m], st[r * m + m:]
+        n_i = m if self.integral else 0
+        st = sym.sym("state", r * m + m + n_up + n_i)
+        zpred, nu_prev, u_prev = st[: r * m], st[r * m: r * m + m], st[r * m + m: r * m + m + n_up]
+        iota = st[r * m + m + n_up:]
         z_mid_ref, nu_ff = ref[: r * m], ref[r * m: (r + 1) * m]
         to_plant = s.pf_to_plant()
         y_periods = s.periods(list(s.substate_names[0]))
@@ -265,6 +272,10 @@ class FlatnessController:
             nu = self.mpc.solve(wrap_y(z_del - z_ref), Zr, W[r * m:, :])[0]
         else:
             nu = nu_ff - ca.mtimes(M(d.K), wrap_y(z_del - z_ref))
+        if n_i:  # integral action on the flat output's error (the model's error acts like a constant disturbance)
+            e_y = wrap_y(z_del - z_ref)[:m]
+            nu = nu - ca.mtimes(M(d.Ki), iota)
+            iota_next = iota + d.dt * e_y  # anti-windup: not while the input is clipped (below)
         Ah, Bh = d.flow(d.dt / 2)
         z_mid = ca.mtimes(M(Ah), z_del) + ca.mtimes(M(Bh), nu)
         x_cmd, u_pf = fm.flat(ca.vertcat(z_mid, nu))
@@ -273,7 +284,9 @@ class FlatnessController:
         n_sat = ca.if_else(ca.sum1(up < ca.DM(lo)) + ca.sum1(up > ca.DM(hi)) > 0, 1, 0)
         Ar, Br = d.flow(d.dt - d.delay)
         z_next = ca.mtimes(M(Ar), z_del) + ca.mtimes(M(Br), nu)
-        st_next = ca.vertcat(z_next, nu, up_sat)
+        if n_i:
+            iota_next = ca.if_else(n_sat, iota, iota_next)
+        st_next = ca.vertcat(z_next, nu, up_sat, iota_next) if n_i else ca.vertcat(z_next, nu, up_sat)
 
         def not_all_finite(v):
             return ca.if_else(ca.sum1(ca.fabs(v) < ca.inf) < v.numel(), 1, 0)
@@ -310,7 +323,7 @@ class FlatnessController:
             # the reference at t = 0 from the jet at the first interval's middle, as the update reconstructs it
             Ab, Bb = self.design.flow(-self.design.ref_offset)
             z0 = Ab @ ref_jet0[: r * m] + Bb @ ref_jet0[r * m:]
-            self.state = np.concatenate([z0, ref_jet0[r * m:], up0])
+            self.state = np.concatenate([z0, ref_jet0[r * m:], up0, np.zeros(m if self.integral else 0)])
             self._u_last = up0.copy()
             self.saturations = self.updates = self.nonfinite_events = 0
             self.last_clipped = False
@@ -336,7 +349,8 @@ class FlatnessController:
         if self.design.kind == "lqg":
             ys = self.system.substate_names[0]
             return (self.flat_map.jet_names(self.system.r - 1) + [f"{n}^({self.system.r}) held" for n in ys]
-                    + [f"{n} held" for n in self.system.plant_input_names])
+                    + [f"{n} held" for n in self.system.plant_input_names]
+                    + ([f"integral of {n} error" for n in ys] if self.integral else []))
         if self.source == "observer":
             return self.flat_map.jet_names(self.system.r - 1)
         return [self.system.state_names[j] for j in self.ext_index]

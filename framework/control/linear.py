@@ -115,6 +115,8 @@ class ChainDesign:
     R: np.ndarray | None = None
     P: np.ndarray | None = None
     info: dict | None = None
+    #: integral action (LQG design): the gain ``K_i`` (``m × m``) on ``ι = ∫ (y − y_ref) dt``, ``ν −= K_i ι``
+    Ki: np.ndarray | None = None
 
     def flow(self, h: float) -> tuple[np.ndarray, np.ndarray]:
         """``(A_h, B_h)`` of the ``m``-axis chain over a signed time ``h`` with ``ν`` held (:func:`chain_flow`)."""
