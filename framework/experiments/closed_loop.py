@@ -13,6 +13,7 @@ the noisy input; a non-finite measurement, reference or input stops the run with
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -232,6 +233,8 @@ def run_flat(system, residual, true_residual, reference, cl: ClosedLoopConfig, x
         system, cl, kind=design, residual=residual, references=[reference], flat_map=fm)
     source = "observer" if d.kind == "lqg" else cl.flat_state
     N = None if mpc_horizon is None else (mpc_horizon or flat_mpc_horizon(d))
+    if N and os.environ.get("FLATRES_NMPC_JIT", "1") == "0":
+        backend = "buffer"  # as for the NMPC: FLATRES_NMPC_JIT=0 skips the C build of the QP's update (quick tests)
     ctrl = FlatnessController(system, residual, d, source, backend or cl.backend,
                               on_nonfinite=cl.on_nonfinite, flat_map=fm, mpc_horizon=N)
     K = int(round(reference.duration / cl.dt))
