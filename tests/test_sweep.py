@@ -97,7 +97,7 @@ def test_the_sweep_has_a_row_per_setting_reference_and_model(local_sweep):
     assert all(r["error_mean"] < 1e-6 for r in res["rows"] if r["name"] == "true")
     # the training domain of the learned models is checked along every reference, and only for them
     for r in res["rows"]:
-        uses_model = r["name"] in ("learned", "flat-learned")
+        uses_model = r["name"] in ("learned", "flat-learned", "flat-lqg")
         assert (r["ood_fraction"] is not None) == uses_model, r
     md = (local_sweep / "sweep.md").read_text()
     assert "| `train.epochs` | reference | model |" in md and "sweep_train.epochs.png" in md
