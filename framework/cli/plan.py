@@ -185,7 +185,8 @@ def cmd_plan(args) -> int:
     if args.track:
         if cfg.closed_loop is None:
             raise UsageError(f"configuration {cfg.name} has no closed_loop settings for --track")
-        flat_design(system, cfg.closed_loop)  # a controller design not defined at closed_loop.dt, refused now
+        if cfg.closed_loop.design == "paper":  # gains not defined at closed_loop.dt, refused now (the LQG design
+            flat_design(system, cfg.closed_loop)  # is derived along the plan, once it exists)
     if args.checkpoint:
         residual, meta = load_checkpoint(args.checkpoint)
         check_compatible(meta, plugin, cfg, f"--checkpoint {args.checkpoint}", system)

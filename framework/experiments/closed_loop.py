@@ -544,7 +544,8 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
         admit_experiment(plugin, config, allow_infeasible=allow_infeasible,
                          warn=lambda msg: print(msg, file=sys.stderr))
     system = plugin.build(config)
-    flat_design(system, config.closed_loop)  # a design not defined at closed_loop.dt is refused before any training
+    if config.closed_loop.design == "paper":  # gains not defined at closed_loop.dt are refused before any training
+        flat_design(system, config.closed_loop)
     refs = plugin.references(config)
     differences = protocol_differences(config, named_protocol(plugin, config.name))
     config = with_strong_nmpc(system, config, refs)
