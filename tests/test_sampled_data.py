@@ -165,3 +165,23 @@ def test_the_controller_gap_part_writes_its_breakdown(tmp_path, capsys, monkeypa
         assert set(r["errors"]) == {"configured", "true-model", "no-noise", "period/10", "lqg"}
         assert r["errors"]["lqg"] < r["errors"]["true-model"]  # the LQG design removes most of the paper's error
     assert (out / "controller_gap.md").read_text().startswith("# quad2d (paper)")
+
+
+def test_a_system_singular_at_the_zero_jet_runs_the_closed_loop_with_the_lqg_design(tmp_path, monkeypatch):
+    """The unicycle's flat map is singular at zero speed (the zero jet): the LQG design linearises along the
+    references, so the closed-loop experiment runs; without references the design is refused, naming why."""
+    import json
+
+    from flatres.cli import main
+
+    plugin = get_system("unicycle")
+    cfg = plugin.config(None)
+    with pytest.raises(ValueError, match="pass references away from the singular set"):
+        flat_design(plugin.build(cfg), cfg.closed_loop)
+    monkeypatch.setenv("FLATRES_NMPC_JIT", "0")
+    out = tmp_path / "uni"
+    assert main(["reproduce", "unicycle", "--part", "closed-loop", "--seeds", "1", "--nmpc-seeds", "0",
+                 "--n-trajectories", "40", "--epochs", "1", "--duration", "1", "--jobs", "1",
+                 "--out", str(out)]) == 0
+    rows = json.loads((out / "closed_loop.json").read_text())["rows"]
+    assert {r["build"]["design"] for r in rows if r["controller"].startswith("flat")} == {"lqg"}
