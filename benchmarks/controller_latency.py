@@ -3,7 +3,7 @@
     python benchmarks/controller_latency.py [--system quad2d] [--config paper] [--checkpoint PATH] [--steps N]
                                             [--set KEY=VALUE ...] [--json PATH]
 
-A closed loop of the learned flatness controller on the first reference records the
+A closed loop of the learned flatness controller (the LQG design) on the first reference records the
 sequence of measured states; every controller is then replayed on that same sequence
 (the NMPC warm-starts along it as it would in closed loop) and its wall time per update
 is measured with ``time.perf_counter_ns`` around the call.  The flatness controllers: the paper's design (when
@@ -80,11 +80,12 @@ def main(argv=None) -> int:
     xp0, up0 = system.pf_to_plant()(*fm.flat(jets[0]))
     x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
 
-    # 1. record the measured states of a closed loop with the learned flatness controller (the configured design)
+    # 1. record the measured states of a closed loop with the learned flatness controller of the LQG design (the
+    # controllers that hold their own input in their state, the LQG design and flat-mpc, then see the plant they
+    # would drive; the paper's design and the NMPC read the measurement only)
     meas_log = []
-    design = flat_design(system, cl, residual=res, references=[ref], flat_map=fm)
-    rec = FlatnessController(system, res, design, "observer" if design.kind == "lqg" else cl.flat_state, "c",
-                             flat_map=fm)
+    design = flat_design(system, cl, kind="lqg", residual=res, references=[ref], flat_map=fm)
+    rec = FlatnessController(system, res, design, "observer", "c", flat_map=fm)
     rec_jets = ref.jet(cl.dt * np.arange(K) + rec.ref_offset, system.r)
     rec.reset(rec_jets[0])
 
