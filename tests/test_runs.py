@@ -271,8 +271,13 @@ def test_a_ray_address_is_probed_before_ray_starts(address, fragment):
 
 # --------------------------------------------------------------------------- §1.6 SIGTERM, Ctrl-C and the lock
 WORKERS_SCRIPT = textwrap.dedent("""
+    import signal
     import sys
     from pathlib import Path
+
+    # Ctrl-C as in a terminal: a suite started in the background of a non-interactive shell (`./run test &`)
+    # inherits SIGINT ignored, and Python then installs no KeyboardInterrupt handler
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     from flatres.experiments.executor import LocalExecutor, stop_on_sigterm
     from flatres.files import RunLock
     from tests.run_jobs import marked_sleep
