@@ -106,6 +106,29 @@ def test_the_noise_model_predicts_the_tracking_spread_and_sets_the_bandwidth():
     assert np.all(np.abs(noisy.closed_loop_poles()) < 1)
 
 
+def test_the_bandwidth_is_an_order_of_magnitude_above_the_references_frequency():
+    """Without input noise the predicted spread (measurement noise only) falls with the bandwidth, and the previous
+    rule took the grid's floor (1.06 rad/s on the unicycle, where the model's error then dominated): the pick is
+    now at least REFERENCE_BANDWIDTH_RATIO times the references' frequency, which is 2π/T for a sine of period T."""
+    import casadi as ca
+
+    from flatres.control.design import REFERENCE_BANDWIDTH_RATIO, reference_frequency
+    from flatres.reference import Reference
+
+    sine = Reference("sine", 2, 6.0, lambda t: ca.vertcat(ca.sin(2 * np.pi * t / 6.0), 0.3))
+    jets = sine.jet(np.linspace(0, 6.0, 48, endpoint=False), 2)
+    assert reference_frequency(jets, 2, 2) == pytest.approx(2 * np.pi / 6.0, rel=1e-9)
+    assert reference_frequency(np.zeros((4, 6)), 2, 2) == 0.0
+    plugin = get_system("unicycle")
+    cfg = plugin.config()
+    cl = cfg.closed_loop.model_copy(update={"input_noise_std": [0.0] * len(cfg.closed_loop.input_noise_std)})
+    refs = plugin.references(cfg)
+    d = flat_design(plugin.build(cfg), cl, kind="lqg", references=refs)
+    w_ref = d.info["reference_frequency"]
+    assert w_ref > 0 and d.info["headroom_ok"]
+    assert d.info["bandwidth"] >= min(REFERENCE_BANDWIDTH_RATIO * w_ref, d.info["bandwidth_max"]) * (1 - 1e-6)
+
+
 def test_a_delay_of_a_period_or_more_is_refused():
     plugin = get_system("quad2d")
     cfg = plugin.config("paper")

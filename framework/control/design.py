@@ -22,6 +22,10 @@ time scales and its configured noise, so that a new system tracks well without t
   (the closed loop's stationary covariance under the noise model, a discrete Lyapunov equation) among those whose
   predicted spread of every bounded plant input stays within its headroom along the references:
   ``3 σ_u ≤`` :data:`HEADROOM_FRACTION` of the distance to the nearest limit.  Without noise: the fastest pair.
+* **A floor from the references.**  The noise prediction does not contain the model's error, which moves with
+  the reference: the loop must be faster than the reference to reject it.  The pick is among the bandwidths of at
+  least :data:`REFERENCE_BANDWIDTH_RATIO` times the references' frequency ``ω_ref`` (:func:`reference_frequency`),
+  capped at the grid's upper end; if no bandwidth there keeps the headroom, the fastest that does is taken.
 """
 
 from __future__ import annotations
@@ -52,6 +56,9 @@ HEADROOM_FRACTION = 0.5
 ESTIMATOR_SPEEDS = (4.0, 2.0, 1.0, 0.5)
 #: noise covariances are floored at this fraction of their largest entry (a noise-free configuration)
 FLOOR_RELATIVE = 1e-6
+#: the bandwidth is at least this many times the references' frequency (:func:`reference_frequency`): a model
+#: error moving at ``ω_ref`` is attenuated about ``(ω_ref / ω)^r`` by the loop (once more with integral action)
+REFERENCE_BANDWIDTH_RATIO = 10.0
 #: reference points per reference at which the Jacobians are averaged
 POINTS_PER_REFERENCE = 24
 
@@ -66,6 +73,19 @@ def _points(system: PureFeedbackSystem, fm: FlatMap, references: Sequence) -> np
     if not jets:
         return np.zeros((1, (s.r + 1) * s.m))
     return np.vstack(jets)
+
+
+def reference_frequency(jets: np.ndarray, m: int, r: int) -> float:
+    """The references' frequency ``ω_ref`` (rad/s) from their jets ``(y, ẏ, …, y^(r))`` (rows of :func:`_points`):
+    ``max_j (rms y_j^(r) / rms(y_j − ȳ_j))^(1/r)`` over the flat outputs that move, which is ``2π/T`` for a sine of
+    period ``T``; ``0`` for references at rest (the zero jet)."""
+    y = jets[:, :m] - np.mean(jets[:, :m], axis=0)
+    yr = jets[:, r * m:(r + 1) * m]
+    ry, rr = np.sqrt(np.mean(y ** 2, axis=0)), np.sqrt(np.mean(yr ** 2, axis=0))
+    moving = ry > 1e-12 * max(1.0, float(np.max(np.abs(jets[:, :m]), initial=0.0)))
+    if not np.any(moving):
+        return 0.0
+    return float(np.max((rr[moving] / ry[moving]) ** (1.0 / r)))
 
 
 def _jacobians(system: PureFeedbackSystem, residual, fm: FlatMap, jets: np.ndarray, dt: float):
@@ -238,34 +258,44 @@ def lqg_design(system: PureFeedbackSystem, cl, residual=None, references: Sequen
     grid = [float(fixed)] if fixed is not None else [omega_max * GRID_RATIO ** j for j in range(GRID_POINTS)]
     if fixed is not None and not (0 < fixed < np.pi / dt):
         raise ValueError(f"closed_loop.bandwidth = {fixed:g} rad/s: expected 0 < ω < π/dt = {np.pi / dt:.4g}")
-    best, fallback = None, None
-    for speed in ESTIMATOR_SPEEDS:
-        for omega in grid:
-            try:
-                Ab, Bb, C, Kb, Pb, Lb, Qb, Rb, T, Tq, Vb, Wb = _design_at(m, r, q, dt, omega, Vn, Wn, speed)
-            except (ValueError, np.linalg.LinAlgError):  # a Riccati equation too ill-conditioned at this pair
-                continue
-            # the genuine noise (not the floors), in the plant's units
-            sp = _spread(Ab, Bb, C, Kb, Lb, Tq @ V @ Tq, T @ W @ T)
-            if sp is None:
-                continue
-            S, Ge = sp
-            Tinv = np.linalg.inv(T)
-            # u − u_ref ≈ J_uz ê + J_uν ν,  ê = T⁻¹ ê̄,  ν = −ω^r K̄ ê̄
-            Gu = (Juz @ Tinv - omega ** r * Jun @ Kb) @ Ge
-            Hu = (Juz @ Tinv - omega ** r * Jun @ Kb) @ Lb
-            Su = Gu @ S @ Gu.T + Hu @ (Tq @ V @ Tq) @ Hu.T
-            sigma_u = np.sqrt(np.maximum(np.diag(Su), 0.0))
-            sigma_y = float(np.sqrt(max(np.trace(S[:m, :m]), 0.0)))
-            use = float(np.max(3 * sigma_u / (HEADROOM_FRACTION * headroom))) if sigma_u.size else 0.0
-            cand = (omega, speed, Ab, Bb, C, Kb, Pb, Lb, Qb, Rb, T, Tq, sigma_u, sigma_y, use <= 1.0)
-            if use <= 1.0 and (best is None or sigma_y < best[13] * (1 - 1e-9)):
-                best = cand
-            if fallback is None or use < fallback[0]:
-                fallback = (use, cand)
+    # the floor from the references' frequency (module docstring), at most the grid's upper end
+    omega_ref = reference_frequency(jets, m, r) if references else 0.0
+    floor = min(REFERENCE_BANDWIDTH_RATIO * omega_ref, omega_max) * (1 - 1e-9) if fixed is None else 0.0
+    best, fastest_ok, fallback = None, None, None
+    # the bandwidths at or above the floor first; those below it only when none there keeps the headroom
+    above = [w for w in grid if w >= floor]
+    passes = (above, [w for w in grid if w < floor])
+    for omega, speed in ((w, sp) for part in passes for sp in ESTIMATOR_SPEEDS for w in part):
+        if best is not None and omega < floor:
+            break
+        try:
+            Ab, Bb, C, Kb, Pb, Lb, Qb, Rb, T, Tq, Vb, Wb = _design_at(m, r, q, dt, omega, Vn, Wn, speed)
+        except (ValueError, np.linalg.LinAlgError):  # a Riccati equation too ill-conditioned at this pair
+            continue
+        # the genuine noise (not the floors), in the plant's units
+        sp = _spread(Ab, Bb, C, Kb, Lb, Tq @ V @ Tq, T @ W @ T)
+        if sp is None:
+            continue
+        S, Ge = sp
+        Tinv = np.linalg.inv(T)
+        # u − u_ref ≈ J_uz ê + J_uν ν,  ê = T⁻¹ ê̄,  ν = −ω^r K̄ ê̄
+        Gu = (Juz @ Tinv - omega ** r * Jun @ Kb) @ Ge
+        Hu = (Juz @ Tinv - omega ** r * Jun @ Kb) @ Lb
+        Su = Gu @ S @ Gu.T + Hu @ (Tq @ V @ Tq) @ Hu.T
+        sigma_u = np.sqrt(np.maximum(np.diag(Su), 0.0))
+        sigma_y = float(np.sqrt(max(np.trace(S[:m, :m]), 0.0)))
+        use = float(np.max(3 * sigma_u / (HEADROOM_FRACTION * headroom))) if sigma_u.size else 0.0
+        cand = (omega, speed, Ab, Bb, C, Kb, Pb, Lb, Qb, Rb, T, Tq, sigma_u, sigma_y, use <= 1.0)
+        if use <= 1.0 and omega >= floor and (best is None or sigma_y < best[13] * (1 - 1e-9)):
+            best = cand
+        if use <= 1.0 and (fastest_ok is None or omega > fastest_ok[0] * (1 + 1e-9)
+                           or (omega >= fastest_ok[0] * (1 - 1e-9) and sigma_y < fastest_ok[13] * (1 - 1e-9))):
+            fastest_ok = cand
+        if fallback is None or use < fallback[0]:
+            fallback = (use, cand)
     if best is None and fallback is None:
         raise ValueError(f"{s.name}: no stabilising LQG design on the bandwidth grid below {omega_max:.4g} rad/s")
-    chosen = best if best is not None else fallback[1]
+    chosen = best if best is not None else fastest_ok if fastest_ok is not None else fallback[1]
     omega, speed, Ab, Bb, C, Kb, Pb, Lb, Qb, Rb, T, Tq, sigma_u, sigma_y, ok = chosen
     if not ok and fixed is None:
         msg = (f"{s.name}: the noise leaves no input headroom at any bandwidth down to {omega:.3g} rad/s "
@@ -276,7 +306,7 @@ def lqg_design(system: PureFeedbackSystem, cl, residual=None, references: Sequen
     K = omega ** r * Kb @ T
     L = np.linalg.inv(T) @ Lb @ Tq
     info = {"bandwidth": omega, "estimator_speed": speed, "bandwidth_max": omega_max,
-            "bandwidth_fixed": fixed is not None,
+            "bandwidth_fixed": fixed is not None, "reference_frequency": omega_ref, "bandwidth_floor": floor,
             "headroom_ok": ok, "predicted_input_std": sigma_u.tolist(), "input_headroom": headroom.tolist(),
             "predicted_output_std": sigma_y, "fastest_plant_mode": fastest,
             "estimator_poles": np.abs(np.linalg.eigvals(Ab - Ab @ Lb @ C)).tolist(),
