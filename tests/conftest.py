@@ -35,3 +35,16 @@ def random_residual(system, seed: int = 0, scale: float = 0.05, activation: str 
         blk.set_normalisation(rng.normal(0, 0.1, n_in), rng.uniform(0.5, 2.0, n_in),
                               rng.normal(0, scale, system.m), np.full(system.m, scale))
     return res
+
+
+#: the test files that take longest, in the order they start (``./run test`` hands whole files to the pytest-xdist
+#: workers in collection order, ``--dist loadfile --no-loadscope-reorder``: a long file collected late would run
+#: alone at the end).  Measured with ``./run test --durations=0`` on 2 cores; the other files follow in their order.
+LONG_FIRST = ("test_properties.py", "test_docs_examples.py", "test_manipulator_arms.py", "test_cli_plugins.py",
+              "test_sweep.py", "test_curves.py", "test_baselines.py", "test_planning.py", "test_data.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """Collect the files of :data:`LONG_FIRST` first (a stable sort: each file keeps its own order)."""
+    rank = {name: i for i, name in enumerate(LONG_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))

@@ -324,7 +324,7 @@ def test_four_link_end_to_end(plugin, four_link, tmp_path, capsys, monkeypatch):
     assert "m=4, r=2" in capsys.readouterr().out
     cfg = small(with_urdf(plugin, four_link), **{
         "data.n_trajectories": 400, "train.epochs": 20, "train.batch_size": 64, "train.lr": 0.01,
-        "references": [cfg_ref("sines", 0.5)],
+        "references": [cfg_ref("sines", 1.0)],
         "closed_loop.backend": "buffer", "closed_loop.nmpc.jit": "off", "params.nmpc_horizon_s": 0.05,
         # the strong NMPC's problem with Fatrop and the MPC on the chain are their own tests' (test_nmpc_solvers,
         # test_flat_mpc): here they would only double the strong NMPC's 50-step solves

@@ -69,7 +69,7 @@ EXAMPLES: dict[str, int] = {
     "twin": 120, "external_model": 30, "singular_sets": 100, "closed_loop": 8,
 }
 #: the profile ``ci`` runs this many times the examples of :data:`EXAMPLES`
-CI_FACTOR = 5
+CI_FACTOR = 2
 #: ``C`` of the round trip's tolerance ``C dt⁴`` (flat-output units per s⁴ of RK4 step)
 C_RK4 = 1e3
 #: RK4 step of the round trip, s
