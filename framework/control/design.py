@@ -18,6 +18,7 @@ time scales and its configured noise, so that a new system tracks well without t
   not model: the learned model's error, the hold's second-order terms).  The gain is the steady-state one in
   current-estimate form (:func:`flatres.control.linear.kalman_gain`).
 * **The bandwidth and the filter's speed.**  On a geometric grid of ``ω ≤`` :data:`MAX_BANDWIDTH_STEPS` ``/ dt``
+  (sampling at ten times the bandwidth, at least)
   and the filter speeds :data:`ESTIMATOR_SPEEDS`, the pair with the smallest predicted spread of the flat output
   (the closed loop's stationary covariance under the noise model, a discrete Lyapunov equation) among those whose
   predicted spread of every bounded plant input stays within its headroom along the references:
@@ -43,10 +44,13 @@ from ..simulate import rk4_step
 from ..system import PureFeedbackSystem
 from .linear import ChainDesign, chain_flow, kalman_gain, lqr_gain
 
-#: the bandwidth's upper end, in radians per control period: ``ω dt ≤ 0.3`` keeps the hold's phase lag
-#: (``ω dt / 2``) under 9 degrees
-MAX_BANDWIDTH_STEPS = 0.3
-#: the bandwidth grid's ratio (from the upper end down)
+#: the bandwidth's upper end, in radians per control period: the textbook rule of sampled-data control, a
+#: sampling rate at least ten times the closed-loop bandwidth (``ω ≤ 2π / (10 dt)``).  The hold's phase lag
+#: ``ω dt / 2`` (up to 18 degrees) is in the exactly discretised chain the LQR is designed on
+MAX_BANDWIDTH_STEPS = 2 * np.pi / 10
+#: the bandwidth grid: the upper end, then ``GRID_ANCHOR_STEPS / dt · GRID_RATIO^k`` below it, down to
+#: ``k = GRID_POINTS − 1``
+GRID_ANCHOR_STEPS = 0.3
 GRID_RATIO = 0.8
 GRID_POINTS = 16
 #: the predicted 3σ spread of a bounded input may use this fraction of its distance to the nearest limit
@@ -255,7 +259,8 @@ def lqg_design(system: PureFeedbackSystem, cl, residual=None, references: Sequen
     Jun = np.mean([row[3] for row in rows], axis=0)
     omega_max = MAX_BANDWIDTH_STEPS / dt
     fixed = bandwidth if bandwidth is not None else getattr(cl, "bandwidth", None)
-    grid = [float(fixed)] if fixed is not None else [omega_max * GRID_RATIO ** j for j in range(GRID_POINTS)]
+    below = [GRID_ANCHOR_STEPS / dt * GRID_RATIO ** k for k in range(-8, GRID_POINTS)]
+    grid = [float(fixed)] if fixed is not None else [omega_max] + [w for w in below if w < omega_max * (1 - 1e-9)]
     if fixed is not None and not (0 < fixed < np.pi / dt):
         raise ValueError(f"closed_loop.bandwidth = {fixed:g} rad/s: expected 0 < ω < π/dt = {np.pi / dt:.4g}")
     # the floor from the references' frequency (module docstring), at most the grid's upper end
