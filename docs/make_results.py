@@ -215,10 +215,11 @@ def portable_command(command: str, name: str) -> str:
 
 
 def wrap_command(command: str, width: int = WIDTH) -> list[str]:
-    """A command as lines of at most ``width`` columns, broken before an option with a backslash continuation."""
+    """A command as lines of at most ``width`` columns, broken with a backslash continuation before an option or
+    a positional argument (an option's value stays with its option)."""
     pieces: list[str] = []
     for w in command.split(" "):
-        if pieces and not w.startswith("-"):
+        if pieces and not w.startswith("-") and pieces[-1].startswith("-") and " " not in pieces[-1]:
             pieces[-1] += " " + w
         else:
             pieces.append(w)
