@@ -319,6 +319,17 @@ def test_four_link_end_to_end(plugin, four_link, tmp_path, capsys, monkeypatch):
     from flatres.experiments.reproduce import run_open_loop
 
     monkeypatch.setattr(os, "cpu_count", lambda: 1)  # one torch thread per seed job: a shared machine's CI
+    # the strong NMPC over 0.1 s instead of its derived 0.5 s (the derivation is the next test's): its interpreted
+    # solves of the stiff arm cost in proportion to the horizon in seconds, and were most of this test's time
+    import flatres.control.nmpc as nmpc_module
+
+    derived = nmpc_module.strong_config
+
+    def short(*args, **kwargs):
+        c = derived(*args, **kwargs)
+        return c.model_copy(update={"horizon": max(5, round(0.1 / c.dt))})
+
+    monkeypatch.setattr(nmpc_module, "strong_config", short)
 
     assert main(["check", "manipulator", "--urdf", str(four_link), "--points", "200"]) == 0
     assert "m=4, r=2" in capsys.readouterr().out
