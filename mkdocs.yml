@@ -45,6 +45,7 @@ nav:
       - flatres.regularity: api/regularity.md
       - flatres.reference: api/reference.md
       - flatres.simulate: api/simulate.md
+      - flatres.plant: api/plant.md
       - flatres.sampling: api/sampling.md
       - flatres.data: api/data.md
       - flatres.train: api/train.md

@@ -477,6 +477,21 @@ class ExperimentConfig(_Strict):
     planning: PlanningConfig = PlanningConfig()
     curves: CurvesConfig = CurvesConfig()
     paper_figures: list[PaperFigure] = []
+    #: named conditions of an external plant (:class:`flatres.plant.ExternalPlant`, for example a wind): the open
+    #: and closed loops run every reference under the plant's defaults and again under each of these, their rows
+    #: labelled ``REFERENCE+NAME``; empty: the defaults only
+    plant_conditions: dict[str, dict[str, float | str | bool | list[float]]] = {}
+    #: the parts that ``flatres reproduce SYSTEM --part all`` runs, in this order
+    all_parts: list[Literal["open-loop", "closed-loop", "baselines"]] = ["open-loop", "closed-loop"]
+
+    @field_validator("plant_conditions")
+    @classmethod
+    def _condition_names(cls, v: dict) -> dict:
+        for name in v:
+            if not name or "+" in name or name != name.strip():
+                raise ValueError(f"plant condition name {name!r}: expected a non-empty name without '+' or spaces "
+                                 "around it (rows are labelled REFERENCE+NAME)")
+        return v
 
     @field_validator("references")
     @classmethod

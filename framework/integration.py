@@ -172,6 +172,10 @@ def choose_substeps(f: ca.Function, dt: float, X: np.ndarray, U: np.ndarray, set
     one that is stable but inaccurate (``dt ρ / S > accuracy``) is warned about through ``warn`` (default:
     :func:`warnings.warn`).
     """
+    from .plant import is_external
+
+    if is_external(f):  # it integrates itself
+        return 1
     if not dt > 0:
         raise UsageError(f"{what}: time step must be positive, got {dt}")
     if setting != "auto" and not (isinstance(setting, int) and setting >= 1):

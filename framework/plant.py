@@ -16,6 +16,7 @@ did not return (the start of a run) is mapped in by ``initial``.
 
 from __future__ import annotations
 
+import zlib
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -25,7 +26,8 @@ import numpy as np
 
 from .errors import UsageError
 
-__all__ = ["ExternalPlant", "FunctionPlant", "is_external", "plant_sizes", "plant_step", "ExternalStep"]
+__all__ = ["ExternalPlant", "ExternalStep", "FunctionPlant", "describe_plant", "is_external", "plant_sizes",
+           "plant_step"]
 
 #: how many returned plant states an external plant remembers the native state of
 NATIVE_CACHE = 8192
@@ -38,7 +40,8 @@ class ExternalPlant:
 
     ``state_names`` and ``input_names`` must be the plugin's plant view (:class:`~flatres.system.PlantView`),
     in its order; the pipeline checks them.  ``conditions`` (for example a wind) are set per run by
-    :meth:`with_conditions`; ``seed`` makes the plant's own randomness (gusts) reproducible.
+    :meth:`with_conditions`; ``seed`` makes the plant's own randomness (gusts) reproducible: every run from the
+    same start meets the same realisation.
     """
 
     #: names of the plant-view state ``x_p`` that :meth:`view` returns and :meth:`initial` takes
@@ -53,12 +56,12 @@ class ExternalPlant:
     def __init__(self, conditions: Mapping[str, Any] | None = None, seed: int = 0):
         self.conditions = {**dict(self.known_conditions), **dict(conditions or {})}
         self.seed = int(seed)
-        self._rng = np.random.default_rng(self.seed)
         self._natives: OrderedDict[bytes, Any] = OrderedDict()
 
     # ------------------------------------------------------------------ to override
     def initial(self, x_p: np.ndarray, rng: np.random.Generator) -> Any:
-        """The native state at the plant-view state ``x_p`` (hidden states at their steady values)."""
+        """The native state at the plant-view state ``x_p`` (hidden states at their steady values); ``rng`` seeds
+        the plant's own randomness for the run that starts here (it depends on :attr:`seed` and ``x_p``)."""
         raise NotImplementedError
 
     def step(self, native: Any, u_p: np.ndarray, dt: float) -> Any:
@@ -93,7 +96,6 @@ class ExternalPlant:
         new.__dict__.update(self.__dict__)
         new.conditions = {**self.conditions, **conditions}
         new.seed = self.seed if seed is None else int(seed)
-        new._rng = np.random.default_rng(new.seed)
         new._natives = OrderedDict()
         return new
 
@@ -109,8 +111,9 @@ class ExternalPlant:
     def _native_of(self, x: np.ndarray) -> Any:
         key = x.tobytes()
         native = self._natives.pop(key, None)
-        if native is None:
-            native = self.initial(x.copy(), self._rng)
+        if native is None:  # a fresh start: its randomness depends on the seed and the start only, so that every
+            # controller run from the same start meets the same gusts
+            native = self.initial(x.copy(), np.random.default_rng([self.seed, zlib.crc32(key)]))
         return native
 
     def _remember(self, x: np.ndarray, native: Any) -> None:
@@ -135,15 +138,22 @@ class ExternalPlant:
 
 
 class FunctionPlant(ExternalPlant):
-    """An external plant from a Python step function ``step(x_p, u_p, dt) ↦ x_p⁺`` whose native state is the
-    plant-view state itself (a plant without hidden states)."""
+    """An external plant from a Python step function ``step(x_p, u_p, dt, **conditions) ↦ x_p⁺`` (``u_p`` held
+    over ``dt``) whose native state is the plant-view state itself (a plant without hidden states).
 
-    def __init__(self, step: Callable[[np.ndarray, np.ndarray, float], np.ndarray], state_names: Sequence[str],
-                 input_names: Sequence[str], description: str = "external step function", seed: int = 0):
+    ``conditions`` (name ↦ default) are the keyword arguments the function takes beyond ``dt`` (a wind speed);
+    :meth:`~ExternalPlant.with_conditions` sets them per run."""
+
+    def __init__(self, step: Callable[..., np.ndarray], state_names: Sequence[str], input_names: Sequence[str],
+                 description: str = "external step function", conditions: Mapping[str, Any] | None = None,
+                 seed: int = 0):
+        if not callable(step):
+            raise TypeError(f"FunctionPlant: step must be callable (x_p, u_p, dt) ↦ x_p⁺, got {type(step).__name__}")
         self._fn = step
         self.state_names = tuple(state_names)
         self.input_names = tuple(input_names)
         self.description = description
+        self.known_conditions = dict(conditions or {})
         super().__init__(seed=seed)
 
     def initial(self, x_p, rng):
@@ -151,8 +161,9 @@ class FunctionPlant(ExternalPlant):
         return np.asarray(x_p, float).copy()
 
     def step(self, native, u_p, dt):
-        """``step(x_p, u_p, dt)`` of the wrapped function."""
-        return np.asarray(self._fn(np.asarray(native, float).copy(), np.asarray(u_p, float), dt), float).ravel()
+        """``step(x_p, u_p, dt, **conditions)`` of the wrapped function."""
+        return np.asarray(self._fn(np.asarray(native, float).copy(), np.asarray(u_p, float), dt, **self.conditions),
+                          float).ravel()
 
     def view(self, native):
         """The native state is ``x_p``."""
@@ -162,6 +173,11 @@ class FunctionPlant(ExternalPlant):
 def is_external(plant) -> bool:
     """Whether ``plant`` steps itself (an :class:`ExternalPlant`) rather than being a CasADi ``f_p``."""
     return isinstance(plant, ExternalPlant)
+
+
+def describe_plant(plant) -> str:
+    """``"casadi"`` for a CasADi plant ``f_p``, else the external plant's :attr:`ExternalPlant.description`."""
+    return plant.description if is_external(plant) else "casadi"
 
 
 def plant_sizes(plant) -> tuple[int, int]:

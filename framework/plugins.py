@@ -64,13 +64,31 @@ class SystemPlugin:
         raise NotImplementedError
 
     def true_plant(self, config: ExperimentConfig):
-        """The real system simulated in experiments: ``ẋ_p = f_p(x_p, u_p)`` as a CasADi Function.
+        """The real system simulated in experiments: ``ẋ_p = f_p(x_p, u_p)`` as a CasADi Function, or an
+        :class:`~flatres.plant.ExternalPlant` that steps itself (a simulator flatres did not write).
 
         Default: the plant view of ``f̄ + Δ`` with :meth:`true_residual` (``NotImplementedError`` when
         there is none).  A plugin whose real system is simulated by another engine (Pinocchio for the
-        arm) returns that Function instead, with or without a :meth:`true_residual`.
+        arm) returns that Function instead, with or without a :meth:`true_residual`; one whose real system
+        is a Python simulator (RotorPy for the 3D quadrotor) returns an ``ExternalPlant`` over its plant view.
         """
         return self.build(config).plant_dynamics(self.true_residual(config))
+
+    def collect_data(self, config: ExperimentConfig, seed: int):
+        """Plant data of the real system as this plugin's users record it (Section 5's data), or ``None``.
+
+        Optional: the default ``None`` means the configuration's sampling protocol (the paper's Appendix: random
+        initial states and inputs held over each step, :func:`flatres.sampling.sample_data`).  A plugin with an
+        external plant may fly its own controller instead (the quadrotor's RotorPy flights) and return a
+        :class:`~flatres.data.Dataset` over the plant view's states and inputs, seeded by ``seed``.
+        """
+        return None
+
+    def baseline_controllers(self, config: ExperimentConfig) -> dict:
+        """The plugin's own controllers to run beside flatres' in the closed loop (Section 6.2's comparison), by
+        row name: ``make(system, reference, dt) ↦ (controller, step_args)`` with ``controller(x_p measured,
+        step_args[k]) ↦ u_p`` (the plant view's input).  Optional: default none."""
+        return {}
 
     def check_region(self, config: ExperimentConfig) -> dict[str, tuple[float, float]]:
         """Box over the pure-feedback coordinates ``x`` and ``u`` (by name) where Assumptions 2 and 3 should hold."""
@@ -157,21 +175,71 @@ def true_residual_or_none(plugin: SystemPlugin, config: ExperimentConfig) -> Low
         return None
 
 
+def true_rows_absent(plugin: SystemPlugin, config: ExperimentConfig) -> str:
+    """Why the experiments have no ``true`` rows (the flat map or controllers of ``f̄ + Δ``), or ``""`` when they
+    have them: the plugin gives no true residual Δ (eq. residual-defn), for example because its real plant is an
+    external simulator whose physics has no closed form here."""
+    if true_residual_or_none(plugin, config) is not None:
+        return ""
+    try:
+        plant = plugin.true_plant(config)
+    except NotImplementedError:
+        plant = None
+    from .plant import is_external
+
+    if is_external(plant):
+        return (f"no true rows: the real plant is an external simulator ({plant.description}) and system "
+                f"{plugin.name} gives no analytic true residual Δ, so there is no true model to build a flat map "
+                "or controller from")
+    return f"no true rows: system {plugin.name} gives no true residual Δ (only its plant)"
+
+
 def real_plant(plugin: SystemPlugin, config: ExperimentConfig, purpose: str):
     """The real plant ``ẋ_p = f_p(x_p, u_p)`` that ``purpose`` simulates (:meth:`SystemPlugin.true_plant`).
 
     A plugin that gives neither ``true_plant`` nor ``true_residual`` is refused with a
-    :class:`~flatres.errors.UsageError` that names ``purpose`` and what it needs.
+    :class:`~flatres.errors.UsageError` that names ``purpose`` and what it needs; an external plant
+    (:class:`~flatres.plant.ExternalPlant`) whose state or input names are not the plant view's is refused.
     """
     try:
-        return plugin.true_plant(config)
+        plant = plugin.true_plant(config)
     except NotImplementedError:
         raise UsageError(
             f"system {plugin.name}: {purpose} simulates the real system, which needs the plugin to give "
-            "`true_plant` (the real plant ẋ_p = f_p(x_p, u_p) as a CasADi Function) or `true_residual` (the "
+            "`true_plant` (the real plant ẋ_p = f_p(x_p, u_p) as a CasADi Function, or a flatres.plant.ExternalPlant "
+            "that steps itself) or `true_residual` (the "
             "residual Δ of the real system, from which the plant f̄ + Δ is built); it gives neither. "
             f"A model can still be learned from recorded data: flatres train {plugin.name} --data FILE"
         ) from None
+    from .plant import is_external
+
+    if is_external(plant):
+        system = plugin.build(config)
+        plant.check_view(system.plant_state_names, system.plant_input_names, plugin.name)
+    return plant
+
+
+def plant_cases(plugin: SystemPlugin, config: ExperimentConfig, plant, seed: int = 0) -> list[tuple[Reference, object]]:
+    """The evaluations' ``(reference, plant)`` pairs: every reference of the configuration (Section 6's ``y_ref``)
+    on the plant under its default conditions, then again under each of ``config.plant_conditions`` (an external
+    plant's wind), the reference renamed ``NAME+CONDITION``.  An external plant is seeded with ``seed`` (its
+    gusts); a CasADi plant takes no conditions, and a configuration that gives some for one is refused."""
+    from dataclasses import replace
+
+    from .plant import is_external
+
+    refs = plugin.references(config)
+    if not is_external(plant):
+        if config.plant_conditions:
+            raise UsageError(f"system {plugin.name}: plant_conditions {sorted(config.plant_conditions)} are given, "
+                             "but its true plant is a CasADi model, which takes no conditions; they are for an "
+                             "external plant (flatres.plant.ExternalPlant)")
+        return [(ref, plant) for ref in refs]
+    out = [(ref, plant.with_conditions({}, seed=seed)) for ref in refs]
+    for name, cond in config.plant_conditions.items():
+        for ref in refs:
+            out.append((replace(ref, name=f"{ref.name}+{name}", _jets={}), plant.with_conditions(cond, seed=seed)))
+    return out
 
 
 class FlatresSpec:

@@ -7,6 +7,7 @@ differentiation with respect to ``t``; no derivative is written by hand.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -56,7 +57,9 @@ def _jet_function(ref: Reference, order: int) -> ca.Function:
     ders = [ref.expr(t)]
     for _ in range(order):
         ders.append(ca.jacobian(ders[-1], t))
-    return ca.Function(f"{ref.name}_jet{order}", [t], [ca.vertcat(*ders)], ["t"], ["jet"])
+    ident = re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9]", "_", ref.name)).strip("_") or "ref"
+    ident = ident if ident[0].isalpha() else "ref_" + ident
+    return ca.Function(f"{ident}_jet{order}", [t], [ca.vertcat(*ders)], ["t"], ["jet"])
 
 
 def _turned(expr, rotation: float):

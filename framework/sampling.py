@@ -25,6 +25,9 @@ def sample_data(plugin, config: ExperimentConfig, seed: int):
     seed = check_seed(seed)
     check_against_system(plugin, config)
     system = plugin.build(config)
+    recorded = plugin.collect_data(config, seed)
+    if recorded is not None:
+        return _checked_recording(plugin, system, recorded)
     d = config.data
     plant = real_plant(plugin, config, "sampling training data")
     data = sample_dataset(
@@ -39,4 +42,23 @@ def sample_data(plugin, config: ExperimentConfig, seed: int):
         rng = np.random.default_rng([seed, 7919])
         data = type(data)(data.t, data.x + d.measurement_noise * rng.standard_normal(data.x.shape), data.u,
                           dict(data.meta))
+    return data.label(system.plant_state_names, system.plant_input_names, system.units)
+
+
+def _checked_recording(plugin, system, data):
+    """The plugin's own recording (:meth:`~flatres.plugins.SystemPlugin.collect_data`), refused unless it is a
+    :class:`~flatres.data.Dataset` over the plant view's states and inputs with finite values."""
+    from .data import Dataset
+    from .errors import UsageError
+
+    if not isinstance(data, Dataset):
+        raise UsageError(f"system {plugin.name}: collect_data returned {type(data).__name__}, expected a "
+                         "flatres.Dataset or None")
+    n_x, n_u = len(system.plant_state_names), len(system.plant_input_names)
+    for k, tr in enumerate(data.trajectories):
+        if tr.x.shape[1] != n_x or tr.u.shape[1] != n_u:
+            raise UsageError(f"system {plugin.name}: collect_data's trajectory {k} has {tr.x.shape[1]} states and "
+                             f"{tr.u.shape[1]} inputs, expected the plant view's {n_x} and {n_u}")
+        if not (np.all(np.isfinite(tr.x)) and np.all(np.isfinite(tr.u))):
+            raise UsageError(f"system {plugin.name}: collect_data's trajectory {k} has non-finite values")
     return data.label(system.plant_state_names, system.plant_input_names, system.units)

@@ -90,8 +90,19 @@ def rollout_staged(f: ca.Function, dt: float, x0: np.ndarray, u_stages: np.ndarr
     """Rollout of ``ẋ = f(x, u(t))`` with RK4 and inputs given at the stage times.
 
     ``u_stages``: ``(K, 3, m)`` — ``u(t_k)``, ``u(t_k + dt/2)``, ``u(t_k + dt)`` for ``k < K``;
-    returns ``(K+1, n)``.
+    returns ``(K+1, n)``.  An external plant (:class:`flatres.plant.ExternalPlant`), which only takes held inputs,
+    holds ``u(t_k + dt/2)`` over each step (the midpoint hold: second-order in ``dt``, as RK4's stages weigh the
+    midpoint by 2/3).
     """
+    from .plant import is_external
+
+    if is_external(f):
+        x = np.asarray(x0, float).ravel()
+        out = [x]
+        for k in range(u_stages.shape[0]):
+            x = f.advance(x, u_stages[k, 1], dt)
+            out.append(x)
+        return np.vstack(out)
     step = rk4_step_staged(f, dt)
     K = u_stages.shape[0]
     acc = step.mapaccum("rollout", K)
@@ -115,8 +126,8 @@ def sample_dataset(
     u_hold: ca.Function | None = None,
 ) -> Dataset:
     """The sampling protocol of the paper's Appendix: ``x(0) ~ U[x_lb, x_ub]``, a fresh ``u ~ U[u_lb, u_ub]``
-    held over each step, RK4 on the plant ``plant(x, u)`` (``substeps`` RK4 steps per sampling step);
-    inputs are clipped to the plant's limits.
+    held over each step, RK4 on the plant ``plant(x, u)`` (``substeps`` RK4 steps per sampling step) or the steps of
+    an external plant (:class:`flatres.plant.ExternalPlant`); inputs are clipped to the plant's limits.
 
     With ``u_hold`` (a Function ``x_p ↦ u_p``, :func:`holding_input`) the box is relative to it: the input of
     step ``k`` is ``u_hold(x_k) + U[u_lb, u_ub]``, the excitation around the input that holds the plant still
@@ -127,7 +138,10 @@ def sample_dataset(
     if not dt > 0:
         raise ValueError(f"time step must be positive, got {dt}")
     x0_low, x0_high, u_low, u_high = (np.asarray(a, float) for a in (x0_low, x0_high, u_low, u_high))
-    for name, lo, hi, n in (("x0", x0_low, x0_high, plant.size1_in(0)), ("u", u_low, u_high, plant.size1_in(1))):
+    from .plant import plant_sizes, plant_step
+
+    n_x, n_u = plant_sizes(plant)
+    for name, lo, hi, n in (("x0", x0_low, x0_high, n_x), ("u", u_low, u_high, n_u)):
         if lo.shape != (n,) or hi.shape != (n,):
             raise ValueError(f"{name} sampling box has shapes {lo.shape}/{hi.shape}, expected ({n},)")
         if np.any(lo > hi):
@@ -138,9 +152,9 @@ def sample_dataset(
     if u_clip is not None:
         U = np.clip(U, u_clip[0], u_clip[1])
     if u_hold is None:
-        X = rollout_zoh(rk4_step(plant, dt, substeps), x0, U)
+        X = rollout_zoh(plant_step(plant, dt, substeps), x0, U)
     else:
-        X, U = _rollout_around(rk4_step(plant, dt, substeps), u_hold, x0, U, u_clip)
+        X, U = _rollout_around(plant_step(plant, dt, substeps), u_hold, x0, U, u_clip)
     t = dt * np.arange(n_steps + 1)
     meta = {"seed": seed, "dt": dt} if substeps == 1 else {"seed": seed, "dt": dt, "substeps": int(substeps)}
     return Dataset(t, X, U, meta)

@@ -24,6 +24,7 @@ API_PAGES = {
     "flatres.regularity": "regularity",
     "flatres.reference": "reference",
     "flatres.simulate": "simulate",
+    "flatres.plant": "plant",
     "flatres.train": "train",
     "flatres.checkpoints": "checkpoints",
     "flatres.plugins": "plugins",

@@ -93,7 +93,8 @@ def cmd_reproduce(args) -> int:
         run = {"seeds": list(range(args.seeds))}
         if args.part in ("closed-loop", "all", "baselines", "controller-gap"):
             run["nmpc_seeds"] = list(range(nmpc_n))
-        moved = retire_stale(out, PART_FILES[args.part], cfg.model_dump_json(), run,
+        files = ([f.replace("-", "_") for f in cfg.all_parts] if args.part == "all" else PART_FILES[args.part])
+        moved = retire_stale(out, files, cfg.model_dump_json(), run,
                              say=lambda line: print(f"flatres: {line}", file=sys.stderr))
         from ..experiments.executor import make_executor
 
@@ -103,14 +104,14 @@ def cmd_reproduce(args) -> int:
             if args.part != "curves" else contextlib.nullcontext(None)
         t_run = time.perf_counter()
         with ex_ctx as ex:
-            if args.part in ("open-loop", "all"):
+            if args.part == "open-loop" or (args.part == "all" and "open-loop" in cfg.all_parts):
                 res = run_open_loop(plugin.name, cfg, args.seeds, out, jobs=jobs, command=command, admitted=True,
                                     threads=args.threads, executor=ex)  # its three files: all or none
                 print((out / "open_loop.md").read_text())
                 print(f"wrote {out / 'open_loop.json'}, {out / 'open_loop.md'}, {out / 'open_loop.png'}")
                 bad += [f"open loop {r.reference}/{r.model}" for r in res.rows if not np.isfinite(r.error_mean)]
                 failures += res.failures
-            if args.part in ("closed-loop", "all"):
+            if args.part == "closed-loop" or (args.part == "all" and "closed-loop" in cfg.all_parts):
                 from ..experiments.closed_loop import run_closed_loop
 
                 nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
@@ -122,7 +123,7 @@ def cmd_reproduce(args) -> int:
                 bad += [f"closed loop {r.reference}/{r.controller}"
                         + (f" (diverged on {r.diverged} of {r.n_seeds} seeds)" if r.diverged else "")
                         for r in res.rows + res.true_model_rows if not np.isfinite(r.error_mean)]
-            if args.part == "baselines":
+            if args.part == "baselines" or (args.part == "all" and "baselines" in cfg.all_parts):
                 from ..experiments.baselines import run_baselines
 
                 nmpc_seeds = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds

@@ -36,7 +36,8 @@ from ..domain import aggregate, along_reference
 from ..errors import DivergedError, NonFiniteError, UsageError
 from ..flatmap import compose, is_lower_triangular
 from ..integration import reference_substeps
-from ..plugins import get_system, real_plant, true_residual_or_none
+from ..plant import describe_plant, is_external, plant_sizes
+from ..plugins import get_system, plant_cases, real_plant, true_residual_or_none, true_rows_absent
 from ..reference import Reference
 from ..residual import LowerTriangularResidual
 from ..simulate import rk4_step
@@ -83,7 +84,8 @@ def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangu
 
     ``step_args[k]`` is what the controller needs besides the measurement at step ``k`` (the
     reference jet, or the reference window of an NMPC), prepared before the loop.  The true plant
-    is ``plant`` (a CasADi Function) or, without it, the plant view of ``f̄ + true_residual``.
+    is ``plant`` (a CasADi Function, or an :class:`~flatres.plant.ExternalPlant` that steps itself) or, without it,
+    the plant view of ``f̄ + true_residual``.
     ``sensor(k, meas)`` may replace the noisy measurement of step ``k`` (fault injection: dropouts,
     NaN samples).  The controller's ``last_clipped`` and ``nonfinite_events`` attributes, when it
     has them, enter the saturation count and the run's ``nonfinite_events``.  The plant is integrated
@@ -99,17 +101,23 @@ def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangu
 
     if not 0.0 <= delay < dt:
         raise ValueError(f"computation delay {delay:g} s: expected 0 ≤ delay < dt = {dt:g} s")
+    def held(h: float, S: int):
+        """The plant's step over ``h`` with the input held, as ``(x, u) ↦ [x⁺]``."""
+        if is_external(f):
+            return lambda x, u: [f.advance(x, u, h)]
+        return BufferCall(rk4_step(f, h, S))
+
     if delay > 0:
-        first = BufferCall(rk4_step(f, delay, max(1, int(np.ceil(substeps * delay / dt)))))
-        rest = BufferCall(rk4_step(f, dt - delay, max(1, int(np.ceil(substeps * (dt - delay) / dt)))))
+        first = held(delay, max(1, int(np.ceil(substeps * delay / dt))))
+        rest = held(dt - delay, max(1, int(np.ceil(substeps * (dt - delay) / dt))))
 
         def step(x, u, held=[None]):  # noqa: B006 (the input still held during the delay)
             x = first(x, held[0] if held[0] is not None else u)[0].copy()
             held[0] = u.copy()
             return rest(x, u)
     else:
-        step = BufferCall(rk4_step(f, dt, substeps))
-    n_x = f.size1_in(0)
+        step = held(dt, substeps)
+    n_x = plant_sizes(f)[0]
     lo, hi = system.plant_input_bounds
     rng = np.random.default_rng(seed)
     sx = np.asarray(meas_noise_std, float) if len(meas_noise_std) else np.zeros(n_x)
@@ -274,6 +282,18 @@ def design_record(d: ChainDesign) -> dict:
     return rec
 
 
+def run_baseline(system, make, reference, cl: ClosedLoopConfig, x0, seed: int, plant=None,
+                 substeps: int = 1) -> ClosedLoopRun:
+    """A plugin's own controller (:meth:`~flatres.plugins.SystemPlugin.baseline_controllers`, RotorPy's
+    ``SE3Control`` for the 3D quadrotor) in the loop of Section 6.2, with the same plant, noise and start as
+    flatres' controllers: ``make(system, reference, dt)`` returns ``(controller, step_args)``, the controller
+    ``(measured x_p, step_args[k]) ↦ u_p``."""
+    controller, step_args = make(system, reference, cl.dt)
+    return simulate_closed_loop(system, None, controller, step_args, reference, cl.dt, x0,
+                                meas_noise_std=cl.meas_noise_std, input_noise_std=cl.input_noise_std, seed=seed,
+                                plant=plant, sensor=fault_sensor(system, cl), substeps=substeps)
+
+
 def run_nmpc(system, residual, true_residual, reference, cl: ClosedLoopConfig, x0, u0, seed: int,
              plant=None, sensor=None, substeps: int = 1, flat_map=None) -> ClosedLoopRun:
     """The NMPC baseline of Section 6.2 with ``residual`` on the true plant; the run's ``build_info`` holds the
@@ -363,6 +383,12 @@ class ClosedLoopResults(BaseModel):
     #: the true plant's RK4 sub-steps per control period, and the learned models' acceptance (held-out data)
     plant_substeps: int = 1
     acceptance: list[Acceptance] = []
+    #: the true plant: "casadi" (f̄ + Δ or the plugin's CasADi plant) or an external plant's description
+    plant: str = "casadi"
+    #: why there are no ``true_model_rows`` (empty when there are)
+    true_rows_absent: str = ""
+    #: the rows of the plugin's own controllers (:meth:`~flatres.plugins.SystemPlugin.baseline_controllers`)
+    baseline_controllers: list[str] = []
 
 
 def _seed_job(args):
@@ -373,7 +399,7 @@ def _seed_job(args):
     config = ExperimentConfig.model_validate_json(config_json)
     plugin = get_system(system_name)
     system = plugin.build(config)
-    plant = real_plant(plugin, config, "the closed-loop experiment")
+    base_plant = real_plant(plugin, config, "the closed-loop experiment")
     true = true_residual_or_none(plugin, config)  # without it, no rows with the true model
     cl = config.closed_loop
     res, _, _ = trained_model(system_name, config, seed, Path(models_dir) if models_dir else None)
@@ -408,7 +434,8 @@ def _seed_job(args):
             print(f"flatres: warning: seed {seed}: {e}", file=sys.stderr)
             return (e.run, "") if run_fn is run_flat else e.run
 
-    for ref in refs:
+    baselines = plugin.baseline_controllers(config)
+    for ref, plant in plant_cases(plugin, config, base_plant, seed):
         xp0, up0 = system.pf_to_plant()(*start_map.flat(ref.jet(0.0, system.r)[0]))
         x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
         cell = {}
@@ -463,6 +490,8 @@ def _seed_job(args):
                 if true_fm is not None:  # beyond Definition 1 the true model has no flatness controller
                     cell["true:flat"], _ = kept(run_flat, system, true, true, ref, cl, x0, seed, plant=plant,
                                                 substeps=S, flat_map=true_fm, design=design_for(true, true_fm))
+        for name, make in baselines.items():  # the plugin's own controllers, on the same plant, noise and start
+            cell[name] = kept(run_baseline, system, make, ref, cl, x0, seed, plant=plant, substeps=S)
         out[ref.name] = {k: (v.error, v.path.tolist() if seed == 0 else None, v.times_ns.tolist(), v.saturations,
                              v.solver_failures, v.backend, v.nonfinite_events, v.build_info, v.diverged_at)
                          for k, v in cell.items()}
@@ -557,9 +586,11 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
     results = run_seed_jobs(_seed_job, args, jobs, f"{system_name} {config.name}: closed loop", progress,
                             executor=executor)
     rows, true_rows, paths = [], [], {}
-    for ref in refs:
+    cases = [ref for ref, _ in plant_cases(plugin, config, real_plant(plugin, config, "the closed-loop experiment"))]
+    extra = list(plugin.baseline_controllers(config))
+    for ref in cases:
         backend = results[0][1][ref.name]["backend"]
-        for name in CONTROLLERS:
+        for name in list(CONTROLLERS) + [b for b in extra if b not in CONTROLLERS]:
             cells = [r[1][ref.name][name] for r in results if name in r[1][ref.name]]
             if cells:
                 learned = name != "flat-nominal"  # the rows that use the learned model
@@ -579,7 +610,9 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
         flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]],
         rows=rows, true_model_rows=true_rows, command=command,
         protocol_differences=differences,
-        plant_substeps=closed_loop_substeps(plugin, config), acceptance=[r[2] for r in results])
+        plant_substeps=closed_loop_substeps(plugin, config), acceptance=[r[2] for r in results],
+        plant=describe_plant(real_plant(plugin, config, "the closed-loop experiment")),
+        true_rows_absent=true_rows_absent(plugin, config), baseline_controllers=extra)
     for a in res.acceptance:
         if not a.accepted:
             print(f"flatres: warning: {a.message}", file=sys.stderr)

@@ -193,6 +193,10 @@ def open_loop_protocol(plugin, config, warn=None) -> OpenLoopProtocol:
         system = plugin.build(config)
         fm = _true_map(plugin, config, system)
         plant = real_plant(plugin, config, "the open-loop growth horizon")
+        from ..plant import is_external
+
+        if is_external(plant):  # no Jacobian of a plant that steps itself: linearise the nominal model's plant
+            plant = system.plant_dynamics()
         # the data's initial-state box is a box of the plant state: its half-widths scale the deviations
         scale = (np.asarray(config.data.x0_high, float) - np.asarray(config.data.x0_low, float)) / 2
         for ref in refs:
@@ -206,6 +210,10 @@ def open_loop_protocol(plugin, config, warn=None) -> OpenLoopProtocol:
         rule = "error over the reference's whole duration (the paper's protocol)"
     for ref in refs:
         extra[ref.name] = [h for h in ol.horizons if h < ref.duration - 1e-9]
+    for cond in config.plant_conditions:  # the same references under an external plant's conditions
+        for ref in refs:
+            horizon[f"{ref.name}+{cond}"] = horizon[ref.name]
+            extra[f"{ref.name}+{cond}"] = extra[ref.name]
     if S > 1:
         rule += f"; true plant integrated with {S} RK4 sub-steps per {ol.dt:g} s step (its stiffness)"
     return OpenLoopProtocol(S, horizon, extra, rule)

@@ -90,6 +90,10 @@ def open_loop_markdown(res: OpenLoopResults) -> str:
     if res.horizon_rule:
         note = " Columns `e(T)`: the error over the first T s." if extra else ""
         lines += [f"Horizon: {res.horizon_rule}.{note}", ""]
+    if getattr(res, "plant", "casadi") != "casadi":
+        lines += [f"True plant: {res.plant} (an external plant, stepped by its own integrator).", ""]
+    if getattr(res, "true_rows_absent", ""):
+        lines += [res.true_rows_absent[0].upper() + res.true_rows_absent[1:] + ".", ""]
     head = ("| reference | model | flatres |" + "".join(f" e({h} s) |" for h in extra)
             + "".join(f" {s} |" for s in sources))
     lines += [head, "|" + "---|" * (3 + len(extra) + len(sources))]
@@ -281,6 +285,8 @@ def closed_loop_markdown(res) -> str:
             ours = _fmt(row.error_mean) + (f" ± {_fmt(row.error_std)} (n={row.n_seeds})" if row.n_seeds > 1 else "")
         pf = figs.get((row.reference, row.controller)) if id(row) not in true_ids else None
         model = "true" if id(row) in true_ids else ("nominal" if row.controller == "flat-nominal" else "learned")
+        if row.controller in getattr(res, "baseline_controllers", []):
+            model = "its own"  # the plugin's controller (RotorPy's SE3Control): no flatres model
         paper = (_fmt(pf.mean) + (f" ± {_fmt(pf.std)}" if pf.std is not None else "")) if pf else ""
         t = row.time_per_update_s
         fails = "" if row.solver_failures is None else str(row.solver_failures)
@@ -294,6 +300,10 @@ def closed_loop_markdown(res) -> str:
                           f"{', '.join(f'{t:.2f}' for t in r.diverged_at_s)} s" for r in gone)
         lines += ["", "**Diverged** (the plant state became non-finite; the seed's error is null in the JSON): "
                   f"{which}."]
+    if getattr(res, "true_rows_absent", ""):
+        lines += ["", res.true_rows_absent[0].upper() + res.true_rows_absent[1:] + "."]
+    if getattr(res, "plant", "casadi") != "casadi":
+        lines += ["", f"True plant: {res.plant} (an external plant, stepped by its own integrator)."]
     lines += _ood_lines([r for r in res.rows if r.controller == "flat-learned"])
     lines += [""]
     built = [r for r in res.rows + res.true_model_rows if r.build_time_s is not None]

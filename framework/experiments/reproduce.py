@@ -26,7 +26,8 @@ from ..errors import CheckpointError
 from ..files import all_or_none, write_atomic
 from ..flatmap import compose
 from ..integration import data_substeps
-from ..plugins import get_system, real_plant, true_residual_or_none
+from ..plant import describe_plant
+from ..plugins import get_system, plant_cases, real_plant, true_residual_or_none, true_rows_absent
 from ..residual import NeuralResidual
 from ..sampling import sample_data
 from ..train import residual_skeleton, train_residual
@@ -194,10 +195,10 @@ def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, li
     acc = accept_model(plugin, config, res, seed)
     fm = compose(system, res)
     true = true_residual_or_none(plugin, config)
-    plant = real_plant(plugin, config, "the open-loop experiment")
+    base_plant = real_plant(plugin, config, "the open-loop experiment")
     substeps = open_loop_protocol(plugin, config).substeps
     errs, sats, paths, ood = {}, {}, {}, {}
-    for ref in plugin.references(config):
+    for ref, plant in plant_cases(plugin, config, base_plant, seed):
         r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt, plant=plant, substeps=substeps)
         errs[ref.name], sats[ref.name], paths[ref.name] = r.error, r.saturations, r.path.tolist()
         ood[ref.name] = along_reference(res, fm, ref, config.open_loop.dt)
@@ -242,7 +243,8 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
     if true is None:
         print(f"flatres: system {system.name} gives no true_residual: the open loop's 'true' rows (the flat map "
               "of f̄ + Δ) are left out", file=sys.stderr)
-    refs = plugin.references(config)
+    cases = plant_cases(plugin, config, plant)
+    refs = [ref for ref, _ in cases]
     proto = open_loop_protocol(plugin, config, warn=lambda msg: print(f"flatres: warning: {msg}", file=sys.stderr))
     dt = config.open_loop.dt
 
@@ -261,8 +263,8 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
     with_true = true is not None and is_lower_triangular(true)  # beyond Definition 1 the true model has no flat map
     for label, res in (("nominal", None), ("true", true)) if with_true else (("nominal", None),):
         fm = compose(system, res)
-        for ref in refs:
-            r = evaluate_open_loop(system, fm, true, ref, dt, plant=plant, substeps=proto.substeps)
+        for ref, plant_r in cases:
+            r = evaluate_open_loop(system, fm, true, ref, dt, plant=plant_r, substeps=proto.substeps)
             paths[(ref.name, label)] = r.path
             paths[(ref.name, "reference")] = r.reference
             e, at = scored(ref, [r.error], [r.path])
@@ -296,7 +298,8 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
                               flat_output_units=[system.units.get(n, "") for n in system.substate_names[0]], rows=rows,
                               train_time_s=[r[4] for r in results], command=command, failures=failures,
                               protocol_differences=protocol_differences(config, named_protocol(plugin, config.name)),
-                              horizon_rule=proto.rule,
+                              horizon_rule=proto.rule, plant=describe_plant(plant),
+                              true_rows_absent=true_rows_absent(plugin, config),
                               plant_substeps={"data": data_substeps(plugin, config), "open_loop": proto.substeps},
                               acceptance=[r[6] for r in results])
     for a in out_res.acceptance:

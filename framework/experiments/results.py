@@ -67,3 +67,6 @@ class OpenLoopResults(BaseModel):
     horizon_rule: str = ""
     plant_substeps: dict[str, int] = {}
     acceptance: list[Acceptance] = []
+    #: the true plant: "casadi" or an external plant's description; why there are no ``true`` rows (or "")
+    plant: str = "casadi"
+    true_rows_absent: str = ""
