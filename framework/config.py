@@ -234,10 +234,13 @@ class OpenLoopConfig(_Strict):
     the paper's protocol) or ``"growth"`` for a plant without open-loop stability — the first time at
     which the true plant's linearisation along the reference amplifies an initial deviation by
     ``growth_limit`` (:func:`flatres.experiments.open_loop.growth_horizon`), at most the duration;
-    ``horizons``: further horizons (s) at which the error is reported beside it."""
+    ``horizons``: further horizons (s) at which the error is reported beside it; ``duration``: the open loop
+    rolls out over the first ``duration`` s of each reference only (``None``: the whole reference), for a plant
+    whose open loop leaves any meaningful region soon after (a quadrotor on a simulator that it cannot leave)."""
 
     dt: float = Field(0.01, gt=0)
     true_tolerance: float = Field(1e-6, gt=0)
+    duration: float | None = Field(None, gt=0)
     plant_substeps: Substeps = "auto"
     horizon: Literal["reference", "growth"] = "reference"
     growth_limit: float = Field(2.0, gt=1)
@@ -356,6 +359,9 @@ class ClosedLoopConfig(_Strict):
     design: Literal["lqg", "paper"] = "lqg"
     #: the LQG design's bandwidth ω in rad/s (``None``: the largest that the inputs' headroom admits)
     bandwidth: float | None = Field(None, gt=0)
+    #: the LQG design's largest bandwidth in rad/s (``None``: the sampled-data rule ``2π / (10 dt)``): for a plant
+    #: with an actuator lag that the model does not have (RotorPy's motors), whose phase lag the chain cannot see
+    bandwidth_max: float | None = Field(None, gt=0)
     #: the computation delay in s between the measurement and the new input (simulated, and compensated by the
     #: LQG design); ``0 ≤ delay < dt``
     delay: float = Field(0.0, ge=0)

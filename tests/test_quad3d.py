@@ -42,7 +42,7 @@ def test_builds_with_the_plant_view_and_configs(plugin, system):
     assert system.plant_input_names == ["F", "phiddot", "thetaddot", "psiddot"]
     assert set(plugin.configs()) == {"hummingbird", "crazyflie"}
     cf = plugin.config("crazyflie")
-    assert cf.params["mass"] == 0.03 and cf.residual == {2: [1, 2]}
+    assert cf.params["mass"] == 0.03 and cf.residual == {2: [2]} and cf.closed_loop.bandwidth_max == 6.0
     assert "psi" in system.periodic
     f = system.plant_dynamics()  # raises if the plant's derivatives read an extension state
     assert f.size1_in(0) == 12 and f.size1_in(1) == 4
@@ -102,12 +102,12 @@ def test_references_start_with_finite_jets_and_keep_the_tilt_small(plugin):
             assert np.degrees(np.abs(X[:, 9:11]).max()) < tilt, (name, ref.name)
     circle = plugin.references(plugin.config())[0]
     v = np.linalg.norm(circle.jet(np.linspace(0, 3, 7), 1)[:, 4:7], axis=1)
-    assert np.allclose(v, 2.8) and circle.duration == pytest.approx(2 * 2 * math.pi * 1.5 / 2.8)
-    bad = plugin.config().references[0].model_copy(update={"params": {"radius": 1.5, "speed": 2.8, "wobble": 1}})
+    assert np.allclose(v, 2 * math.pi * 1.5 / 3.4) and circle.duration == pytest.approx(6.8)
+    bad = plugin.config().references[0].model_copy(update={"params": {"radius": 1.5, "wobble": 1}})
     with pytest.raises(UsageError, match="wobble"):
         plugin.reference(bad, plugin.config())
-    with pytest.raises(UsageError, match="period"):
-        plugin.reference(bad.model_copy(update={"params": {"radius": 1.0, "speed": 2.8}}), plugin.config())
+    with pytest.raises(UsageError, match="radius must be positive"):
+        plugin.reference(bad.model_copy(update={"params": {"radius": -1.0}}), plugin.config())
 
 
 def test_params_default_to_the_vehicle_and_refuse_unknown_keys(plugin):
@@ -179,7 +179,7 @@ def _one_steps(plant, step, seed=4, n=6):
     for _ in range(n):
         x = np.r_[rng.uniform(-1, 1, 6), rng.uniform(-0.5, 0.5, 2), rng.uniform(-3, 3), rng.uniform(-2, 2, 3)]
         u = np.r_[rng.uniform(0.8, 1.2) * 0.5 * 9.81, rng.uniform(-5, 5, 3)]
-        native = plant.step(plant.initial(x, plant._rng), u, 0.01)
+        native = plant.step(plant.initial(x, np.random.default_rng(0)), u, 0.01)
         errs.append(np.abs(plant.view(native) - np.asarray(step(x, u)).ravel()))
     return np.max(errs, axis=0)
 
@@ -210,8 +210,8 @@ def test_view_of_initial_is_the_state_and_natives_are_not_modified():
     rng = np.random.default_rng(5)
     for _ in range(10):
         x = np.r_[rng.normal(size=6), rng.uniform(-1, 1, 2), rng.uniform(-9, 9), rng.normal(size=3)]
-        assert np.allclose(plant.view(plant.initial(x, plant._rng)), x, rtol=0, atol=1e-12)
-    native = plant.initial(x, plant._rng)
+        assert np.allclose(plant.view(plant.initial(x, np.random.default_rng(0))), x, rtol=0, atol=1e-12)
+    native = plant.initial(x, np.random.default_rng(0))
     before = plant.view(native).copy()
     u = np.array([5.0, 1.0, -1.0, 0.5])
     a = plant.view(plant.step(native, u, 0.01))
@@ -221,7 +221,7 @@ def test_view_of_initial_is_the_state_and_natives_are_not_modified():
     runs = {}
     for seed in (0, 0, 1):
         p = plant.with_conditions(seed=seed)
-        nat = p.initial(x, p._rng)
+        nat = p.initial(x, np.random.default_rng(seed))
         for _ in range(20):
             nat = p.step(nat, u, 0.01)
         runs.setdefault(seed, []).append(p.view(nat))
@@ -254,7 +254,7 @@ def test_yaw_winds_continuously_over_a_full_turn():
 
     plant = RotorPyPlant(conditions={"aero": False})
     x = np.r_[np.zeros(6), 0.0, 0.0, 3.0, 0.0, 0.0, 3.0]
-    native = plant.initial(x, plant._rng)
+    native = plant.initial(x, np.random.default_rng(0))
     psi = [x[8]]
     for _ in range(250):
         native = plant.step(native, [0.5 * 9.81, 0.0, 0.0, 0.0], 0.01)
@@ -292,7 +292,7 @@ def test_collected_flights_are_a_dataset_that_replays_and_round_trips(tmp_path):
     assert ds.state_names == list(q3.PLANT_STATE_NAMES) and ds.input_names == list(q3.PLANT_INPUT_NAMES)
     assert ds.meta == {"seed": 7, "dt": 0.01, "source": "rotorpy SE3Control min-snap flights"}
     assert np.linalg.norm(ds.x[:, -1, 3:6], axis=1).max() > 0.3  # it flew
-    native = plant.initial(ds.x[0, 0], plant._rng)
+    native = plant.initial(ds.x[0, 0], np.random.default_rng(0))
     for k in range(100):
         native = plant.step(native, ds.u[0, k], 0.01)
     assert np.allclose(plant.view(native), ds.x[0, -1], atol=1e-9)

@@ -18,7 +18,7 @@ time scales and its configured noise, so that a new system tracks well without t
   not model: the learned model's error, the hold's second-order terms).  The gain is the steady-state one in
   current-estimate form (:func:`flatres.control.linear.kalman_gain`).
 * **The bandwidth and the filter's speed.**  On a geometric grid of ``ω ≤`` :data:`MAX_BANDWIDTH_STEPS` ``/ dt``
-  (sampling at ten times the bandwidth, at least)
+  (sampling at ten times the bandwidth, at least; lower when ``closed_loop.bandwidth_max`` says so)
   and the filter speeds :data:`ESTIMATOR_SPEEDS`, the pair with the smallest predicted spread of the flat output
   (the closed loop's stationary covariance under the noise model, a discrete Lyapunov equation) among those whose
   predicted spread of every bounded plant input stays within its headroom along the references:
@@ -258,6 +258,9 @@ def lqg_design(system: PureFeedbackSystem, cl, residual=None, references: Sequen
     Juz = np.mean([row[2] for row in rows], axis=0)
     Jun = np.mean([row[3] for row in rows], axis=0)
     omega_max = MAX_BANDWIDTH_STEPS / dt
+    cap = getattr(cl, "bandwidth_max", None)
+    if cap is not None:
+        omega_max = min(omega_max, float(cap))
     fixed = bandwidth if bandwidth is not None else getattr(cl, "bandwidth", None)
     below = [GRID_ANCHOR_STEPS / dt * GRID_RATIO ** k for k in range(-8, GRID_POINTS)]
     grid = [float(fixed)] if fixed is not None else [omega_max] + [w for w in below if w < omega_max * (1 - 1e-9)]

@@ -28,7 +28,7 @@ from ..files import write_atomic
 from ..flatmap import compose, is_lower_triangular
 from ..plugins import get_system, real_plant, true_residual_or_none
 from ..simulate import rollout_staged
-from .open_loop import evaluate_open_loop
+from .open_loop import evaluate_open_loop, open_loop_reference
 
 MODELS = ("nominal", "lower-triangular", "agnostic", "true")
 
@@ -119,8 +119,9 @@ def _seed_job(args):
     start_map = compose(system, true) if true is not None and is_lower_triangular(true) else compose(system, None)
     for ref in plugin.references(config):
         cell: dict = {}
-        cell["open-loop"] = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt, plant=plant).error
-        cell["prediction"] = {k: _prediction_error(system, system.plant_dynamics(r), plant, fm, ref,
+        ol_ref = open_loop_reference(ref, config)
+        cell["open-loop"] = evaluate_open_loop(system, fm, true, ol_ref, config.open_loop.dt, plant=plant).error
+        cell["prediction"] = {k: _prediction_error(system, system.plant_dynamics(r), plant, fm, ol_ref,
                                                    config.open_loop.dt) for k, r in models.items()}
         if cl is not None:
             xp0, up0 = system.pf_to_plant()(*start_map.flat(ref.jet(0.0, system.r)[0]))

@@ -93,6 +93,17 @@ def evaluate_open_loop(system: PureFeedbackSystem, flat_map: FlatMap, true_resid
                           saturations, int(ts.size), err, float(dt))
 
 
+def open_loop_reference(reference: Reference, config) -> Reference:
+    """The reference as the open loop runs it (Section 6.1): its first ``config.open_loop.duration`` s when that is
+    set and shorter than the reference, else the reference itself."""
+    d = config.open_loop.duration
+    if d is None or d >= reference.duration - 1e-12:
+        return reference
+    from dataclasses import replace
+
+    return replace(reference, duration=float(d), _jets={})
+
+
 def flat_output_rows(system: PureFeedbackSystem) -> np.ndarray:
     """Indices of the flat output ``y = x_1`` among the plant state's entries (the plant view's selection)."""
     idx = list(system.plant.state_index) if system.plant is not None else list(range(system.n))
@@ -184,7 +195,7 @@ def open_loop_protocol(plugin, config, warn=None) -> OpenLoopProtocol:
     ol = config.open_loop
     S = reference_substeps(plugin, config, ol.dt, ol.plant_substeps,
                            what=f"{plugin.name} {config.name}: open loop at dt = {ol.dt:g} s", warn=warn)
-    refs = plugin.references(config)
+    refs = [open_loop_reference(ref, config) for ref in plugin.references(config)]
     horizon, extra = {}, {}
     if ol.horizon == "growth":
         from ..integration import _true_map
@@ -205,6 +216,10 @@ def open_loop_protocol(plugin, config, warn=None) -> OpenLoopProtocol:
                 f"reference amplifies an initial deviation {ol.growth_limit:g}-fold in the flat output (relative to "
                 "the data box), at most the reference's duration: "
                 + ", ".join(f"{k} {v:.2f} s" for k, v in horizon.items()))
+    elif ol.duration is not None:
+        horizon = {ref.name: ref.duration for ref in refs}
+        rule = (f"error over the first {ol.duration:g} s of each reference (open_loop.duration: the open loop of "
+                "this plant leaves the region of its data soon after)")
     else:
         horizon = {ref.name: ref.duration for ref in refs}
         rule = "error over the reference's whole duration (the paper's protocol)"

@@ -32,7 +32,7 @@ from ..residual import NeuralResidual
 from ..sampling import sample_data
 from ..train import residual_skeleton, train_residual
 from .executor import Executor, LocalExecutor, job_threads
-from .open_loop import evaluate_open_loop, mean_to, open_loop_protocol, path_errors
+from .open_loop import evaluate_open_loop, mean_to, open_loop_protocol, open_loop_reference, path_errors
 from .results import OpenLoopResults, OpenLoopRow
 
 MODELS = ("nominal", "true", "learned")
@@ -199,6 +199,7 @@ def _seed_job(args) -> tuple[int, dict[str, float], dict[str, int], dict[str, li
     substeps = open_loop_protocol(plugin, config).substeps
     errs, sats, paths, ood = {}, {}, {}, {}
     for ref, plant in plant_cases(plugin, config, base_plant, seed):
+        ref = open_loop_reference(ref, config)
         r = evaluate_open_loop(system, fm, true, ref, config.open_loop.dt, plant=plant, substeps=substeps)
         errs[ref.name], sats[ref.name], paths[ref.name] = r.error, r.saturations, r.path.tolist()
         ood[ref.name] = along_reference(res, fm, ref, config.open_loop.dt)
@@ -243,7 +244,7 @@ def run_open_loop(system_name: str, config: ExperimentConfig, seeds: int, out: P
     if true is None:
         print(f"flatres: system {system.name} gives no true_residual: the open loop's 'true' rows (the flat map "
               "of f̄ + Δ) are left out", file=sys.stderr)
-    cases = plant_cases(plugin, config, plant)
+    cases = [(open_loop_reference(ref, config), p) for ref, p in plant_cases(plugin, config, plant)]
     refs = [ref for ref, _ in cases]
     proto = open_loop_protocol(plugin, config, warn=lambda msg: print(f"flatres: warning: {msg}", file=sys.stderr))
     dt = config.open_loop.dt

@@ -31,6 +31,7 @@ from flatres.config import (
     DataConfig,
     ExperimentConfig,
     NMPCConfig,
+    OpenLoopConfig,
     ReferenceConfig,
     TrainConfig,
 )
@@ -87,6 +88,11 @@ class Quad3DParams(BaseModel):
     F_max: PositiveFloat  #: collective thrust limit, N (default n_rotors k_η ω_max²)
     eta_ddot_max: PositiveFloat = 400.0  #: |φ̈|, |θ̈| limit of the plant view, rad/s² (generous: the moments allow more)
     psi_ddot_max: PositiveFloat = 50.0  #: |ψ̈| limit, rad/s² (the rotors' drag torque makes yaw the weak axis)
+    #: the training data: ``flights`` (SE3Control flying random min-snap trajectories, ``data.n_trajectories``
+    #: flights of ``data.duration`` s) or ``random`` (the paper's random inputs held per step from the data box)
+    data_source: Literal["flights", "random"] = "flights"
+    #: the flights' average speeds, m/s (the time allocation's), up to the references'
+    flight_speed_max: PositiveFloat = 2.5
 
     @model_validator(mode="before")
     @classmethod
@@ -207,26 +213,21 @@ def jacobian_determinant_x3(system: PureFeedbackSystem) -> ca.Function:
 
 
 # --------------------------------------------------------------------------- references
-def circle3d(period: float, radius: float = 1.5, speed: float = 2.8, yaw_amplitude: float = 0.5,
-             altitude: float = 1.0, duration: float | None = None) -> Reference:
-    """A horizontal circle ``p = (R cos ωt, R sin ωt, z_0)`` at the speed ``v = R ω`` with the yaw
-    ``ψ = a sin(2π t / T)``, ``T = 2π R / v`` (a 3D form of the paper's Section 6 circle); ``period`` must be
-    ``T`` (it is fixed by radius and speed), ``duration`` defaults to two periods."""
-    if not (radius > 0 and speed > 0):
-        raise UsageError(f"quad3d circle: radius and speed must be positive, got radius={radius}, speed={speed}")
-    T = 2 * math.pi * radius / speed
-    if abs(period - T) > 1e-6 * T:
-        raise UsageError(f"quad3d circle: period {period:g} s differs from 2π radius / speed = {T:.6g} s; the "
-                         "period is fixed by radius and speed, set it to that value")
-    w = speed / radius
+def circle3d(period: float, radius: float = 1.5, yaw_amplitude: float = 0.5, altitude: float = 1.0,
+             duration: float | None = None) -> Reference:
+    """A horizontal circle ``p = (R cos ωt, R sin ωt, z_0)``, ``ω = 2π/T``, at the speed ``v = R ω``, with the yaw
+    ``ψ = a sin ωt`` (a 3D form of the paper's Section 6 circle); ``duration`` defaults to two periods."""
+    if not radius > 0:
+        raise UsageError(f"quad3d circle: radius must be positive, got {radius}")
+    w = 2 * math.pi / period
 
     def expr(t):
         return ca.vertcat(radius * ca.cos(w * t), radius * ca.sin(w * t), altitude + 0 * t,
-                          yaw_amplitude * ca.sin(2 * math.pi * t / T))
+                          yaw_amplitude * ca.sin(w * t))
 
-    return Reference("circle", 4, duration if duration is not None else 2 * T, expr,
-                     f"horizontal circle of radius {radius} m at {speed} m/s (period {T:.4g} s), altitude "
-                     f"{altitude} m, yaw {yaw_amplitude} sin(2πt/T) rad")
+    return Reference("circle", 4, duration if duration is not None else 2 * period, expr,
+                     f"horizontal circle of radius {radius} m at {radius * w:.3g} m/s (period {period:g} s), "
+                     f"altitude {altitude} m, yaw {yaw_amplitude} sin(2πt/T) rad")
 
 
 def lissajous3d(period: float, A: float = 1.5, B: float = 0.75, C: float = 0.2, yaw_amplitude: float = 0.5,
@@ -249,21 +250,23 @@ REFERENCES = {"circle": circle3d, "lissajous": lissajous3d}
 
 #: the references of each vehicle: the Crazyflie (30 g, motors of 72 ms) flies smaller, slower ones (tilt < 20°)
 REFERENCE_PARAMS = {
-    "hummingbird": {"circle": {"radius": 1.5, "speed": 2.8, "yaw_amplitude": 0.5},
+    "hummingbird": {"circle": ({"radius": 1.5, "yaw_amplitude": 0.5}, 3.4),  # 2.77 m/s
                     "lissajous": ({"A": 1.5, "B": 0.75, "C": 0.2, "yaw_amplitude": 0.5}, 6.0)},
-    "crazyflie": {"circle": {"radius": 0.5, "speed": 1.0, "yaw_amplitude": 0.3},
+    "crazyflie": {"circle": ({"radius": 0.5, "yaw_amplitude": 0.3}, 3.2),  # 0.98 m/s
                   "lissajous": ({"A": 0.5, "B": 0.25, "C": 0.1, "yaw_amplitude": 0.3}, 4.0)},
 }
 
 
 def _references(vehicle: str) -> list[ReferenceConfig]:
     rp = REFERENCE_PARAMS[vehicle]
-    c = rp["circle"]
-    T = 2 * math.pi * c["radius"] / c["speed"]
+    c, T = rp["circle"]
     lp, lT = rp["lissajous"]
     return [ReferenceConfig(name="circle", period=T, duration=2 * T, params=dict(c)),
             ReferenceConfig(name="lissajous", period=lT, params=dict(lp))]
 
+
+#: the flatness controller's largest bandwidth per vehicle, rad/s (ClosedLoopConfig.bandwidth_max)
+BANDWIDTH_MAX = {"hummingbird": 15.0, "crazyflie": 6.0}
 
 #: random-input data around hover (the paper's Appendix): the state box over the plant view (p, v, η, η̇)
 X0_BOX = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2, math.pi, 0.5, 0.5, 0.5]
@@ -275,18 +278,31 @@ def _config(vehicle: str, description: str) -> ExperimentConfig:
     return ExperimentConfig(
         system="quad3d", name=vehicle, description=description,
         params={"vehicle": vehicle},
-        residual={2: [1, 2]},
+        # the lower-triangular residual on the velocity block, reading x_2 = (v, ψ̇): rotor drag, induced drag and
+        # translational lift seen as functions of the velocity, the rotors' yaw damping of ψ̇ (their attitude and
+        # thrust dependence is what Definition 1 cannot represent)
+        residual={2: [2]},
+        # 40 SE3Control flights of 10 s (data_source "flights"); the boxes are the random-input option's
         data=DataConfig(
-            n_trajectories=1000, duration=0.5, dt=0.01,
+            n_trajectories=40, duration=10.0, dt=0.01, measurement_noise=1e-3,
             x0_low=[-b for b in X0_BOX], x0_high=list(X0_BOX),
             u_low=[0.8 * mg, -5.0, -5.0, -2.0], u_high=[1.2 * mg, 5.0, 5.0, 2.0],
         ),
+        # every reference with no wind and in a constant 2 m/s wind with Dryden gusts
+        plant_conditions={"wind": {"wind": [2.0, 0.0, 0.0], "gusts": 1.0}},
+        all_parts=["open-loop", "closed-loop", "baselines"],
         # 9 inputs per learned block (p, ψ as cos/sin, v, ψ̇), 4 outputs: a wider network than quad2d's [32]
         train=TrainConfig(hidden=[64, 64], activation="gelu", lr=3e-3, weight_decay=3e-6, batch_size=256,
                           epochs=40, val_fraction=0.2, targets="rk4"),
         references=_references(vehicle),
+        # the open loop of a free-flying quadrotor leaves any meaningful region within seconds: the first second
+        open_loop=OpenLoopConfig(duration=1.0, horizons=[0.5]),
         closed_loop=ClosedLoopConfig(
             meas_noise_std=[1e-3] * 12, input_noise_std=[1e-2 * mg, 1e-2, 1e-2, 1e-2],
+            # RotorPy's motors lag (τ_m = 5 ms on the Hummingbird) and the plant view holds η̈ while the simulator
+            # holds the moment: in a sweep (seed 0, both references) 20 rad/s diverged with learned models and
+            # 31 rad/s (the reference rule's floor) with the nominal one; 15 rad/s kept every run stable
+            bandwidth_max=BANDWIDTH_MAX[vehicle],
             nmpc=NMPCConfig(horizon=20, dt=0.01, substeps=1, track=[1.0, 1.0], R=1e-3),
         ),
     )
@@ -339,6 +355,33 @@ class Quad3D(SystemPlugin):
 
         P = _params(config)
         return RotorPyPlant(vehicle=P.vehicle, inertia=(P.Ixx, P.Iyy, P.Izz))
+
+    def collect_data(self, config: ExperimentConfig, seed: int):
+        """The training data as a user records it (``params.data_source = "flights"``): RotorPy's ``SE3Control``
+        flies ``data.n_trajectories`` random minimum-snap trajectories of ``data.duration`` s each
+        (:func:`flatres_quad3d.rotorpy_plant.collect_flights`), recorded every ``data.dt`` with
+        ``data.measurement_noise``; ``"random"``: ``None``, the framework's random-input protocol on the data box."""
+        P = _params(config)
+        if P.data_source == "random":
+            return None
+        from .rotorpy_plant import collect_flights
+
+        d = config.data
+        lo = min(0.5, P.flight_speed_max)
+        return collect_flights(self.true_plant(config), d.n_trajectories, d.duration, dt=d.dt, seed=int(seed),
+                               speed=(lo, P.flight_speed_max), noise_std=d.measurement_noise)
+
+    def baseline_controllers(self, config: ExperimentConfig) -> dict:
+        """``se3``: RotorPy's own geometric controller ``SE3Control`` (Lee, Leok, McClamroch 2010) on the same
+        reference, plant, noise and start (:func:`flatres_quad3d.rotorpy_plant.se3_controller`)."""
+        from .rotorpy_plant import se3_controller
+
+        P = _params(config)
+
+        def make(system, reference, dt):
+            return se3_controller(P.vehicle, (P.Ixx, P.Iyy, P.Izz), reference, dt)
+
+        return {"se3": make}
 
     def check_region(self, config: ExperimentConfig) -> dict[str, tuple[float, float]]:
         """A box where F > 0 and |φ|, |θ| < π/3: h_2 inverts f̄_2 there (Assumptions 2, 3)."""

@@ -367,7 +367,7 @@ def se3_track(plant: RotorPyPlant, reference, dt: float = 0.01, duration: float 
     jets = reference.jet(t, 4)
     x0 = reference_state(plant, reference) if x0 is None else _as_vector(x0, 12, "se3_track: x0")
     ctrl = SE3Control(plant.quad_params)
-    native = plant.initial(x0, plant._rng)
+    native = plant.initial(x0, np.random.default_rng(plant.seed))
     states, times = [plant.view(native)], []
     for k in range(n):
         flat = _flat_output(jets[k])
@@ -380,6 +380,32 @@ def se3_track(plant: RotorPyPlant, reference, dt: float = 0.01, duration: float 
     err = np.linalg.norm(X[:, 0:3] - jets[:, 0:3], axis=1)
     return {"t": t, "positions": X[:, 0:3], "yaw": X[:, 8], "states": X, "reference_positions": jets[:, 0:3],
             "mean_position_error": float(err.mean()), "time_per_update_ns": float(np.median(times))}
+
+
+def se3_controller(vehicle: str, inertia, reference, dt: float):
+    """RotorPy's ``SE3Control`` as a controller of the plant view, for the closed loop of Section 6.2: returns
+    ``(controller, step_args)`` with ``controller(x_p measured, flat_output_k) ↦ u_p``.  The measured plant-view
+    state becomes RotorPy's state (quaternion of ``η``, ``ω = W(η) η̇``), SE3Control's command ``(F, M)`` becomes
+    the plant-view input at that state (:func:`command_to_plant_input`), which the plant maps back to the same
+    ``(F, M)`` at the true state."""
+    ctrl = SE3Control(vehicle_params(vehicle))
+    inv = command_to_plant_input(inertia)
+    rates = body_rates()
+    n = int(round(reference.duration / dt))
+    t = np.arange(n + 1) * dt
+    jets = reference.jet(t, 4)
+    step_args = [(float(t[k]), _flat_output(jets[k])) for k in range(n + 1)]
+
+    def controller(x, arg):
+        tk, flat = arg
+        x = np.asarray(x, float)
+        state = {"x": x[0:3], "v": x[3:6], "q": quaternion_of_euler(x[6:9]),
+                 "w": np.asarray(rates(x[6:9], x[9:12]), float).ravel(), "wind": np.zeros(3),
+                 "rotor_speeds": np.zeros(4)}
+        cmd = ctrl.update(tk, state, flat)
+        return np.asarray(inv(x, cmd["cmd_thrust"], cmd["cmd_moment"]), float).ravel()
+
+    return controller, step_args
 
 
 # --------------------------------------------------------------------------- data collection
@@ -439,7 +465,7 @@ def _minsnap_flight(args) -> tuple[np.ndarray, np.ndarray]:
     ctrl = SE3Control(fp.quad_params)
     inv = command_to_plant_input(fp.inertia)
     x0 = np.r_[p0, np.zeros(3), 0.0, 0.0, yaw0, np.zeros(3)]
-    native = fp.initial(x0, fp._rng)
+    native = fp.initial(x0, rng)
     X = np.empty((n + 1, 12))
     U = np.empty((n, 4))
     X[0] = fp.view(native) + noise * rng.standard_normal(12)
@@ -456,7 +482,7 @@ def _random_flight(args) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(flight_seed)
     n = int(round(duration / dt))
     fp = plant.with_conditions(seed=flight_seed)
-    native = fp.initial(rng.uniform(*x0_box), fp._rng)
+    native = fp.initial(rng.uniform(*x0_box), rng)
     X = np.empty((n + 1, 12))
     U = rng.uniform(u_box[0], u_box[1], size=(n, 4))
     X[0] = fp.view(native) + noise * rng.standard_normal(12)
