@@ -29,6 +29,7 @@ nav:
   - Closed-loop control: control.md
   - Planning with a learned model: planning.md
   - Built-in systems: systems.md
+  - quad3d on RotorPy: quad3d.md
   - Command line: cli.md
   - Results: results.md
   - What flatres refuses, and how: refusals.md

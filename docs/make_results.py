@@ -32,6 +32,8 @@ from pathlib import Path
 
 DOCS = Path(__file__).resolve().parent
 PARTS = (("open_loop", "Open loop", "model"), ("closed_loop", "Closed loop", "controller"))
+#: the parts with a run section (their table and figure) but no summary table: ``--part baselines``
+SECTIONS = PARTS + (("baselines", "Baselines", None),)
 HEADER = "<!-- written by docs/make_results.py; do not edit by hand: rerun it -->"
 
 
@@ -64,7 +66,7 @@ def load_runs(dirs: list[Path]) -> list[dict]:
         if not d.is_dir():
             raise ResultsError(f"{d}: not a folder")
         parts = {}
-        for stem, _, _ in PARTS:
+        for stem, _, _ in SECTIONS:
             f = d / f"{stem}.json"
             if f.is_file():
                 try:
@@ -295,7 +297,7 @@ def page(runs: list[dict], argv: list[str]) -> str:
             out += [f"## {title}: summary", ""] + summary(runs, stem, key)
     out += ["## The runs", ""]
     for r in runs:
-        for stem, title, _ in PARTS:
+        for stem, title, _ in SECTIONS:
             if stem in r["parts"]:
                 out += run_section(r, stem, title)
     return "\n".join(out).rstrip() + "\n"
