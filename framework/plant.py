@@ -4,14 +4,14 @@ RK4, :func:`flatres.simulate.rk4_step`) or an :class:`ExternalPlant`, a Python o
 simulator that flatres did not write, such as RotorPy's multirotor).
 
 Only the plant side of the pipeline sees this: data generation, the open and closed loops, planning's tracking
-and the sweeps call :func:`plant_step`; the model side (``f̄``, the residual, the composed flat map, the
+and the sweeps call :func:`flatres.simulate.plant_step`; the model side (``f̄``, the residual, the composed flat map, the
 controllers) stays CasADi.
 
 An external plant has a *native* state of its own (any Python object: RotorPy's state dictionary with rotor
-speeds and wind) and maps it to and from the plugin's plant view (``view`` and ``initial``).  A step function
-``(x_p, u_p) ↦ x_p⁺`` built by :func:`plant_step` keeps the native states of the plant states it returned, so
-that a simulation that feeds them back continues the plant's hidden states (motor speeds, gusts); a state it
-did not return (the start of a run) is mapped in by ``initial``.
+speeds and wind) and maps it to and from the plugin's plant view (``view`` and ``initial``).  A step
+function ``(x_p, u_p) ↦ x_p⁺`` built by :func:`flatres.simulate.plant_step` keeps the native states of the plant
+states it returned, so that a simulation that feeds them back continues the plant's hidden states (motor speeds,
+gusts); a state it did not return (the start of a run) is mapped in by ``initial``.
 """
 
 from __future__ import annotations
@@ -21,13 +21,11 @@ from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
-import casadi as ca
 import numpy as np
 
 from .errors import UsageError
 
-__all__ = ["ExternalPlant", "ExternalStep", "FunctionPlant", "describe_plant", "is_external", "plant_sizes",
-           "plant_step"]
+__all__ = ["ExternalPlant", "ExternalStep", "FunctionPlant", "describe_plant", "is_external", "plant_sizes"]
 
 #: how many returned plant states an external plant remembers the native state of
 NATIVE_CACHE = 8192
@@ -211,16 +209,3 @@ class ExternalStep:
     def size1_in(self, i: int) -> int:
         """Sizes as a CasADi Function reports them: 0 the state, 1 the input."""
         return (self.plant.n_x, self.plant.n_u)[i]
-
-
-def plant_step(plant, dt: float, substeps: int = 1):
-    """The held step ``(x_p, u_p) ↦ x_p⁺`` over ``dt`` of a CasADi plant (``substeps`` RK4 steps,
-    :func:`flatres.simulate.rk4_step`) or of an :class:`ExternalPlant` (its own integrator; ``substeps`` unused)."""
-    if is_external(plant):
-        return ExternalStep(plant, dt)
-    from .simulate import rk4_step
-
-    if not isinstance(plant, ca.Function):
-        raise TypeError(f"a plant is a CasADi Function (x_p, u_p) ↦ ẋ_p or an ExternalPlant, got "
-                        f"{type(plant).__name__}")
-    return rk4_step(plant, dt, substeps)

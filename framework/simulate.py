@@ -12,8 +12,8 @@ import numpy as np
 
 from .data import Dataset
 
-__all__ = ["Dataset", "holding_input", "rk4_step", "rk4_step_dt", "rk4_step_staged", "rollout_zoh", "rollout_staged",
-           "sample_dataset"]
+__all__ = ["Dataset", "holding_input", "plant_step", "rk4_step", "rk4_step_dt", "rk4_step_staged", "rollout_zoh",
+           "rollout_staged", "sample_dataset"]
 
 
 def _rk4(f: ca.Function, x, u, dt):
@@ -39,6 +39,19 @@ def rk4_step(f: ca.Function, dt: float, substeps: int = 1) -> ca.Function:
     for _ in range(int(substeps)):
         xn = _rk4(f, xn, u, h)
     return ca.Function("rk4", [x, u], [xn], ["x", "u"], ["x_next"])
+
+
+def plant_step(plant, dt: float, substeps: int = 1):
+    """The held step ``(x_p, u_p) ↦ x_p⁺`` over ``dt`` of a CasADi plant (``substeps`` RK4 steps, :func:`rk4_step`)
+    or of an external plant (:class:`flatres.plant.ExternalPlant`: its own integrator; ``substeps`` unused)."""
+    from .plant import ExternalStep, is_external
+
+    if is_external(plant):
+        return ExternalStep(plant, dt)
+    if not isinstance(plant, ca.Function):
+        raise TypeError(f"a plant is a CasADi Function (x_p, u_p) ↦ ẋ_p or an ExternalPlant, got "
+                        f"{type(plant).__name__}")
+    return rk4_step(plant, dt, substeps)
 
 
 def rk4_step_dt(f: ca.Function) -> ca.Function:
@@ -138,7 +151,7 @@ def sample_dataset(
     if not dt > 0:
         raise ValueError(f"time step must be positive, got {dt}")
     x0_low, x0_high, u_low, u_high = (np.asarray(a, float) for a in (x0_low, x0_high, u_low, u_high))
-    from .plant import plant_sizes, plant_step
+    from .plant import plant_sizes
 
     n_x, n_u = plant_sizes(plant)
     for name, lo, hi, n in (("x0", x0_low, x0_high, n_x), ("u", u_low, u_high, n_u)):

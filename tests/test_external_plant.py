@@ -14,10 +14,10 @@ import pytest
 from flatres.config import ExperimentConfig
 from flatres.errors import UsageError
 from flatres.experiments.closed_loop import simulate_closed_loop
-from flatres.plant import ExternalPlant, FunctionPlant, is_external, plant_sizes, plant_step
+from flatres.plant import ExternalPlant, FunctionPlant, is_external, plant_sizes
 from flatres.plugins import get_system, plant_cases
 from flatres.reference import Reference
-from flatres.simulate import rk4_step, rollout_staged, rollout_zoh, sample_dataset
+from flatres.simulate import plant_step, rk4_step, rollout_staged, rollout_zoh, sample_dataset
 
 WINDCART = Path(__file__).resolve().parents[1] / "docs" / "examples" / "flatres-windcart"
 
