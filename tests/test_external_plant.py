@@ -22,6 +22,17 @@ from flatres.simulate import plant_step, rk4_step, rollout_staged, rollout_zoh, 
 WINDCART = Path(__file__).resolve().parents[1] / "docs" / "examples" / "flatres-windcart"
 
 
+@pytest.fixture(scope="module")
+def cart():
+    """The windcart example's plugin, loaded from its file (not registered: the reproduce test installs it)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("flatres_windcart_doc", WINDCART / "flatres_windcart.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.WindCart()
+
+
 def _linear_step(x, u, dt, k=0.0):
     """ẋ = (x_2, u − k x_2), integrated exactly enough for the tests by 50 Euler sub-steps."""
     q, v = float(x[0]), float(x[1])
@@ -75,9 +86,9 @@ def test_hidden_state_continues_along_a_run_and_restarts_at_a_new_start():
     assert y[0] == 11.0 and plant._natives[y.tobytes()]["steps"] == 1
 
 
-def test_closed_loop_and_open_loop_run_on_an_external_plant():
+def test_closed_loop_and_open_loop_run_on_an_external_plant(cart):
     plant = FunctionPlant(_linear_step, ("q", "qd"), ("a",), conditions={"k": 0.0})
-    plugin = get_system("dint")
+    plugin = cart
     cfg = plugin.config()
     system = plugin.build(cfg)
     ref = Reference("sine", 1, 1.0, lambda t: ca.sin(t))
@@ -91,30 +102,30 @@ def test_closed_loop_and_open_loop_run_on_an_external_plant():
     assert np.isclose(X[-1, 1], 10 * 0.01 * 1.0)  # the midpoint input, held
 
 
-def test_conditions_are_checked_and_seeded():
+def test_conditions_are_checked_and_seeded(cart):
     plant = FunctionPlant(_linear_step, ("q", "qd"), ("a",), conditions={"k": 0.0})
     windy = plant.with_conditions({"k": 2.0}, seed=3)
     assert windy.conditions == {"k": 2.0} and windy.seed == 3 and plant.conditions == {"k": 0.0}
     with pytest.raises(UsageError, match="unknown plant condition 'gust'; it knows k"):
         plant.with_conditions({"gust": 1.0})
     with pytest.raises(UsageError, match="external plant's state names"):
-        plant.check_view(["q", "v"], ["a"], "dint")
+        plant.check_view(["q", "v"], ["a"], "windcart")
     with pytest.raises(ValueError, match="plant condition name"):
-        ExperimentConfig.model_validate({**get_system("dint").config().model_dump(),
-                                         "plant_conditions": {"a+b": {}}})
+        ExperimentConfig.model_validate({**cart.config().model_dump(), "plant_conditions": {"a+b": {}}})
 
 
-def test_plant_conditions_label_the_references_and_refuse_a_casadi_plant():
-    plugin = get_system("dint")
-    cfg = plugin.config()
+def test_plant_conditions_label_the_references_and_refuse_a_casadi_plant(cart):
+    cfg = cart.config()
     plant = FunctionPlant(_linear_step, ("q", "qd"), ("a",), conditions={"k": 0.0})
     windy = cfg.model_copy(update={"plant_conditions": {"drag": {"k": 1.0}}})
-    cases = plant_cases(plugin, windy, plant, seed=4)
+    cases = plant_cases(cart, windy, plant, seed=4)
     assert [r.name for r, _ in cases] == ["sine", "sine+drag"]
     assert cases[1][1].conditions == {"k": 1.0} and cases[1][1].seed == 4
     assert np.allclose(cases[0][0].jet(0.3, 2), cases[1][0].jet(0.3, 2))
+    quad2d = get_system("quad2d")
     with pytest.raises(UsageError, match="takes no conditions"):
-        plant_cases(plugin, windy, plugin.true_plant(cfg))
+        plant_cases(quad2d, quad2d.config().model_copy(update={"plant_conditions": {"drag": {}}}),
+                    quad2d.true_plant(quad2d.config()))
 
 
 def test_sampled_data_on_an_external_plant():

@@ -12,7 +12,13 @@ import math
 import casadi as ca
 import numpy as np
 
-from flatres.config import ClosedLoopConfig, DataConfig, ExperimentConfig, NMPCConfig, ReferenceConfig
+from flatres.config import (
+    ClosedLoopConfig,
+    DataConfig,
+    ExperimentConfig,
+    NMPCConfig,
+    ReferenceConfig,
+)
 from flatres.plant import FunctionPlant
 from flatres.plugins import SystemPlugin, hookimpl
 from flatres.reference import Reference
@@ -22,7 +28,7 @@ MASS, DRAG = 2.0, 0.4  # kg, and the real cart's drag coefficient c (kg/m)
 
 
 def cart_step(x, u, dt, wind=0.0):
-    """The real cart over ``dt`` with the force ``u`` held: 20 semi-implicit Euler sub-steps."""
+    """The real cart over ``dt``, the force ``u`` held: 20 semi-implicit Euler steps."""
     q, v = float(x[0]), float(x[1])
     h = dt / 20
     for _ in range(20):
@@ -63,8 +69,9 @@ class WindCart(SystemPlugin):
 
     # --8<-- [start:true_plant]
     def true_plant(self, config):
-        """The real cart: ``cart_step`` wrapped as an external plant, with the wind as its condition."""
-        return FunctionPlant(cart_step, ("q", "qd"), ("a",), description="numpy cart with air drag",
+        """The real cart: ``cart_step`` as an external plant, the wind its condition."""
+        return FunctionPlant(cart_step, ("q", "qd"), ("a",),
+                             description="numpy cart with air drag",
                              conditions={"wind": 0.0})
     # --8<-- [end:true_plant]
 
