@@ -42,7 +42,7 @@ def test_builds_with_the_plant_view_and_configs(plugin, system):
     assert system.plant_input_names == ["F", "phiddot", "thetaddot", "psiddot"]
     assert set(plugin.configs()) == {"hummingbird", "crazyflie"}
     cf = plugin.config("crazyflie")
-    assert cf.params["mass"] == 0.03 and cf.residual == {2: [2]} and cf.closed_loop.bandwidth_max == 6.0
+    assert cf.params["mass"] == 0.03 and cf.residual == {2: [2]} and cf.closed_loop.bandwidth_max == 4.0
     assert "psi" in system.periodic
     f = system.plant_dynamics()  # raises if the plant's derivatives read an extension state
     assert f.size1_in(0) == 12 and f.size1_in(1) == 4

@@ -266,7 +266,7 @@ def _references(vehicle: str) -> list[ReferenceConfig]:
 
 
 #: the flatness controller's largest bandwidth per vehicle, rad/s (ClosedLoopConfig.bandwidth_max)
-BANDWIDTH_MAX = {"hummingbird": 15.0, "crazyflie": 6.0}
+BANDWIDTH_MAX = {"hummingbird": 15.0, "crazyflie": 4.0}  # the Crazyflie: 6 rad/s diverged (72 ms motors)
 
 #: random-input data around hover (the paper's Appendix): the state box over the plant view (p, v, η, η̇)
 X0_BOX = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2, math.pi, 0.5, 0.5, 0.5]
