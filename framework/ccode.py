@@ -22,6 +22,11 @@ class BuildError(RuntimeError):
     """The C code of a Function could not be generated or compiled."""
 
 
+#: generated C above this size is not compiled (:class:`BuildError`; callers fall back to CasADi's virtual machine):
+#: gcc -O2 on the 84 MB update of quad3d's flat MPC with a learned model ran for more than 20 minutes in 8 GB
+MAX_SOURCE_BYTES = 20_000_000
+
+
 def cache_dir() -> Path:
     """``$FLATRES_CACHE``, else ``~/.cache/flatres``: where generated code and shared objects are kept."""
     return Path(os.environ.get("FLATRES_CACHE", Path.home() / ".cache" / "flatres"))
@@ -58,6 +63,11 @@ def shared_library(functions: list[ca.Function], level: int = 2, folder: str = "
             cg.generate(tmp + os.sep)
         except RuntimeError as e:  # e.g. a Callback around numeric code has no C form
             raise BuildError(f"no C code for {name} ({str(e).splitlines()[-1][:120]})") from None
+        size = (Path(tmp) / cname).stat().st_size
+        if size > MAX_SOURCE_BYTES:
+            raise BuildError(f"the generated C of {name} is {size / 1e6:.0f} MB, above the "
+                             f"{MAX_SOURCE_BYTES / 1e6:.0f} MB that are compiled (a C compiler takes many minutes "
+                             "and gigabytes of memory on it)")
         tmp_so = Path(tmp) / "out.so"
         proc = subprocess.run([cc, f"-O{level}", "-fPIC", "-shared", str(Path(tmp) / cname), "-o", str(tmp_so),
                                "-lm"], capture_output=True, text=True)

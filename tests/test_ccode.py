@@ -70,3 +70,15 @@ def test_the_planner_falls_back_to_the_expanded_nlp_when_the_build_fails(tmp_pat
         compiled = plan(fm, req, "random")
         assert "compiled to C" in compiled.backend
         assert abs(compiled.cost - fallback.cost) <= 1e-6 * fallback.cost
+
+
+def test_generated_c_above_the_size_cap_runs_interpreted(monkeypatch, tmp_path):
+    from flatres import ccode
+
+    monkeypatch.setenv("FLATRES_CACHE", str(tmp_path))
+    monkeypatch.setattr(ccode, "MAX_SOURCE_BYTES", 100)
+    x = ca.SX.sym("x", 3)
+    f = ca.Function("capped", [x], [ca.sin(x) * ca.cos(x)])
+    g, backend = compile_c(f)
+    assert backend.startswith("interpreted: the generated C of capped is") and "MB" in backend
+    assert g is f and not list(tmp_path.rglob("*.so"))  # nothing was built or left in the cache
