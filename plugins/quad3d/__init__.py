@@ -305,7 +305,9 @@ def _config(vehicle: str, description: str) -> ExperimentConfig:
             # holds the moment: in a sweep (seed 0, both references) 20 rad/s diverged with learned models and
             # 31 rad/s (the reference rule's floor) with the nominal one; 15 rad/s kept every run stable
             bandwidth_max=BANDWIDTH_MAX[vehicle],
-            nmpc=NMPCConfig(horizon=20, dt=0.01, substeps=1, track=[1.0, 1.0], R=1e-3),
+            # interpreted: the C build of the learned model's stage (a 64×64 network through RK4, with CasADi's
+            # derivative Functions) took more than 20 GB of memory at -O0 and was stopped
+            nmpc=NMPCConfig(horizon=20, dt=0.01, substeps=1, track=[1.0, 1.0], R=1e-3, jit="off"),
         ),
     )
 
