@@ -567,7 +567,8 @@ class Experiment:
         reference
             One reference's name (default: every reference of the configuration).
         plant
-            The plant to run on, a CasADi Function ``(x_p, u_p) ↦ ẋ_p`` (default: :meth:`true_plant`).
+            The plant to run on, a CasADi Function ``(x_p, u_p) ↦ ẋ_p`` or an :class:`~flatres.plant.ExternalPlant`
+            (default: :meth:`true_plant`).
 
         Returns
         -------
