@@ -163,3 +163,31 @@ def test_report_number_helpers():
     assert _box([8.829, -0.5], [10.791000000000002, 0.5]) == "[8.829, 10.791] × [-0.5, 0.5]"
     assert [_sig(x) for x in (0.002521, 6.14e-04, 2.46e-12, 0.3127)] == ["0.00252", "0.000614", "2.46e-12", "0.313"]
     assert _unit(["m", "m"]) == " m" and _unit(["m", "rad"]) == "" and _unit(["", ""]) == ""
+
+
+def test_paths_are_drawn_in_space_when_the_flat_output_starts_with_a_position():
+    """A flat output whose first three components share a unit of length (a 3D quadrotor's ``(p, ψ)``) is drawn
+    as a 3D path with equal scales; a planar one stays in the plane, and three angles are drawn against time."""
+    from types import SimpleNamespace
+
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from flatres.experiments.report import _draw
+
+    t = np.linspace(0.0, 6.8, 200)
+    circle = np.stack([1.5 * np.cos(1.85 * t), 1.5 * np.sin(1.85 * t), 1.0 + 0 * t, 0.5 * np.sin(1.85 * t)], 1)
+    kinds = {}
+    for units, y in ((["m", "m", "m", "rad"], circle), (["m", "m"], circle[:, :2]), (["rad"] * 3, circle[:, 1:])):
+        fig, axes = plt.subplots(1, 2, squeeze=False)
+        res = SimpleNamespace(flat_output_units=units, flat_output=[f"y{i}" for i in range(len(units))])
+        ax = _draw(axes[0][0], [("reference", y, dict(color="k")), ("run", y + 0.01, dict(color="b"))], res, 0.01)
+        kinds[len(units)] = (ax.name, ax.get_xlabel(), [len(line.get_xdata()) for line in ax.get_lines()])
+        if ax.name == "3d":  # equal scales: the box's aspect is the paths' extents, a flat z opened to a tenth
+            box = np.asarray(ax.get_box_aspect())
+            assert box[0] == pytest.approx(box[1], rel=1e-3) and box[2] == pytest.approx(0.1 * box[0], rel=1e-3)
+            assert axes[0][0] not in fig.axes and ax in fig.axes  # drawn in the place of the 2D axes
+        plt.close(fig)
+    assert kinds[4][0] == "3d" and kinds[4][1] == "y0 (m)"
+    assert kinds[2][0] == "rectilinear" and kinds[2][1] == "y0 (m)"
+    assert kinds[3][0] == "rectilinear" and kinds[3][1] == "t (s)"

@@ -187,11 +187,48 @@ def _label(res: OpenLoopResults, i: int) -> str:
 JOINT_COLOURS = plt.get_cmap("tab10").colors
 
 
-def _draw(ax, curves, res, dt: float) -> None:
-    """Draw flat-output paths: a planar flat output as a path in the plane (the paper's figures), with the legend
-    below the axes so that it covers neither the paths nor the start; a scalar flat output against time, one colour
-    per curve; otherwise each component against time, one colour per component and one line style per curve.
-    Units on the axes."""
+#: units of length: a flat output whose first three components share one of them is a position in space
+LENGTH_UNITS = ("m", "mm", "cm", "km")
+
+
+def _spatial(res) -> bool:
+    """Whether the flat output starts with a position in space: three components in one unit of length."""
+    units = list(res.flat_output_units)[:3]
+    return len(units) == 3 and units[0] in LENGTH_UNITS and len(set(units)) == 1
+
+
+def _draw(ax, curves, res, dt: float):
+    """Draw flat-output paths and return the axes drawn on: a planar flat output as a path in the plane (the
+    paper's figures), with the legend below the axes so that it covers neither the paths nor the start; a flat
+    output that starts with a position in space (:func:`_spatial`, e.g. a 3D quadrotor's ``(p, ψ)``) as a 3D path
+    on new axes in the same place, the remaining components left to the error plot; a scalar flat output against
+    time, one colour per curve; otherwise each component against time, one colour per component and one line
+    style per curve.  Units on the axes."""
+    if _spatial(res):
+        fig, spec = ax.figure, ax.get_subplotspec()
+        ax.remove()
+        ax = fig.add_subplot(spec, projection="3d")
+        for label, y, style in curves:
+            ax.plot(y[:, 0], y[:, 1], y[:, 2], label=label, **style)
+        yr = curves[0][1]
+        ax.plot([yr[0, 0]], [yr[0, 1]], [yr[0, 2]], "ko", ms=4, label="start")
+        ax.set_xlabel(_label(res, 0))
+        ax.set_ylabel(_label(res, 1))
+        ax.set_zlabel(_label(res, 2))
+        # equal scales on the three axes, a flat axis (a horizontal circle's z) opened to a tenth of the widest
+        lo, hi = yr[:, :3].min(axis=0), yr[:, :3].max(axis=0)
+        half = np.maximum((hi - lo) / 2, 0.05 * max(float((hi - lo).max()), 1e-9))
+        mid = (hi + lo) / 2
+        ax.set_xlim(mid[0] - 1.1 * half[0], mid[0] + 1.1 * half[0])
+        ax.set_ylim(mid[1] - 1.1 * half[1], mid[1] + 1.1 * half[1])
+        ax.set_zlim(mid[2] - 1.1 * half[2], mid[2] + 1.1 * half[2])
+        ax.set_box_aspect(tuple(half))
+        from matplotlib.ticker import MaxNLocator
+
+        for axis, h in zip((ax.xaxis, ax.yaxis, ax.zaxis), half):  # a flat axis keeps a few readable ticks
+            axis.set_major_locator(MaxNLocator(max(2, min(6, int(round(6 * h / half.max()))))))
+        ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.02), ncol=1, frameon=False)
+        return ax
     planar = curves[0][1].shape[1] == 2
     if planar:
         for label, y, style in curves:
@@ -202,7 +239,7 @@ def _draw(ax, curves, res, dt: float) -> None:
         ax.set_ylabel(_label(res, 1))
         ax.set_aspect("equal", adjustable="datalim")
         ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=1, frameon=False)
-        return
+        return ax
     n = curves[0][1].shape[1]
     ax.set_xlabel("t (s)")
     if n == 1:
@@ -210,7 +247,7 @@ def _draw(ax, curves, res, dt: float) -> None:
             ax.plot(dt * np.arange(y.shape[0]), y[:, 0], label=label, **style)
         ax.set_ylabel(_label(res, 0))
         ax.legend(fontsize=7, loc="best")
-        return
+        return ax
     for _name, y, style in curves:
         style = {k: v for k, v in style.items() if k != "color"}
         t = dt * np.arange(y.shape[0])
@@ -227,6 +264,7 @@ def _draw(ax, curves, res, dt: float) -> None:
     ax.legend(handles=joints, fontsize=7, loc="lower right", ncol=2 if n > 4 else 1)
     units = {u for u in res.flat_output_units if u}
     ax.set_ylabel(f"flat output ({', '.join(sorted(units))})" if units else "flat output")
+    return ax
 
 
 def open_loop_figure(res: OpenLoopResults, paths: dict, path: Path) -> None:
@@ -248,7 +286,7 @@ def open_loop_figure(res: OpenLoopResults, paths: dict, path: Path) -> None:
             (f"learned, seed {seed} (e = {_sig(own)}{u}; median of {len(lr.errors)} seeds "
              f"{_sig(float(np.median(lr.errors)))}{u})", paths[(ref, "learned")], dict(color="tab:blue", lw=1.4)),
         ]
-        _draw(ax, curves, res, dt)
+        ax = _draw(ax, curves, res, dt)
         ax.set_title(f"{ref}")
         ax.grid(alpha=0.3)
     fig.suptitle(f"Open-loop rollouts on the true {res.system} ({res.config.name})", fontsize=11)
@@ -428,7 +466,7 @@ def closed_loop_figure(res, paths: dict, path: Path) -> None:
                 curves.append((label, y, dict(color=colors.get(c, "tab:gray"), lw=1.2, ls=styles.get(c, "-"))))
                 t = dt * np.arange(y.shape[0])
                 eax.semilogy(t[1:], np.maximum(e[1:], 1e-12), color=colors.get(c, "tab:gray"), lw=1.0, label=c)
-        _draw(ax, curves, res, dt)
+        ax = _draw(ax, curves, res, dt)
         ax.set_title(f"{ref} (seed 0)")
         ax.grid(alpha=0.3)
         units = {u for u in res.flat_output_units if u}
