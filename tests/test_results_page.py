@@ -191,3 +191,17 @@ def test_paths_are_drawn_in_space_when_the_flat_output_starts_with_a_position():
     assert kinds[4][0] == "3d" and kinds[4][1] == "y0 (m)"
     assert kinds[2][0] == "rectilinear" and kinds[2][1] == "y0 (m)"
     assert kinds[3][0] == "rectilinear" and kinds[3][1] == "t (s)"
+
+
+def test_closed_loop_rows_say_where_the_error_is(tiny_run):
+    """Each closed-loop row's ``error_by_output`` (mean |y_j − y_ref,j| per flat output) bounds its error
+    e = mean ‖y − y_ref‖ from both sides (max_j ≤ e ≤ Σ_j, one seed), and the Markdown tabulates it."""
+    res = json.loads((tiny_run / "closed_loop.json").read_text(encoding="utf-8"))
+    rows = [r for r in res["rows"] + res["true_model_rows"] if r["diverged"] == 0]
+    assert rows
+    for r in rows:
+        parts = r["error_by_output"]
+        assert len(parts) == len(res["flat_output"]) and min(parts) >= 0
+        assert max(parts) <= r["error_mean"] * (1 + 1e-12) <= sum(parts) * (1 + 1e-12), r
+    md = (tiny_run / "closed_loop.md").read_text(encoding="utf-8")
+    assert "Where the error is" in md and f"| {rows[0]['reference']} | {rows[0]['controller']} |" in md

@@ -72,6 +72,8 @@ class ClosedLoopRun:
     build_info: dict | None = None
     #: the time (s) at which the plant state became non-finite (``error`` is then NaN), or None
     diverged_at: float | None = None
+    #: mean_k |y_j(kτ) − y_ref,j(kτ)| per flat output j (angles wrapped), the parts of ``error``; None if diverged
+    error_by_output: np.ndarray | None = None
 
 
 def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangularResidual | None,
@@ -163,9 +165,10 @@ def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangu
     Y = np.asarray(obs(X.T, np.vstack([U, U[-1:]]).T)).T[:, : system.m]
     Yref = reference.jet(dt * np.arange(K + 1), 0)
     periods = system.periods(list(system.substate_names[0]))
-    err = float(np.mean(np.linalg.norm(wrap(Y[1:] - Yref[1:], periods), axis=1)))
+    dev = wrap(Y[1:] - Yref[1:], periods)
+    err = float(np.mean(np.linalg.norm(dev, axis=1)))
     return ClosedLoopRun(err, Y, U, T, sats, nonfinite_events=int(getattr(controller, "nonfinite_events", 0)),
-                         states=X)
+                         states=X, error_by_output=np.mean(np.abs(dev), axis=0))
 
 
 def fault_sensor(system: PureFeedbackSystem, cl: ClosedLoopConfig):
@@ -362,6 +365,9 @@ class ClosedLoopRow(BaseModel):
     #: the seeds whose plant state became non-finite (their ``errors`` are null) and when, in seconds
     diverged: int = 0
     diverged_at_s: list[float] = []
+    #: where the error is: mean_k |y_j − y_ref,j| per flat output j (the results' ``flat_output`` order), the mean
+    #: over the seeds that did not diverge (None when all did)
+    error_by_output: list[float] | None = None
 
 
 class ClosedLoopResults(BaseModel):
@@ -493,7 +499,8 @@ def _seed_job(args):
         for name, make in baselines.items():  # the plugin's own controllers, on the same plant, noise and start
             cell[name] = kept(run_baseline, system, make, ref, cl, x0, seed, plant=plant, substeps=S)
         out[ref.name] = {k: (v.error, v.path.tolist() if seed == 0 else None, v.times_ns.tolist(), v.saturations,
-                             v.solver_failures, v.backend, v.nonfinite_events, v.build_info, v.diverged_at)
+                             v.solver_failures, v.backend, v.nonfinite_events, v.build_info, v.diverged_at,
+                             None if v.error_by_output is None else np.asarray(v.error_by_output).tolist())
                          for k, v in cell.items()}
         out[ref.name]["backend"] = backend
         out[ref.name]["ood"] = along_reference(res, fm, ref, cl.dt)
@@ -545,6 +552,7 @@ def _row(ref: str, name: str, cells: list, backend: str, ood: list | None = None
     builds = [c[7] for c in cells if c[7]]
     gone = [float(c[8]) for c in cells if len(c) > 8 and c[8] is not None]
     fresh = [b for b in builds if not b.get("reused")] or builds
+    parts = [c[9] for c in cells if len(c) > 9 and c[9] is not None]
     return ClosedLoopRow(reference=ref, controller=name, error_mean=float(e.mean()),
                          error_std=float(e.std(ddof=1)) if e.size > 1 else 0.0, n_seeds=int(e.size),
                          errors=e.tolist(), time_per_update_s=TimingStats.of(ns),
@@ -553,6 +561,7 @@ def _row(ref: str, name: str, cells: list, backend: str, ood: list | None = None
                          nonfinite_events=int(sum(c[6] for c in cells)),
                          build_time_s=max((b["build_time_s"] for b in fresh if "build_time_s" in b), default=None),
                          build=fresh[0] if fresh else None, diverged=len(gone), diverged_at_s=gone,
+                         error_by_output=np.mean(parts, axis=0).tolist() if parts else None,
                          **aggregate(ood or []))
 
 

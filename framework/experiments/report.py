@@ -330,6 +330,7 @@ def closed_loop_markdown(res) -> str:
         fails = "" if row.solver_failures is None else str(row.solver_failures)
         lines.append(f"| {row.reference} | {row.controller} | {model} | {ours} | {paper} | {_us(t.median)} "
                      f"({_us(t.p95)}) | {row.saturations} | {fails} | {row.nonfinite_events} |")
+    lines += _by_output(res, true_ids)
     flat = [r for r in res.rows if r.controller == "flat-learned"]
     gone = [r for r in res.rows + res.true_model_rows if getattr(r, "diverged", 0)]
     if gone:
@@ -406,6 +407,21 @@ def closed_loop_markdown(res) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _by_output(res, true_ids) -> list[str]:
+    """Where each row's error is: ``mean_k |y_j − y_ref,j|`` per flat output ``j`` (for a flat output of mixed units,
+    such as a 3D quadrotor's ``(p, ψ)`` in m and rad, the part of ``e`` that each component carries)."""
+    rows = [r for r in res.rows + res.true_model_rows if getattr(r, "error_by_output", None)]
+    if not rows or len(res.flat_output) < 2:
+        return []
+    names = [f"{n} ({u})" if u else n for n, u in zip(res.flat_output, res.flat_output_units)]
+    lines = ["", "Where the error is: mean_k |y_j(kτ) − y_ref,j(kτ)| per flat output (mean over the seeds).", "",
+             "| reference | controller | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    for r in rows:
+        who = r.controller + (" (true model)" if id(r) in true_ids else "")
+        lines.append(f"| {r.reference} | {who} | " + " | ".join(_fmt(v) for v in r.error_by_output) + " |")
+    return lines
 
 
 def _against_nmpc(res) -> list[str]:
