@@ -215,9 +215,11 @@ def compose(system: PureFeedbackSystem, residual: LowerTriangularResidual | None
     return FlatMap(system, residual, phi, psi, flat, forward, forward_full, len(ex))
 
 
-def measured_jet(system: PureFeedbackSystem, residual: LowerTriangularResidual | None, q: int) -> ca.Function:
+def measured_jet(system: PureFeedbackSystem, residual: LowerTriangularResidual | None, q: int,
+                 extra_inputs: Sequence = ()) -> ca.Function:
     """``(x_1 … x_q) ↦ (y, …, y^(q'-1))``, ``q' = min(q, r)``: the part of the forward map that the
-    observable sub-states determine (``z_{k+1} = Σ_j ∂z_k/∂x_j (f̄_j + Δ̂_j)`` needs ``x_1 … x_{k+1}``)."""
+    observable sub-states determine (``z_{k+1} = Σ_j ∂z_k/∂x_j (f̄_j + Δ̂_j)`` needs ``x_1 … x_{k+1}``).
+    ``extra_inputs``: further symbolic inputs (a parametric residual's ``θ``), as in :func:`compose`."""
     m, r = system.m, system.r
     if not 1 <= q <= r + 1:
         raise ValueError(f"q must be in 1 … r+1 = {r + 1}, got {q}")
@@ -235,6 +237,8 @@ def measured_jet(system: PureFeedbackSystem, residual: LowerTriangularResidual |
     if any(c >= q * m for c in cols):
         raise RuntimeError(f"system {system.name}: y … y^({qq - 1}) read sub-states beyond x_{q}")
     rest = everything[q * m :] if q <= r else None
+    ex = list(extra_inputs)
     if rest is not None and rest.numel() > 0:
-        z = ca.Function("z", [known, rest], [z])(known, system.symbolic.zeros(rest.numel()))
-    return ca.Function(f"{system.name}_measured_jet", [known], [z], ["xs"], ["jet"])
+        z = ca.Function("z", [known, rest, *ex], [z])(known, system.symbolic.zeros(rest.numel()), *ex)
+    return ca.Function(f"{system.name}_measured_jet", [known, *ex], [z], ["xs", *[f"p{i}" for i in range(len(ex))]],
+                       ["jet"])

@@ -68,6 +68,9 @@ def init_function(controller) -> ca.Function:
     the first update).  ``status`` is ``2`` if a reference entry is not finite plus ``4`` if the
     state or the unclipped input is not (the C layer then refuses to initialise).
     """
+    own = getattr(controller, "export_init", None)  # a controller with more state (flatres.adapt) builds its own
+    if own is not None:
+        return own()
     s, fm = controller.system, controller.flat_map
     m, r, sym = s.m, s.r, s.symbolic
     ref = sym.sym("ref_jet0", (r + 1) * m)

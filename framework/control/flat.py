@@ -91,8 +91,7 @@ class FlatnessController:
         self.integral = design.Ki is not None and not mpc_horizon
         self.system, self.residual, self.design, self.source = system, residual, design, source
         self.on_nonfinite = on_nonfinite
-        self.flat_map = checked_flat_map(flat_map, system, residual, "FlatnessController") if flat_map is not None \
-            else compose(system, residual)
+        self.flat_map = self._flat_map(flat_map)
         self.step_function = self._build()
         self.backend = backend
         if backend == "function":
@@ -113,6 +112,16 @@ class FlatnessController:
         self._u_last = np.zeros(self.step_function.nnz_out(0))
 
     # ------------------------------------------------------------------ construction
+    #: further symbolic inputs of the LQG update after ``(meas, state, ref)`` (an adaptive residual's ``θ``,
+    #: :class:`flatres.adapt.AdaptiveFlatnessController`); the flat map is then composed with them
+    _extra: tuple = ()
+
+    def _flat_map(self, flat_map: FlatMap | None) -> FlatMap:
+        """The flat map ``(Φ̂, Ψ̂)`` of Theorem 3 that the update evaluates: the caller's (checked) or composed here."""
+        if flat_map is not None:
+            return checked_flat_map(flat_map, self.system, self.residual, "FlatnessController")
+        return compose(self.system, self.residual)
+
     @staticmethod
     def measured_depth(system: PureFeedbackSystem) -> int:
         """How many flat-output derivatives ``y … y^(q'-1)`` the plant's measured state and input determine."""
@@ -252,12 +261,13 @@ class FlatnessController:
         # the plant inputs that are pure-feedback states (the quadrotor's thrust) enter the measured derivatives at
         # the model's value at t_k, Φ̂(ẑ⁻): the input held since t_{k-1} is the previous interval's, not the chain's
         u_obs = u_prev
+        ex = list(self._extra)
         if s.plant is not None and any(kind == "x" for kind, _ in s.plant.input_source):
-            x_model = fm.phi(zpred)
+            x_model = fm.phi(zpred, *ex)
             u_obs = ca.vertcat(*[x_model[j] if kind == "x" else u_prev[a]
                                  for a, (kind, j) in enumerate(s.plant.input_source)])
         obs = s.observe()(meas, u_obs)
-        zeta = measured_jet(s, self.residual, s.observable_depth)(obs)[: q * m]
+        zeta = measured_jet(s, self.residual, s.observable_depth, ex)(obs, *ex)[: q * m]
         zhat = zpred + ca.mtimes(M(d.L), wrap_y(zeta - ca.mtimes(M(d.C), zpred)))
         Ad, Bd = d.flow(d.delay)
         z_del = ca.mtimes(M(Ad), zhat) + ca.mtimes(M(Bd), nu_prev) if d.delay > 0 else zhat
@@ -278,7 +288,7 @@ class FlatnessController:
             iota_next = iota + d.dt * e_y  # anti-windup: not while the input is clipped (below)
         Ah, Bh = d.flow(d.dt / 2)
         z_mid = ca.mtimes(M(Ah), z_del) + ca.mtimes(M(Bh), nu)
-        x_cmd, u_pf = fm.flat(ca.vertcat(z_mid, nu))
+        x_cmd, u_pf = fm.flat(ca.vertcat(z_mid, nu), *ex)
         _, up = to_plant(x_cmd, u_pf)
         up_sat = ca.fmin(ca.fmax(up, ca.DM(lo)), ca.DM(hi))
         n_sat = ca.if_else(ca.sum1(up < ca.DM(lo)) + ca.sum1(up > ca.DM(hi)) > 0, 1, 0)
@@ -293,10 +303,11 @@ class FlatnessController:
 
         status = (not_all_finite(meas) + 2 * not_all_finite(ref)
                   + 4 * not_all_finite(ca.vertcat(up, st_next)))
-        f = ca.Function(f"{s.name}_flat_{'mpc' if N else 'lqg'}_step", [meas, st, ref],
+        f = ca.Function(f"{s.name}_flat_{'mpc' if N else 'lqg'}_step", [meas, st, ref, *ex],
                         [up_sat, st_next, n_sat, nu, status],
-                        ["meas", "state", "ref"], ["u", "state_next", "n_sat", "nu", "status"])
-        self._diagnostic = ca.Function("nonfinite_diagnostic", [meas, st, ref], [up, st_next])
+                        ["meas", "state", "ref", *[f"p{i}" for i in range(len(ex))]],
+                        ["u", "state_next", "n_sat", "nu", "status"])
+        self._diagnostic = ca.Function("nonfinite_diagnostic", [meas, st, ref, *ex], [up, st_next])
         if sym is ca.MX and not N:
             try:
                 f = f.expand()

@@ -148,6 +148,8 @@ class Quad2DParams(BaseModel):
     rotor_drag: Literal["x", "isotropic", "body"] = "x"  #: Δ^r on v_x only (published code), on v, or body frame
     d_x: NonNegativeFloat = 0.3  #: body-frame rotor drag across the thrust axis (``rotor_drag = "body"``), 1/s
     d_z: NonNegativeFloat = 0.05  #: body-frame rotor drag along the thrust axis, 1/s
+    wind_x: float = 0.0  #: wind velocity w along x, m/s: the drag acts on the air-relative velocity v − w
+    wind_y: float = 0.0  #: wind velocity w along y (up), m/s
     F_max: PositiveFloat = 25.0  #: thrust limit of the plant, N
     tau_max: PositiveFloat = 0.5  #: torque limit of the plant, N m
 
@@ -251,6 +253,7 @@ class Quad2D(SystemPlugin):
         """
         P = config.params
         C_r, C_p = float(P["C_r"]), float(P["C_p"])
+        w = ca.DM([float(P.get("wind_x", 0.0)), float(P.get("wind_y", 0.0))])
         mode = P["rotor_drag"]
         if mode not in ("x", "isotropic", "body"):
             raise ValueError(f"quad2d: rotor_drag must be 'x', 'isotropic' or 'body', got {mode!r}")
@@ -258,7 +261,9 @@ class Quad2D(SystemPlugin):
             dx, dz = float(P.get("d_x", 0.3)), float(P.get("d_z", 0.05))
 
             def delta2_body(v, x3):
-                """Δ_2 = −R(θ) diag(d_x, d_z) R(θ)ᵀ v − C_p ‖v‖ v: body-frame rotor drag (not Definition 1)."""
+                """Δ_2 = −R(θ) diag(d_x, d_z) R(θ)ᵀ v_a − C_p ‖v_a‖ v_a, ``v_a = v − w``: body-frame rotor drag (not
+                Definition 1)."""
+                v = v - w
                 c, s_ = ca.cos(x3[1]), ca.sin(x3[1])
                 R = ca.vertcat(ca.horzcat(c, -s_), ca.horzcat(s_, c))
                 D = ca.diag(ca.vertcat(dx, dz))
@@ -269,7 +274,10 @@ class Quad2D(SystemPlugin):
         mask = ca.DM([1.0, 0.0]) if mode == "x" else ca.DM([1.0, 1.0])
 
         def delta2(v):
-            """Δ_2(v) = −C_r v (masked to x for ``rotor_drag='x'``) − C_p ‖v‖ v (eq. 2d-quad-disturbance)."""
+            """Δ_2(v) = −C_r v_a (masked to x for ``rotor_drag='x'``) − C_p ‖v_a‖ v_a (eq. 2d-quad-disturbance) on the
+            air-relative velocity ``v_a = v − w`` (``w`` = ``(params.wind_x, params.wind_y)``, zero by default): still a function of
+            ``v`` alone, so lower-triangular (Definition 1) for any constant wind."""
+            v = v - w
             return -C_r * mask * v - C_p * smooth_norm(v) * v
 
         return AnalyticResidual(ResidualStructure(r=4, blocks={2: (2,)}), 2, {2: delta2}, name="quad2d-drag")
