@@ -30,9 +30,9 @@ from collections.abc import Sequence
 
 import casadi as ca
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from .angles import ca_wrap
+from .config import AdaptationConfig
 from .control.flat import FlatnessController
 from .control.linear import ChainDesign
 from .errors import UsageError
@@ -40,28 +40,6 @@ from .flatmap import FlatMap, compose
 from .plant import ExternalPlant
 from .residual import LowerTriangularResidual, NeuralResidual
 from .system import PureFeedbackSystem
-
-
-class AdaptationConfig(BaseModel):
-    """The estimator of :mod:`flatres.adapt` (an extended Kalman filter on the last layer's ``θ``).
-
-    * ``forgetting`` λ ∈ (0, 1]: ``P ← P / λ`` before every update (the memory is about ``dt / (1 − λ)`` s),
-      applied only while ``trace P / λ`` stays at most ``trace P_0`` (the guard against wind-up when the data do
-      not excite ``θ``);
-    * ``initial_std``: the prior standard deviation of every entry of ``θ`` about ``θ_0``, relative to the rms of
-      that block's trained last layer (``P_0`` diagonal);
-    * ``bound``: the box ``|θ − θ_0| ≤ bound · rms(θ_0 of the block)`` onto which every update is projected;
-    * ``noise_std``: the standard deviation of each measured plant state's one-step prediction error (measurement
-      noise at both ends and what the model misses), one per plant state, or one for all; ``None`` derives it from
-      the closed loop's measurement noise, ``√2 σ_meas``, with the floor ``noise_floor``."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    forgetting: float = Field(0.995, gt=0, le=1)
-    initial_std: float = Field(3.0, gt=0)
-    bound: float = Field(10.0, gt=0)
-    noise_std: list[float] | None = None
-    noise_floor: float = Field(1e-4, gt=0)
 
 
 def _last_layer_slices(res: NeuralResidual) -> dict[int, tuple[int, int, int]]:

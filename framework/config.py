@@ -465,6 +465,64 @@ class CurvesConfig(_Strict):
         return self
 
 
+class AdaptationConfig(_Strict):
+    """The estimator of :mod:`flatres.adapt` (an extended Kalman filter on the last layer's ``θ``).
+
+    * ``forgetting`` λ ∈ (0, 1]: ``P ← P / λ`` before every update (the memory is about ``dt / (1 − λ)`` s),
+      applied only while ``trace P / λ`` stays at most ``trace P_0`` (the guard against wind-up when the data do
+      not excite ``θ``);
+    * ``initial_std``: the prior standard deviation of every entry of ``θ`` about ``θ_0``, relative to the rms of
+      that block's trained last layer (``P_0`` diagonal); with the trace bound it is the estimator's gain;
+    * ``bound``: the box ``|θ − θ_0| ≤ bound · rms(θ_0 of the block)`` onto which every update is projected;
+    * ``noise_std``: the standard deviation of each measured plant state's one-step prediction error (measurement
+      noise at both ends and what the model misses), one per plant state, or one for all; ``None`` derives it from
+      the closed loop's measurement noise, ``√2 σ_meas``, with the floor ``noise_floor``."""
+
+    forgetting: float = Field(0.995, gt=0, le=1)
+    initial_std: float = Field(3.0, gt=0)
+    bound: float = Field(10.0, gt=0)
+    noise_std: list[float] | None = None
+    noise_floor: float = Field(1e-4, gt=0)
+
+
+class DriftConfig(_Strict):
+    """A true plant that drifts during a run (:class:`flatres.adapt.DriftingPlant`): the plant of the
+    configuration with the parameters ``before`` until ``t_start``, with ``after`` from ``t_end``, the dynamics
+    blended linearly in between (a step when ``t_end = t_start``; ``t_end = None``: the reference's end, a ramp over
+    the run).  Both empty: no drift (the check that adaptation costs nothing when there is nothing to learn).  The
+    tracking error "after the change" is measured from ``t_start``."""
+
+    name: str = Field(min_length=1)
+    before: dict[str, float | str] = {}
+    after: dict[str, float | str] = {}
+    t_start: float = Field(0.0, ge=0)
+    t_end: float | None = None
+
+    @model_validator(mode="after")
+    def _times(self) -> "DriftConfig":
+        if self.t_end is not None and self.t_end < self.t_start:
+            raise ValueError(f"drift {self.name}: t_end = {self.t_end:g} s is before t_start = {self.t_start:g} s")
+        return self
+
+
+class AdaptationExperimentConfig(_Strict):
+    """``flatres reproduce SYSTEM --part adaptation``: the closed loops of ``flat-learned`` (the static model),
+    ``flat-adaptive`` (:mod:`flatres.adapt`) and the NMPC with the static model under each drift, on ``references``
+    (empty: all of the configuration's)."""
+
+    estimator: AdaptationConfig = AdaptationConfig()
+    drifts: list[DriftConfig]
+    references: list[str] = []
+
+    @field_validator("drifts")
+    @classmethod
+    def _unique(cls, v: list[DriftConfig]) -> list[DriftConfig]:
+        names = [d.name for d in v]
+        if not v or len(set(names)) != len(names):
+            raise ValueError(f"expected at least one drift, each with its own name; got {names}")
+        return v
+
+
 class ExperimentConfig(_Strict):
     """One named configuration of a system's experiment (for quad2d: ``paper``, the published implementation's
     settings, and ``paper-text``, the paper's text)."""
@@ -487,6 +545,8 @@ class ExperimentConfig(_Strict):
     #: and closed loops run every reference under the plant's defaults and again under each of these, their rows
     #: labelled ``REFERENCE+NAME``; empty: the defaults only
     plant_conditions: dict[str, dict[str, float | str | bool | list[float]]] = {}
+    #: the drift scenarios of ``--part adaptation`` (:class:`AdaptationExperimentConfig`); None: the part is refused
+    adaptation: AdaptationExperimentConfig | None = None
     #: the parts that ``flatres reproduce SYSTEM --part all`` runs, in this order
     all_parts: list[Literal["open-loop", "closed-loop", "baselines"]] = ["open-loop", "closed-loop"]
 

@@ -43,7 +43,8 @@ from .errors import FlatresError, UsageError
 
 #: the result families a run writes into ``--out``: each is ``NAME.json``, ``NAME.md``, ``NAME.png`` and
 #: possibly more files named ``NAME.*``; ``NAME.json`` records the configuration under the key ``config``.
-RESULT_FAMILIES = ("open_loop", "closed_loop", "planning", "curves", "sweep", "baselines", "controller_gap")
+RESULT_FAMILIES = ("open_loop", "closed_loop", "planning", "curves", "sweep", "baselines", "controller_gap",
+                   "adaptation")
 
 LOCK_NAME = ".flatres.lock"
 STALE_DIR = "stale"

@@ -213,7 +213,7 @@ def _check_steps(cfg, part: str, where: str = "") -> None:
     """Refuse a reference whose duration is not a whole number of the open loop's (and, for the closed-loop part,
     the control period's) steps; ``where`` starts the message (a sweep names its setting)."""
     steps = {"open_loop.dt": cfg.open_loop.dt}
-    if part in ("closed-loop", "all", "baselines", "controller-gap"):
+    if part in ("closed-loop", "all", "baselines", "controller-gap", "adaptation"):
         steps["closed_loop.dt"] = cfg.closed_loop.dt
     for rc in cfg.references:
         T = rc.duration if rc.duration is not None else rc.period
@@ -226,7 +226,7 @@ def _check_steps(cfg, part: str, where: str = "") -> None:
 #: result families a part writes (``NAME.json``, ``NAME.md``, ``NAME.png``)
 PART_FILES = {"open-loop": ["open_loop"], "closed-loop": ["closed_loop"], "all": ["open_loop", "closed_loop"],
               "planning": ["planning"], "curves": ["curves"], "baselines": ["baselines"],
-              "controller-gap": ["controller_gap"]}
+              "controller-gap": ["controller_gap"], "adaptation": ["adaptation"]}
 
 
 

@@ -69,9 +69,12 @@ def cmd_reproduce(args) -> int:
     jobs = args.jobs or default_jobs()
     if args.nmpc_seeds is not None and args.nmpc_seeds > args.seeds:
         raise UsageError(f"--nmpc-seeds must be between 0 and --seeds = {args.seeds}, got {args.nmpc_seeds}")
-    if args.part in ("closed-loop", "all", "baselines", "controller-gap") and cfg.closed_loop is None:
+    if args.part in ("closed-loop", "all", "baselines", "controller-gap", "adaptation") and cfg.closed_loop is None:
         raise UsageError(f"configuration {cfg.name} of {plugin.name} has no closed_loop settings; "
                          "use --part open-loop")
+    if args.part == "adaptation" and cfg.adaptation is None:
+        raise UsageError(f"configuration {cfg.name} of {plugin.name} has no adaptation settings (the drifts of "
+                         "--part adaptation); quad2d's configurations have them")
     _check_steps(cfg, args.part)
     system = plugin.build(cfg)
     require_budget(f"the data of {system.name} ({cfg.data.n_trajectories} trajectories of {cfg.data.n_steps} "
@@ -82,7 +85,7 @@ def cmd_reproduce(args) -> int:
     nmpc_n = args.seeds if args.nmpc_seeds is None else args.nmpc_seeds
     require_budget(f"--seeds {args.seeds}", estimate_seeds(
         system, cfg, args.seeds, open_loop=args.part in ("open-loop", "all", "curves", "planning"),
-        closed_loop=args.part in ("closed-loop", "all", "baselines", "controller-gap")), args,
+        closed_loop=args.part in ("closed-loop", "all", "baselines", "controller-gap", "adaptation")), args,
         "use fewer --seeds (or a shorter --duration)")
     out = _prepare_out(args.out)
     command = command_line()
@@ -91,7 +94,7 @@ def cmd_reproduce(args) -> int:
     bad, failures = [], []
     with stop_on_sigterm("flatres"), RunLock(out, command):
         run = {"seeds": list(range(args.seeds))}
-        if args.part in ("closed-loop", "all", "baselines", "controller-gap"):
+        if args.part in ("closed-loop", "all", "baselines", "controller-gap", "adaptation"):
             run["nmpc_seeds"] = list(range(nmpc_n))
         files = ([f.replace("-", "_") for f in cfg.all_parts] if args.part == "all" else PART_FILES[args.part])
         moved = retire_stale(out, files, cfg.model_dump_json(), run,
@@ -140,6 +143,14 @@ def cmd_reproduce(args) -> int:
                                        threads=args.threads, executor=ex)
                 print((out / "controller_gap.md").read_text())
                 print(f"wrote {out / 'controller_gap.json'}, {out / 'controller_gap.md'}")
+            if args.part == "adaptation":
+                from ..experiments.adaptation import run_adaptation
+
+                with all_or_none(out, ["adaptation"]):
+                    run_adaptation(plugin.name, cfg, args.seeds, nmpc_n, out, jobs=jobs, command=command,
+                                   threads=args.threads, executor=ex)
+                print((out / "adaptation.md").read_text())
+                print(f"wrote {out / 'adaptation.json'}, {out / 'adaptation.md'}, {out / 'adaptation.png'}")
             if args.part == "planning":
                 from ..experiments.planning import run_planning
 
@@ -177,13 +188,16 @@ def add_parser(sub, common) -> None:
     add_system(p)
     g = group(p, "evaluation")
     g.add_argument("--part", metavar="PART", required=True,
-                   choices=["open-loop", "closed-loop", "all", "planning", "curves", "baselines", "controller-gap"],
+                   choices=["open-loop", "closed-loop", "all", "planning", "curves", "baselines", "controller-gap",
+                            "adaptation"],
                    help="open-loop (Table 1), closed-loop (Table 2), both on one set of trained models, planning "
                         "(plans with each model executed on the true plant), curves (the learned open-loop error "
                         "against the number of trajectories and against measurement noise; the configuration's "
                         "curves settings), baselines (the lower-triangular model against a structure-agnostic "
                         "one: one-step, open- and closed-loop errors, time per update, planning), or controller-gap "
-                        "(where the flatness controller's error goes: model, noise, sample-and-hold, gains)")
+                        "(where the flatness controller's error goes: model, noise, sample-and-hold, gains), or "
+                        "adaptation (flat-adaptive, the residual's last layers estimated online, against the frozen model under "
+                        "the configuration's drifts)")
     g.add_argument("--seeds", type=_count(1), default=None, metavar="N",
                    help=f"train and evaluate seeds 0 … N-1 (default: {DEFAULT_SEEDS}, a run of minutes, or 5 for "
                         "--part curves; the paper's protocol is --seeds 30)")

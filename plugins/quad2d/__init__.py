@@ -21,8 +21,10 @@ import casadi as ca
 from pydantic import BaseModel, ConfigDict, NonNegativeFloat, PositiveFloat
 
 from flatres.config import (
+    AdaptationExperimentConfig,
     ClosedLoopConfig,
     DataConfig,
+    DriftConfig,
     ExperimentConfig,
     NMPCConfig,
     PaperFigure,
@@ -98,6 +100,15 @@ def _paper_figures(config_name: str) -> list[PaperFigure]:
     ]
 
 
+#: ``--part adaptation`` (flatres.adapt): the parasitic drag ramping from C_p = 0.1 to 0.3 over the run, a wind
+#: step of 1 m/s along x at t = 5 s (drag on the air-relative velocity: still lower-triangular), and no drift
+ADAPTATION = AdaptationExperimentConfig(drifts=[
+    DriftConfig(name="drag-ramp", before={"C_p": 0.1}, after={"C_p": 0.3}, t_start=0.0, t_end=None),
+    DriftConfig(name="wind-step", after={"wind_x": 1.0}, t_start=5.0, t_end=5.0),
+    DriftConfig(name="no-drift"),
+])
+
+
 def _config(name: str, description: str, n_traj: int, duration: float, F_low: float, F_high: float,
             rotor_drag: str, targets: str, closed_loop: ClosedLoopConfig) -> ExperimentConfig:
     return ExperimentConfig(
@@ -118,6 +129,7 @@ def _config(name: str, description: str, n_traj: int, duration: float, F_low: fl
                     ReferenceConfig(name="lemniscate", period=14.0, params={"a": 1.0, "b": 0.6})],
         closed_loop=closed_loop,
         paper_figures=_paper_figures(name),
+        adaptation=ADAPTATION,
     )
 
 
