@@ -1,14 +1,15 @@
 """Per-update latency of the learned flatness controllers and of the NMPCs, on the same state sequence.
 
     python benchmarks/controller_latency.py [--system quad2d] [--config paper] [--checkpoint PATH] [--steps N]
-                                            [--set KEY=VALUE ...] [--json PATH]
+                                            [--set KEY=VALUE ...] [--no-nmpc] [--json PATH]
 
 A closed loop of the learned flatness controller (the LQG design) on the first reference records the
 sequence of measured states; every controller is then replayed on that same sequence
 (the NMPC warm-starts along it as it would in closed loop) and its wall time per update
 is measured with ``time.perf_counter_ns`` around the call.  The flatness controllers: the paper's design (when
 the configuration gives its gains or poles; today's controller, the baseline of the ratios) and the sampled-data
-LQG design, in generated C and interpreted, and ``flat-mpc`` (the QP over the chain) in generated C.  The NMPCs:
+LQG design, in generated C and interpreted, ``flat-mpc`` (the QP over the chain) in generated C, and
+``flat-adaptive`` (the LQG design's update with the estimator of ``flatres.adapt``) in generated C.  The NMPCs:
 the paper's and the strong one with IPOPT, and the strong one's problem with Fatrop and with the real-time
 iteration (``sqp-rti``), each with its solver failures.  Prints medians, 95th percentiles, the ratio to the first
 row and to the LQG design in C, measured in this same run, and which NMPC was the fastest.
@@ -38,6 +39,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="updates to time (default: the whole reference)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="replace one setting by its dotted key (repeatable; default: none)")
+    ap.add_argument("--no-nmpc", action="store_true", help="time the flatness controllers only (default: all)")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file (default: none)")
     args = ap.parse_args(argv)
 
@@ -135,6 +137,18 @@ def main(argv=None) -> int:
     js = ref.jet(tw.ravel(), system.r).reshape(K, -1)
     c.reset(js[0])
     results[f"flat-mpc [{N_mpc} steps; {c.backend_used.split(' (')[0]}]"] = replay(c, js)
+    from flatres.adapt import AdaptiveFlatnessController
+
+    # the LQG design's update with the estimator of flatres.adapt (θ = the network's last layers, updated every step)
+    c = AdaptiveFlatnessController(system, res, lqg, cfg.adaptation.estimator if cfg.adaptation else None,
+                                   cl.meas_noise_std, "c")
+    js = ref.jet(cl.dt * np.arange(K) + c.ref_offset, system.r)
+    c.reset(js[0])
+    adaptive_row = (f"flat-adaptive (LQG design + estimator, n_θ = {c.adaptive.n_theta}) "
+                    f"[{c.backend_used.split(' (')[0]}]")
+    results[adaptive_row] = replay(c, js)
+    if args.no_nmpc:
+        nmpc_cases = ()
     strong = with_strong_nmpc(system, cfg, [ref]).closed_loop
     strong_cl = strong.model_copy(update={"nmpc": strong.nmpc_strong})
     failures = {}
@@ -143,8 +157,10 @@ def main(argv=None) -> int:
     rti = strong.nmpc_strong.model_copy(update={"solver": "sqp-rti", "hessian": "gauss-newton"
                                                 if strong.nmpc_strong.hessian == "limited-memory"
                                                 else strong.nmpc_strong.hessian})
-    for label, ncfg in (("nmpc-paper", cl.nmpc), ("nmpc (strong, IPOPT)", strong.nmpc_strong),
-                        (f"nmpc-fast ({fatrop.solver})", fatrop), ("nmpc (strong, sqp-rti)", rti)):
+    if not args.no_nmpc:
+        nmpc_cases = (("nmpc-paper", cl.nmpc), ("nmpc (strong, IPOPT)", strong.nmpc_strong),
+                      (f"nmpc-fast ({fatrop.solver})", fatrop), ("nmpc (strong, sqp-rti)", rti))
+    for label, ncfg in nmpc_cases:
         nmpc = NMPC(system, res, ncfg)
         N = ncfg.horizon
         t = np.arange(K)[:, None] * cl.dt + np.arange(N + 1)[None, :] * ncfg.dt
@@ -156,7 +172,6 @@ def main(argv=None) -> int:
         nmpc_rows.append(row)
     base = next(iter(results))
     base_med = np.median(results[base])
-    print(f"{args.system} ({cfg.name}), reference {ref.name}, {K} updates on the same state sequence")
     lqg_med = np.median(results[lqg_row])
     print(f"{args.system} ({cfg.name}), reference {ref.name}, {K} updates on the same state sequence")
     print(f"{'controller':100s} {'median':>10s} {'p95':>10s} {'/first':>9s} {'/LQG C':>9s}")
@@ -167,14 +182,18 @@ def main(argv=None) -> int:
                                          "ratio_to_lqg_c": float(np.median(ts) / lqg_med)}
         print(f"{name:100s} {st.median * 1e6:8.2f}µs {st.p95 * 1e6:8.2f}µs {np.median(ts) / base_med:9.2f} "
               f"{np.median(ts) / lqg_med:9.1f}")
-    print("NMPC solver failures: " + ", ".join(f"{k} {v}" for k, v in failures.items()))
-    fastest = min(nmpc_rows, key=lambda r: np.median(results[r]))
-    print(f"fastest NMPC: {fastest.split(' [')[0]}, {np.median(results[fastest]) / lqg_med:.0f} times the LQG "
-          "flatness controller's update (generated C)")
+    print(f"flat-adaptive / LQG C: {np.median(results[adaptive_row]) / lqg_med:.2f} (medians, this run)")
+    fastest = None
+    if nmpc_rows:
+        print("NMPC solver failures: " + ", ".join(f"{k} {v}" for k, v in failures.items()))
+        fastest = min(nmpc_rows, key=lambda r: np.median(results[r]))
+        print(f"fastest NMPC: {fastest.split(' [')[0]}, {np.median(results[fastest]) / lqg_med:.0f} times the LQG "
+              "flatness controller's update (generated C)")
     if args.json:
         Path(args.json).write_text(json.dumps({"system": args.system, "config": cfg.name, "updates": K,
                                                "controllers": table, "solver_failures": failures,
-                                               "fastest_nmpc": fastest}, indent=2))
+                                               "fastest_nmpc": fastest, "adaptive_over_lqg_c":
+                                                   float(np.median(results[adaptive_row]) / lqg_med)}, indent=2))
     return 0
 
 

@@ -244,3 +244,37 @@ def test_the_exported_adaptive_controller_matches_python(adaptive_case, tmp_path
         k, j = np.unravel_index(diff.argmax(), diff.shape)
         assert diff.max() <= TOL, (f"{what}: max difference {diff.max():.3g} at update {k}, entry {j} "
                                    f"({c.state_names[j] if what == 'state' else j})")
+
+
+def test_the_adaptation_part_writes_its_rows(tmp_path, capsys):
+    """``flatres reproduce quad2d --part adaptation`` at a tiny size (the wind step moved to 1 s of a 2 s run): the
+    rows of every controller under every drift, the ratios measured in the same runs, θ within its bound, the
+    figure; a drift that starts after the run ends is refused before any training, naming it."""
+    import json
+
+    from flatres.cli import main
+
+    out = tmp_path / "ad"
+    small = ["--seeds", "1", "--nmpc-seeds", "0", "--n-trajectories", "50", "--epochs", "1", "--jobs", "1"]
+    assert main(["reproduce", "quad2d", "--part", "adaptation", "--duration", "0.5", *small,
+                 "--out", str(tmp_path / "refused")]) == 2
+    assert "drift wind-step starts at t = 5 s" in capsys.readouterr().err
+    assert not (tmp_path / "refused" / "adaptation.json").exists()
+    assert main(["reproduce", "quad2d", "--part", "adaptation", "--duration", "2", *small,
+                 "--set", "adaptation.drifts.1.t_start=1", "--set", "adaptation.drifts.1.t_end=1",
+                 "--out", str(out)]) == 0
+    res = json.loads((out / "adaptation.json").read_text())
+    assert res["part"] == "adaptation"
+    keys = {(r["reference"], r["drift"], r["controller"]) for r in res["rows"]}
+    for ref in ("circle", "lemniscate"):
+        for drift in ("drag-ramp", "wind-step", "no-drift"):
+            assert {(ref, drift, c) for c in ("flat-nominal", "flat-learned", "flat-adaptive")} <= keys
+            ratio = res["ratios"][f"{ref}/{drift}"]
+            rows = {r["controller"]: r for r in res["rows"] if r["reference"] == ref and r["drift"] == drift}
+            assert ratio["per_seed"][0] == pytest.approx(rows["flat-learned"]["errors_after"][0]
+                                                         / rows["flat-adaptive"]["errors_after"][0])
+            assert 0 < rows["flat-adaptive"]["theta_moved_max"] <= rows["flat-adaptive"]["theta_bound"]
+            assert all(r["diverged"] == 0 for r in rows.values())
+    md = (out / "adaptation.md").read_text()
+    assert md.startswith("# quad2d (paper): online adaptation under drift") and "flat-adaptive" in md
+    assert (out / "adaptation.png").stat().st_size > 10_000

@@ -233,6 +233,11 @@ def run_adaptation(system_name: str, config: ExperimentConfig, seeds: int, nmpc_
     refs = _references(plugin, config)
     for drift in config.adaptation.drifts:  # refused before any training
         for ref in refs:
+            if drift.t_start >= ref.duration:
+                raise UsageError(f"drift {drift.name} starts at t = {drift.t_start:g} s, not before the end of "
+                                 f"reference {ref.name} ({ref.duration:g} s): nothing would be measured after the "
+                                 f"change; give the references a --duration above {drift.t_start:g} s, or set "
+                                 f"adaptation.drifts.N.t_start")
             drifting_plant(plugin, config, system, drift, ref.duration)
     from .closed_loop import with_strong_nmpc
 
