@@ -27,6 +27,7 @@ nav:
       - Choosing the controller and NMPC settings: tutorials/tuning.md
   - The math, mapped to code: math.md
   - Closed-loop control: control.md
+  - Online adaptation: adaptation.md
   - Planning with a learned model: planning.md
   - Built-in systems: systems.md
   - quad3d on RotorPy: quad3d.md
@@ -59,6 +60,7 @@ nav:
       - flatres.angles: api/angles.md
       - flatres.files: api/files.md
       - flatres.control.flat: api/control.flat.md
+      - flatres.adapt: api/adapt.md
       - flatres.control.nmpc: api/control.nmpc.md
       - flatres.control.linear: api/control.linear.md
       - flatres.experiments.open_loop: api/experiments.open_loop.md

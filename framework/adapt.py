@@ -370,13 +370,23 @@ class AdaptiveFlatnessController(FlatnessController):
         return a.theta0 - b * a.scales, a.theta0 + b * a.scales
 
     @property
+    def state_summary(self) -> str:
+        """The state's layout in one sentence (what ``flatres export`` writes into the header and README)."""
+        k, n, n_P, n_xp = self._layout
+        base = super().state_names
+        return (f"the LQG controller's predicted flat state and held inputs ({', '.join(base)}; {k} entries), then "
+                f"theta ({n} entries: the residual's last layers), the covariance blocks of theta ({n_P} entries, "
+                f"each block's lower triangle column by column), the previous measurement ({n_xp} entries) and the "
+                "estimator's start flag")
+
+    @property
     def state_names(self) -> list[str]:
         """The LQG controller's state names, then ``θ``, the covariance blocks, the previous measurement and the
         start flag."""
         n = self.adaptive.n_theta
         base = super().state_names
-        P = [f"P[{cols[i]},{cols[j]}]" for _, cols in self.estimator.groups
-             for j in range(len(cols)) for i in range(len(cols))]
+        P = [f"P[{cols[i]},{cols[j]}]" for _, cols in self.estimator.groups  # each block's lower triangle
+             for j in range(len(cols)) for i in range(j, len(cols))]
         return (base + [f"theta[{i}]" for i in range(n)] + P
                 + [f"{x} previous" for x in self.system.plant_state_names] + ["estimator started"])
 

@@ -331,7 +331,8 @@ def compatibility_difference(meta: dict, plugin, config, system=None, check_name
     ``config``, as a phrase; ``None`` when it is.
 
     Compared in order: the system, that the checkpoint records its configuration, the configuration's name, the
-    nominal parameters (``params``: the flat map of Theorem 3 composes ``Δ̂_Θ`` with this ``f̄``), the residual
+    nominal parameters (``params``: the flat map of Theorem 3 composes ``Δ̂_Θ`` with this ``f̄``; a parameter
+    the checkpoint does not record counts at the plugin's default), the residual
     structure of Definition 1 and ``m``.  The network's own sizes (hidden widths, activation) are the checkpoint's
     and are not compared.  ``system`` is ``plugin.build(config)`` when the caller has it.  ``check_name=False``
     leaves the name out (a folder of models named by their training settings shares them between
@@ -346,7 +347,12 @@ def compatibility_difference(meta: dict, plugin, config, system=None, check_name
     if check_name and cfg["name"] != config.name:
         return (f"was trained with configuration {cfg['name']!r}, not {config.name!r}"
                 + (f" (choose --config {cfg['name']}, or train a model of {config.name})" if hints else ""))
-    trained, now = cfg["params"], dict(config.params)
+    trained, now = dict(cfg["params"]), dict(config.params)
+    # a parameter that the plugin added after the checkpoint was saved counts at its default (quad2d's wind)
+    fields = getattr(getattr(plugin, "params_model", None), "model_fields", {})
+    for k, f in fields.items():
+        if k not in trained and k in now and not f.is_required():
+            trained[k] = f.default
     if trained != now:
         diff = sorted(k for k in set(trained) | set(now) if trained.get(k) != now.get(k))
         return ("was trained on the nominal model with " + ", ".join(f"{k}={trained.get(k)!r}" for k in diff)

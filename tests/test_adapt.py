@@ -278,3 +278,26 @@ def test_the_adaptation_part_writes_its_rows(tmp_path, capsys):
     md = (out / "adaptation.md").read_text()
     assert md.startswith("# quad2d (paper): online adaptation under drift") and "flat-adaptive" in md
     assert (out / "adaptation.png").stat().st_size > 10_000
+
+
+def test_flatres_export_adaptive_writes_theta_and_p_into_the_state(tmp_path, capsys):
+    """``flatres export quad2d --adaptive``: the exported state is the LQG state, θ, the covariance blocks, the
+    previous measurement and the start flag; a checkpoint saved before quad2d had its wind parameters is still
+    quad2d's model (a parameter it does not record counts at its default)."""
+    import json
+
+    from flatres.checkpoints import compatibility_difference, save_checkpoint
+    from flatres.cli import main
+
+    plugin, cfg, system, res, cl, d = _quad()
+    path = save_checkpoint(tmp_path / "m.pt", res, system="quad2d", config=cfg.model_dump(mode="json"))
+    meta = {"system": "quad2d", "config": cfg.model_dump(mode="json"), "structure": res.structure.model_dump(),
+            "m": system.m}
+    old = {k: v for k, v in meta["config"]["params"].items() if not k.startswith("wind")}
+    assert compatibility_difference({**meta, "config": {**meta["config"], "params": old}}, plugin, cfg) is None
+    assert main(["export", "quad2d", "--checkpoint", str(path), "--adaptive", "--out", str(tmp_path / "c")]) == 0
+    info = json.loads(capsys.readouterr().out)
+    ctrl = AdaptiveFlatnessController(system, res, d, cfg.adaptation.estimator, cl.meas_noise_std,
+                                      backend="function")
+    assert info["n_state"] == len(ctrl.state_names) == sum(ctrl._layout) + 1
+    assert "theta" in (tmp_path / "c" / "README.txt").read_text()

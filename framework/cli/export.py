@@ -30,13 +30,21 @@ def cmd_export(args) -> int:
     check_compatible(meta, plugin, cfg, f"--checkpoint {args.checkpoint}", system)
     out = _prepare_out(args.out)
     check_export_folder(out, args.force)  # before anything is built: the user's main.c or Makefile stay
-    design = flat_design(system, cl, residual=res, references=plugin.references(cfg))
-    ctrl = FlatnessController(system, res, design, "observer" if design.kind == "lqg" else cl.flat_state, "function",
-                              on_nonfinite=cl.on_nonfinite)
+    if args.adaptive:  # the LQG design with the estimator of flatres.adapt: θ and P in the exported state
+        from ..adapt import AdaptiveFlatnessController
+
+        design = flat_design(system, cl, kind="lqg", residual=res, references=plugin.references(cfg))
+        ctrl = AdaptiveFlatnessController(system, res, design, cfg.adaptation.estimator if cfg.adaptation else None,
+                                          cl.meas_noise_std, "function", on_nonfinite=cl.on_nonfinite)
+    else:
+        design = flat_design(system, cl, residual=res, references=plugin.references(cfg))
+        ctrl = FlatnessController(system, res, design, "observer" if design.kind == "lqg" else cl.flat_state,
+                                  "function", on_nonfinite=cl.on_nonfinite)
     exported = export_controller(ctrl, out, prefix=prefix,
                                  provenance={"configuration": cfg.name,
                                              **checkpoint_provenance(args.checkpoint, meta),
-                                             "design": design.kind,
+                                             "design": design.kind + (" with online adaptation (flatres.adapt)"
+                                                                      if args.adaptive else ""),
                                              "flat state": cl.flat_state if design.kind == "paper" else "kalman",
                                              "on_nonfinite": cl.on_nonfinite},
                                  force=args.force)
@@ -55,12 +63,17 @@ def add_parser(sub, common) -> None:
                                    "file and its header, a harness main.c, a Makefile and README.txt.",
                        epilog=examples(
                            "flatres export quad2d --checkpoint m.pt --out ctrl",
+                           "flatres export quad2d --checkpoint m.pt --adaptive --out ctrl-adaptive",
                            "flatres export quad2d --checkpoint m.pt --set closed_loop.on_nonfinite=hold \\",
                            "    --prefix quad --out ctrl-hold"))
     add_system(p)
     add_configuration(p)
     group(p, "model").add_argument("--checkpoint", required=True, metavar="FILE",
                                    help="the trained residual (flatres train …)")
+    group(p, "model").add_argument("--adaptive", action="store_true",
+                                   help="the adaptive controller (flatres.adapt: the LQG design, the residual's last "
+                                        "layers estimated online; theta and its covariance are part of the "
+                                        "exported state; the configuration's adaptation.estimator settings)")
     g = group(p, "output")
     g.add_argument("--prefix", default=None, metavar="NAME",
                    help="name of the files and of every C symbol (default: flatres_SYSTEM)")

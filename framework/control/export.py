@@ -421,7 +421,8 @@ def export_controller(controller, out_dir: str | Path, prefix: str | None = None
                        f"and the flat map at the middle of the hold interval; ref_jet is the reference jet at "
                        f"t_k + {controller.design.ref_offset!r} s")
         state_names = controller.state_names
-        state_text = "the predicted flat state and the held inputs: " + ", ".join(state_names)
+        state_text = getattr(controller, "state_summary", None) or (
+            "the predicted flat state and the held inputs: " + ", ".join(state_names))
         init_text = "z_hat from the reference jet at the first interval's middle, the held inputs from Psi_hat"
     elif controller.source == "observer":
         source_text = "a Luenberger observer on the chain (it measures what the plant state determines)"
