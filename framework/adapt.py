@@ -13,11 +13,13 @@ Definition 1:
   :func:`flatres.flatmap.compose` with ``extra_inputs``).
 * **Estimator.**  ``θ`` is a random walk observed through the one-step prediction of the measured plant state,
   ``x_{p,k} = F(x_{p,k-1}, u_{p,k-1}; θ) + noise`` (``F``: one RK4 step of the plant view of ``f̄ + Δ̂(·; θ)``,
-  eq. ``joint-dynamics-perturbed``), linearised by CasADi at the current estimate: an extended Kalman filter on
-  ``θ`` with exponential forgetting (:class:`AdaptationConfig`).  Its targets are measured states, never
-  differentiated measurements.  Guards: the covariance is inflated by the forgetting factor only up to its initial
-  trace (no covariance wind-up under poor excitation, e.g. hover), every measured component is processed as a
-  scalar update with its own noise variance, and ``θ`` is projected onto its box ``θ_0 ± bound`` after each update.
+  eq. ``joint-dynamics-perturbed``): an extended Kalman filter on ``θ`` with exponential forgetting
+  (:class:`ThetaEstimator`, :class:`~flatres.config.AdaptationConfig`).  Its targets are measured states, never
+  differentiated measurements.  Its regressor is CasADi's Jacobian of the plant view in ``θ`` at the RK4 stages;
+  its covariance is block-diagonal over the groups of ``θ`` that the measured components read.  Guards: each
+  block is inflated by the forgetting factor only up to its initial trace (no covariance wind-up under poor
+  excitation, e.g. hover), every measured component is processed as a scalar update with its own noise variance,
+  and ``θ`` is projected onto its box ``θ_0 ± bound`` after each update.
 * **Controller.**  :class:`AdaptiveFlatnessController` is the LQG flatness controller (Section 6) whose update
   also runs the estimator: one CasADi Function ``(meas, state, ref) ↦ (u, state⁺, …)`` whose state holds
   ``[ẑ⁻; ν; u; ι; θ; P; x_{p,k-1}; started]``, compiled to C like the static one, so that ``flatres export`` carries
