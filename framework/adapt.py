@@ -161,8 +161,8 @@ class ThetaEstimator:
     * ``θ`` is projected onto ``θ_0 ± bound · scale`` after the updates.
 
     :attr:`update` is the CasADi Function ``(x_p, x_p,prev, u_p,prev, θ, P, started) ↦ (θ⁺, P⁺, innovation)``
-    (``P`` the groups' blocks, each as its lower triangle column by column, one after the other); with ``started = 0`` (no previous
-    measurement) ``θ`` and ``P`` come back unchanged."""
+    (``P`` the groups' blocks, each as its lower triangle column by column, one after the other); with
+    ``started = 0`` (no previous measurement) ``θ`` and ``P`` come back unchanged."""
 
     def __init__(self, system: PureFeedbackSystem, adaptive: AdaptiveResidual, cfg: AdaptationConfig, dt: float,
                  noise: np.ndarray):

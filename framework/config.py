@@ -513,6 +513,9 @@ class AdaptationExperimentConfig(_Strict):
     estimator: AdaptationConfig = AdaptationConfig()
     drifts: list[DriftConfig]
     references: list[str] = []
+    #: also fly ``flat-adaptive`` in the closed-loop part, on the configuration's own plant (a row of
+    #: ``closed_loop.json`` beside ``flat-learned`` and the NMPC; its C build adds some 20 s per seed)
+    closed_loop_row: bool = False
 
     @field_validator("drifts")
     @classmethod

@@ -301,3 +301,21 @@ def test_flatres_export_adaptive_writes_theta_and_p_into_the_state(tmp_path, cap
                                       backend="function")
     assert info["n_state"] == len(ctrl.state_names) == sum(ctrl._layout) + 1
     assert "theta" in (tmp_path / "c" / "README.txt").read_text()
+
+
+def test_the_closed_loop_part_has_a_flat_adaptive_row_on_request(tmp_path):
+    """``adaptation.closed_loop_row``: the closed-loop part flies ``flat-adaptive`` on the configuration's own plant,
+    a row of ``closed_loop.json`` beside ``flat-learned``, with the same seeds."""
+    import json
+
+    from flatres.cli import main
+
+    out = tmp_path / "cl"
+    assert main(["reproduce", "quad2d", "--part", "closed-loop", "--seeds", "1", "--nmpc-seeds", "0",
+                 "--n-trajectories", "50", "--epochs", "1", "--duration", "0.5", "--jobs", "1",
+                 "--set", "adaptation.closed_loop_row=true", "--out", str(out)]) == 0
+    rows = {(r["reference"], r["controller"]): r for r in json.loads((out / "closed_loop.json").read_text())["rows"]}
+    for ref in ("circle", "lemniscate"):
+        row = rows[(ref, "flat-adaptive")]
+        assert np.isfinite(row["error_mean"]) and row["n_seeds"] == 1 and row["diverged"] == 0
+        assert (ref, "flat-learned") in rows

@@ -196,8 +196,8 @@ def add_parser(sub, common) -> None:
                         "curves settings), baselines (the lower-triangular model against a structure-agnostic "
                         "one: one-step, open- and closed-loop errors, time per update, planning), or controller-gap "
                         "(where the flatness controller's error goes: model, noise, sample-and-hold, gains), or "
-                        "adaptation (flat-adaptive, the residual's last layers estimated online, against the frozen model under "
-                        "the configuration's drifts)")
+                        "adaptation (flat-adaptive, the residual's last layers estimated online, against the frozen "
+                        "model under the configuration's drifts)")
     g.add_argument("--seeds", type=_count(1), default=None, metavar="N",
                    help=f"train and evaluate seeds 0 … N-1 (default: {DEFAULT_SEEDS}, a run of minutes, or 5 for "
                         "--part curves; the paper's protocol is --seeds 30)")

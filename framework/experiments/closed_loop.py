@@ -50,7 +50,8 @@ from .results import Measure
 #: nominal and the learned model; with the paper's design, the LQG design beside it (``flat-lqg``, learned model);
 #: the linear MPC on the flat chain (``flat-mpc``, learned); the paper's NMPC, the strong NMPC and the strong
 #: NMPC's problem with a fast solver (``nmpc-fast``), all on the learned model
-CONTROLLERS = ("flat-nominal", "flat-learned", "flat-lqg", "flat-mpc", "nmpc-paper", "nmpc", "nmpc-fast")
+CONTROLLERS = ("flat-nominal", "flat-learned", "flat-lqg", "flat-mpc", "flat-adaptive", "nmpc-paper", "nmpc",
+               "nmpc-fast")
 #: the same controllers with the true model (``true_model_rows``)
 TRUE_CONTROLLERS = {"true:flat": "flat-true", "true:flat-lqg": "flat-lqg", "true:flat-mpc": "flat-mpc",
                     "true:nmpc-paper": "nmpc-paper", "true:nmpc": "nmpc", "true:nmpc-fast": "nmpc-fast"}
@@ -462,6 +463,16 @@ def _seed_job(args):
                 cell["true:flat-mpc"], _ = kept(run_flat, system, true, true, ref, cl, x0, seed, plant=plant,
                                                 substeps=S, flat_map=true_fm, design=design_for(true, true_fm, "lqg"),
                                                 mpc_horizon=0)
+        if config.adaptation is not None and config.adaptation.closed_loop_row:  # flatres.adapt, no drift
+            from ..adapt import AdaptiveFlatnessController
+            from .adaptation import run_adaptive
+
+            if "adaptive" not in designs:
+                designs["adaptive"] = AdaptiveFlatnessController(
+                    system, res, design_for(res, fm, "lqg"), config.adaptation.estimator, cl.meas_noise_std,
+                    cl.backend, on_nonfinite=cl.on_nonfinite)
+            cell["flat-adaptive"] = kept(run_adaptive, system, designs["adaptive"], ref, cl, x0, seed, plant=plant,
+                                         substeps=S)
         if run_nmpc_too:
             def strong_for(model, model_fm, ref=ref):  # the strong NMPC, with the sub-steps its model needs
                 if cl.nmpc_strong is None:

@@ -455,7 +455,7 @@ def closed_loop_figure(res, paths: dict, path: Path) -> None:
                              gridspec_kw={"height_ratios": [1.4, 1.0]})
     colors = {"flat-nominal": "tab:red", "flat-learned": "tab:blue", "nmpc": "tab:green", "flat-true": "tab:purple",
               "nmpc-paper": "tab:olive", "nmpc-agnostic": "tab:brown", "flat-lqg": "tab:cyan", "flat-mpc": "tab:pink",
-              "nmpc-fast": "tab:gray"}
+              "nmpc-fast": "tab:gray", "flat-adaptive": "tab:orange"}
     styles = {"flat-nominal": ":", "flat-learned": "-", "nmpc": "-.", "flat-true": "--",
               "nmpc-paper": (0, (3, 1, 1, 1))}
     err = {(r.reference, r.controller): r for r in res.rows}
