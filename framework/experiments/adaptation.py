@@ -131,34 +131,11 @@ def _seed_job(args):
     return seed, out
 
 
-def run_adaptive(system, controller, reference, cl, x0, seed: int, plant=None, substeps: int = 1, on_step=None):
-    """The closed loop of Section 6.2 with an :class:`~flatres.adapt.AdaptiveFlatnessController` (reset on the
-    reference first): the run of :func:`~flatres.experiments.closed_loop.simulate_closed_loop`, with the same noise
-    and start as the other controllers.  ``on_step(controller)`` is called after every update (θ(t))."""
-    from .closed_loop import fault_sensor, simulate_closed_loop
-
-    K = int(round(reference.duration / cl.dt))
-    jets = reference.jet(cl.dt * np.arange(K) + controller.ref_offset, system.r)
-    controller.reset(jets[0])
-
-    def step(meas, jet):
-        u = controller(meas, jet)
-        if on_step is not None:
-            on_step(controller)
-        return u
-
-    run = simulate_closed_loop(system, None, step, jets, reference, cl.dt, x0, meas_noise_std=cl.meas_noise_std,
-                               input_noise_std=cl.input_noise_std, seed=seed, plant=plant,
-                               sensor=fault_sensor(system, cl), substeps=substeps, delay=cl.delay)
-    run.backend = controller.backend_used
-    return run
-
-
 def _case(system, cl, models, ref, drift: DriftConfig, plant, seed: int, with_nmpc: bool) -> dict:
     """Every controller of :data:`CONTROLLERS` on one reference under one drift: the errors after the change and
     over the run, the median update time, and (seed 0) the error over time and ``θ(t)``."""
     from ..errors import DivergedError
-    from .closed_loop import run_flat, run_nmpc
+    from .closed_loop import run_adaptive, run_flat, run_nmpc
 
     K = int(round(ref.duration / cl.dt))
     t_err = cl.dt * np.arange(1, K + 1)  # the error's times (Section 6.2: after each update's hold)

@@ -265,6 +265,27 @@ def run_flat(system, residual, true_residual, reference, cl: ClosedLoopConfig, x
     return run, ctrl.backend_used
 
 
+def run_adaptive(system, controller, reference, cl, x0, seed: int, plant=None, substeps: int = 1, on_step=None):
+    """The closed loop of Section 6.2 with an :class:`~flatres.adapt.AdaptiveFlatnessController` (reset on the
+    reference first): the run of :func:`~flatres.experiments.closed_loop.simulate_closed_loop`, with the same noise
+    and start as the other controllers.  ``on_step(controller)`` is called after every update (θ(t))."""
+    K = int(round(reference.duration / cl.dt))
+    jets = reference.jet(cl.dt * np.arange(K) + controller.ref_offset, system.r)
+    controller.reset(jets[0])
+
+    def step(meas, jet):
+        u = controller(meas, jet)
+        if on_step is not None:
+            on_step(controller)
+        return u
+
+    run = simulate_closed_loop(system, None, step, jets, reference, cl.dt, x0, meas_noise_std=cl.meas_noise_std,
+                               input_noise_std=cl.input_noise_std, seed=seed, plant=plant,
+                               sensor=fault_sensor(system, cl), substeps=substeps, delay=cl.delay)
+    run.backend = controller.backend_used
+    return run
+
+
 #: flat-mpc's horizon: this many time constants ``1/ω`` of the LQG design, within :data:`FLAT_MPC_STEPS` steps
 FLAT_MPC_TIME_CONSTANTS = 3.0
 FLAT_MPC_STEPS = (5, 30)
@@ -465,7 +486,6 @@ def _seed_job(args):
                                                 mpc_horizon=0)
         if config.adaptation is not None and config.adaptation.closed_loop_row:  # flatres.adapt, no drift
             from ..adapt import AdaptiveFlatnessController
-            from .adaptation import run_adaptive
 
             if "adaptive" not in designs:
                 designs["adaptive"] = AdaptiveFlatnessController(
