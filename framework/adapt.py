@@ -289,24 +289,30 @@ class AdaptiveFlatnessController(FlatnessController):
         self._layout = (n_core, n, n_P, n_xp)
         sym = ca.SX  # the core and the filter inlined: one straight-line C function
         meas, ref = sym.sym("meas", core.size1_in(0)), sym.sym("ref", core.size1_in(2))
-        st = sym.sym("state", n_core + n + n_P + n_xp + 1)
+        st = sym.sym("state", n_core + n + n_P + n_xp + 1 + n)
         c_st = st[:n_core]
         theta, Pv = st[n_core: n_core + n], st[n_core + n: n_core + n + n_P]
-        xprev, started = st[n_core + n + n_P: n_core + n + n_P + n_xp], st[-1]
+        xprev, started = st[n_core + n + n_P: n_core + n + n_P + n_xp], st[n_core + n + n_P + n_xp]
+        theta_bar = st[n_core + n + n_P + n_xp + 1:]
         lo_u = core.size1_out(0)
         u_prev = c_st[s.r * s.m + s.m: s.r * s.m + s.m + lo_u]  # the input held since t_{k-1} (LQG state)
         th_next, P_next, _ = est.update(meas, xprev, u_prev, theta, Pv, started)
-        up, c_next, n_sat, nu, status = core(meas, c_st, ref, th_next)
-        st_next = ca.vertcat(c_next, th_next, P_next, meas, 1)
+        # the controller flies on θ̄, θ̂ low-passed: the flat map's feed-forward and the measured jet read the
+        # residual's derivatives, and a θ̂ that moves at every update would move them at every update too
+        T = self.adaptation.smoothing
+        beta = 1.0 if T == 0 else float(-np.expm1(-self.design.dt / T))
+        bar_next = theta_bar + beta * (th_next - theta_bar)
+        up, c_next, n_sat, nu, status = core(meas, c_st, ref, bar_next)
+        st_next = ca.vertcat(c_next, th_next, P_next, meas, 1, bar_next)
 
         # a NaN or an infinity anywhere in θ⁺ or P⁺ makes their sum non-finite: one pass, not three
         total = ca.sum1(th_next) + ca.sum1(P_next)
         status = ca.if_else(status > 0, status, ca.if_else(ca.fabs(total) < ca.inf, 0, 4))
         f = ca.Function(f"{s.name}_flat_adaptive_step", [meas, st, ref], [up, st_next, n_sat, nu, status],
                         ["meas", "state", "ref"], ["u", "state_next", "n_sat", "nu", "status"])
-        up_raw, c_next_raw = diag_core(meas, c_st, ref, th_next)
+        up_raw, c_next_raw = diag_core(meas, c_st, ref, bar_next)
         self._diagnostic = ca.Function("nonfinite_diagnostic", [meas, st, ref],
-                                       [up_raw, ca.vertcat(c_next_raw, th_next, P_next, meas, 1)])
+                                       [up_raw, ca.vertcat(c_next_raw, th_next, P_next, meas, 1, bar_next)])
         self.estimator = est
         return f
 
@@ -330,7 +336,7 @@ class AdaptiveFlatnessController(FlatnessController):
         finally:
             self.flat_map = saved
         self.state = np.concatenate([self.state, a.theta0, self.estimator.P0,
-                                     np.zeros(len(self.system.plant_state_names)), [0.0]])
+                                     np.zeros(len(self.system.plant_state_names)), [0.0], a.theta0])
 
     def export_init(self) -> ca.Function:
         """``ref_jet0 ↦ (state0, u_hold, status)`` for :func:`flatres.control.export.init_function`: the LQG
@@ -349,7 +355,7 @@ class AdaptiveFlatnessController(FlatnessController):
         ref = self.system.symbolic.sym("ref_jet0", base.size1_in(0))
         st0, u_hold, status = base(ref)
         tail = ca.DM(np.concatenate([self.adaptive.theta0, self.estimator.P0,
-                                     np.zeros(len(self.system.plant_state_names)), [0.0]]))
+                                     np.zeros(len(self.system.plant_state_names)), [0.0], self.adaptive.theta0]))
         return ca.Function(f"{self.system.name}_flat_adaptive_init", [ref], [ca.vertcat(st0, tail), u_hold, status],
                            ["ref_jet0"], ["state0", "u_hold", "status"])
 
@@ -358,6 +364,11 @@ class AdaptiveFlatnessController(FlatnessController):
         """The current estimate ``θ̂_k`` (the last layers of the residual's blocks)."""
         k, n = self._layout[0], self._layout[1]
         return self.state[k: k + n].copy()
+
+    @property
+    def theta_applied(self) -> np.ndarray:
+        """``θ̄_k``, the estimate low-passed with ``AdaptationConfig.smoothing``: what the flat map flies on."""
+        return self.state[-self.adaptive.n_theta:].copy()
 
     @property
     def covariance(self) -> np.ndarray:
@@ -378,19 +389,20 @@ class AdaptiveFlatnessController(FlatnessController):
         base = super().state_names
         return (f"the LQG controller's predicted flat state and held inputs ({', '.join(base)}; {k} entries), then "
                 f"theta ({n} entries: the residual's last layers), the covariance blocks of theta ({n_P} entries, "
-                f"each block's lower triangle column by column), the previous measurement ({n_xp} entries) and the "
-                "estimator's start flag")
+                f"each block's lower triangle column by column), the previous measurement ({n_xp} entries), the "
+                f"estimator's start flag, and theta_bar ({n} entries: theta low-passed, what the flat map uses)")
 
     @property
     def state_names(self) -> list[str]:
-        """The LQG controller's state names, then ``θ``, the covariance blocks, the previous measurement and the
-        start flag."""
+        """The LQG controller's state names, then ``θ̂``, the covariance blocks, the previous measurement, the
+        start flag and ``θ̄``."""
         n = self.adaptive.n_theta
         base = super().state_names
         P = [f"P[{cols[i]},{cols[j]}]" for _, cols in self.estimator.groups  # each block's lower triangle
              for j in range(len(cols)) for i in range(j, len(cols))]
         return (base + [f"theta[{i}]" for i in range(n)] + P
-                + [f"{x} previous" for x in self.system.plant_state_names] + ["estimator started"])
+                + [f"{x} previous" for x in self.system.plant_state_names] + ["estimator started"]
+                + [f"theta_bar[{i}]" for i in range(n)])
 
 
 class DriftingPlant(ExternalPlant):

@@ -476,13 +476,18 @@ class AdaptationConfig(_Strict):
     * ``bound``: the box ``|θ − θ_0| ≤ bound · rms(θ_0 of the block)`` onto which every update is projected;
     * ``noise_std``: the standard deviation of each measured plant state's one-step prediction error (measurement
       noise at both ends and what the model misses), one per plant state, or one for all; ``None`` derives it from
-      the closed loop's measurement noise, ``√2 σ_meas``, with the floor ``noise_floor``."""
+      the closed loop's measurement noise, ``√2 σ_meas``, with the floor ``noise_floor``;
+    * ``smoothing``: the controller flies on ``θ̄``, ``θ̂`` through a first-order low-pass of this time constant, so
+      that the flat map's feed-forward (which reads the residual's derivatives) does not move with every update's
+      noise in ``θ̂``."""
 
     forgetting: float = Field(0.995, gt=0, le=1)
-    initial_std: float = Field(3.0, gt=0)
-    bound: float = Field(10.0, gt=0)
+    initial_std: float = Field(2.0, gt=0)
+    bound: float = Field(5.0, gt=0)
     noise_std: list[float] | None = None
     noise_floor: float = Field(1e-4, gt=0)
+    #: the time constant (s) of the low-pass filter from the estimate θ̂ to the θ̄ that the flat map uses (0: θ̂)
+    smoothing: float = Field(0.5, ge=0)
 
 
 class DriftConfig(_Strict):

@@ -299,7 +299,7 @@ def test_flatres_export_adaptive_writes_theta_and_p_into_the_state(tmp_path, cap
     info = json.loads(capsys.readouterr().out)
     ctrl = AdaptiveFlatnessController(system, res, d, cfg.adaptation.estimator, cl.meas_noise_std,
                                       backend="function")
-    assert info["n_state"] == len(ctrl.state_names) == sum(ctrl._layout) + 1
+    assert info["n_state"] == len(ctrl.state_names) == sum(ctrl._layout) + 1 + ctrl.adaptive.n_theta
     assert "theta" in (tmp_path / "c" / "README.txt").read_text()
 
 

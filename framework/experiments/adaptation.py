@@ -86,13 +86,13 @@ def drift_config(plugin, config: ExperimentConfig, params: dict) -> ExperimentCo
 
 
 def drifting_plant(plugin, config: ExperimentConfig, system, drift: DriftConfig, duration: float):
-    """The true plant of ``drift`` over a run of ``duration`` s (:class:`flatres.adapt.DriftingPlant`); ``None``
-    for a drift with neither ``before`` nor ``after`` (the configuration's own plant)."""
+    """The true plant of ``drift`` over a run of ``duration`` s (:class:`flatres.adapt.DriftingPlant`); the
+    configuration's own real plant for a drift with neither ``before`` nor ``after``."""
     from ..adapt import DriftingPlant
     from ..plant import is_external
 
     if not drift.before and not drift.after:
-        return None
+        return real_plant(plugin, config, f"drift {drift.name}")
     before = real_plant(plugin, drift_config(plugin, config, drift.before), f"drift {drift.name}")
     after = real_plant(plugin, drift_config(plugin, config, drift.after), f"drift {drift.name}")
     if is_external(before) or is_external(after):
