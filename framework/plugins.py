@@ -90,6 +90,12 @@ class SystemPlugin:
         step_args[k]) ↦ u_p`` (the plant view's input).  Optional: default none."""
         return {}
 
+    def plant_check(self, config: ExperimentConfig) -> tuple[str, bool] | None:
+        """A check of the real plant against the nominal model (Assumption 1's ``f̄``) that ``flatres check``
+        prints after Assumptions 2 and 3: ``(report, ok)``, or ``None`` (the default: no such check).  The arm on
+        MuJoCo returns its engine cross-check."""
+        return None
+
     def check_region(self, config: ExperimentConfig) -> dict[str, tuple[float, float]]:
         """Box over the pure-feedback coordinates ``x`` and ``u`` (by name) where Assumptions 2 and 3 should hold."""
         raise NotImplementedError

@@ -80,9 +80,13 @@ def cmd_check(args) -> int:
         return _check_references(plugin, cfg, system, args)
     pts = sample_region(system, box, args.points, seed=args.seed)
     rep = check_model(system, pts)
+    plant_check = plugin.plant_check(cfg)  # (report, ok) of the real plant against f̄, or None
+    plant_ok = plant_check is None or plant_check[1]
     if args.json:
         print(rep.model_dump_json(indent=2))
-        return EXIT_OK if rep.ok else EXIT_CHECK
+        if plant_check is not None:
+            say(plant_check[0])
+        return EXIT_OK if rep.ok and plant_ok else EXIT_CHECK
     print(f"system {system.name} (m={system.m}, r={system.r}), {rep.n_points} points in the box "
           "(uniform, on every face, at 0 inside a range, on declared singular sets):")
     for c in system.coordinate_names:
@@ -99,9 +103,11 @@ def cmd_check(args) -> int:
         print(f"  {c.k:5d} {c.max_error:12.3g} {c.n_failed:9d}")
         for cond in c.failed_where:
             print(f"  {'':5s} inconsistent where {cond}")
+    if plant_check is not None:
+        print("\n" + plant_check[0])
     if rep.ok:
         print("\nall points regular and consistent")
-        return EXIT_OK
+        return EXIT_OK if plant_ok else EXIT_CHECK
     print(f"\n{rep.n_failed} of {rep.n_points} points fail; singular set:")
     for s in rep.singular_set:
         print(f"  {s}")

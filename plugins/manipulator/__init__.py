@@ -111,11 +111,24 @@ DEFAULT_PARAMS: dict[str, float | str] = {
     # NMPC input weight R = (this / τ_hold)², τ_hold the largest holding torque of any joint over the position box:
     # holding the heaviest load costs as much as a tracking error of this many rad (m), on any robot
     "nmpc_input_cost": 0.02,
+    # the real plant: "pinocchio" (nominal + the true residual above, by Pinocchio) or "mujoco" (MuJoCo's own
+    # physics from the same URDF, flatres[mujoco]: :mod:`.mujoco_plant`; no payload, no analytic true residual)
+    "plant": "pinocchio",
+    # MuJoCo's joint effects, per joint (a number, one per joint, or "auto"): damping (N m s/rad), frictionloss
+    # (N m) and armature (kg m²); auto: damping = the viscous friction F_v above, frictionloss = the Coulomb F_c,
+    # armature = effort / armature_accel
+    "mujoco_damping": "auto",
+    "mujoco_frictionloss": "auto",
+    "mujoco_armature": "auto",
+    "armature_accel": 1000.0,  # rad/s² at which the effort limit accelerates the rotor alone (auto armature)
+    "mujoco_timestep": 0.001,  # s, MuJoCo's own step (the data's and the controller's periods are multiples)
+    "mujoco_integrator": "implicitfast",  # euler, implicit, implicitfast or rk4
 }
 
 #: parameters written by the configuration itself (outputs, :class:`ManipulatorConfig`): the derived friction and,
 #: for every list field generated from the parameters, the value it was generated with
-DERIVED_KEYS = ("derived_friction_viscous", "derived_friction_coulomb", "derived_coulomb_eps")
+DERIVED_KEYS = ("derived_friction_viscous", "derived_friction_coulomb", "derived_coulomb_eps",
+                "derived_mujoco_damping", "derived_mujoco_frictionloss", "derived_mujoco_armature")
 #: list fields generated from the parameters: (section, field) -> record key in ``params``
 GENERATED = {("data", "x0_low"): "derived_x0_low", ("data", "x0_high"): "derived_x0_high",
              ("data", "u_low"): "derived_u_low", ("data", "u_high"): "derived_u_high",
@@ -178,6 +191,98 @@ def residual_params(config: ExperimentConfig | dict) -> ResidualParams:
     return ResidualParams(tuple(R.viscous), tuple(R.coulomb), tuple(R.eps), float(_params(config)["payload_mass"]))
 
 
+PLANTS = ("pinocchio", "mujoco")
+
+
+def plant_kind(config: ExperimentConfig | dict) -> str:
+    """Which engine simulates the real plant: ``"pinocchio"`` (nominal + the true residual of Definition 1) or
+    ``"mujoco"`` (:mod:`.mujoco_plant`); a MuJoCo plant with a payload is refused (MuJoCo's arm carries none)."""
+    P = _params(config)
+    kind = str(P["plant"]).strip().lower()
+    if kind not in PLANTS:
+        raise UsageError(f"manipulator: plant = {P['plant']!r}; choose one of {', '.join(PLANTS)}")
+    if kind == "mujoco" and float(P["payload_mass"]) != 0:
+        raise UsageError(f"manipulator: payload_mass = {P['payload_mass']} is part of the Pinocchio plant's true "
+                         "residual; the MuJoCo plant carries no payload: set payload_mass=0 with plant=mujoco")
+    return kind
+
+
+def mujoco_effects(config: ExperimentConfig | dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """MuJoCo's per-joint ``dof_damping``, ``dof_frictionloss`` and ``dof_armature`` of a configuration
+    (:mod:`.mujoco_plant`): ``mujoco_damping``, ``mujoco_frictionloss``, ``mujoco_armature`` as numbers, or "auto":
+    the Pinocchio plant's derived viscous ``F_v`` and Coulomb ``F_c`` (scaled to each joint's effort limit,
+    :func:`derived_defaults`) and ``effort / armature_accel``."""
+    P = _params(config)
+    R = joint_ranges(config)
+    arm = arm_of(config)
+    out = []
+    for key, auto in (("mujoco_damping", R.viscous), ("mujoco_frictionloss", R.coulomb),
+                      ("mujoco_armature", R.armature)):
+        v = _per_joint(P, key, arm.m, auto, arm.joints)
+        if np.any(v < 0):
+            raise UsageError(f"manipulator: {key} = {P[key]!r} must be >= 0 on every joint, got {v.tolist()}")
+        out.append(v)
+    return out[0], out[1], out[2]
+
+
+def mujoco_settings(config: ExperimentConfig | dict):
+    """The :class:`.mujoco_plant.MujocoSettings` of a configuration: the arm's prepared URDF, its joints, gravity,
+    :func:`mujoco_effects`, ``mujoco_timestep`` and ``mujoco_integrator``; refused without MuJoCo installed."""
+    import importlib.util
+
+    if importlib.util.find_spec("mujoco") is None:
+        raise UsageError("system manipulator: plant=mujoco needs MuJoCo, which is not installed; install it with "
+                         "pip install 'flatres[mujoco]'")
+    from .mujoco_plant import MujocoSettings
+
+    P = _params(config)
+    arm = arm_of(config)
+    d, f, a = mujoco_effects(config)
+    return MujocoSettings(arm.urdf.xml, arm.urdf.path, arm.joints, arm.gravity, tuple(d), tuple(f), tuple(a),
+                          float(P["mujoco_timestep"]), str(P["mujoco_integrator"]).strip().lower())
+
+
+def mujoco_cross_check(config: ExperimentConfig, settings=None):
+    """The engine cross-check of a configuration (:func:`.mujoco_plant.engine_cross_check`): MuJoCo with damping,
+    frictionloss and armature at zero against the nominal model (Assumption 1's ``f̄``), one step of the data's
+    period ``data.dt`` from 200 states of the data's box with the data's torques; ``settings`` replaces the
+    configuration's MuJoCo settings (a MuJoCo model that differs from the URDF)."""
+    from flatres.simulate import holding_input
+
+    from .mujoco_plant import engine_cross_check
+
+    settings = settings if settings is not None else mujoco_settings(config)
+    system = Manipulator().build(config)
+    d = config.data
+    hold = holding_input(system) if d.inputs == "hold" else None
+    return engine_cross_check(settings, system, d.x0_low, d.x0_high, d.u_low, d.u_high, d.dt, u_hold=hold)
+
+
+def mujoco_true_plant(config: ExperimentConfig, settings=None):
+    """The real plant on MuJoCo (:class:`.mujoco_plant.MujocoPlant`) once :func:`mujoco_cross_check` holds; a pair
+    that disagrees beyond the tolerance is refused naming the joint with the largest difference."""
+    from .mujoco_plant import MujocoPlant
+
+    settings = settings if settings is not None else mujoco_settings(config)
+    key = (settings, tuple(config.data.x0_low), tuple(config.data.x0_high), tuple(config.data.u_low),
+           tuple(config.data.u_high), config.data.dt, config.data.inputs)
+    if key not in _MJ_PLANTS:
+        chk = mujoco_cross_check(config, settings)
+        if not chk.ok:
+            raise UsageError(
+                f"manipulator: MuJoCo and the nominal model of {settings.path} disagree: with damping, "
+                f"frictionloss and armature at zero, one step of {chk.dt:g} s differs by {chk.worst:.3g} at joint "
+                f"{chk.worst_joint} (tolerance {chk.tol:g}; per joint: "
+                + ", ".join(f"{j} {v:.3g}" for j, v in zip(chk.joints, chk.per_joint))
+                + "); MuJoCo's URDF import read something differently from Pinocchio's and adam's (a fused, "
+                "dropped or inferred element), or the MuJoCo model is not this URDF's")
+        _MJ_PLANTS[key] = MujocoPlant(settings)
+    return _MJ_PLANTS[key]
+
+
+_MJ_PLANTS: dict = {}
+
+
 @dataclass(frozen=True)
 class JointRanges:
     """What the arm's limits and the parameters give per joint (:func:`derived_defaults`): the data's positions
@@ -195,6 +300,7 @@ class JointRanges:
     eps: np.ndarray
     du: np.ndarray
     hold_max: float = 0.0
+    armature: np.ndarray | None = None
 
 
 def joint_ranges(config: ExperimentConfig | dict) -> JointRanges:
@@ -277,8 +383,13 @@ def _joint_ranges(items: tuple, mtime: float) -> JointRanges:
     margin = acc + Fc + Fv * dq
     du = margin + np.abs(gt - gn).max(0)
     hold_max = float(np.max(np.maximum(np.abs(tmin), np.abs(tmax))))
+    accel = float(P["armature_accel"])
+    if not (math.isfinite(accel) and accel > 0):
+        raise UsageError(f"manipulator: armature_accel = {P['armature_accel']!r} must be a positive acceleration "
+                         "(rad/s²)")
+    armature = scale / accel
     return JointRanges(c, w, dq, np.maximum(tmin - margin, -effort), np.minimum(tmax + margin, effort), effort,
-                       Fv, Fc, eps, du, hold_max)
+                       Fv, Fc, eps, du, hold_max, armature)
 
 
 def _fmt_list(v) -> str:
@@ -321,6 +432,9 @@ class ManipulatorConfig(ExperimentConfig):
         params = {k: v for k, v in raw.items() if k in DEFAULT_PARAMS}
         params.update({"derived_friction_viscous": _fmt_list(R.viscous),
                        "derived_friction_coulomb": _fmt_list(R.coulomb), "derived_coulomb_eps": _fmt_list(R.eps)})
+        if plant_kind(P) == "mujoco":
+            for key, v in zip(("damping", "frictionloss", "armature"), mujoco_effects(P)):
+                params[f"derived_mujoco_{key}"] = _fmt_list(v)
         sections = {}
         for name in ("data", "closed_loop"):
             sec = data.get(name)
@@ -468,19 +582,39 @@ def _erd_configs() -> dict[str, ManipulatorConfig]:
         return {}
     # friction, boxes, references and controllers all come from the robot (derived defaults); only the payload
     # and the tool frame are chosen here
+    panda_joints = ",".join(f"panda_joint{i}" for i in range(1, 8))
     return {
         "ur5": make_config("ur5", "UR5 (example-robot-data), 6 joints, 2 kg payload at tool0", urdf=ur5,
                            tool="tool0", payload_mass=2.0),
         "panda": make_config("panda", "Franka Panda (example-robot-data), the 7 arm joints, fingers fixed, "
-                             "1 kg payload at the hand's TCP", urdf=panda,
-                             joints=",".join(f"panda_joint{i}" for i in range(1, 8)), payload_mass=1.0),
+                             "1 kg payload at the hand's TCP", urdf=panda, joints=panda_joints, payload_mass=1.0),
+        "ur5-mujoco": make_config("ur5-mujoco", "UR5 (example-robot-data) on MuJoCo: damping and frictionloss",
+                                  urdf=ur5, **MUJOCO_ROWS["mujoco"]),
+        "panda-mujoco": make_config("panda-mujoco", "Franka Panda's 7 arm joints (example-robot-data) on MuJoCo: "
+                                    "damping and frictionloss", urdf=panda, joints=panda_joints,
+                                    **MUJOCO_ROWS["mujoco"]),
     }
+
+
+#: the MuJoCo plant's three rows (:mod:`.mujoco_plant`): damping and frictionloss (lower-triangular in (q, q̇)),
+#: armature (it scales how τ enters: not lower-triangular) and both; effects left "auto" follow the effort limits
+MUJOCO_ROWS: dict[str, dict[str, float | str]] = {
+    "mujoco": {"plant": "mujoco", "payload_mass": 0.0, "mujoco_armature": 0.0},
+    "mujoco-armature": {"plant": "mujoco", "payload_mass": 0.0, "mujoco_damping": 0.0, "mujoco_frictionloss": 0.0},
+    "mujoco-both": {"plant": "mujoco", "payload_mass": 0.0},
+}
+MUJOCO_DESCRIPTIONS = {
+    "mujoco": "the shipped 3-link arm (or --urdf) on MuJoCo: damping and frictionloss, no armature",
+    "mujoco-armature": "the shipped 3-link arm (or --urdf) on MuJoCo: armature only (not lower-triangular)",
+    "mujoco-both": "the shipped 3-link arm (or --urdf) on MuJoCo: damping, frictionloss and armature",
+}
 
 
 @lru_cache(maxsize=1)
 def _configs() -> dict[str, ManipulatorConfig]:
     return {"default": make_config("default", "the arm of the urdf parameter (by default the shipped 3-link spatial "
                                    "arm, urdf/arm3.urdf), joint friction and a 0.3 kg payload at the tool"),
+            **{k: make_config(k, MUJOCO_DESCRIPTIONS[k], **v) for k, v in MUJOCO_ROWS.items()},
             **_erd_configs()}
 
 
@@ -492,7 +626,8 @@ class Manipulator(SystemPlugin):
     default_config = "default"
 
     def configs(self) -> dict[str, ExperimentConfig]:
-        """``default`` (the shipped 3-link arm) and, with example-robot-data installed, ``ur5`` and ``panda``."""
+        """``default`` (the shipped 3-link arm), its MuJoCo rows ``mujoco``, ``mujoco-armature``, ``mujoco-both``
+        and, with example-robot-data installed, ``ur5``, ``panda``, ``ur5-mujoco`` and ``panda-mujoco``."""
         return {k: v.model_copy(deep=True) for k, v in _configs().items()}
 
     def build(self, config: ExperimentConfig) -> PureFeedbackSystem:
@@ -541,6 +676,8 @@ class Manipulator(SystemPlugin):
 
     def true_residual(self, config: ExperimentConfig) -> AnalyticResidual:
         """``Δ_2(q, q̇) = M(q)⁻¹ τ_Δ(q, q̇)``: friction and payload (module docstring; Definition 1)."""
+        if plant_kind(config) == "mujoco":
+            raise NotImplementedError("the MuJoCo plant's physics has no analytic residual here")
         arm = arm_of(config)
         rp = residual_params(config)
 
@@ -552,8 +689,19 @@ class Manipulator(SystemPlugin):
 
     def true_plant(self, config: ExperimentConfig):
         """The true arm simulated by Pinocchio: ``(q, q̇), τ ↦ (q̇, ABA(q, q̇, τ + τ_Δ))``
-        (eq. ``joint-dynamics-perturbed``, ``f̄ + Δ`` with the true residual)."""
+        (eq. ``joint-dynamics-perturbed``, ``f̄ + Δ`` with the true residual); with ``plant = "mujoco"``
+        the arm on MuJoCo (:func:`mujoco_true_plant`, an :class:`~flatres.plant.ExternalPlant`), after the engine
+        cross-check."""
+        if plant_kind(config) == "mujoco":
+            return mujoco_true_plant(config)
         return true_plant(arm_of(config), residual_params(config))
+
+    def plant_check(self, config: ExperimentConfig):
+        """With ``plant = "mujoco"``: the engine cross-check (:func:`mujoco_cross_check`), for ``flatres check``."""
+        if plant_kind(config) != "mujoco":
+            return None
+        chk = mujoco_cross_check(config)
+        return chk.table(), chk.ok
 
     def check_region(self, config: ExperimentConfig) -> dict[str, tuple[float, float]]:
         """The data's position and velocity boxes and the torque limits: where Assumptions 2 and 3 are checked."""
