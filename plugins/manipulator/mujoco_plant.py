@@ -150,7 +150,7 @@ class MujocoPlant(ExternalPlant):
     def __init__(self, settings: MujocoSettings, seed: int = 0):
         self.settings = settings
         self.model, self._qadr, self._vadr = mujoco_model(settings)
-        self.data = mujoco.MjData(self.model)
+        self._new_data()
         m = len(settings.joints)
         self.state_names = tuple(f"q{j + 1}" for j in range(m)) + tuple(f"dq{j + 1}" for j in range(m))
         self.input_names = tuple(f"tau{j + 1}" for j in range(m))
@@ -160,21 +160,27 @@ class MujocoPlant(ExternalPlant):
                             + ", ".join(effects))
         super().__init__(seed=seed)
 
+    def _new_data(self) -> None:
+        self.data = mujoco.MjData(self.model)
+        self._views = (self.data.qpos, self.data.qvel, self.data.qfrc_applied)
+        self._h = float(self.model.opt.timestep)
+
     def __getstate__(self):  # MjModel/MjData are rebuilt from the settings in another process
         d = dict(self.__dict__)
-        for k in ("model", "data", "_qadr", "_vadr"):
+        for k in ("model", "data", "_qadr", "_vadr", "_views", "_h"):
             d.pop(k, None)
         return d
 
     def __setstate__(self, d):
         self.__dict__.update(d)
         self.model, self._qadr, self._vadr = mujoco_model(self.settings)
-        self.data = mujoco.MjData(self.model)
+        self._new_data()
 
     def with_conditions(self, conditions=None, seed=None):
         """A fresh plant (its own ``MjData``); the MuJoCo plant knows no conditions."""
         new = super().with_conditions(conditions, seed)
-        new.data = mujoco.MjData(new.model)
+        new.model = mujoco_model(self.settings)[0]
+        new._new_data()
         return new
 
     def initial(self, x_p, rng):
@@ -187,15 +193,20 @@ class MujocoPlant(ExternalPlant):
         m = len(self._vadr)
         x = np.asarray(native, float)
         n = max(1, int(math.ceil(dt / self.settings.timestep - 1e-9)))
-        model.opt.timestep = dt / n
-        mujoco.mj_resetData(model, data)
-        data.qpos[self._qadr] = x[:m]
-        data.qvel[self._vadr] = x[m:]
-        data.qfrc_applied[self._vadr] = np.asarray(u_p, float)
-        for _ in range(n):
-            mujoco.mj_step(model, data)
-        model.opt.timestep = self.settings.timestep
-        return np.concatenate([data.qpos[self._qadr], data.qvel[self._vadr]])
+        h = dt / n
+        if h != self._h:
+            model.opt.timestep = self._h = h
+        # the whole state of this model: no actuators, no warm start (module docstring); mj_resetData is not needed
+        data.time = 0.0
+        qpos, qvel, qfrc = self._views
+        qpos[self._qadr] = x[:m]
+        qvel[self._vadr] = x[m:]
+        qfrc[self._vadr] = u_p
+        mujoco.mj_step(model, data, nstep=n)
+        out = np.empty(2 * m)
+        out[:m] = qpos[self._qadr]
+        out[m:] = qvel[self._vadr]
+        return out
 
     def view(self, native):
         """The native state is ``(q, q̇)``."""
