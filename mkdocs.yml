@@ -30,6 +30,7 @@ nav:
   - Planning with a learned model: planning.md
   - Built-in systems: systems.md
   - quad3d on RotorPy: quad3d.md
+  - An arm on MuJoCo: mujoco.md
   - Command line: cli.md
   - Results: results.md
   - What flatres refuses, and how: refusals.md

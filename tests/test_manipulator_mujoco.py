@@ -107,11 +107,21 @@ def test_a_link_mass_changed_in_the_mujoco_model_only_is_refused_naming_its_join
     assert "no analytic true residual" in true_rows_absent(plugin, cfg)
 
 
-def test_flatres_check_prints_the_cross_check(capsys):
+def test_flatres_check_prints_the_cross_check(capsys, monkeypatch):
     assert main(["check", "manipulator", "--config", "mujoco", "--points", "50"]) == 0
     out = capsys.readouterr().out
     assert "engine cross-check" in out and re.search(r"agree: \S+ <= 1e-06", out)
     assert all(f"joint{j}" in out for j in (1, 2, 3))
+    # a MuJoCo model whose forearm is heavier: the check prints the disagreement and exits with 3
+    real = mp.mujoco_settings
+
+    def heavier(config):
+        s = real(config)
+        return dataclasses.replace(s, xml=_heavier(s.xml, "link3", 1.05))
+
+    monkeypatch.setattr(mp, "mujoco_settings", heavier)
+    assert main(["check", "manipulator", "--config", "mujoco", "--points", "50"]) == 3
+    assert re.search(r"DISAGREE: \S+ > 1e-06 at joint joint3", capsys.readouterr().out)
 
 
 def _mujoco_step_vs_formula(cfg, expr_of, integrator="rk4", n=40, seed=3):
