@@ -42,7 +42,7 @@ def random_residual(system, seed: int = 0, scale: float = 0.05, activation: str 
 #: alone at the end).  Measured with ``./run test --durations=0`` on 2 cores; the other files follow in their order.
 LONG_FIRST = ("test_properties.py", "test_docs_examples.py", "test_manipulator_arms.py", "test_cli_plugins.py",
               "test_sweep.py", "test_curves.py", "test_baselines.py", "test_planning.py", "test_data.py",
-              "test_quad3d_rotorpy.py", "test_external_plant.py")
+              "test_quad3d_rotorpy.py", "test_external_plant.py", "test_manipulator_mujoco.py")
 
 
 def pytest_collection_modifyitems(session, config, items):
