@@ -36,6 +36,12 @@ The URDF is a parameter (``params["urdf"]``, ``flatres … --urdf PATH``); every
 another number of joints runs end to end.  The configurations ``ur5`` and ``panda`` (the Panda's 7
 arm joints, fingers fixed) appear when the optional extra ``flatres[robots]`` (example-robot-data)
 is installed.
+
+**On MuJoCo** (``params["plant"] = "mujoco"``, the configurations ``mujoco``, ``mujoco-armature``, ``mujoco-both``,
+``ur5-mujoco`` and ``panda-mujoco``; the optional extra ``flatres[mujoco]``): the real plant is MuJoCo reading the
+same URDF (:mod:`.mujoco_plant`), with its own damping, dry friction (``frictionloss``) and rotor inertia
+(``armature``) per joint and no payload; it has no analytic true residual.  Before any run the engine
+cross-check holds it equal to the nominal model with those three at zero (:func:`mujoco_cross_check`).
 """
 
 from __future__ import annotations
