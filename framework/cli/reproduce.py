@@ -190,7 +190,7 @@ def add_parser(sub, common) -> None:
     g.add_argument("--part", metavar="PART", required=True,
                    choices=["open-loop", "closed-loop", "all", "planning", "curves", "baselines", "controller-gap",
                             "adaptation"],
-                   help="open-loop (Table 1), closed-loop (Table 2), both on one set of trained models, planning "
+                   help="open-loop (Table 1), closed-loop (Table 2), all (both on one set of trained models), planning "
                         "(plans with each model executed on the true plant), curves (the learned open-loop error "
                         "against the number of trajectories and against measurement noise; the configuration's "
                         "curves settings), baselines (the lower-triangular model against a structure-agnostic "
