@@ -122,6 +122,19 @@ def structures(draw, r: int) -> ResidualStructure:
     return ResidualStructure(r=r, blocks=out)
 
 
+def _nominal_rms(system: PureFeedbackSystem, box: Box, n: int = 64) -> np.ndarray:
+    """The rms of each component of the nominal ``ẋ = f̄(x, u)`` at ``n`` points drawn uniformly in ``box``
+    (a fixed sample), 1 where it is zero or the box does not give the inputs."""
+    try:
+        lo, hi = box_arrays(box, system.coordinate_names)
+    except KeyError:
+        return np.ones(system.n)
+    pts = np.random.default_rng(0).uniform(lo, hi, (n, lo.size))
+    xdot = np.asarray(system.dynamics().map(n)(pts[:, : system.n].T, pts[:, system.n:].T)).T
+    rms = np.sqrt(np.mean(xdot ** 2, axis=0))
+    return np.where(np.isfinite(rms) & (rms > 0), rms, 1.0)
+
+
 @st.composite
 def neural_residuals(draw, system: PureFeedbackSystem, box: Box, scale: float = 0.05,
                      structure: ResidualStructure | None = None, max_depth: int = 2,
@@ -130,7 +143,8 @@ def neural_residuals(draw, system: PureFeedbackSystem, box: Box, scale: float = 
     structure (:func:`structures`, or ``structure``), 1 … ``max_depth`` hidden layers of 1 … ``max_width``
     units, a random smooth activation, weights ``N(0, g²/fan_in)`` with a random gain ``g`` in [0.5, 2],
     inputs normalised by the box, outputs of size up to ``scale`` (units of ``ẋ_i``: small enough that the
-    augmented model stays regular on the region).  The system's angles enter through ``(cos, sin)``
+    augmented model stays regular on the region), and up to ``scale`` times the rms of the nominal ``ẋ_i`` over
+    the box where that is below 1 (:func:`_nominal_rms`).  The system's angles enter through ``(cos, sin)``
     features (:func:`~flatres.residual.periodic_inputs`), as the trainer builds them."""
     s = structure if structure is not None else draw(structures(system.r))
     depth = draw(st.integers(1, max_depth))
@@ -148,6 +162,10 @@ def neural_residuals(draw, system: PureFeedbackSystem, box: Box, scale: float = 
     import torch
 
     m = system.m
+    # the outputs in the units of ẋ_i, at most `out_scale` and at most `out_scale` times the rms of the nominal
+    # ẋ_i over the box: a system whose ẋ_i is tiny (a torque rate of 1e-3 N m/s) gets a residual of its own size,
+    # not one that swamps its nominal dynamics
+    size = _nominal_rms(system, box)
     with torch.no_grad():
         for i, deps in s.blocks.items():
             blk = res.module[str(i)]
@@ -165,7 +183,8 @@ def neural_residuals(draw, system: PureFeedbackSystem, box: Box, scale: float = 
                 else:
                     mean.append(centre[col])
                     std.append(half[col])
-            blk.set_normalisation(mean, std, rng.normal(0, 0.5 * out_scale, m), np.full(m, out_scale))
+            o = out_scale * np.minimum(1.0, size[(i - 1) * m: i * m])
+            blk.set_normalisation(mean, std, rng.normal(0, 0.5, m) * o, o)
     feats = ""
     if periodic:
         names = system.state_names
