@@ -255,7 +255,9 @@ def test_the_adaptation_part_writes_its_rows(tmp_path, capsys):
     from flatres.cli import main
 
     out = tmp_path / "ad"
-    small = ["--seeds", "1", "--nmpc-seeds", "0", "--n-trajectories", "50", "--epochs", "1", "--jobs", "1"]
+    # interpreted updates (closed_loop.backend=buffer): the C build is the other tests' concern, not this one's
+    small = ["--seeds", "1", "--nmpc-seeds", "0", "--n-trajectories", "50", "--epochs", "1", "--jobs", "1",
+             "--set", "closed_loop.backend=buffer"]
     assert main(["reproduce", "quad2d", "--part", "adaptation", "--duration", "0.5", *small,
                  "--out", str(tmp_path / "refused")]) == 2
     assert "drift wind-step starts at t = 5 s" in capsys.readouterr().err
@@ -313,7 +315,8 @@ def test_the_closed_loop_part_has_a_flat_adaptive_row_on_request(tmp_path):
     out = tmp_path / "cl"
     assert main(["reproduce", "quad2d", "--part", "closed-loop", "--seeds", "1", "--nmpc-seeds", "0",
                  "--n-trajectories", "50", "--epochs", "1", "--duration", "0.5", "--jobs", "1",
-                 "--set", "adaptation.closed_loop_row=true", "--out", str(out)]) == 0
+                 "--set", "adaptation.closed_loop_row=true", "--set", "closed_loop.backend=buffer",
+                 "--out", str(out)]) == 0
     rows = {(r["reference"], r["controller"]): r for r in json.loads((out / "closed_loop.json").read_text())["rows"]}
     for ref in ("circle", "lemniscate"):
         row = rows[(ref, "flat-adaptive")]
