@@ -22,10 +22,12 @@ def plugin(request):
 
 
 def random_residual(system, seed: int = 0, scale: float = 0.05, activation: str = "tanh",
-                    hidden=(8,)) -> NeuralResidual:
-    """A random, full lower-triangular residual: block i reads x_1 … x_i (Definition 1), outputs of size ``scale``;
-    the system's angles enter through (cos, sin) features, as the trainer does."""
-    structure = ResidualStructure(r=system.r, blocks={i: tuple(range(1, i + 1)) for i in range(1, system.r + 1)})
+                    hidden=(8,), structure: ResidualStructure | None = None) -> NeuralResidual:
+    """A random lower-triangular residual, by default full (block i reads x_1 … x_i, Definition 1), outputs of
+    size ``scale``; the system's angles enter through (cos, sin) features, as the trainer does."""
+    if structure is None:
+        structure = ResidualStructure(r=system.r,
+                                      blocks={i: tuple(range(1, i + 1)) for i in range(1, system.r + 1)})
     torch.manual_seed(seed)
     res = NeuralResidual(structure, system.m, list(hidden), activation, periodic_inputs(system, structure))
     res.module.double()

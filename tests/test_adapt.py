@@ -12,10 +12,12 @@ import pytest
 from flatres.adapt import AdaptationConfig, AdaptiveFlatnessController, AdaptiveResidual, DriftingPlant
 from flatres.control.export import export_controller, init_function
 from flatres.errors import UsageError
-from flatres.experiments.closed_loop import flat_design, simulate_closed_loop
+from flatres.experiments.closed_loop import flat_design, run_adaptive, simulate_closed_loop
 from flatres.plugins import get_system
 from flatres.reference import polynomial
 from flatres.residual import ResidualStructure
+
+from .conftest import random_residual
 
 K = 1400
 TOL = 1e-12
@@ -32,39 +34,16 @@ def _quad(residual=None, hidden=(8,)):
 
 
 def _velocity_residual(system, seed=0, scale=0.05):
-    """A random learned residual on the velocity block only (the structure of quad2d's configurations), its
-    outputs of size ``scale``, as :func:`random_residual` makes them."""
-    import torch
-
-    from flatres.residual import NeuralResidual, periodic_inputs
-
-    structure = ResidualStructure(r=system.r, blocks={2: (2,)})
-    torch.manual_seed(seed)
-    res = NeuralResidual(structure, system.m, [8], "tanh", periodic_inputs(system, structure))
-    res.module.double()
-    rng = np.random.default_rng(seed)
-    for blk in res.module.values():
-        n_in = blk.n_features
-        blk.set_normalisation(rng.normal(0, 0.1, n_in), rng.uniform(0.5, 2.0, n_in),
-                              rng.normal(0, scale, system.m), np.full(system.m, scale))
-    return res
+    """A random learned residual on the velocity block only (the structure of quad2d's configurations)."""
+    return random_residual(system, seed=seed, scale=scale, structure=ResidualStructure(r=system.r, blocks={2: (2,)}))
 
 
-def _run(system, ctrl, ref, cl, plant, seed=0, record=None):
-    K_ = int(round(ref.duration / cl.dt))
-    jets = ref.jet(cl.dt * np.arange(K_) + ctrl.ref_offset, system.r)
-    ctrl.reset(jets[0])
-    x0 = np.asarray(system.pf_to_plant()(*ctrl.flat_map.flat(ref.jet(0.0, system.r)[0],
-                                                             ctrl.adaptive.theta0))[0]).ravel()
-
-    def stepped(meas, jet):
-        u = ctrl(meas, jet)
-        if record is not None:
-            record.append(ctrl.theta)
-        return u
-
-    return simulate_closed_loop(system, None, stepped, jets, ref, cl.dt, x0, meas_noise_std=cl.meas_noise_std,
-                                input_noise_std=cl.input_noise_std, seed=seed, plant=plant)
+def _run(system, ctrl, ref, cl, plant, record):
+    """The closed loop of ``ctrl`` on ``ref`` from the reference's state (flat map at θ_0), θ̂ appended to
+    ``record`` after every update."""
+    jet0 = ref.jet(0.0, system.r)[0]
+    x0 = np.asarray(system.pf_to_plant()(*ctrl.flat_map.flat(jet0, ctrl.adaptive.theta0))[0]).ravel()
+    return run_adaptive(system, ctrl, ref, cl, x0, 0, plant=plant, on_step=lambda c: record.append(c.theta))
 
 
 def test_the_adaptive_residual_at_theta0_is_the_trained_one():
