@@ -429,7 +429,8 @@ class Experiment:
                                  f"{self.config.name!r} (its nominal model and residual structure belong to that one; "
                                  f"use flatres.system({self.name!r}, config={origin.get('config')!r}))")
             theirs, ours = origin.get("params", {}), dict(self.config.params)
-            diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
+            skip = frozenset(getattr(self.plugin, "evaluation_params", ()))
+            diff = sorted(k for k in set(theirs) | set(ours) if k not in skip and theirs.get(k) != ours.get(k))
             if diff:
                 k = diff[0]
                 raise UsageError(f"residual: trained for params.{k} = {theirs.get(k)!r}, this experiment has "

@@ -332,7 +332,8 @@ def compatibility_difference(meta: dict, plugin, config, system=None, check_name
 
     Compared in order: the system, that the checkpoint records its configuration, the configuration's name, the
     nominal parameters (``params``: the flat map of Theorem 3 composes ``Δ̂_Θ`` with this ``f̄``; a parameter
-    the checkpoint does not record counts at the plugin's default), the residual
+    the checkpoint does not record counts at the plugin's default; the plugin's ``evaluation_params`` are not
+    compared), the residual
     structure of Definition 1 and ``m``.  The network's own sizes (hidden widths, activation) are the checkpoint's
     and are not compared.  ``system`` is ``plugin.build(config)`` when the caller has it.  ``check_name=False``
     leaves the name out (a folder of models named by their training settings shares them between
@@ -353,8 +354,9 @@ def compatibility_difference(meta: dict, plugin, config, system=None, check_name
     for k, f in fields.items():
         if k not in trained and k in now and not f.is_required():
             trained[k] = f.default
-    if trained != now:
-        diff = sorted(k for k in set(trained) | set(now) if trained.get(k) != now.get(k))
+    skip = frozenset(getattr(plugin, "evaluation_params", ()))
+    diff = sorted(k for k in set(trained) | set(now) if k not in skip and trained.get(k) != now.get(k))
+    if diff:
         return ("was trained on the nominal model with " + ", ".join(f"{k}={trained.get(k)!r}" for k in diff)
                 + f"; configuration {config.name} has " + ", ".join(f"{k}={now.get(k)!r}" for k in diff)
                 + (" (choose its --config, or --set params.KEY=VALUE)" if hints else ""))

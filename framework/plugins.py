@@ -46,6 +46,10 @@ class SystemPlugin:
     default_config: str = "default"
     #: a pydantic model of the configuration's ``params`` (typed, with defaults); ``None``: free-form
     params_model: type | None = None
+    #: names of ``params`` that set only the evaluation (closed-loop noise, controller rates, NMPC horizon), not the
+    #: nominal model ``f̄`` nor the real plant: a trained residual stays a model of the configuration when they
+    #: change, so the checks of a checkpoint or a fitted residual against a configuration skip them
+    evaluation_params: frozenset[str] = frozenset()
 
     def configs(self) -> dict[str, ExperimentConfig]:
         """The named experiment configurations of this system."""
@@ -378,6 +382,11 @@ def _collect(pm: pluggy.PluginManager) -> dict[str, SystemPlugin]:
         for sp in items:
             if not sp.name:
                 complain(pname, f"flatres plugin {where}: system plugin {type(sp).__name__} has no name; skipped")
+                continue
+            ev = sp.evaluation_params
+            if isinstance(ev, str) or not all(isinstance(k, str) for k in ev):
+                complain(pname, f"flatres plugin {where}: system {sp.name!r} has evaluation_params = {ev!r}, "
+                                "expected a set of parameter names (strings); skipped", TypeError)
                 continue
             if sp.name in out:
                 both = f"two plugins register the system name {sp.name!r}: {owner[sp.name]} and {where}"

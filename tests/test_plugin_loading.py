@@ -101,6 +101,28 @@ def test_a_plugin_returning_nonsense_is_skipped(fresh_registry):
         assert "quad2d" in registry()
 
 
+def test_evaluation_params_that_are_not_a_set_of_names_are_refused(fresh_registry):
+    mod = f"flatres_evalstr_{_uid()}"
+    _dist(fresh_registry, "flatres-evalstr", {"evalstr": mod}, {mod: textwrap.dedent('''
+        from flatres.plugins import hookimpl
+        from flatres_quad2d import Quad2D
+
+
+        class Noisy(Quad2D):
+            name = "evalstr"
+            evaluation_params = "noise"  # one string, not a set of names
+
+
+        @hookimpl
+        def flatres_systems():
+            return [Noisy()]
+    ''')})
+    with pytest.warns(FlatresPluginWarning, match="system 'evalstr' has evaluation_params = 'noise', expected a set "
+                                                  "of parameter names"):
+        reg = registry()
+    assert "evalstr" not in reg and "quad2d" in reg
+
+
 def test_a_duplicate_system_name_keeps_the_first_and_names_both(fresh_registry, monkeypatch):
     mod = f"flatres_dup_{_uid()}"
     _dist(fresh_registry, "flatres-dup", {"dup": mod}, {mod: GOOD.format(system="quad2d")})

@@ -196,6 +196,22 @@ def test_the_check_compares_system_record_structure_and_inputs():
         check_compatible({**meta, "system": "unicycle"}, plugin, cfg, "--checkpoint M.pt")
 
 
+def test_evaluation_params_do_not_make_a_model_incompatible():
+    """The manipulator's closed-loop noise and controller rates set only the evaluation: a model trained beside one
+    noise level is a model of the configuration at another; a parameter of the nominal model still refuses it."""
+    plugin = get_system("manipulator")
+    cfg = plugin.config()
+    meta = {"system": "manipulator", "config": cfg.model_dump(mode="json"),
+            "structure": plugin.residual_structure(cfg).model_dump(mode="json"), "m": plugin.build(cfg).m}
+    quiet = resolve_config(plugin, None, overrides={"params.noise_q": 1e-5, "params.noise_dq": 1e-4,
+                                                     "params.controller_rates": "100, 80"})
+    assert quiet.params["derived_meas_noise_std"] != cfg.params["derived_meas_noise_std"]
+    assert compatibility_difference(meta, plugin, quiet) is None
+    lighter = resolve_config(plugin, None, overrides={"params.payload_mass": 0.1})
+    assert "payload_mass=0.3" in compatibility_difference(meta, plugin, lighter)
+    assert "noise_q" in plugin.evaluation_params and "payload_mass" not in plugin.evaluation_params
+
+
 # --------------------------------------------------------------------------- §1.3 reuse checks the seed
 @pytest.fixture(scope="module")
 def tiny():

@@ -629,6 +629,12 @@ class Manipulator(SystemPlugin):
 
     name = "manipulator"
     description = "fully actuated arm from a URDF (Pinocchio plant, adam-robotics CasADi model); friction + payload"
+    #: the closed loop's noise, the controllers' rates and the NMPC's settings, and their generated records: a
+    #: model trained beside one of them is a model of the others (a residual is checked against the rest)
+    evaluation_params = frozenset({
+        "noise_q", "noise_dq", "noise_tau", "controller_rates", "observer_rates", "nmpc_horizon_s", "nmpc_input_cost",
+        "derived_meas_noise_std", "derived_input_noise_std", "derived_controller_poles", "derived_observer_poles",
+        "derived_nmpc_horizon", "derived_nmpc_R"})
     default_config = "default"
 
     def configs(self) -> dict[str, ExperimentConfig]:
