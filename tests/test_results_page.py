@@ -205,3 +205,21 @@ def test_closed_loop_rows_say_where_the_error_is(tiny_run):
         assert max(parts) <= r["error_mean"] * (1 + 1e-12) <= sum(parts) * (1 + 1e-12), r
     md = (tiny_run / "closed_loop.md").read_text(encoding="utf-8")
     assert "Where the error is" in md and f"| {rows[0]['reference']} | {rows[0]['controller']} |" in md
+
+
+def test_closed_loop_rows_are_set_against_their_noise_floor(tiny_run):
+    """Each LQG flatness row's error over its design's predicted noise-driven spread σ_y is printed, the ratio from
+    the JSON's own numbers; a row within NOISE_FLOOR_FACTOR of σ_y is named as at the noise floor, and only such."""
+    from flatres.experiments.report import NOISE_FLOOR_FACTOR
+
+    res = json.loads((tiny_run / "closed_loop.json").read_text(encoding="utf-8"))
+    rows = [r for r in res["rows"] if (r.get("build") or {}).get("predicted_output_std") and r["diverged"] == 0]
+    assert rows
+    md = (tiny_run / "closed_loop.md").read_text(encoding="utf-8")
+    line = next(s for s in md.splitlines() if s.startswith("Noise floor"))
+    for r in rows:
+        ratio = r["error_mean"] / r["build"]["predicted_output_std"]
+        assert f"{r['reference']}/{r['controller']} {ratio:.3g}" in line
+        at_floor = [s for s in md.splitlines() if s.startswith("At the noise floor")]
+        named = bool(at_floor) and f"{r['reference']}/{r['controller']}" in [n.strip() for n in at_floor[0].rstrip(".").split(": ", 1)[1].split(", ")]
+        assert named == (ratio <= NOISE_FLOOR_FACTOR), (r, line)

@@ -331,6 +331,7 @@ def closed_loop_markdown(res) -> str:
         lines.append(f"| {row.reference} | {row.controller} | {model} | {ours} | {paper} | {_us(t.median)} "
                      f"({_us(t.p95)}) | {row.saturations} | {fails} | {row.nonfinite_events} |")
     lines += _by_output(res, true_ids)
+    lines += _noise_floor(res, true_ids)
     flat = [r for r in res.rows if r.controller == "flat-learned"]
     gone = [r for r in res.rows + res.true_model_rows if getattr(r, "diverged", 0)]
     if gone:
@@ -421,6 +422,35 @@ def _by_output(res, true_ids) -> list[str]:
     for r in rows:
         who = r.controller + (" (true model)" if id(r) in true_ids else "")
         lines.append(f"| {r.reference} | {who} | " + " | ".join(_fmt(v) for v in r.error_by_output) + " |")
+    return lines
+
+
+#: a row whose error is within this factor of its design's predicted noise-driven spread is "at the noise floor"
+NOISE_FLOOR_FACTOR = 1.5
+
+
+def _noise_floor(res, true_ids) -> list[str]:
+    """Each LQG flatness row's error against the spread its design predicts from the noise model alone
+    (``σ_y = √tr Σ_yy`` of the closed loop's stationary covariance, :func:`flatres.control.design.lqg_design`'s
+    ``predicted_output_std``): a row within :data:`NOISE_FLOOR_FACTOR` of it is at the noise floor, where a better
+    model cannot lower the error (less noise or another design can); a row far above it is limited by the model."""
+    rows = [r for r in res.rows + res.true_model_rows
+            if (r.build or {}).get("predicted_output_std") and np.isfinite(r.error_mean)]
+    if not rows:
+        return []
+    parts, floor = [], []
+    for r in rows:
+        sigma = float(r.build["predicted_output_std"])
+        who = r.controller + (" (true model)" if id(r) in true_ids else "")
+        ratio = r.error_mean / sigma
+        parts.append(f"{r.reference}/{who} {ratio:.3g}")
+        if ratio <= NOISE_FLOOR_FACTOR:
+            floor.append(f"{r.reference}/{who}")
+    lines = ["", "Noise floor (error / the LQG design's predicted noise-driven spread σ_y, from the noise model "
+             "alone; σ_y of the first seed): " + "; ".join(parts) + "."]
+    if floor:
+        lines.append(f"At the noise floor (within {NOISE_FLOOR_FACTOR:g}× of σ_y), where a better model cannot "
+                     "lower the error, only less noise or another design: " + ", ".join(floor) + ".")
     return lines
 
 
