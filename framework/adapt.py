@@ -73,15 +73,28 @@ class AdaptiveResidual:
         self.base = base
         self.full = base.parameter_vector()
         self._slices = _last_layer_slices(base)
-        parts, scales, self.blocks, k = [], [], {}, 0
+        parts, scales, bias, self.blocks, k = [], [], [], {}, 0
         for i, (blk, w0, n) in self._slices.items():
             th = self.full[blk + w0: blk + w0 + n]
             parts.append(th)
             scales.append(np.full(n, max(float(np.sqrt(np.mean(th ** 2))), 1e-12)))
+            m_i = int(base.module[str(i)].out_std.numel())  # b_L: one entry per output of the block
+            bias.append(np.r_[np.zeros(n - m_i, bool), np.ones(m_i, bool)])  # W_L, then b_L
             self.blocks[i] = slice(k, k + n)
             k += n
         self.theta0 = np.concatenate(parts)
         self.scales = np.concatenate(scales)
+        #: True for the entries of ``θ`` that are a last-layer bias ``b_L`` (an offset of the block's output, which
+        #: leaves the residual's derivatives, and so the flat map's linearisation, as they were)
+        self.is_bias = np.concatenate(bias)
+
+    def prior(self, cfg: AdaptationConfig) -> tuple[np.ndarray, np.ndarray]:
+        """Per entry of ``θ``: the prior standard deviation and the half-width of the box about ``θ_0``, in the
+        entry's units (``initial_std``, ``bound`` times its block's scale; ``bias_std``, ``bias_bound`` for the
+        biases when they are set)."""
+        std = np.where(self.is_bias, cfg.initial_std if cfg.bias_std is None else cfg.bias_std, cfg.initial_std)
+        half = np.where(self.is_bias, cfg.bound if cfg.bias_bound is None else cfg.bias_bound, cfg.bound)
+        return std * self.scales, half * self.scales
 
     @property
     def n_theta(self) -> int:
@@ -189,7 +202,7 @@ class ThetaEstimator:
         self.prediction = ca.Function("theta_prediction", [xprev, up, theta], [pred, Jr])
         self.groups = _groups(self.rows, Jr.sparsity())
         self.n_theta, self.adaptive, self.config = n, adaptive, cfg
-        var0 = (cfg.initial_std * adaptive.scales) ** 2
+        var0 = adaptive.prior(cfg)[0] ** 2
         self.P0 = np.concatenate([_vech(np.diag(var0[cols])) for _, cols in self.groups])
         self.n_P = int(self.P0.size)
         self.update = self._build(system, n_xp, n_up, noise, var0)
@@ -226,8 +239,8 @@ class ThetaEstimator:
                 innov.append(on * e_j / ca.sqrt(S))
             dth[cols] = d
             P_next.append(ca.vertcat(*ca.tril(P).nonzeros()))
-        lo = ca.DM(a.theta0 - cfg.bound * a.scales)
-        hi = ca.DM(a.theta0 + cfg.bound * a.scales)
+        half = a.prior(cfg)[1]
+        lo, hi = ca.DM(a.theta0 - half), ca.DM(a.theta0 + half)
         th = ca.fmin(ca.fmax(TH + dth, lo), hi)
         return ca.Function(f"{system.name}_theta_update", [X, Xp, U, TH, PV, ST],
                            [th, ca.vertcat(*P_next), ca.vertcat(*innov)],
@@ -379,8 +392,9 @@ class AdaptiveFlatnessController(FlatnessController):
     @property
     def theta_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """The box ``θ_0 ± bound · scale`` that every estimate is projected onto."""
-        a, b = self.adaptive, self.adaptation.bound
-        return a.theta0 - b * a.scales, a.theta0 + b * a.scales
+        a = self.adaptive
+        half = a.prior(self.adaptation)[1]
+        return a.theta0 - half, a.theta0 + half
 
     @property
     def state_summary(self) -> str:

@@ -474,6 +474,7 @@ class AdaptationConfig(_Strict):
     * ``initial_std``: the prior standard deviation of every entry of ``θ`` about ``θ_0``, relative to the rms of
       that block's trained last layer (``P_0`` diagonal); with the trace bound it is the estimator's gain;
     * ``bound``: the box ``|θ − θ_0| ≤ bound · rms(θ_0 of the block)`` onto which every update is projected;
+    * ``bias_std``, ``bias_bound``: the same two for the last layer's biases ``b_L`` (``None``: as the weights);
     * ``noise_std``: the standard deviation of each measured plant state's one-step prediction error (measurement
       noise at both ends and what the model misses), one per plant state, or one for all; ``None`` derives it from
       the closed loop's measurement noise, ``√2 σ_meas``, with the floor ``noise_floor``;
@@ -488,6 +489,11 @@ class AdaptationConfig(_Strict):
     noise_floor: float = Field(1e-4, gt=0)
     #: the time constant (s) of the low-pass filter from the estimate θ̂ to the θ̄ that the flat map uses (0: θ̂)
     smoothing: float = Field(0.5, ge=0)
+    #: the prior standard deviation of the last layer's biases ``b_L`` (same unit as ``initial_std``; None: it); a
+    #: bias moves the block's output by a constant and leaves its derivatives, so it can be given more room
+    bias_std: float | None = Field(None, gt=0)
+    #: the box of the biases (same unit as ``bound``; None: ``bound``)
+    bias_bound: float | None = Field(None, gt=0)
 
 
 class DriftConfig(_Strict):

@@ -130,6 +130,35 @@ def test_theta_stays_within_its_bounds_under_a_drift_it_cannot_follow():
     assert np.any(np.isclose(th[-1], lo) | np.isclose(th[-1], hi)), "the drift should push θ onto its box"
 
 
+def test_the_biases_have_their_own_prior_and_box():
+    """``is_bias`` marks exactly the last layer's biases b_L; ``bias_std`` and ``bias_bound`` set their prior and
+    box. With the weights held (a box of 1e-6 scales) a wind step moves only the biases, each within its own
+    box, and farther than the weights' box allows."""
+    plugin, cfg, system, res, cl, d = _quad()
+    a = AdaptiveResidual(res)
+    last = res.module["2"].layers[-1]
+    assert a.is_bias.sum() == system.m
+    assert np.array_equal(a.theta0[a.is_bias], last.bias.detach().double().numpy())
+    std, half = a.prior(AdaptationConfig(initial_std=1.0, bound=3.0, bias_std=7.0, bias_bound=40.0))
+    assert np.allclose(std / a.scales, np.where(a.is_bias, 7.0, 1.0))
+    assert np.allclose(half / a.scales, np.where(a.is_bias, 40.0, 3.0))
+    same = a.prior(AdaptationConfig(initial_std=1.0, bound=3.0))  # None: as the weights
+    assert np.allclose(same[0] / a.scales, 1.0) and np.allclose(same[1] / a.scales, 3.0)
+    ac = AdaptationConfig(initial_std=1e-6, bound=1e-6, bias_std=10.0, bias_bound=30.0)
+    ctrl = AdaptiveFlatnessController(system, res, d, ac, cl.meas_noise_std, backend="function")
+    windy = cfg.model_copy(update={"params": {**cfg.params, "wind_x": 1.0}})
+    plant = DriftingPlant(system, plugin.true_plant(cfg), plugin.true_plant(windy), 0.5, 0.5)
+    import dataclasses
+
+    ref = dataclasses.replace(next(r for r in plugin.references(cfg) if r.name == "circle"), duration=3.0)
+    rec: list = []
+    _run(system, ctrl, ref, cl, plant, record=rec)
+    dev = np.abs(np.array(rec) - a.theta0) / a.scales
+    assert dev[:, ~a.is_bias].max() <= 1e-6 * (1 + 1e-9)
+    assert dev[:, a.is_bias].max() <= 30.0 * (1 + 1e-12)
+    assert dev[-1, a.is_bias].max() > 1.0, "the wind should move a bias beyond the weights' box"
+
+
 def test_a_drifting_plant_blends_its_two_dynamics():
     """α(t) = 0 before t_start, 1 after t_end, linear between; a step when they coincide; bad times refused."""
     plugin, cfg, system, *_ = _quad()

@@ -223,3 +223,35 @@ def test_closed_loop_rows_are_set_against_their_noise_floor(tiny_run):
         at_floor = [s for s in md.splitlines() if s.startswith("At the noise floor")]
         named = bool(at_floor) and f"{r['reference']}/{r['controller']}" in [n.strip() for n in at_floor[0].rstrip(".").split(": ", 1)[1].split(", ")]
         assert named == (ratio <= NOISE_FLOOR_FACTOR), (r, line)
+
+
+def test_a_flat_output_of_mixed_units_has_its_error_split_by_unit():
+    """e over (p, ψ) mixes m and rad: ``error_by_unit`` gives the norm over the outputs of each unit (the position
+    error in m, the heading error in rad), None when every output shares one unit; the report tabulates it and
+    sets each row against flat-learned in each unit."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from flatres.experiments.closed_loop import error_by_unit
+    from flatres.experiments.report import _by_unit
+
+    quad = SimpleNamespace(units={"px": "m", "py": "m", "pz": "m", "psi": "rad"},
+                           substate_names=[("px", "py", "pz", "psi")])
+    dev = np.array([[3e-3, 4e-3, 0.0, 1e-3], [0.0, 0.0, 1e-3, -2e-3]])
+    parts = error_by_unit(quad, dev)
+    assert list(parts) == ["m", "rad"]
+    assert parts["m"] == pytest.approx((5e-3 + 1e-3) / 2) and parts["rad"] == pytest.approx(1.5e-3)
+    assert error_by_unit(SimpleNamespace(units={"x": "m", "z": "m"}, substate_names=[("x", "z")]), dev[:, :2]) is None
+
+    def row(name, m, rad):
+        return SimpleNamespace(reference="circle", controller=name, error_by_unit={"m": m, "rad": rad})
+
+    res = SimpleNamespace(rows=[row("flat-nominal", 6e-3, 4e-3), row("flat-learned", 2e-3, 2e-3), row("se3", 0.1, 0.07)],
+                          true_model_rows=[], flat_output=["px", "py", "pz", "psi"],
+                          flat_output_units=["m", "m", "m", "rad"])
+    text = "\n".join(_by_unit(res, set()))
+    assert "| reference | controller | ‖(px, py, pz)‖ (m) | ‖(psi)‖ (rad) |" in text
+    assert "circle: flat-nominal / flat-learned = 3 (m), 2 (rad)" in text
+    assert "circle: se3 / flat-learned = 50 (m), 35 (rad)" in text
+    assert _by_unit(SimpleNamespace(rows=[], true_model_rows=[]), set()) == []

@@ -75,6 +75,9 @@ class ClosedLoopRun:
     diverged_at: float | None = None
     #: mean_k |y_j(kτ) − y_ref,j(kτ)| per flat output j (angles wrapped), the parts of ``error``; None if diverged
     error_by_output: np.ndarray | None = None
+    #: for flat outputs of mixed units (a 3D quadrotor's ``(p, ψ)``): mean_k ‖y_U − y_ref,U‖ over the outputs of
+    #: each unit U (the position error in m, the heading error in rad); None with one unit, or if diverged
+    error_by_unit: dict[str, float] | None = None
 
 
 def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangularResidual | None,
@@ -169,7 +172,20 @@ def simulate_closed_loop(system: PureFeedbackSystem, true_residual: LowerTriangu
     dev = wrap(Y[1:] - Yref[1:], periods)
     err = float(np.mean(np.linalg.norm(dev, axis=1)))
     return ClosedLoopRun(err, Y, U, T, sats, nonfinite_events=int(getattr(controller, "nonfinite_events", 0)),
-                         states=X, error_by_output=np.mean(np.abs(dev), axis=0))
+                         states=X, error_by_output=np.mean(np.abs(dev), axis=0),
+                         error_by_unit=error_by_unit(system, dev))
+
+
+def error_by_unit(system: PureFeedbackSystem, dev: np.ndarray) -> dict[str, float] | None:
+    """``mean_k ‖dev_{k,U}‖`` over the flat outputs of each unit ``U`` (``dev``: the deviations ``y − y_ref`` per
+    step, angles wrapped), when the flat outputs have more than one unit: e of Section 6.2 split into the parts
+    that share a unit, each a norm in that unit (for a 3D quadrotor the position error in m, as the field reports
+    it, beside the heading error in rad); ``None`` when every flat output has the same unit."""
+    units = [system.units.get(n, "") for n in system.substate_names[0]]
+    if len(set(units)) < 2:
+        return None
+    return {u: float(np.mean(np.linalg.norm(dev[:, [j for j, v in enumerate(units) if v == u]], axis=1)))
+            for u in dict.fromkeys(units)}
 
 
 def fault_sensor(system: PureFeedbackSystem, cl: ClosedLoopConfig):
@@ -390,6 +406,9 @@ class ClosedLoopRow(BaseModel):
     #: where the error is: mean_k |y_j − y_ref,j| per flat output j (the results' ``flat_output`` order), the mean
     #: over the seeds that did not diverge (None when all did)
     error_by_output: list[float] | None = None
+    #: flat outputs of mixed units: the error over the outputs of each unit (``ClosedLoopRun.error_by_unit``), the
+    #: mean over the seeds that did not diverge; None with one unit
+    error_by_unit: dict[str, float] | None = None
 
 
 class ClosedLoopResults(BaseModel):
@@ -531,7 +550,8 @@ def _seed_job(args):
             cell[name] = kept(run_baseline, system, make, ref, cl, x0, seed, plant=plant, substeps=S)
         out[ref.name] = {k: (v.error, v.path.tolist() if seed == 0 else None, v.times_ns.tolist(), v.saturations,
                              v.solver_failures, v.backend, v.nonfinite_events, v.build_info, v.diverged_at,
-                             None if v.error_by_output is None else np.asarray(v.error_by_output).tolist())
+                             None if v.error_by_output is None else np.asarray(v.error_by_output).tolist(),
+                             v.error_by_unit)
                          for k, v in cell.items()}
         out[ref.name]["backend"] = backend
         out[ref.name]["ood"] = along_reference(res, fm, ref, cl.dt)
@@ -584,6 +604,7 @@ def _row(ref: str, name: str, cells: list, backend: str, ood: list | None = None
     gone = [float(c[8]) for c in cells if len(c) > 8 and c[8] is not None]
     fresh = [b for b in builds if not b.get("reused")] or builds
     parts = [c[9] for c in cells if len(c) > 9 and c[9] is not None]
+    by_unit = [c[10] for c in cells if len(c) > 10 and c[10] is not None]
     return ClosedLoopRow(reference=ref, controller=name, error_mean=float(e.mean()),
                          error_std=float(e.std(ddof=1)) if e.size > 1 else 0.0, n_seeds=int(e.size),
                          errors=e.tolist(), time_per_update_s=TimingStats.of(ns),
@@ -593,6 +614,8 @@ def _row(ref: str, name: str, cells: list, backend: str, ood: list | None = None
                          build_time_s=max((b["build_time_s"] for b in fresh if "build_time_s" in b), default=None),
                          build=fresh[0] if fresh else None, diverged=len(gone), diverged_at_s=gone,
                          error_by_output=np.mean(parts, axis=0).tolist() if parts else None,
+                         error_by_unit={u: float(np.mean([b[u] for b in by_unit])) for u in by_unit[0]}
+                         if by_unit else None,
                          **aggregate(ood or []))
 
 

@@ -331,6 +331,7 @@ def closed_loop_markdown(res) -> str:
         lines.append(f"| {row.reference} | {row.controller} | {model} | {ours} | {paper} | {_us(t.median)} "
                      f"({_us(t.p95)}) | {row.saturations} | {fails} | {row.nonfinite_events} |")
     lines += _by_output(res, true_ids)
+    lines += _by_unit(res, true_ids)
     lines += _noise_floor(res, true_ids)
     flat = [r for r in res.rows if r.controller == "flat-learned"]
     gone = [r for r in res.rows + res.true_model_rows if getattr(r, "diverged", 0)]
@@ -422,6 +423,38 @@ def _by_output(res, true_ids) -> list[str]:
     for r in rows:
         who = r.controller + (" (true model)" if id(r) in true_ids else "")
         lines.append(f"| {r.reference} | {who} | " + " | ".join(_fmt(v) for v in r.error_by_output) + " |")
+    return lines
+
+
+def _by_unit(res, true_ids) -> list[str]:
+    """For flat outputs of mixed units: each row's error over the outputs of each unit (a 3D quadrotor's position
+    error in m beside its heading error in rad), and per reference the ratios of flat-nominal and of every other
+    row to flat-learned in each unit (above 1: flat-learned is the more accurate)."""
+    rows = [r for r in res.rows + res.true_model_rows if getattr(r, "error_by_unit", None)]
+    if not rows:
+        return []
+    units = list(rows[0].error_by_unit)
+    groups = {u: [n for n, v in zip(res.flat_output, res.flat_output_units) if v == u] for u in units}
+    head = [f"‖({', '.join(groups[u])})‖ ({u})" for u in units]
+    lines = ["", "Error by unit: mean_k ‖y_U(kτ) − y_ref,U(kτ)‖ over the flat outputs of each unit U (mean over the "
+             "seeds).", "", "| reference | controller | " + " | ".join(head) + " |", "|---|---|" + "---|" * len(units)]
+    for r in rows:
+        who = r.controller + (" (true model)" if id(r) in true_ids else "")
+        lines.append(f"| {r.reference} | {who} | " + " | ".join(_fmt(r.error_by_unit[u]) for u in units) + " |")
+    parts = []
+    for ref in dict.fromkeys(r.reference for r in res.rows):
+        here = {r.controller: r for r in res.rows if r.reference == ref and getattr(r, "error_by_unit", None)}
+        learned = here.get("flat-learned")
+        if learned is None:
+            continue
+        for name, r in here.items():
+            if name == "flat-learned":
+                continue
+            parts.append(f"{ref}: {name} / flat-learned = " + ", ".join(
+                f"{r.error_by_unit[u] / learned.error_by_unit[u]:.3g} ({u})" for u in units
+                if learned.error_by_unit[u] > 0))
+    if parts:
+        lines += ["", "Against flat-learned, by unit (error ratio): " + "; ".join(parts) + "."]
     return lines
 
 
