@@ -272,7 +272,7 @@ def test_the_adaptation_part_writes_its_rows(tmp_path, capsys):
     assert not (tmp_path / "refused" / "adaptation.json").exists()
     assert main(["reproduce", "quad2d", "--part", "adaptation", "--duration", "2", *small,
                  "--set", "adaptation.drifts.1.t_start=1", "--set", "adaptation.drifts.1.t_end=1",
-                 "--out", str(out)]) == 0
+                 "--set", "adaptation.estimator.bias_bound=20", "--out", str(out)]) == 0
     res = json.loads((out / "adaptation.json").read_text())
     assert res["part"] == "adaptation"
     keys = {(r["reference"], r["drift"], r["controller"]) for r in res["rows"]}
@@ -283,10 +283,13 @@ def test_the_adaptation_part_writes_its_rows(tmp_path, capsys):
             rows = {r["controller"]: r for r in res["rows"] if r["reference"] == ref and r["drift"] == drift}
             assert ratio["per_seed"][0] == pytest.approx(rows["flat-learned"]["errors_after"][0]
                                                          / rows["flat-adaptive"]["errors_after"][0])
-            assert 0 < rows["flat-adaptive"]["theta_moved_max"] <= rows["flat-adaptive"]["theta_bound"]
+            a = rows["flat-adaptive"]
+            assert 0 < a["theta_moved_max"] <= max(a["theta_bound"], a["theta_bias_bound"] or 0.0)
             assert all(r["diverged"] == 0 for r in rows.values())
     md = (out / "adaptation.md").read_text()
     assert md.startswith("# quad2d (paper): online adaptation under drift") and "flat-adaptive" in md
+    assert "(bound 5, biases 20)" in md and all(r["theta_bias_bound"] == 20 for r in res["rows"]
+                                                if r["controller"] == "flat-adaptive")
     assert (out / "adaptation.png").stat().st_size > 10_000
 
 

@@ -56,6 +56,8 @@ class AdaptationRow(BaseModel):
     #: flat-adaptive: the largest |θ − θ_0| / scale over the run and the seeds, and the bound it is kept within
     theta_moved_max: float | None = None
     theta_bound: float | None = None
+    #: the biases' bound when it differs from the weights' (``AdaptationConfig.bias_bound``), else None
+    theta_bias_bound: float | None = None
 
 
 class AdaptationResults(BaseModel):
@@ -237,7 +239,9 @@ def run_adaptation(system_name: str, config: ExperimentConfig, seeds: int, nmpc_
     results = run_seed_jobs(_seed_job, args, max(1, min(jobs, seeds)), f"{system_name} {config.name}: adaptation",
                             progress, executor=executor)
     rows, ratios, traces = [], {}, {}
-    bound = config.adaptation.estimator.bound
+    est = config.adaptation.estimator
+    bound = est.bound
+    bias_bound = est.bias_bound if est.bias_bound not in (None, est.bound) else None
     for ref in refs:
         for drift in config.adaptation.drifts:
             key = f"{ref.name}/{drift.name}"
@@ -257,6 +261,7 @@ def run_adaptation(system_name: str, config: ExperimentConfig, seeds: int, nmpc_
                 if c == "flat-adaptive":
                     row.theta_moved_max = float(max(x.get("theta_moved", 0.0) for x in cells))
                     row.theta_bound = bound
+                    row.theta_bias_bound = bias_bound
                 rows.append(row)
             per = [r[1][key]["flat-learned"]["after"] / r[1][key]["flat-adaptive"]["after"] for r in results]
             ratios[key] = {"flat-learned/flat-adaptive": float(np.mean(per)), "per_seed": [float(p) for p in per]}
@@ -294,7 +299,9 @@ def adaptation_markdown(res: AdaptationResults, system=None) -> str:
              "| reference | drift | controller | after the change | whole run | diverged | update (µs) | "
              "max abs(θ−θ₀)/scale |", "|---|---|---|---|---|---|---|---|"]
     for r in res.rows:
-        th = f"{r.theta_moved_max:.3g} (bound {r.theta_bound:g})" if r.theta_moved_max is not None else ""
+        th = (f"{r.theta_moved_max:.3g} (bound {r.theta_bound:g}"
+              + (f", biases {r.theta_bias_bound:g}" if r.theta_bias_bound is not None else "") + ")"
+              if r.theta_moved_max is not None else "")
         lines.append(f"| {r.reference} | {r.drift} | {r.controller} | {r.error_after_mean:.3g} ± "
                      f"{r.error_after_std:.2g} | {r.error_mean:.3g} | {r.diverged}/{r.n_seeds} | "
                      f"{r.update_us_median:.3g} | {th} |")
@@ -340,9 +347,12 @@ def adaptation_figure(res: AdaptationResults, system, path: Path) -> None:
             ax.plot(t[: len(tr["theta_max"])], tr["theta_max"], color="k", lw=1.2, label="max |θ−θ₀|/scale")
             for line in tr["theta_top"]:
                 ax.plot(t[: len(line)], line, lw=0.7)
-            bound = res.config.adaptation.estimator.bound
-            ax.axhline(bound, color="r", ls="--", lw=0.8, label="bound")
-            ax.axhline(-bound, color="r", ls="--", lw=0.8)
+            est = res.config.adaptation.estimator
+            ax.axhline(est.bound, color="r", ls="--", lw=0.8, label="bound")
+            ax.axhline(-est.bound, color="r", ls="--", lw=0.8)
+            if est.bias_bound not in (None, est.bound):
+                ax.axhline(est.bias_bound, color="m", ls=":", lw=0.8, label="biases' bound")
+                ax.axhline(-est.bias_bound, color="m", ls=":", lw=0.8)
         ax.axvline(tr["t_start"][0], color="0.5", ls=":", lw=0.8)
         ax.set_xlabel("t (s)")
         if col == 0:
