@@ -210,6 +210,10 @@ def test_evaluation_params_do_not_make_a_model_incompatible():
     lighter = resolve_config(plugin, None, overrides={"params.payload_mass": 0.1})
     assert "payload_mass=0.3" in compatibility_difference(meta, plugin, lighter)
     assert "noise_q" in plugin.evaluation_params and "payload_mass" not in plugin.evaluation_params
+    # a run's models are reused (and a sweep's cache shared) across evaluation settings, not across a model's
+    from flatres.experiments.reproduce import training_key_hash
+
+    assert training_key_hash(quiet) == training_key_hash(cfg) != training_key_hash(lighter)
 
 
 # --------------------------------------------------------------------------- §1.3 reuse checks the seed
