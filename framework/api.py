@@ -429,7 +429,9 @@ class Experiment:
                                  f"{self.config.name!r} (its nominal model and residual structure belong to that one; "
                                  f"use flatres.system({self.name!r}, config={origin.get('config')!r}))")
             theirs, ours = origin.get("params", {}), dict(self.config.params)
-            skip = frozenset(getattr(self.plugin, "evaluation_params", ()))
+            from .plugins import evaluation_params
+
+            skip = evaluation_params(self.plugin)
             diff = sorted(k for k in set(theirs) | set(ours) if k not in skip and theirs.get(k) != ours.get(k))
             if diff:
                 k = diff[0]

@@ -354,7 +354,7 @@ def compatibility_difference(meta: dict, plugin, config, system=None, check_name
     for k, f in fields.items():
         if k not in trained and k in now and not f.is_required():
             trained[k] = f.default
-    skip = frozenset(getattr(plugin, "evaluation_params", ()))
+    skip = frozenset(getattr(plugin, "evaluation_params", ()))  # any object with the plugin's attributes
     diff = sorted(k for k in set(trained) | set(now) if k not in skip and trained.get(k) != now.get(k))
     if diff:
         return ("was trained on the nominal model with " + ", ".join(f"{k}={trained.get(k)!r}" for k in diff)

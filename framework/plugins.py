@@ -397,6 +397,18 @@ def _collect(pm: pluggy.PluginManager) -> dict[str, SystemPlugin]:
     return out
 
 
+
+def evaluation_params(system) -> frozenset[str]:
+    """The ``evaluation_params`` of a system (a :class:`SystemPlugin` or a registered name): the ``params`` that set
+    only the evaluation, which the checks of a trained model against a configuration leave out; empty for a name
+    that is not registered."""
+    if isinstance(system, SystemPlugin):
+        return frozenset(system.evaluation_params)
+    try:
+        return frozenset(get_system(system).evaluation_params)
+    except KeyError:
+        return frozenset()
+
 _PROBLEMS: list[str] = []
 #: systems registered in this process with :func:`register` (not packaged)
 _REGISTERED: dict[str, SystemPlugin] = {}

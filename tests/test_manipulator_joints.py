@@ -90,14 +90,19 @@ def plugin():
     return get_system("manipulator")
 
 
-@pytest.fixture(scope="module")
-def urdfs(tmp_path_factory):
-    d = tmp_path_factory.mktemp("joints")
+def write_joint_urdfs(d):
+    """The three small arms of this file written as URDF files into the folder ``d``: ``{"rp", "rfr", "rc"}`` to
+    their paths (revolute–prismatic, revolute–fixed–revolute, revolute–continuous)."""
     out = {}
     for name, text in (("rp", REVOLUTE_PRISMATIC), ("rfr", REVOLUTE_FIXED_REVOLUTE), ("rc", REVOLUTE_CONTINUOUS)):
         out[name] = d / f"{name}.urdf"
         out[name].write_text(text)
     return out
+
+
+@pytest.fixture(scope="module")
+def urdfs(tmp_path_factory):
+    return write_joint_urdfs(tmp_path_factory.mktemp("joints"))
 
 
 def with_urdf(plugin, urdf, **params):

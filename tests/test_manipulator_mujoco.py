@@ -48,14 +48,9 @@ def four_link(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def joint_kinds(tmp_path_factory):
-    from .test_manipulator_joints import REVOLUTE_CONTINUOUS, REVOLUTE_FIXED_REVOLUTE, REVOLUTE_PRISMATIC
+    from .test_manipulator_joints import write_joint_urdfs
 
-    d = tmp_path_factory.mktemp("joints")
-    out = {}
-    for name, text in (("rp", REVOLUTE_PRISMATIC), ("rfr", REVOLUTE_FIXED_REVOLUTE), ("rc", REVOLUTE_CONTINUOUS)):
-        out[name] = d / f"{name}.urdf"
-        out[name].write_text(text)
-    return out
+    return write_joint_urdfs(tmp_path_factory.mktemp("joints"))
 
 
 def _robot_config(plugin, robot):

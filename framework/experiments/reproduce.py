@@ -27,7 +27,7 @@ from ..files import all_or_none, write_atomic
 from ..flatmap import compose
 from ..integration import data_substeps
 from ..plant import describe_plant
-from ..plugins import get_system, plant_cases, real_plant, true_residual_or_none, true_rows_absent
+from ..plugins import evaluation_params, get_system, plant_cases, real_plant, true_residual_or_none, true_rows_absent
 from ..residual import NeuralResidual
 from ..sampling import sample_data
 from ..train import residual_skeleton, train_residual
@@ -44,18 +44,10 @@ def _training_key(cfg: dict) -> dict:
     """The parts of a configuration that determine a trained model (not the evaluation settings): its system,
     params (without the plugin's ``evaluation_params``, which set only the evaluation), residual, data, train."""
     key = {k: cfg.get(k) for k in ("system", "params", "residual", "data", "train")}
-    skip = _evaluation_params(key["system"])
+    skip = evaluation_params(key["system"])
     if skip and isinstance(key["params"], dict):
         key["params"] = {k: v for k, v in key["params"].items() if k not in skip}
     return key
-
-
-def _evaluation_params(system_name) -> frozenset:
-    """The registered system's ``evaluation_params`` (empty for a system that is not registered)."""
-    try:
-        return frozenset(get_system(system_name).evaluation_params)
-    except KeyError:  # an unknown system has no evaluation-only parameters to leave out
-        return frozenset()
 
 
 #: a models folder holding this file names its checkpoints by the hash of their training key
