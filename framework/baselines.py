@@ -130,9 +130,12 @@ def agnostic_targets(system: PureFeedbackSystem, data, blocks: Sequence[int], me
 def train_agnostic(system: PureFeedbackSystem, data, blocks: Sequence[int], config: TrainConfig, seed: int,
                    progress=False):
     """The structure-agnostic baseline trained with the same data, targets, network size and budget as the
-    lower-triangular model (:func:`flatres.train.fit_residual`)."""
+    lower-triangular model (:func:`flatres.train.fit_residual`), augmented by the system's symmetries as that one
+    (``config.augment``, :func:`flatres.symmetry.augment`)."""
+    from .symmetry import augment
     from .train import fit_residual
 
+    data = augment(data, system.symmetries, config.augment, seed, f"system {system.name}")
     targets = agnostic_targets(system, data, blocks, config.targets, config.smoothing)
     torch.manual_seed(seed)
     res = AgnosticResidual(system, blocks, config.hidden, config.activation, config.periodic_features)

@@ -203,6 +203,10 @@ class TrainConfig(_Strict):
     accept_ratio: float = Field(1.0, gt=0)
     #: smoothing before differentiating (recorded, noisy data); ``"savgol"`` alone stands for ``{method: savgol}``
     smoothing: SmoothingConfig = SmoothingConfig()
+    #: images of every training trajectory under random elements of the system's symmetries
+    #: (``PureFeedbackSystem.symmetries``, :func:`flatres.symmetry.augment`) added to the data before the targets;
+    #: 0: none.  A system without symmetries refuses a positive value
+    augment: int = Field(0, ge=0, le=100)
 
     @field_validator("smoothing", mode="before")
     @classmethod

@@ -160,6 +160,10 @@ class PureFeedbackSystem:
     singular_sets : tuple of SingularSet, default ()
         Where Assumption 2 fails (the quadrotor's ``F = 0``), so that references are refused near it
         and the property suite places points on it.
+    symmetries : tuple of Symmetry, default ()
+        Groups acting on the plant view that map trajectories of the plant to trajectories
+        (:class:`flatres.symmetry.Symmetry`: the quadrotor's rotation about the vertical), which
+        ``TrainConfig.augment`` uses to augment the data and ``flatres check`` verifies.
     """
 
     name: str
@@ -175,6 +179,7 @@ class PureFeedbackSystem:
     units: dict[str, str] = field(default_factory=dict)
     periodic: dict[str, float] = field(default_factory=dict)
     singular_sets: tuple[SingularSet, ...] = ()
+    symmetries: tuple = ()
 
     def __post_init__(self) -> None:
         if self.m < 1 or self.r < 1:
@@ -211,6 +216,13 @@ class PureFeedbackSystem:
             if unknown:
                 raise ValueError(f"system {self.name}: singular set {s.describe()} names unknown coordinates "
                                  f"{unknown}; coordinates are {self.coordinate_names}")
+        from .symmetry import Symmetry
+
+        for s in self.symmetries:
+            if not isinstance(s, Symmetry):
+                raise TypeError(f"system {self.name}: symmetries must hold flatres.symmetry.Symmetry objects, "
+                                f"got {s!r}")
+            s.functions(len(self.plant_state_names), len(self.plant_input_names))  # its action has the view's shape
 
     # ---------------------------------------------------------------- sizes
     @property

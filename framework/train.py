@@ -239,12 +239,16 @@ def train_residual(system: PureFeedbackSystem, data: Dataset, structure: Residua
                    desc: str = "training") -> tuple[NeuralResidual, TrainReport]:
     """Fit ``Δ̂_Θ`` (Section 5) by Adam on the loss eq. ``loss-fn`` (mean squared error, raw units).
 
-    Deterministic for a given ``seed`` (initialisation, split and batches); the
+    Deterministic for a given ``seed`` (initialisation, split, batches and the images of
+    ``config.augment``: :func:`flatres.symmetry.augment` under the system's symmetries); the
     network is returned in float64 so its CasADi twin agrees to rounding.
     """
+    from .symmetry import augment
+
     t0 = time.perf_counter()
     seed = check_seed(seed)
     require_transitions(config, data.n_transitions, "the training data")
+    data = augment(data, system.symmetries, config.augment, seed, f"system {system.name}")
     targets = residual_targets(system, data, structure, config.targets, config.smoothing,
                                config.targets_at)
     torch.manual_seed(seed)

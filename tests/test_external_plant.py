@@ -167,3 +167,27 @@ def test_a_third_party_external_plant_runs_through_reproduce(windcart, tmp_path)
     assert {r["reference"] for r in cl["rows"]} == {"sine", "sine+wind"}
     assert all(np.isfinite(r["error_mean"]) for r in cl["rows"])
     assert "No true rows: the real plant is an external simulator" in (out / "closed_loop.md").read_text()
+
+
+def test_a_third_party_symmetry_is_checked_on_its_external_plant(windcart, cart, monkeypatch):
+    """The windcart declares the rail's translations; ``flatres check`` verifies them on ``cart_step``, and a real
+    plant that breaks them (a spring to the origin) fails the check, which names the symmetry."""
+    env = dict(os.environ, PYTHONPATH=str(windcart) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.run([sys.executable, "-m", "flatres.cli", "check", "windcart", "--points", "50"],
+                          capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    line = next(ln for ln in proc.stdout.splitlines() if ln.strip().startswith("rail"))
+    assert line.rstrip().endswith("holds"), line
+    from flatres.cli.check import _check_symmetries
+
+    cfg = cart.config(cart.default_config)
+    report, ok = _check_symmetries(cart, cfg, cart.build(cfg), seed=0)
+    assert ok and "rail" in report
+
+    def spring_step(x, u, dt, wind=0.0):
+        return _linear_step(x, [u[0] - 3.0 * x[0]], dt)
+
+    monkeypatch.setattr(cart, "true_plant", lambda config: FunctionPlant(spring_step, ("q", "qd"), ("a",),
+                                                                         conditions={"wind": 0.0}))
+    report, ok = _check_symmetries(cart, cfg, cart.build(cfg), seed=0)
+    assert not ok and "rail" in report and "FAILS" in report

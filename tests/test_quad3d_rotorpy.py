@@ -33,7 +33,8 @@ def test_quad3d_data_training_open_and_closed_loop_on_rotorpy(tmp_path, capsys):
     out = tmp_path / "model.pt"
     main(["train", "quad3d", "--data", str(path), "--epochs", "30", "--out", str(out), "--quiet"])
     summary = json.loads(capsys.readouterr().out)
-    assert summary["n_train"] + summary["n_val"] == 2400
+    assert cfg.train.augment == 3  # every flight also rotated about the vertical three times (the yaw symmetry)
+    assert summary["n_train"] + summary["n_val"] == 2400 * (1 + cfg.train.augment)
     res, _ = load_checkpoint(out)
     fm, nominal = compose(system, res), compose(system, None)
     circle = plugin.references(cfg)[0]
@@ -58,3 +59,17 @@ def test_quad3d_data_training_open_and_closed_loop_on_rotorpy(tmp_path, capsys):
     assert np.isfinite(flat.error) and np.isfinite(se3.error)
     assert flat.saturations == 0 and flat.error < se3.error
     assert se3.error < 0.2  # SE3Control flies it too (it is a real controller, not a strawman)
+
+
+def test_the_yaw_symmetry_holds_on_rotorpy():
+    """``flatres check quad3d``'s symmetry lines: a flight rotated about the vertical is a RotorPy flight, to the
+    accuracy of its solve_ivp."""
+    from flatres.cli.check import SYMMETRY_TOL_PLANT, _check_symmetries
+
+    plugin = get_system("quad3d")
+    cfg = plugin.config()
+    report, ok = _check_symmetries(plugin, cfg, plugin.build(cfg), seed=0)
+    assert ok, report
+    line = next(ln for ln in report.splitlines() if ln.strip().startswith("yaw"))
+    gap = float(line.split("real plant")[1].split()[0])
+    assert 0 < gap < SYMMETRY_TOL_PLANT

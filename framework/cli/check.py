@@ -81,6 +81,10 @@ def cmd_check(args) -> int:
     pts = sample_region(system, box, args.points, seed=args.seed)
     rep = check_model(system, pts)
     plant_check = plugin.plant_check(cfg)  # (report, ok) of the real plant against f̄, or None
+    sym_check = _check_symmetries(plugin, cfg, system, args.seed)
+    if sym_check is not None:
+        plant_check = (sym_check if plant_check is None else (plant_check[0] + "\n\n" + sym_check[0],
+                                                              plant_check[1] and sym_check[1]))
     plant_ok = plant_check is None or plant_check[1]
     if args.json:
         print(rep.model_dump_json(indent=2))
@@ -115,6 +119,56 @@ def cmd_check(args) -> int:
     for p in rep.failing_examples[:3]:
         print("  " + ", ".join(f"{n}={v:.4g}" for n, v in zip(rep.coordinates, p)))
     return EXIT_CHECK
+
+
+#: the largest relative equivariance gap of the nominal vector field (rounding) and of the real plant's held step
+#: that a declared symmetry is accepted with: an integrator's accuracy (RotorPy steps with solve_ivp at its default
+#: rtol 1e-3: gaps of 1e-6 … 2e-5 on quad3d's rotation, 3e-2 for a rotation that forgets the heading)
+SYMMETRY_TOL_MODEL, SYMMETRY_TOL_PLANT = 1e-9, 1e-4
+#: points of the symmetry check: the real plant's are steps of a simulator, a few dozen say enough
+SYMMETRY_POINTS_MODEL, SYMMETRY_POINTS_PLANT = 200, 20
+
+
+def _check_symmetries(plugin, cfg, system, seed: int):
+    """The declared symmetries (``PureFeedbackSystem.symmetries``) on random points of the data box: the nominal
+    vector field's equivariance gap and the real plant's over one held step of ``data.dt``
+    (:mod:`flatres.symmetry`); ``(report, ok)``, or ``None`` without symmetries."""
+    if not system.symmetries:
+        return None
+    import numpy as np
+
+    from ..plugins import real_plant
+    from ..simulate import plant_step
+    from ..symmetry import model_equivariance_error, plant_equivariance_error
+
+    d = cfg.data
+    rng = np.random.default_rng([int(seed), 0x5E77])
+    n = SYMMETRY_POINTS_MODEL
+    X = rng.uniform(d.x0_low, d.x0_high, size=(n, len(d.x0_low)))
+    U = rng.uniform(d.u_low, d.u_high, size=(n, len(d.u_low)))
+    try:
+        plant = real_plant(plugin, cfg, "the symmetry check")
+    except UsageError:
+        plant = None
+    step = None if plant is None else plant_step(plant, d.dt)
+    periods = [system.periodic.get(name) for name in system.plant_state_names]
+    lines, ok = [f"symmetries (train.augment = {cfg.train.augment}): relative gap of f_p(g x, g u) = D(g x) f_p(x, u) "
+                 f"(nominal, {n} points) and of step(g x, g u) = g step(x, u) (real plant, "
+                 f"{SYMMETRY_POINTS_PLANT} steps of {d.dt:g} s)"], True
+    for s in system.symmetries:
+        alphas = s.sample(rng, n)
+        e_model = model_equivariance_error(system.plant_dynamics(), s, X, U, alphas)
+        k = SYMMETRY_POINTS_PLANT
+        e_plant = None if step is None else plant_equivariance_error(step, s, X[:k], U[:k], alphas[:k], periods)
+        good = e_model <= SYMMETRY_TOL_MODEL and (e_plant is None or e_plant <= SYMMETRY_TOL_PLANT)
+        ok = ok and good
+        plant_txt = "no real plant" if e_plant is None else f"real plant {e_plant:.3g}"
+        lines.append(f"  {s.name:8s} nominal {e_model:.3g}  {plant_txt}  "
+                     + ("holds" if good else f"FAILS (tolerances {SYMMETRY_TOL_MODEL:g}, {SYMMETRY_TOL_PLANT:g}): "
+                                             "augmenting the data with it would teach a wrong residual"))
+        if s.reason:
+            lines.append(f"  {'':8s} {s.reason}")
+    return "\n".join(lines), ok
 
 
 def _check_references(plugin, cfg, system, args) -> int:

@@ -141,7 +141,9 @@ def open_loop_markdown(res: OpenLoopResults) -> str:
         f"{_box(cfg.data.u_low, cfg.data.u_high)}",
         f"* model: hidden {_plain(cfg.train.hidden)}, {cfg.train.activation}; Adam lr {_plain(cfg.train.lr)}, "
         f"weight decay {_plain(cfg.train.weight_decay)}, batch {cfg.train.batch_size}, {cfg.train.epochs} epochs, "
-        f"validation fraction {_plain(cfg.train.val_fraction)}, targets `{cfg.train.targets}`",
+        f"validation fraction {_plain(cfg.train.val_fraction)}, targets `{cfg.train.targets}`"
+        + (f"; every trajectory also added {cfg.train.augment} times under random elements of the system's "
+           "symmetries (`train.augment`)" if cfg.train.augment else ""),
         "",
         "Figure: `open_loop.png`, made by the command above.",
         "",

@@ -38,6 +38,7 @@ from flatres.config import (
 from flatres.errors import UsageError
 from flatres.plugins import SystemPlugin, hookimpl
 from flatres.reference import Reference
+from flatres.symmetry import Symmetry
 from flatres.system import PlantView, PureFeedbackSystem, SingularSet
 
 #: gravity as RotorPy's Multirotor and SE3Control use it, m/s²
@@ -133,6 +134,23 @@ def euler_zyx(phi, theta, psi):
     return ca.mtimes(rot_z(psi), ca.mtimes(rot_y(theta), rot_x(phi)))
 
 
+def yaw_rotation(xp, alpha):
+    """The plant view rotated about the world vertical by ``α``: ``p ↦ R_z(α) p``, ``v ↦ R_z(α) v``,
+    ``ψ ↦ ψ + α`` (``R_z(α) R(φ, θ, ψ) = R(φ, θ, ψ + α)`` for ZYX angles, so roll, pitch and the Euler rates are
+    unchanged); the inputs are invariant."""
+    Rz = rot_z(alpha)
+    out = ca.vertcat(ca.mtimes(Rz, xp[0:3]), ca.mtimes(Rz, xp[3:6]), xp[6:8], xp[8] + alpha, xp[9:12])
+    return out
+
+
+#: the rotation about the vertical (:func:`yaw_rotation`); ``train.augment`` adds rotated copies of the flights
+YAW_SYMMETRY = Symmetry(
+    "yaw", yaw_rotation,
+    reason="gravity is vertical and RotorPy's forces and moments (rotor drag, lift, parasitic drag, motors) are "
+           "computed in the body frame, so that a rotated flight is a flight; a wind breaks it, and the training "
+           "flights have none")
+
+
 def _params(config_or_params) -> Quad3DParams:
     P = config_or_params.params if isinstance(config_or_params, ExperimentConfig) else config_or_params
     return P if isinstance(P, Quad3DParams) else Quad3DParams.model_validate(dict(P))
@@ -201,6 +219,7 @@ def nominal_system(params) -> PureFeedbackSystem:
                         reason="det D_(F,φ,θ,ψ̈) f̄_2 = F² cos φ / m³: with the thrust axis across the heading, "
                                "θ does not move it"),
         ),
+        symmetries=(YAW_SYMMETRY,),
     )
 
 
@@ -291,9 +310,11 @@ def _config(vehicle: str, description: str) -> ExperimentConfig:
         # every reference with no wind and in a constant 2 m/s wind with Dryden gusts
         plant_conditions={"wind": {"wind": [2.0, 0.0, 0.0], "gusts": 1.0}},
         all_parts=["open-loop", "closed-loop", "baselines"],
-        # 9 inputs per learned block (p, ψ as cos/sin, v, ψ̇), 4 outputs: a wider network than quad2d's [32]
+        # 4 inputs (v, ψ̇), 4 outputs: a wider network than quad2d's [32].  Every flight is also added rotated about
+        # the vertical three times (the yaw symmetry, train.augment): without it the fit depends on the heading of
+        # the velocity, which RotorPy's aerodynamics do not, and flies a circle with an oscillating vertical force
         train=TrainConfig(hidden=[64, 64], activation="gelu", lr=3e-3, weight_decay=3e-6, batch_size=256,
-                          epochs=40, val_fraction=0.2, targets="rk4"),
+                          epochs=40, val_fraction=0.2, targets="rk4", augment=3),
         references=_references(vehicle),
         # the open loop of a free-flying quadrotor: an acceleration error grows as t² in position and the attitude
         # drifts under the held moments; over the first second the learned model's error grew tenfold after 0.5 s

@@ -22,6 +22,7 @@ from flatres.config import (
 from flatres.plant import FunctionPlant
 from flatres.plugins import SystemPlugin, hookimpl
 from flatres.reference import Reference
+from flatres.symmetry import Symmetry
 from flatres.system import PureFeedbackSystem
 
 MASS, DRAG = 2.0, 0.4  # kg, and the real cart's drag coefficient c (kg/m)
@@ -65,7 +66,10 @@ class WindCart(SystemPlugin):
             f_bar=(lambda xs: xs[1], lambda xs: xs[2] / MASS),
             h=(lambda xs, xd: xd, lambda xs, xd: MASS * xd),
             substate_names=(("q",), ("qd",)), input_names=("a",),
-            units={"q": "m", "qd": "m/s", "a": "N"})
+            units={"q": "m", "qd": "m/s", "a": "N"},
+            # the rail is the same everywhere: a shifted run is a run (flatres check verifies it on cart_step)
+            symmetries=(Symmetry("rail", lambda x, a: ca.vertcat(x[0] + a, x[1]), low=-1.0, high=1.0,
+                                 reason="neither the drag nor the wind depends on where the cart is"),))
 
     # --8<-- [start:true_plant]
     def true_plant(self, config):
