@@ -16,6 +16,7 @@ import tempfile
 from pathlib import Path
 
 import casadi as ca
+import numpy as np
 
 
 class BuildError(RuntimeError):
@@ -77,9 +78,40 @@ def shared_library(functions: list[ca.Function], level: int = 2, folder: str = "
     return so, False
 
 
-def with_jacobian(f: ca.Function, level: int, folder: str = "") -> tuple[ca.Function, bool]:
+def with_jacobian(f: ca.Function, level: int, folder: str = "",
+                  parameters: tuple[int, ...] = ()) -> tuple[ca.Function, bool]:
     """``f`` and its Jacobian ``jac_<name>`` in one shared object (:func:`shared_library`), loaded as an external
     Function whose derivative is that Jacobian (CasADi finds ``jac_<name>`` in the library).  Returns the Function
-    and whether the library came from the cache."""
-    so, cached = shared_library([f, f.jacobian()], level, folder)
+    and whether the library came from the cache.
+
+    ``parameters``: indices of inputs that are never differentiated, such as an NLP's parameters (a network's
+    weights ``Θ`` in the NMPC's prediction model).  Their Jacobian blocks are *structurally zero* in the library,
+    so its C holds only the derivatives in the other inputs: for quad3d's learned step (a 64×64 network through
+    RK4, 4.6 thousand weights) that is what makes the library small enough to build.  The loaded Function reports
+    a zero derivative in those inputs; use it only where nothing differentiates them."""
+    if not parameters:
+        so, cached = shared_library([f, f.jacobian()], level, folder)
+        return ca.external(f.name(), str(so)), cached
+    n_in, n_out = f.n_in(), f.n_out()
+    bad = [i for i in parameters if not 0 <= i < n_in]
+    if bad:
+        raise ValueError(f"with_jacobian: {f.name()} has {n_in} inputs, parameters {bad} are not among them")
+    sym = ca.SX if f.is_a("SXFunction") else ca.MX
+    args = [sym.sym(f.name_in(i), f.sparsity_in(i)) for i in range(n_in)]
+    outs = f.call(args)
+    fs = ca.Function(f.name(), args, outs, f.name_in(), f.name_out())
+    jac_in = args + [sym.sym("out_" + f.name_out(o), f.sparsity_out(o)) for o in range(n_out)]
+    free = [i for i in range(n_in) if i not in parameters]
+    offsets = np.cumsum([0] + [args[i].numel() for i in free]).tolist()
+    blocks, names = [], []
+    for o in range(n_out):
+        J = ca.jacobian(outs[o], ca.vertcat(*[ca.vec(args[i]) for i in free]))  # one sweep over the free inputs
+        cols = ca.horzsplit(J, offsets)
+        for i in range(n_in):
+            names.append(f"jac_{f.name_out(o)}_{f.name_in(i)}")
+            blocks.append(sym(ca.Sparsity(outs[o].numel(), args[i].numel())) if i in parameters
+                          else cols[free.index(i)])
+    jac = ca.Function("jac_" + f.name(), jac_in, blocks,
+                      list(f.name_in()) + ["out_" + n for n in f.name_out()], names)
+    so, cached = shared_library([fs, jac], level, folder)
     return ca.external(f.name(), str(so)), cached

@@ -36,6 +36,33 @@ def test_a_library_is_built_once_and_its_jacobian_is_the_functions(tmp_path, mon
     assert np.allclose(np.asarray(jg(x)), np.asarray(f.jacobian()(x, 0)), rtol=0, atol=1e-14)
 
 
+@needs_cc
+def test_a_parameter_input_is_left_out_of_the_compiled_jacobian(tmp_path, monkeypatch):
+    """The NMPC's step ``(x, u, Θ) ↦ x⁺`` with a network's weights Θ as NLP parameters: the library's Jacobian holds
+    the derivatives in x and u only (exact), Θ's block is structurally zero, and the C is smaller."""
+    monkeypatch.setenv("FLATRES_CACHE", str(tmp_path))
+    x, u, th = ca.SX.sym("x", 2), ca.SX.sym("u"), ca.SX.sym("theta", 40)
+    W = ca.reshape(th, 20, 2)
+    xn = x + 0.1 * ca.vertcat(x[1], u + ca.sum1(ca.tanh(ca.mtimes(W, x))))
+    f = ca.Function("ccode_step", [x, u, th], [xn], ["x", "u", "theta"], ["x_next"])
+    g, _ = with_jacobian(f, 1, "t", parameters=(2,))
+    full, _ = with_jacobian(f, 1, "t")
+    rng = np.random.default_rng(0)
+    a = [rng.normal(size=2), rng.normal(size=1), rng.normal(size=40)]
+    X, U, T = ca.MX.sym("x", 2), ca.MX.sym("u"), ca.MX.sym("t", 40)
+    z = ca.vertcat(X, U)
+    jg = ca.Function("jg", [X, U, T], [ca.jacobian(g(X, U, T), z), ca.jacobian(g(X, U, T), T)])
+    jf = ca.Function("jf", [X, U, T], [ca.jacobian(f(X, U, T), z)])
+    J_xu, J_th = jg(*a)
+    assert np.allclose(np.asarray(J_xu), np.asarray(jf(*a)), rtol=0, atol=1e-14)
+    assert J_th.nnz() == 0
+    assert np.array_equal(np.asarray(g(*a)), np.asarray(f(*a)))
+    sizes = {p.name: p.stat().st_size for p in (tmp_path / "t").glob("ccode_step_*.so")}
+    assert len(sizes) == 2 and min(sizes.values()) < max(sizes.values())
+    with pytest.raises(ValueError, match="parameters \\[3\\] are not among them"):
+        with_jacobian(f, 1, "t", parameters=(3,))
+
+
 def test_a_failed_build_raises_names_the_function_and_leaves_nothing_in_the_cache(tmp_path, monkeypatch):
     monkeypatch.setenv("FLATRES_CACHE", str(tmp_path))
     monkeypatch.setenv("CC", shutil.which("false"))

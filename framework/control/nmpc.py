@@ -258,7 +258,7 @@ class NMPC:
             dyn = ca.Function("nmpc_dyn", [xk, uk, theta], [xn])
             if jit_opts and per_substep:  # one sub-step and its Jacobian compiled; the step composes its calls
                 one, cached = _with_jacobian(ca.Function("nmpc_substep", [xk, uk, theta], [x1]),
-                                             self._jit_level)
+                                             self._jit_level, theta.numel())
                 xm, um, tm = ca.MX.sym("x", nx), ca.MX.sym("u", nu), ca.MX.sym("theta", theta.numel())
                 xx = xm
                 for _ in range(c.substeps):
@@ -266,7 +266,7 @@ class NMPC:
                 dyn = ca.Function("nmpc_dyn", [xm, um, tm], [xx])
                 jit_reason += " (C library from the disk cache)" if cached else ""
             elif jit_opts:  # the step and its Jacobian as one C library, cached on disk by content
-                dyn, cached = _with_jacobian(dyn, self._jit_level)
+                dyn, cached = _with_jacobian(dyn, self._jit_level, theta.numel())
                 jit_reason += " (C library from the disk cache)" if cached else ""
         res_fn = None if exact else ca.Function("stage_r", [xk, uk, rk], [r_stage])
         S = nx + nu
@@ -582,12 +582,15 @@ def _other_solver_options(c: NMPCConfig, gauss_newton: ca.Function | None, expan
     raise ValueError(f"NMPC solver {c.solver!r}; expected 'ipopt', 'fatrop' or 'sqp-rti'")
 
 
-def _with_jacobian(f: ca.Function, level: int) -> tuple[ca.Function, bool]:
-    """:func:`flatres.ccode.with_jacobian` under the cache's ``nmpc`` folder; a failed build names the NMPC."""
+def _with_jacobian(f: ca.Function, level: int, n_theta: int = 0) -> tuple[ca.Function, bool]:
+    """:func:`flatres.ccode.with_jacobian` of a step ``(x, u, Θ) ↦ x⁺`` under the cache's ``nmpc`` folder; a failed
+    build names the NMPC.  The model's weights ``Θ`` (``n_theta > 0``) are NLP parameters, never differentiated by
+    the solver: their Jacobian block is left out of the C (it was most of it: for quad3d's learned step the
+    derivatives in 4.6 thousand weights, computed at every Jacobian evaluation and never used)."""
     from ..ccode import with_jacobian
 
     try:
-        return with_jacobian(f, level, "nmpc")
+        return with_jacobian(f, level, "nmpc", parameters=(2,) if n_theta else ())
     except BuildError as e:
         raise RuntimeError(f"NMPC: {e}") from None
 

@@ -130,7 +130,9 @@ def open_loop_markdown(res: OpenLoopResults) -> str:
         "",
         f"Input saturations during the open-loop rollouts: {sat}.",
         f"Training time per model: median {np.median(t):.1f} s (min {t.min():.1f}, max {t.max():.1f}) "
-        f"for {cfg.data.n_trajectories * cfg.data.n_steps} transitions, {cfg.train.epochs} epochs.",
+        f"for {cfg.data.n_trajectories * cfg.data.n_steps} transitions"
+        + (f" ({(1 + cfg.train.augment) * cfg.data.n_trajectories * cfg.data.n_steps} with their images under the "
+           "symmetries)" if cfg.train.augment else "") + f", {cfg.train.epochs} epochs.",
         "",
         "## Configuration",
         "",
