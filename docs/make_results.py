@@ -16,6 +16,12 @@ Each RUN_DIR is a folder that ``flatres reproduce … --out RUN_DIR`` wrote: ``o
   repository's ``results/NAME``, whatever folder the run wrote into, and wrapped at 88 columns), its table and its
   figure, which links to the full-size PNG (the page shows it at the width of the text).
 
+With ``--keep`` the page is updated instead of rewritten: the sections of the runs already on the page whose
+folders are not given are kept as they are (with their figures and files under ``docs/results/NAME``), a given
+folder replaces the run of its name, and a summary table is written again from the given runs unless a kept run
+has a column in it (then it is kept, with a line naming the given runs that are not in it).  Each run's JSON files
+are copied beside its tables, so that ``docs/results/NAME`` is itself a folder this script reads.
+
 Nothing is computed here: every number comes from the JSON and Markdown files of the runs.  The page is written
 atomically (a temporary file and a rename), and the figures are moved into place only once all are copied.
 """
@@ -272,10 +278,40 @@ def run_section(run: dict, stem: str, title: str) -> list[str]:
     return out
 
 
-def page(runs: list[dict], argv: list[str]) -> str:
-    """The text of ``docs/results.md``."""
+def parse_page(text: str) -> dict:
+    """The blocks of a page this script wrote: ``summaries`` ``{(part title, system): lines}`` in page order and
+    ``sections`` ``[(run name, lines)]`` (one per run and part, in page order)."""
+    summaries: dict[tuple[str, str], list[str]] = {}
+    sections: list[tuple[str, list[str]]] = []
+    part, block = None, None
+    for line in text.splitlines():
+        if line.startswith("## "):
+            part = line[3:].removesuffix(": summary") if line.endswith(": summary") else None
+            block = None
+            continue
+        if line.startswith("### "):
+            head = line[4:]
+            if part is not None:
+                block = summaries.setdefault((part, head.split(" (")[0]), [])
+            else:
+                m = re.match(r"`([^`]+)`: ", head)
+                block = [] if m else None
+                if m:
+                    sections.append((m.group(1), block))
+        if block is not None:
+            block.append(line)
+    for lines in list(summaries.values()) + [b for _, b in sections]:
+        while lines and not lines[-1].strip():
+            lines.pop()
+    return {"summaries": summaries, "sections": sections}
+
+
+def page(runs: list[dict], argv: list[str], kept: dict | None = None) -> str:
+    """The text of ``docs/results.md``; ``kept``: the blocks of the previous page to keep (:func:`parse_page` with
+    the given runs' sections taken out, ``--keep``)."""
     out = ["# Results", "", HEADER, ""]
-    if not runs:
+    kept_names = list(dict.fromkeys(n for n, _ in kept["sections"])) if kept else []
+    if not runs and not kept_names:
         out += ["**Not yet generated.** No result folder has been turned into this page yet. The results will be",
                 "the tables of the README (the paper's Table 1 and Table 2 beside flatres' figures over 30 seeds)",
                 "and the figures of the runs, written by", "",
@@ -287,34 +323,76 @@ def page(runs: list[dict], argv: list[str]) -> str:
         return "\n".join(out)
     versions = sorted({res.get("flatres_version", "?") for r in runs for res in r["parts"].values()})
     shown = [_shown_dir(a) for a in argv]
-    out += ["Written by", "", "```text", *wrap_command("python docs/make_results.py " + " ".join(shown)), "```", "",
-            f"from {len(runs)} result folder(s) of flatres {', '.join(versions)}. Every number below is in a "
-            "run's JSON file, and the command that produced each run is given with it. Errors are "
+    keep_txt = (f" The sections of {len(kept_names)} earlier run(s) whose folders were not given are kept from "
+                "the previous page: " + ", ".join(f"`{n}`" for n in kept_names) + ".") if kept_names else ""
+    out += ["Written by", "", "```text",
+            *wrap_command("python docs/make_results.py " + ("--keep " if kept is not None else "")
+                          + " ".join(shown)), "```", "",
+            f"from {len(runs)} result folder(s) of flatres {', '.join(versions)}.{keep_txt} Every number below is in "
+            "a run's JSON file, and the command that produced each run is given with it. Errors are "
             "$e = \\operatorname{mean}_k \\lVert y(k\\tau) - y_{\\mathrm{ref}}(k\\tau) \\rVert$ in flat-output units; "
             "a learned model's entry is the mean ± standard deviation over its seeds.", ""]
+    old = kept["summaries"] if kept else {}
     for stem, title, key in PARTS:
-        if any(stem in r["parts"] for r in runs):
-            out += [f"## {title}: summary", ""] + summary(runs, stem, key)
+        blocks: dict[str, list[str]] = {}
+        for (part, system), lines in old.items():
+            if part == title:
+                blocks[system] = lines + [""]
+        given = [r for r in runs if stem in r["parts"]]
+        for system in dict.fromkeys(r["parts"][stem]["system"] for r in given):
+            these = [r for r in given if r["parts"][stem]["system"] == system]
+            prev = blocks.get(system)
+            if prev is not None and any(f"`{n}`" in prev[2] for n in kept_names if len(prev) > 2):
+                blocks[system] = prev[:-1] + ["", "Not in this table: " + ", ".join(f"`{r['name']}`" for r in these)
+                                              + " (their sections are below).", ""]
+            else:
+                blocks[system] = summary(these, stem, key)
+        if blocks:
+            out += [f"## {title}: summary", ""]
+            for lines in blocks.values():
+                out += lines
     out += ["## The runs", ""]
+    new_sections = {r["name"]: r for r in runs}
+    placed = set()
+    for name, lines in (kept["sections"] if kept else []):
+        if name in new_sections:
+            continue
+        out += lines + [""]
     for r in runs:
+        if r["name"] in placed:
+            continue
+        placed.add(r["name"])
         for stem, title, _ in SECTIONS:
             if stem in r["parts"]:
                 out += run_section(r, stem, title)
     return "\n".join(out).rstrip() + "\n"
 
 
-def write(runs: list[dict], argv: list[str], docs: Path = DOCS) -> Path:
-    """Copy the tables and figures into ``docs/results/`` and write ``docs/results.md``; returns the page."""
+def write(runs: list[dict], argv: list[str], docs: Path = DOCS, keep: bool = False) -> Path:
+    """Copy the tables, figures and JSON files into ``docs/results/`` and write ``docs/results.md``; with ``keep``
+    the previous page's other runs stay (module docstring).  Returns the page."""
     docs.mkdir(parents=True, exist_ok=True)
+    md = docs / "results.md"
+    kept = None
+    if keep:
+        if not md.is_file() or HEADER not in md.read_text(encoding="utf-8"):
+            raise ResultsError(f"--keep: {md} is not a page this script wrote")
+        kept = parse_page(md.read_text(encoding="utf-8"))
+        given = {r["name"] for r in runs}
+        kept["sections"] = [(n, b) for n, b in kept["sections"] if n not in given]
     staging = Path(tempfile.mkdtemp(prefix=".results-", dir=docs))
     staging.chmod(0o755)
     try:
+        for name in dict.fromkeys(n for n, _ in (kept["sections"] if kept else [])):
+            src = docs / "results" / name
+            if src.is_dir():
+                shutil.copytree(src, staging / name)
         for r in runs:
             dest = staging / r["name"]
             dest.mkdir()
-            for f in sorted(r["dir"].glob("*.md")) + sorted(r["dir"].glob("*.png")):
+            for f in sorted(r["dir"].glob("*.md")) + sorted(r["dir"].glob("*.png")) + sorted(r["dir"].glob("*.json")):
                 shutil.copy2(f, dest / f.name)
-        text = page(runs, argv)
+        text = page(runs, argv, kept)
         target = docs / "results"
         old = docs / f".results-old-{staging.name}"
         if target.exists():
@@ -324,7 +402,6 @@ def write(runs: list[dict], argv: list[str], docs: Path = DOCS) -> Path:
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
-    md = docs / "results.md"
     tmp = md.with_name(md.name + ".tmp")
     tmp.write_text(text, encoding="utf-8")
     tmp.replace(md)
@@ -335,6 +412,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="*", metavar="RUN_DIR", help="result folders of flatres reproduce (default: none)")
+    ap.add_argument("--keep", action="store_true",
+                    help="update the page: keep the runs on it whose folders are not given (module docstring)")
     ap.add_argument("--docs", default=str(DOCS), metavar="DIR",
                     help="the docs folder to write results.md and results/ into (default: this script's folder)")
     args = ap.parse_args(argv)
@@ -343,7 +422,11 @@ def main(argv: list[str] | None = None) -> int:
     except ResultsError as e:
         print(f"make_results: error: {e}", file=sys.stderr)
         return 2
-    md = write(runs, list(args.runs), Path(args.docs))
+    try:
+        md = write(runs, list(args.runs), Path(args.docs), keep=args.keep)
+    except ResultsError as e:
+        print(f"make_results: error: {e}", file=sys.stderr)
+        return 2
     print(f"wrote {md} and {Path(args.docs) / 'results'}/ from {len(runs)} folder(s)")
     return 0
 

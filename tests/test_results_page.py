@@ -255,3 +255,36 @@ def test_a_flat_output_of_mixed_units_has_its_error_split_by_unit():
     assert "circle: flat-nominal / flat-learned = 3 (m), 2 (rad)" in text
     assert "circle: se3 / flat-learned = 50 (m), 35 (rad)" in text
     assert _by_unit(SimpleNamespace(rows=[], true_model_rows=[]), set()) == []
+
+
+def test_keep_updates_the_page_and_keeps_the_runs_not_given(tiny_run, tmp_path):
+    """``--keep``: a run whose folder is not given keeps its section, figures and summary column; a given run of
+    another name gets its section and is named under the summary it is not in; each run's JSON is copied, so
+    that ``docs/results/NAME`` is itself a run folder."""
+    mr = _make_results()
+    docs = tmp_path / "docs"
+    assert mr.main([str(tiny_run), "--docs", str(docs)]) == 0
+    first = (docs / "results.md").read_text(encoding="utf-8")
+    assert (docs / "results" / "tiny" / "closed_loop.json").is_file()
+    other = tmp_path / "runs" / "other"
+    shutil.copytree(tiny_run, other)
+    assert mr.main(["--keep", str(other), "--docs", str(docs)]) == 0
+    text = (docs / "results.md").read_text(encoding="utf-8")
+    old = mr.parse_page(first)
+    new = mr.parse_page(text)
+    for name, lines in old["sections"]:  # the kept run's sections, word for word
+        assert "\n".join(lines) in text
+    assert [n for n, _ in new["sections"]] == ["tiny", "tiny", "other", "other"]
+    for key, lines in old["summaries"].items():  # its summaries too, with the new run named under them
+        assert "\n".join(lines) in text
+        assert "Not in this table: `other`" in "\n".join(new["summaries"][key])
+    assert (docs / "results" / "tiny" / "open_loop.png").is_file()
+    assert (docs / "results" / "other" / "open_loop.json").is_file()
+    assert "--keep" in text and "kept from the previous page: `tiny`" in text
+    # the kept folder is a run folder again: the page is rebuilt from docs/results/ alone
+    again = tmp_path / "again"
+    assert mr.main([str(docs / "results" / "tiny"), "--docs", str(again)]) == 0
+    assert (again / "results.md").read_text(encoding="utf-8").count("### `tiny`") == 2
+    with pytest.raises(SystemExit):
+        mr.main(["--keep", "--bogus"])
+    assert mr.main(["--keep", str(other), "--docs", str(tmp_path / "empty")]) == 2  # no page to update
