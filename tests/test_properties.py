@@ -171,6 +171,24 @@ def test_singular_sets_property_fails_on_a_set_where_the_model_is_regular():
         run_property("singular_sets", RegularSetBike(), examples=5, seed=0, shrink=False)
 
 
+class ScaledBike(TestBike):
+    """Declares a scaling of the whole plant state as a symmetry: the bicycle's kinematics are not scale-free."""
+
+    name = "testbike_scaled"
+
+    def build(self, config):
+        from flatres.symmetry import Symmetry
+
+        return _replace(super().build(config), symmetries=(Symmetry("scale", lambda x, a: (1 + a) * x, low=0.1,
+                                                                     high=0.5, reason="not a symmetry"),))
+
+
+def test_symmetry_property_fails_on_a_declared_symmetry_the_model_does_not_have():
+    """The symmetry property is not vacuous: a scaling declared on the bicycle is caught and named."""
+    with pytest.raises(PropertyFailure, match="not equivariant under the declared symmetry scale"):
+        run_property("symmetry", ScaledBike(), examples=5, seed=0, shrink=False)
+
+
 # --------------------------------------------------------------------------- the command line and the plugin
 def test_cli_properties_table_and_exit_codes(capsys):
     assert main(["check", "unicycle", "--properties", "--examples", "2", "--seed", "1"]) == 0

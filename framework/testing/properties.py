@@ -66,7 +66,7 @@ from .strategies import (
 #: flatres' own tests on 2 cores)
 EXAMPLES: dict[str, int] = {
     "consistency": 300, "forward_inverse": 100, "flat_rate": 40, "round_trip": 50, "structure": 120,
-    "twin": 120, "external_model": 30, "singular_sets": 100, "closed_loop": 8,
+    "twin": 120, "external_model": 30, "singular_sets": 100, "symmetry": 60, "closed_loop": 8,
 }
 #: the profile ``ci`` runs this many times the examples of :data:`EXAMPLES`
 CI_FACTOR = 2
@@ -451,6 +451,33 @@ def _skip_singular(case: Case) -> str | None:
     return None
 
 
+#: the largest relative equivariance gap of the nominal vector field under a declared symmetry (rounding)
+SYMMETRY_TOL = 1e-9
+
+
+def _symmetry(case: Case, data, notes: list[str]) -> None:
+    from ..symmetry import model_equivariance_error
+
+    s = case.system
+    sym = data.draw(st.sampled_from(list(s.symmetries)), label="symmetry")
+    p = data.draw(region_points(s, case.box), label="point")
+    alpha = data.draw(st.sampled_from([float(v) for v in sym.values]) if sym.values is not None
+                      else st.floats(sym.low, sym.high, allow_nan=False), label="alpha")
+    _note(notes, "symmetry", sym.name + (f" ({sym.reason})" if sym.reason else ""))
+    _note(notes, "point [x; u], α", fmt(case.names, p) + f"; α = {alpha:.6g}")
+    xp, up = (np.asarray(a, float).reshape(1, -1) for a in s.pf_to_plant()(p[: s.n], p[s.n:]))
+    gap = model_equivariance_error(s.plant_dynamics(), sym, xp, up, np.array([alpha]))
+    if not gap <= SYMMETRY_TOL:
+        raise Violation(f"the nominal plant vector field is not equivariant under the declared symmetry {sym.name}: "
+                        f"‖f_p(g x, g u) − D(g x) f_p(x, u)‖ / (1 + ‖f_p‖) = {gap:.3g} (tolerance {SYMMETRY_TOL:g})")
+
+
+def _skip_symmetry(case: Case) -> str | None:
+    if not getattr(case.system, "symmetries", ()):
+        return f"system {case.system.name} declares no symmetries (PureFeedbackSystem.symmetries)"
+    return None
+
+
 def _rescale_poles(poles, dt0: float, dt: float):
     """Discrete poles designed at ``dt0`` moved to ``dt`` with the same continuous poles ``ln(z)/dt0``."""
     if poles is None:
@@ -535,6 +562,8 @@ PROPERTIES: dict[str, Property] = {p.name: p for p in (
              _external_model),
     Property("singular_sets", "Assumption 2", "points on declared singular sets are flagged singular",
              _singular_sets, _skip_singular),
+    Property("symmetry", "Section 5 (data)", "f_p(g x, g u) = D(g x) f_p(x, u) for every declared symmetry g",
+             _symmetry, _skip_symmetry),
     Property("closed_loop", "Section 6.2", "true model, no noise: the tracking error falls as the rate rises",
              _closed_loop, _skip_closed_loop),
 )}
