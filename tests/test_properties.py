@@ -196,14 +196,14 @@ def test_cli_properties_table_and_exit_codes(capsys):
     assert "flatres property suite: system unicycle, configuration default" in out and "seed 1" in out
     for name in ("consistency", "round_trip", "closed_loop", "external_model"):
         assert name in out
-    assert "9 passed, 0 failed, 0 skipped" in out
+    assert "9 passed, 0 failed, 1 skipped" in out  # symmetry: the unicycle declares none
     register(RegularSetBike(), replace=True)
     try:
         assert main(["check", "testbike_regular_set", "--properties", "--examples", "3"]) == 3
         out = capsys.readouterr().out
         row = [ln for ln in out.splitlines() if ln.startswith("singular_sets ")][0]
         assert "failed" in row and "does not flag a point" in row
-        assert "8 passed, 1 failed, 0 skipped" in out and "shrunk counterexample:" in out
+        assert "8 passed, 1 failed, 1 skipped" in out and "shrunk counterexample:" in out
     finally:
         unregister("testbike_regular_set")
     assert main(["check", "unicycle", "--examples", "3"]) == 2
@@ -230,8 +230,8 @@ def test_pytest_plugin_runs_the_suite_on_the_docs_tutorial_plugin(third_party, t
                           capture_output=True, text=True, env=env, cwd=tmp_path, timeout=600)
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, out
-    assert "8 passed, 1 skipped" in out                             # its closed_loop settings: that one runs
-    assert "collected 9 items" in out                                # only the suite: 9 properties of dint
+    assert "8 passed, 2 skipped" in out     # its closed_loop settings: that one runs; no symmetries, singular sets
+    assert "collected 10 items" in out                               # only the suite: 10 properties of dint
     # the table at the end; the profile is hypothesis's own choice (it loads ``ci`` by itself under CI=true)
     assert re.search(r"system dint \(default\), hypothesis profile (default|ci)\b", out), out
     assert "declares no singular sets" in out
