@@ -123,7 +123,7 @@ def cmd_check(args) -> int:
 
 #: the largest relative equivariance gap of the nominal vector field (rounding) and of the real plant's held step
 #: that a declared symmetry is accepted with: an integrator's accuracy (RotorPy steps with solve_ivp at its default
-#: rtol 1e-3: gaps of 1e-6 … 2e-5 on quad3d's rotation, 3e-2 for a rotation that forgets the heading)
+#: rtol 1e-3: gaps of 1e-6 … 2e-5 on quad3d's rotation; tests/test_symmetry.py catches one that forgets the heading)
 SYMMETRY_TOL_MODEL, SYMMETRY_TOL_PLANT = 1e-9, 1e-4
 #: points of the symmetry check: the real plant's are steps of a simulator, a few dozen say enough
 SYMMETRY_POINTS_MODEL, SYMMETRY_POINTS_PLANT = 200, 20

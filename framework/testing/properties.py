@@ -445,10 +445,16 @@ def _singular_sets(case: Case, data, notes: list[str]) -> None:
                         f"{sset.describe()}: {dets}")
 
 
-def _skip_singular(case: Case) -> str | None:
-    if not getattr(case.system, "singular_sets", ()):
-        return f"system {case.system.name} declares no singular sets (PureFeedbackSystem.singular_sets)"
-    return None
+def _skip_undeclared(field: str, what: str) -> Callable[[Case], str | None]:
+    """A property's skip rule: the system declares nothing in ``PureFeedbackSystem.<field>``."""
+    def skip(case: Case) -> str | None:
+        if not getattr(case.system, field, ()):
+            return f"system {case.system.name} declares no {what} (PureFeedbackSystem.{field})"
+        return None
+    return skip
+
+
+_skip_singular = _skip_undeclared("singular_sets", "singular sets")
 
 
 #: the largest relative equivariance gap of the nominal vector field under a declared symmetry (rounding)
@@ -472,10 +478,7 @@ def _symmetry(case: Case, data, notes: list[str]) -> None:
                         f"‖f_p(g x, g u) − D(g x) f_p(x, u)‖ / (1 + ‖f_p‖) = {gap:.3g} (tolerance {SYMMETRY_TOL:g})")
 
 
-def _skip_symmetry(case: Case) -> str | None:
-    if not getattr(case.system, "symmetries", ()):
-        return f"system {case.system.name} declares no symmetries (PureFeedbackSystem.symmetries)"
-    return None
+_skip_symmetry = _skip_undeclared("symmetries", "symmetries")
 
 
 def _rescale_poles(poles, dt0: float, dt: float):
