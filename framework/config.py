@@ -366,6 +366,11 @@ class ClosedLoopConfig(_Strict):
     #: the LQG design's largest bandwidth in rad/s (``None``: the sampled-data rule ``2π / (10 dt)``): for a plant
     #: with an actuator lag that the model does not have (RotorPy's motors), whose phase lag the chain cannot see
     bandwidth_max: float | None = Field(None, gt=0)
+    #: the LQG design's Kalman-filter speed, a multiple of the bandwidth ω (the process-noise floor makes the
+    #: filter at least this fast; ``None``: the one of :data:`flatres.control.design.ESTIMATOR_SPEEDS` with the
+    #: smallest predicted spread).  The prediction holds the noise model only, not the model's error, which a
+    #: faster filter rejects sooner
+    estimator_speed: float | None = Field(None, gt=0)
     #: the computation delay in s between the measurement and the new input (simulated, and compensated by the
     #: LQG design); ``0 ≤ delay < dt``
     delay: float = Field(0.0, ge=0)

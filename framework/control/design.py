@@ -19,10 +19,11 @@ time scales and its configured noise, so that a new system tracks well without t
   current-estimate form (:func:`flatres.control.linear.kalman_gain`).
 * **The bandwidth and the filter's speed.**  On a geometric grid of ``ω ≤`` :data:`MAX_BANDWIDTH_STEPS` ``/ dt``
   (sampling at ten times the bandwidth, at least; lower when ``closed_loop.bandwidth_max`` says so)
-  and the filter speeds :data:`ESTIMATOR_SPEEDS`, the pair with the smallest predicted spread of the flat output
-  (the closed loop's stationary covariance under the noise model, a discrete Lyapunov equation) among those whose
-  predicted spread of every bounded plant input stays within its headroom along the references:
-  ``3 σ_u ≤`` :data:`HEADROOM_FRACTION` of the distance to the nearest limit.  Without noise: the fastest pair.
+  and the filter speeds :data:`ESTIMATOR_SPEEDS` (or ``closed_loop.estimator_speed`` alone), the pair with the
+  smallest predicted spread of the flat output (the closed loop's stationary covariance under the noise model, a
+  discrete Lyapunov equation) among those whose predicted spread of every bounded plant input stays within its
+  headroom along the references: ``3 σ_u ≤`` :data:`HEADROOM_FRACTION` of the distance to the nearest limit.
+  Without noise: the fastest pair.
 * **A floor from the references.**  The noise prediction does not contain the model's error, which moves with
   the reference: the loop must be faster than the reference to reject it.  The pick is among the bandwidths of at
   least :data:`REFERENCE_BANDWIDTH_RATIO` times the references' frequency ``ω_ref`` (:func:`reference_frequency`),
@@ -273,7 +274,9 @@ def lqg_design(system: PureFeedbackSystem, cl, residual=None, references: Sequen
     # the bandwidths at or above the floor first; those below it only when none there keeps the headroom
     above = [w for w in grid if w >= floor]
     passes = (above, [w for w in grid if w < floor])
-    for omega, speed in ((w, sp) for part in passes for sp in ESTIMATOR_SPEEDS for w in part):
+    fixed_speed = getattr(cl, "estimator_speed", None)
+    speeds = (float(fixed_speed),) if fixed_speed is not None else ESTIMATOR_SPEEDS
+    for omega, speed in ((w, sp) for part in passes for sp in speeds for w in part):
         if best is not None and omega < floor:
             break
         try:
@@ -313,7 +316,8 @@ def lqg_design(system: PureFeedbackSystem, cl, residual=None, references: Sequen
     A, B = np.kron(chain_flow(r, dt)[0], np.eye(m)), np.kron(chain_flow(r, dt)[1], np.eye(m))
     K = omega ** r * Kb @ T
     L = np.linalg.inv(T) @ Lb @ Tq
-    info = {"bandwidth": omega, "estimator_speed": speed, "bandwidth_max": omega_max,
+    info = {"bandwidth": omega, "estimator_speed": speed, "estimator_speed_fixed": fixed_speed is not None,
+            "bandwidth_max": omega_max,
             "bandwidth_fixed": fixed is not None, "reference_frequency": omega_ref, "bandwidth_floor": floor,
             "headroom_ok": ok, "predicted_input_std": sigma_u.tolist(), "input_headroom": headroom.tolist(),
             "predicted_output_std": sigma_y, "fastest_plant_mode": fastest,
