@@ -129,6 +129,29 @@ def test_the_bandwidth_is_an_order_of_magnitude_above_the_references_frequency()
     assert d.info["bandwidth"] >= min(REFERENCE_BANDWIDTH_RATIO * w_ref, d.info["bandwidth_max"]) * (1 - 1e-6)
 
 
+def test_a_fixed_estimator_speed_replaces_the_noise_only_pick():
+    """closed_loop.estimator_speed fixes the Kalman filter's speed: at the free pick's bandwidth the design keeps
+    the controller's gains and changes the filter, whose predicted noise-driven spread is at least the free pick's
+    (that pick minimises it), and records the speed as fixed; a non-positive speed is refused by the
+    configuration."""
+    from pydantic import ValidationError
+
+    plugin, cfg, system, true, fm, ref, x0 = _setup("quad2d", "paper", "circle", 4.0)
+    cl = cfg.closed_loop.model_copy(update={"design": "lqg"})
+    free = flat_design(system, cl, residual=true, references=[ref], flat_map=fm)
+    speed = 4.0 if free.info["estimator_speed"] != 4.0 else 0.5
+    at = cl.model_copy(update={"estimator_speed": speed, "bandwidth": free.info["bandwidth"]})
+    fixed = flat_design(system, at, residual=true, references=[ref], flat_map=fm)
+    assert not free.info["estimator_speed_fixed"] and fixed.info["estimator_speed_fixed"]
+    assert fixed.info["estimator_speed"] == speed
+    assert fixed.info["bandwidth"] == pytest.approx(free.info["bandwidth"])
+    np.testing.assert_allclose(fixed.K, free.K, rtol=1e-12)
+    assert not np.allclose(fixed.L, free.L)
+    assert fixed.info["predicted_output_std"] >= free.info["predicted_output_std"] * (1 - 1e-9)
+    with pytest.raises(ValidationError, match="estimator_speed"):
+        type(cl).model_validate(cl.model_dump() | {"estimator_speed": 0.0})
+
+
 def test_a_delay_of_a_period_or_more_is_refused():
     plugin = get_system("quad2d")
     cfg = plugin.config("paper")
