@@ -20,7 +20,8 @@ With ``--keep`` the page is updated instead of rewritten: the sections of the ru
 folders are not given are kept as they are (with their figures and files under ``docs/results/NAME``), a given
 folder replaces the run of its name, and a summary table is written again from the given runs unless a kept run
 has a column in it (then it is kept, with a line naming the given runs that are not in it).  Each run's JSON files
-are copied beside its tables, so that ``docs/results/NAME`` is itself a folder this script reads.
+are copied beside its tables, so that ``docs/results/NAME`` is itself a folder this script reads.  ``--drop NAME``
+(with ``--keep``, repeatable) takes a run off the page, with its files: a run that a newer one supersedes.
 
 Nothing is computed here: every number comes from the JSON and Markdown files of the runs.  The page is written
 atomically (a temporary file and a rename), and the figures are moved into place only once all are copied.
@@ -34,6 +35,7 @@ import re
 import shutil
 import sys
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
 DOCS = Path(__file__).resolve().parent
@@ -306,9 +308,45 @@ def parse_page(text: str) -> dict:
     return {"summaries": summaries, "sections": sections}
 
 
-def page(runs: list[dict], argv: list[str], kept: dict | None = None) -> str:
+def without_runs(lines: list[str], names: Sequence[str]) -> list[str] | None:
+    """A kept summary block with the columns and the mentions of the runs ``names`` taken out (``--drop``): their
+    columns, the rows only they filled, their seed counts and protocol notes; ``None`` when no run's column is
+    left."""
+    tags = tuple(f"`{n}`" for n in names)
+    if not tags:
+        return lines
+    out: list[str] = []
+    cols: list[int] | None = None
+    any_left = False
+    for line in lines:
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if cols is None:  # the header of a table
+                cols = [i for i, c in enumerate(cells) if c.startswith(tags)]
+                any_left |= any(c.startswith("`") for i, c in enumerate(cells) if i not in cols)
+            if not cols:
+                out.append(line)
+                continue
+            rest = [c for i, c in enumerate(cells) if i not in cols]
+            if len(out) and out[-1].startswith("|") and not any(rest[2:]) and not set("".join(rest)) <= set("-:"):
+                continue  # a row that only a dropped run filled
+            out.append("| " + " | ".join(rest) + " |")
+            continue
+        cols = None
+        for lead, sep, tail in (("Seeds per run: ", "; ", "."), ("Not in this table: ", ", ",
+                                                                 " (their sections are below).")):
+            if line.startswith(lead) and line.endswith(tail):
+                items = [x for x in line[len(lead):len(line) - len(tail)].split(sep) if not x.startswith(tags)]
+                line = lead + sep.join(items) + tail if items else None
+                break
+        if line is not None and not (line.startswith(tags) and "differs from the protocol" in line):
+            out.append(line)
+    return out if any_left else None
+
+
+def page(runs: list[dict], argv: list[str], kept: dict | None = None, dropped: Sequence[str] = ()) -> str:
     """The text of ``docs/results.md``; ``kept``: the blocks of the previous page to keep (:func:`parse_page` with
-    the given runs' sections taken out, ``--keep``)."""
+    the given runs' sections taken out, ``--keep``); ``dropped``: the runs ``--drop`` took off it."""
     out = ["# Results", "", HEADER, ""]
     kept_names = list(dict.fromkeys(n for n, _ in kept["sections"])) if kept else []
     if not runs and not kept_names:
@@ -327,7 +365,7 @@ def page(runs: list[dict], argv: list[str], kept: dict | None = None) -> str:
                 "the previous page: " + ", ".join(f"`{n}`" for n in kept_names) + ".") if kept_names else ""
     out += ["Written by", "", "```text",
             *wrap_command("python docs/make_results.py " + ("--keep " if kept is not None else "")
-                          + " ".join(shown)), "```", "",
+                          + "".join(f"--drop {n} " for n in dropped) + " ".join(shown)), "```", "",
             f"from {len(runs)} result folder(s) of flatres {', '.join(versions)}.{keep_txt} Every number below is in "
             "a run's JSON file, and the command that produced each run is given with it. Errors are "
             "$e = \\operatorname{mean}_k \\lVert y(k\\tau) - y_{\\mathrm{ref}}(k\\tau) \\rVert$ in flat-output units; "
@@ -368,9 +406,13 @@ def page(runs: list[dict], argv: list[str], kept: dict | None = None) -> str:
     return "\n".join(out).rstrip() + "\n"
 
 
-def write(runs: list[dict], argv: list[str], docs: Path = DOCS, keep: bool = False) -> Path:
+def write(runs: list[dict], argv: list[str], docs: Path = DOCS, keep: bool = False,
+          drop: Sequence[str] = ()) -> Path:
     """Copy the tables, figures and JSON files into ``docs/results/`` and write ``docs/results.md``; with ``keep``
-    the previous page's other runs stay (module docstring).  Returns the page."""
+    the previous page's other runs stay, but for those named in ``drop`` (module docstring).  Returns the page."""
+    if drop and not keep:
+        raise ResultsError("--drop takes runs off a page that --keep updates; without --keep the page holds only "
+                           "the folders given")
     docs.mkdir(parents=True, exist_ok=True)
     md = docs / "results.md"
     kept = None
@@ -379,7 +421,14 @@ def write(runs: list[dict], argv: list[str], docs: Path = DOCS, keep: bool = Fal
             raise ResultsError(f"--keep: {md} is not a page this script wrote")
         kept = parse_page(md.read_text(encoding="utf-8"))
         given = {r["name"] for r in runs}
-        kept["sections"] = [(n, b) for n, b in kept["sections"] if n not in given]
+        on_page = list(dict.fromkeys(n for n, _ in kept["sections"] if n not in given))
+        unknown = [n for n in drop if n not in on_page]
+        if unknown:
+            raise ResultsError(f"--drop {', '.join(unknown)}: not a kept run of the page; its kept runs are "
+                               + (", ".join(on_page) or "none"))
+        kept["sections"] = [(n, b) for n, b in kept["sections"] if n not in given and n not in drop]
+        trimmed = {k: without_runs(v, drop) for k, v in kept["summaries"].items()}
+        kept["summaries"] = {k: v for k, v in trimmed.items() if v is not None}
     staging = Path(tempfile.mkdtemp(prefix=".results-", dir=docs))
     staging.chmod(0o755)
     try:
@@ -392,7 +441,7 @@ def write(runs: list[dict], argv: list[str], docs: Path = DOCS, keep: bool = Fal
             dest.mkdir()
             for f in sorted(r["dir"].glob("*.md")) + sorted(r["dir"].glob("*.png")) + sorted(r["dir"].glob("*.json")):
                 shutil.copy2(f, dest / f.name)
-        text = page(runs, argv, kept)
+        text = page(runs, argv, kept, list(dict.fromkeys(drop)))
         target = docs / "results"
         old = docs / f".results-old-{staging.name}"
         if target.exists():
@@ -414,6 +463,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("runs", nargs="*", metavar="RUN_DIR", help="result folders of flatres reproduce (default: none)")
     ap.add_argument("--keep", action="store_true",
                     help="update the page: keep the runs on it whose folders are not given (module docstring)")
+    ap.add_argument("--drop", action="append", default=[], metavar="NAME",
+                    help="with --keep: take the run NAME off the page, with its files (repeatable)")
     ap.add_argument("--docs", default=str(DOCS), metavar="DIR",
                     help="the docs folder to write results.md and results/ into (default: this script's folder)")
     args = ap.parse_args(argv)
@@ -423,7 +474,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"make_results: error: {e}", file=sys.stderr)
         return 2
     try:
-        md = write(runs, list(args.runs), Path(args.docs), keep=args.keep)
+        md = write(runs, list(args.runs), Path(args.docs), keep=args.keep, drop=args.drop)
     except ResultsError as e:
         print(f"make_results: error: {e}", file=sys.stderr)
         return 2

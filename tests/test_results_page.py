@@ -221,7 +221,8 @@ def test_closed_loop_rows_are_set_against_their_noise_floor(tiny_run):
         ratio = r["error_mean"] / r["build"]["predicted_output_std"]
         assert f"{r['reference']}/{r['controller']} {ratio:.3g}" in line
         at_floor = [s for s in md.splitlines() if s.startswith("At the noise floor")]
-        named = bool(at_floor) and f"{r['reference']}/{r['controller']}" in [n.strip() for n in at_floor[0].rstrip(".").split(": ", 1)[1].split(", ")]
+        listed = [n.strip() for n in at_floor[0].rstrip(".").split(": ", 1)[1].split(", ")] if at_floor else []
+        named = f"{r['reference']}/{r['controller']}" in listed
         assert named == (ratio <= NOISE_FLOOR_FACTOR), (r, line)
 
 
@@ -247,7 +248,8 @@ def test_a_flat_output_of_mixed_units_has_its_error_split_by_unit():
     def row(name, m, rad):
         return SimpleNamespace(reference="circle", controller=name, error_by_unit={"m": m, "rad": rad})
 
-    res = SimpleNamespace(rows=[row("flat-nominal", 6e-3, 4e-3), row("flat-learned", 2e-3, 2e-3), row("se3", 0.1, 0.07)],
+    res = SimpleNamespace(rows=[row("flat-nominal", 6e-3, 4e-3), row("flat-learned", 2e-3, 2e-3),
+                                row("se3", 0.1, 0.07)],
                           true_model_rows=[], flat_output=["px", "py", "pz", "psi"],
                           flat_output_units=["m", "m", "m", "rad"])
     text = "\n".join(_by_unit(res, set()))
@@ -272,7 +274,7 @@ def test_keep_updates_the_page_and_keeps_the_runs_not_given(tiny_run, tmp_path):
     text = (docs / "results.md").read_text(encoding="utf-8")
     old = mr.parse_page(first)
     new = mr.parse_page(text)
-    for name, lines in old["sections"]:  # the kept run's sections, word for word
+    for _name, lines in old["sections"]:  # the kept run's sections, word for word
         assert "\n".join(lines) in text
     assert [n for n, _ in new["sections"]] == ["tiny", "tiny", "other", "other"]
     for key, lines in old["summaries"].items():  # its summaries too, with the new run named under them
@@ -288,3 +290,32 @@ def test_keep_updates_the_page_and_keeps_the_runs_not_given(tiny_run, tmp_path):
     with pytest.raises(SystemExit):
         mr.main(["--keep", "--bogus"])
     assert mr.main(["--keep", str(other), "--docs", str(tmp_path / "empty")]) == 2  # no page to update
+
+
+def test_drop_takes_a_superseded_run_off_the_page(tiny_run, tmp_path, capsys):
+    """``--keep --drop NAME``: the run NAME leaves the page with its files, the other kept run stays word for word,
+    the summary is written again from the given run, and the command line on the page names the drop; a name that
+    is not a kept run, and ``--drop`` without ``--keep``, are refused (exit 2) without touching the page."""
+    mr = _make_results()
+    docs = tmp_path / "docs"
+    old, other, new = (tmp_path / "runs" / n for n in ("old", "other", "new"))
+    for d in (old, other, new):
+        shutil.copytree(tiny_run, d)
+    assert mr.main([str(old), str(other), "--docs", str(docs)]) == 0
+    first = mr.parse_page((docs / "results.md").read_text(encoding="utf-8"))
+    assert mr.main(["--keep", "--drop", "old", str(new), "--docs", str(docs)]) == 0
+    text = (docs / "results.md").read_text(encoding="utf-8")
+    page = mr.parse_page(text)
+    assert [n for n, _ in page["sections"]] == ["other", "other", "new", "new"]
+    assert not (docs / "results" / "old").exists() and (docs / "results" / "other" / "open_loop.png").is_file()
+    for name, lines in first["sections"]:
+        if name == "other":
+            assert "\n".join(lines) in text
+    assert "--keep --drop old" in text and "`old`" not in text
+    before = text
+    capsys.readouterr()
+    assert mr.main(["--keep", "--drop", "nosuch", str(new), "--docs", str(docs)]) == 2
+    assert "--drop nosuch: not a kept run of the page; its kept runs are other" in capsys.readouterr().err
+    assert mr.main(["--drop", "other", str(new), "--docs", str(docs)]) == 2
+    assert "without --keep" in capsys.readouterr().err
+    assert (docs / "results.md").read_text(encoding="utf-8") == before
