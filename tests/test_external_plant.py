@@ -169,6 +169,24 @@ def test_a_third_party_external_plant_runs_through_reproduce(windcart, tmp_path)
     assert "No true rows: the real plant is an external simulator" in (out / "closed_loop.md").read_text()
 
 
+def test_the_baselines_fly_every_plant_condition_of_a_third_party_plant(windcart, tmp_path):
+    """``--part baselines`` on the windcart example: the one-step and open-loop rows on the references, and the
+    closed-loop rows under every plant condition (``sine+wind``), as the closed-loop part flies them."""
+    env = dict(os.environ, FLATRES_NMPC_JIT="0", PYTHONPATH=str(windcart) + os.pathsep + os.environ.get(
+        "PYTHONPATH", ""))
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "flatres.cli", "reproduce", "windcart", "--part", "baselines",
+                           "--seeds", "1", "--nmpc-seeds", "0", "--epochs", "5", "--jobs", "1", "--out", str(out)],
+                          capture_output=True, text=True, env=env, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = json.loads((out / "baselines.json").read_text())["rows"]
+    closed = {r["reference"] for r in rows if r["quantity"] == "closed-loop error"}
+    assert closed == {"sine", "sine+wind"}
+    assert {r["reference"] for r in rows if r["quantity"] == "open-loop error"} == {"sine"}
+    assert all(np.isfinite(r["mean"]) for r in rows if r["quantity"] == "closed-loop error")
+    assert "sine+wind" in (out / "baselines.md").read_text()
+
+
 def test_a_third_party_symmetry_is_checked_on_its_external_plant(windcart, cart, monkeypatch):
     """The windcart declares the rail's translations; ``flatres check`` verifies them on ``cart_step``, and a real
     plant that breaks them (a spring to the origin) fails the check, which names the symmetry."""

@@ -5,7 +5,8 @@ For every seed, two learned models are trained on the same data with the same ne
 Theorem 2) and the structure-agnostic baseline ``Δ̂(x_p, u_p)`` (:mod:`flatres.baselines`), which reads every
 plant state and input and so loses flatness.  On held-out data of the same protocol, the one-step error of
 every model; along each reference, the open loop of the lower-triangular model's flat feed-forward on the
-true plant and how well each model *predicts* that rollout; in closed loop on the true plant, the flatness
+true plant and how well each model *predicts* that rollout; in closed loop on the true plant, on every reference
+and under every plant condition of the configuration (``plant_conditions``, e.g. ``circle+wind``), the flatness
 controller (lower-triangular model), the strong NMPC on the lower-triangular, the agnostic and the true model,
 with the time per update; and the time to plan a manoeuvre through the lower-triangular model's flat map
 (the agnostic model has none).  Writes ``baselines.json``, ``baselines.md`` and ``baselines.png``.
@@ -26,7 +27,7 @@ from .. import __version__
 from ..config import ExperimentConfig, named_protocol, protocol_differences
 from ..files import write_atomic
 from ..flatmap import compose, is_lower_triangular
-from ..plugins import get_system, real_plant, true_residual_or_none
+from ..plugins import get_system, plant_cases, real_plant, true_residual_or_none
 from ..simulate import rollout_staged
 from .open_loop import evaluate_open_loop, open_loop_reference
 
@@ -123,20 +124,22 @@ def _seed_job(args):
         cell["open-loop"] = evaluate_open_loop(system, fm, true, ol_ref, config.open_loop.dt, plant=plant).error
         cell["prediction"] = {k: _prediction_error(system, system.plant_dynamics(r), plant, fm, ol_ref,
                                                    config.open_loop.dt) for k, r in models.items()}
-        if cl is not None:
-            xp0, up0 = system.pf_to_plant()(*start_map.flat(ref.jet(0.0, system.r)[0]))
-            x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
-            runs = {}
-            runs["flat/lower-triangular"], _ = run_flat(system, lt, true, ref, cl, x0, seed, plant=plant)
-            if run_nmpc_too and strong is not None:
-                for k in ("lower-triangular", "agnostic", "true"):
-                    if k in models:
-                        own = strong.model_copy(update={"nmpc": with_model_substeps(system, strong.nmpc, [ref],
-                                                                                     models[k])})
-                        runs[f"nmpc/{k}"] = run_nmpc(system, models[k], true, ref, own, x0, u0, seed, plant=plant)
-            cell["closed-loop"] = {k: (v.error, float(np.median(v.times_ns)) * 1e-9, v.solver_failures)
-                                   for k, v in runs.items()}
         out[ref.name] = cell
+    # the closed loops on every reference under every plant condition (``plant_conditions``: ``circle+wind``), as
+    # the closed-loop part flies them
+    for ref, case_plant in plant_cases(plugin, config, plant, seed) if cl is not None else ():
+        xp0, up0 = system.pf_to_plant()(*start_map.flat(ref.jet(0.0, system.r)[0]))
+        x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
+        runs = {}
+        runs["flat/lower-triangular"], _ = run_flat(system, lt, true, ref, cl, x0, seed, plant=case_plant)
+        if run_nmpc_too and strong is not None:
+            for k in ("lower-triangular", "agnostic", "true"):
+                if k in models:
+                    own = strong.model_copy(update={"nmpc": with_model_substeps(system, strong.nmpc, [ref],
+                                                                                 models[k])})
+                    runs[f"nmpc/{k}"] = run_nmpc(system, models[k], true, ref, own, x0, u0, seed, plant=case_plant)
+        out.setdefault(ref.name, {})["closed-loop"] = {
+            k: (v.error, float(np.median(v.times_ns)) * 1e-9, v.solver_failures) for k, v in runs.items()}
     # what flatness buys beyond control: planning through the lower-triangular model's flat map
     (a, b), = planning_pairs(plugin, config.model_copy(update={"planning": config.planning.model_copy(
         update={"pairs": 1})}))
@@ -203,22 +206,24 @@ def run_baselines(system_name: str, config: ExperimentConfig, seeds: int, nmpc_s
             rows.append(BaselineRow(quantity="prediction error", reference=ref.name, model=k, mean=m, std=sd,
                                     n_seeds=len(vals), values=vals,
                                     note="the model's rollout of that feed-forward against the true plant's"))
-        if "closed-loop" in outs[0][ref.name]:
-            names = list(dict.fromkeys(k for o in outs for k in o[ref.name]["closed-loop"]))
-            for name in names:
-                ctrl, model = name.split("/")
-                cells = [o[ref.name]["closed-loop"][name] for o in outs if name in o[ref.name]["closed-loop"]]
-                m, sd = _stat([c[0] for c in cells])
-                controller = "flatness controller" if ctrl == "flat" else "strong NMPC"
-                rows.append(BaselineRow(quantity="closed-loop error", reference=ref.name, model=model,
-                                        controller=controller, mean=m, std=sd, n_seeds=len(cells),
-                                        values=[c[0] for c in cells],
-                                        note=f"solver failures {sum(c[2] or 0 for c in cells)}"
-                                        if ctrl == "nmpc" else ""))
-                m, sd = _stat([c[1] for c in cells])
-                rows.append(BaselineRow(quantity="time per update", reference=ref.name, model=model,
-                                        controller=controller, mean=m, std=sd, n_seeds=len(cells),
-                                        values=[c[1] for c in cells], note="median per run, seconds"))
+    # the references with their plant conditions, as the seeds' jobs flew them (circle, …, circle+wind, …)
+    cases = [k for k, v in outs[0].items() if isinstance(v, dict) and "closed-loop" in v]
+    for case in cases:
+        names = list(dict.fromkeys(k for o in outs for k in o[case]["closed-loop"]))
+        for name in names:
+            ctrl, model = name.split("/")
+            cells = [o[case]["closed-loop"][name] for o in outs if name in o[case]["closed-loop"]]
+            m, sd = _stat([c[0] for c in cells])
+            controller = "flatness controller" if ctrl == "flat" else "strong NMPC"
+            rows.append(BaselineRow(quantity="closed-loop error", reference=case, model=model,
+                                    controller=controller, mean=m, std=sd, n_seeds=len(cells),
+                                    values=[c[0] for c in cells],
+                                    note=f"solver failures {sum(c[2] or 0 for c in cells)}"
+                                    if ctrl == "nmpc" else ""))
+            m, sd = _stat([c[1] for c in cells])
+            rows.append(BaselineRow(quantity="time per update", reference=case, model=model,
+                                    controller=controller, mean=m, std=sd, n_seeds=len(cells),
+                                    values=[c[1] for c in cells], note="median per run, seconds"))
     vals = [o["plan"] for o in outs]
     m, sd = _stat(vals)
     rows.append(BaselineRow(quantity="plan time", reference="one manoeuvre", model="lower-triangular", mean=m,
