@@ -287,9 +287,6 @@ def _references(vehicle: str) -> list[ReferenceConfig]:
 #: the flatness controller's largest bandwidth per vehicle, rad/s (ClosedLoopConfig.bandwidth_max)
 BANDWIDTH_MAX = {"hummingbird": 15.0, "crazyflie": 4.0}  # the Crazyflie: 6 rad/s diverged (72 ms motors)
 
-#: the LQG design's Kalman-filter speed per vehicle, a multiple of the bandwidth (ClosedLoopConfig.estimator_speed)
-ESTIMATOR_SPEED = {"hummingbird": 1.0, "crazyflie": None}  # the Crazyflie: not swept, the design's own choice
-
 #: random-input data around hover (the paper's Appendix): the state box over the plant view (p, v, η, η̇)
 X0_BOX = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2, math.pi, 0.5, 0.5, 0.5]
 
@@ -329,15 +326,19 @@ def _config(vehicle: str, description: str) -> ExperimentConfig:
             # holds the moment: in a sweep (seed 0, both references) 20 rad/s diverged with learned models and
             # 31 rad/s (the reference rule's floor) with the nominal one; 15 rad/s kept every run stable
             bandwidth_max=BANDWIDTH_MAX[vehicle],
-            # the Kalman filter as fast as the controller: the design's noise-only prediction picks half that speed,
-            # where the learned model's error, not the noise, sets the error (4-9 σ_y).  Sweep of seed 0, both
-            # references, speeds 0.5, 0.7, 1, 1.4, 2 (docs/quad3d.md): the learned model tracks best at 1 (1.09 mm
-            # and 1.19 mm against 1.46 mm and 1.52 mm at 0.5), the nominal one at 0.5
-            estimator_speed=ESTIMATOR_SPEED[vehicle],
+            # the Kalman filter's speed is the design's own pick (0.5 of the bandwidth).  Without wind the learned
+            # model tracks better with a filter as fast as the controller (closed_loop.estimator_speed = 1: 1.22 mm
+            # and 1.25 mm against 1.61 mm and 1.54 mm, 5 seeds, benchmarks/estimator_speed.py), but with it the
+            # learned flatness controller lost the Lissajous figure in the wind on 4 of 5 seeds (flatres reproduce
+            # quad3d --part all --seeds 5 at commit e155649; docs/quad3d.md, "The Kalman filter's speed")
+            estimator_speed=None,
             # Gauss-Newton Hessian, the step and its Jacobian compiled to C with the network's weights as parameters
             # (one build for every seed): the same solutions as the exact Hessian (circle, 0.3 s: errors equal to 7
             # digits) at 79 ms per update instead of 1.1-1.7 s.  The C build of the exact Hessian (a 64×64 network
-            # through RK4 differentiated twice) took more than 20 GB of memory at -O0 and was stopped
+            # through RK4 differentiated twice) took more than 20 GB of memory at -O0 and was stopped.  The paper's
+            # NMPC (row nmpc-paper: its 0.2 s horizon and its cost on the raw input) does not converge with this
+            # Hessian (191-352 solver failures over 5 seeds per reference, and lost loops, in the run at e155649);
+            # interpreted with the exact one it takes 1.7 s per update, which 12,800 updates per row cannot afford
             nmpc=NMPCConfig(horizon=20, dt=0.01, substeps=1, track=[1.0, 1.0], R=1e-3, hessian="gauss-newton",
                             jit="on"),
             # the fast NMPC of a Gauss-Newton NMPC is one real-time iteration per update, which diverged on the
