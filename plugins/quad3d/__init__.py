@@ -333,12 +333,13 @@ def _config(vehicle: str, description: str) -> ExperimentConfig:
             # quad3d --part all --seeds 5 at commit 7cf89e7; docs/quad3d.md, "The Kalman filter's speed")
             estimator_speed=None,
             # Gauss-Newton Hessian, the step and its Jacobian compiled to C with the network's weights as parameters
-            # (one build for every seed): the same solutions as the exact Hessian (circle, 0.3 s: errors equal to 7
-            # digits) at 79 ms per update instead of 1.1-1.7 s.  The C build of the exact Hessian (a 64×64 network
+            # (one build for every seed): 79 ms per update (5 seeds, whole references) against 1.09 s for the exact
+            # Hessian interpreted (one-second run; a scratch comparison on the circle's first 0.3 s gave the same
+            # tracking error to 7 digits).  The C build of the exact Hessian (a 64×64 network
             # through RK4 differentiated twice) took more than 20 GB of memory at -O0 and was stopped.  The paper's
             # NMPC (row nmpc-paper: its 0.2 s horizon and its cost on the raw input) does not converge with this
             # Hessian (191-352 solver failures over 5 seeds per reference, and lost loops, in the run at 7cf89e7);
-            # interpreted with the exact one it takes 1.7 s per update, which 12,800 updates per row cannot afford
+            # interpreted with the exact one it took 1.71 s per update, which 12,800 updates per row cannot afford
             nmpc=NMPCConfig(horizon=20, dt=0.01, substeps=1, track=[1.0, 1.0], R=1e-3, hessian="gauss-newton",
                             jit="on"),
             # the fast NMPC of a Gauss-Newton NMPC is one real-time iteration per update, which diverged on the
