@@ -4,6 +4,10 @@ shared object and cached on disk by content.
 The controllers' hot path (:mod:`flatres.control.fast`), the NMPC's dynamics step and the planner's per-point
 constraints (:mod:`flatres.planning`) are built here.  The cache key is the Functions' serialisation, the CasADi
 version, the compiler and its ``-O`` level, so a second process with the same expressions compiles nothing.
+
+``FLATRES_CC_OPT`` (an integer 0–3) caps the ``-O`` level of every build, the NMPC's jit included: a quicker
+build of slower code.  The test suite sets it to 0: gcc -O2 on a learned quad2d model's flat-MPC update takes
+about 10 times as long as -O0, and every newly trained model is a new build.
 """
 
 from __future__ import annotations
@@ -33,6 +37,27 @@ def cache_dir() -> Path:
     return Path(os.environ.get("FLATRES_CACHE", Path.home() / ".cache" / "flatres"))
 
 
+#: the environment variable that caps the ``-O`` level (module docstring)
+OPT_ENV = "FLATRES_CC_OPT"
+
+
+def opt_level(level: int) -> int:
+    """The ``-O`` level a build asked for at ``level`` gets: ``level``, at most ``$FLATRES_CC_OPT`` when that is set.
+    A value that is not an integer from 0 to 3 is refused (:class:`~flatres.errors.UsageError`, naming it)."""
+    raw = os.environ.get(OPT_ENV, "").strip()
+    if not raw:
+        return level
+    try:
+        cap = int(raw)
+    except ValueError:
+        cap = -1
+    if not 0 <= cap <= 3:
+        from .errors import UsageError
+
+        raise UsageError(f"{OPT_ENV}={raw!r}: expected an integer from 0 to 3 (the C compiler's -O level cap)")
+    return min(level, cap)
+
+
 def compiler() -> str | None:
     """The C compiler: ``$CC``, else ``cc``, else ``gcc`` (``None`` when none is on the path)."""
     cc = os.environ.get("CC") or "cc"
@@ -41,12 +66,14 @@ def compiler() -> str | None:
 
 def shared_library(functions: list[ca.Function], level: int = 2, folder: str = "") -> tuple[Path, bool]:
     """``functions`` generated into one C file and compiled with ``-O{level}`` into a shared object under
-    ``cache_dir()/folder``, named after the first Function and a hash of the content.  Returns the path and
+    ``cache_dir()/folder`` (at most ``-O$FLATRES_CC_OPT``, :func:`opt_level`), named after the first Function and a
+    hash of the content.  Returns the path and
     whether it came from the cache.  Raises :class:`BuildError` (with the compiler's message) when there is no
     compiler, a Function has no C form, or the build fails; nothing half-written is left in the cache."""
     cc = compiler()
     if cc is None:
         raise BuildError("no C compiler found (set CC)")
+    level = opt_level(level)
     src = "".join(f.serialize() for f in functions)
     key = hashlib.sha256((src + ca.__version__ + f"{cc} -O{level}").encode()).hexdigest()[:20]
     d = cache_dir() / folder if folder else cache_dir()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -10,6 +12,12 @@ from flatres.plugins import register, registry
 from flatres.residual import NeuralResidual, ResidualStructure, periodic_inputs
 
 from .systems.testbike import TestBike
+
+#: every C build of the suite (and of the commands it starts) at -O0 (flatres.ccode.opt_level): gcc -O2 on a learned
+#: quad2d model's flat-MPC update took 97 s against 9.5 s at -O0, and each test's freshly trained model is a new build
+#: (on a machine whose cache is empty, the suite took 17 min 47 s with the levels asked for).  The code is slower,
+#: which no test times; tests of the levels themselves remove the variable
+os.environ.setdefault("FLATRES_CC_OPT", "0")
 
 register(TestBike(), replace=True)  # a system of the tests only: every registry-wide test runs on it too
 SYSTEMS = sorted(registry())

@@ -23,6 +23,7 @@ def _f():
 @needs_cc
 def test_a_library_is_built_once_and_its_jacobian_is_the_functions(tmp_path, monkeypatch):
     monkeypatch.setenv("FLATRES_CACHE", str(tmp_path))
+    monkeypatch.delenv("FLATRES_CC_OPT", raising=False)  # the suite caps the level at 0 (tests/conftest.py)
     f = _f()
     so, cached = shared_library([f], 1, "t")
     assert not cached and so.parent == tmp_path / "t" and so.name.startswith("ccode_f_")
@@ -34,6 +35,32 @@ def test_a_library_is_built_once_and_its_jacobian_is_the_functions(tmp_path, mon
     xs = ca.MX.sym("x", 3)
     jg = ca.Function("jg", [xs], [ca.jacobian(g(xs), xs)])  # CasADi takes the derivative from jac_ccode_f
     assert np.allclose(np.asarray(jg(x)), np.asarray(f.jacobian()(x, 0)), rtol=0, atol=1e-14)
+
+
+@needs_cc
+def test_flatres_cc_opt_caps_every_builds_level_and_a_bad_value_is_refused(tmp_path, monkeypatch):
+    """``FLATRES_CC_OPT`` lowers the -O level of a build (and so its cache key), never raises it; a value that is
+    not 0-3 is refused naming it, before anything is written to the cache."""
+    from flatres.ccode import opt_level
+    from flatres.errors import UsageError
+
+    monkeypatch.setenv("FLATRES_CACHE", str(tmp_path))
+    monkeypatch.delenv("FLATRES_CC_OPT", raising=False)
+    f = _f()
+    assert opt_level(2) == 2
+    o2, _ = shared_library([f], 2, "t")
+    o0, _ = shared_library([f], 0, "t")
+    monkeypatch.setenv("FLATRES_CC_OPT", "0")
+    assert opt_level(2) == 0 and opt_level(0) == 0
+    assert shared_library([f], 2, "t") == (o0, True)  # asked for -O2, built (here: found) at -O0
+    monkeypatch.setenv("FLATRES_CC_OPT", "3")
+    assert opt_level(1) == 1 and shared_library([f], 2, "t") == (o2, True)  # a cap, not a floor
+    before = sorted(tmp_path.rglob("*"))
+    for bad in ("fast", "4", "-1", "1.5"):
+        monkeypatch.setenv("FLATRES_CC_OPT", bad)
+        with pytest.raises(UsageError, match=f"FLATRES_CC_OPT='{bad}': expected an integer from 0 to 3"):
+            shared_library([_f()], 2, "t")
+    assert sorted(tmp_path.rglob("*")) == before
 
 
 @needs_cc

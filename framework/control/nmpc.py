@@ -353,7 +353,9 @@ class NMPC:
         if not _has_compiler():
             return {}, "no C compiler found: interpreted"
         size = self._compiled_size(stage, args, xn, cost, r_stage)
-        level = c.jit_opt_level
+        from ..ccode import opt_level
+
+        level = opt_level(c.jit_opt_level)
         if mode == "auto" and size > c.jit_max_size:
             return {}, (f"jit = auto: the expressions to compile hold {size} SX instructions, above jit_max_size = "
                         f"{c.jit_max_size}: interpreted")
