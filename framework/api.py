@@ -512,7 +512,8 @@ class Experiment:
         cl = self._closed_loop_config()
         res, fm = self._flat_map(residual, flat_map)
         if design is None:
-            design = flat_design(self.model, cl, residual=res, references=self.references(), flat_map=fm)
+            design = flat_design(self.model, cl, residual=res,
+                                 references=[r.from_rest(cl.lead_in) for r in self.references()], flat_map=fm)
         return FlatnessController(self.model, res, design,
                                   source or ("observer" if design.kind == "lqg" else cl.flat_state),
                                   backend or cl.backend,
@@ -629,7 +630,7 @@ class Experiment:
             raise UsageError(f"controller must be 'flat' or 'nmpc', got {_short(controller)}")
         cl = self._closed_loop_config()
         res = self._residual(residual)
-        ref = self.reference(reference)
+        ref = self.reference(reference).from_rest(cl.lead_in)  # closed_loop.lead_in: started from rest
         fm = self.compose(res)
         jet0 = ref.jet(0.0, self.model.r)[0]
         xp0, up0 = self.model.pf_to_plant()(*fm.flat(jet0))

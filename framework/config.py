@@ -382,6 +382,12 @@ class ClosedLoopConfig(_Strict):
     integral: bool = True
     #: also run ``flat-mpc`` (the linear MPC on the flat chain, :mod:`flatres.control.flat_mpc`) on the NMPC's seeds
     flat_mpc: bool = True
+    #: s: every closed loop flies each reference started from rest, accelerating to the reference's pace over this
+    #: lead-in (:meth:`flatres.reference.Reference.from_rest`; the run is ``lead_in / 2`` longer), from the rest
+    #: state at ``y_ref(0)``.  Where the real plant's state along the moving reference is unknown (an external
+    #: plant), the start from rest is one that every model agrees on; ``None``: the reference as it is, started
+    #: from its state under the true model's flat map (the nominal one's without a true residual)
+    lead_in: float | None = Field(None, ge=0)
 
     @model_validator(mode="after")
     def _one_gain_source(self) -> "ClosedLoopConfig":

@@ -229,16 +229,26 @@ def real_plant(plugin: SystemPlugin, config: ExperimentConfig, purpose: str):
     return plant
 
 
-def plant_cases(plugin: SystemPlugin, config: ExperimentConfig, plant, seed: int = 0) -> list[tuple[Reference, object]]:
-    """The evaluations' ``(reference, plant)`` pairs: every reference of the configuration (Section 6's ``y_ref``)
-    on the plant under its default conditions, then again under each of ``config.plant_conditions`` (an external
-    plant's wind), the reference renamed ``NAME+CONDITION``.  An external plant is seeded with ``seed`` (its
-    gusts); a CasADi plant takes no conditions, and a configuration that gives some for one is refused."""
+def closed_loop_references(plugin: SystemPlugin, config: ExperimentConfig) -> list[Reference]:
+    """The references ``y_ref`` of Section 6.2 as every closed loop flies them: the configuration's, each started
+    from rest over ``closed_loop.lead_in`` s when that is set (:meth:`flatres.reference.Reference.from_rest`)."""
+    refs = plugin.references(config)
+    lead_in = config.closed_loop.lead_in if config.closed_loop is not None else None
+    return [ref.from_rest(lead_in) for ref in refs] if lead_in else refs
+
+
+def plant_cases(plugin: SystemPlugin, config: ExperimentConfig, plant, seed: int = 0, *,
+                references: list[Reference] | None = None) -> list[tuple[Reference, object]]:
+    """The evaluations' ``(reference, plant)`` pairs: every reference of the configuration (Section 6's ``y_ref``;
+    ``references``: these instead, e.g. :func:`closed_loop_references`) on the plant under its default conditions,
+    then again under each of ``config.plant_conditions`` (an external plant's wind), the reference renamed
+    ``NAME+CONDITION``.  An external plant is seeded with ``seed`` (its gusts); a CasADi plant takes no
+    conditions, and a configuration that gives some for one is refused."""
     from dataclasses import replace
 
     from .plant import is_external
 
-    refs = plugin.references(config)
+    refs = plugin.references(config) if references is None else list(references)
     if not is_external(plant):
         if config.plant_conditions:
             raise UsageError(f"system {plugin.name}: plant_conditions {sorted(config.plant_conditions)} are given, "

@@ -49,6 +49,30 @@ class Reference:
         f = self.jet_function(order)
         return np.asarray(f.map(t.size)(t.reshape(1, -1))).T
 
+    def from_rest(self, lead_in: float | None) -> Reference:
+        """This reference started from rest: ``y_ref(σ(t))`` with a time warp ``σ`` that accelerates from standing
+        still to the reference's own pace over ``lead_in`` s.  ``σ̇(t) = S(t / T)`` with ``S`` the degree-9
+        smoothstep (``S(0) = 0``, ``S(1) = 1``, its first four derivatives zero at both ends), so that
+        ``σ`` is ``C^5``, every derivative of the flat output up to the fifth vanishes at ``t = 0`` (a rest
+        state of Assumption 1's chain: a hover for a quadrotor), and ``σ(t) = t − T/2`` after the lead-in.  The
+        duration grows by ``T/2``, so that the whole path of ``[0, duration]`` is flown.  ``None`` or ``0``: the
+        reference itself.  Its jets come from CasADi's differentiation through the warp, as every reference's."""
+        if lead_in is None or lead_in == 0:
+            return self
+        T = float(lead_in)
+        if not (T > 0 and math.isfinite(T)):
+            raise ValueError(f"reference {self.name}: lead_in = {lead_in!r} s, expected a positive finite time")
+        outer = self.expr
+
+        def expr(t):
+            s = t / T
+            # T ∫_0^s S, S(s) = 126 s⁵ − 420 s⁶ + 540 s⁷ − 315 s⁸ + 70 s⁹
+            ramp = T * s**6 * (21 - 60 * s + 67.5 * s**2 - 35 * s**3 + 7 * s**4)
+            return outer(ca.if_else(t < T, ramp, t - T / 2))
+
+        desc = f"{self.description}, " if self.description else ""
+        return Reference(self.name, self.m, self.duration + T / 2, expr, f"{desc}started from rest over {T:g} s")
+
 
 def _jet_function(ref: Reference, order: int) -> ca.Function:
     if order < 0:

@@ -15,6 +15,7 @@ def cmd_export(args) -> int:
     from ..control.export import c_prefix, check_export_folder, checkpoint_provenance, export_controller
     from ..control.flat import FlatnessController
     from ..experiments.closed_loop import flat_design
+    from ..plugins import closed_loop_references
 
     plugin, cfg = _system_and_config(args.system, args.config, args)
     try:
@@ -33,11 +34,11 @@ def cmd_export(args) -> int:
     if args.adaptive:  # the LQG design with the estimator of flatres.adapt: θ and P in the exported state
         from ..adapt import AdaptiveFlatnessController
 
-        design = flat_design(system, cl, kind="lqg", residual=res, references=plugin.references(cfg))
+        design = flat_design(system, cl, kind="lqg", residual=res, references=closed_loop_references(plugin, cfg))
         ctrl = AdaptiveFlatnessController(system, res, design, cfg.adaptation.estimator if cfg.adaptation else None,
                                           cl.meas_noise_std, "function", on_nonfinite=cl.on_nonfinite)
     else:
-        design = flat_design(system, cl, residual=res, references=plugin.references(cfg))
+        design = flat_design(system, cl, residual=res, references=closed_loop_references(plugin, cfg))
         ctrl = FlatnessController(system, res, design, "observer" if design.kind == "lqg" else cl.flat_state,
                                   "function", on_nonfinite=cl.on_nonfinite)
     exported = export_controller(ctrl, out, prefix=prefix,

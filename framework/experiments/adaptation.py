@@ -31,7 +31,7 @@ from .. import __version__
 from ..config import DriftConfig, ExperimentConfig
 from ..errors import UsageError
 from ..flatmap import compose
-from ..plugins import get_system, real_plant
+from ..plugins import closed_loop_references, get_system, real_plant
 from ..resolve import validate_params
 from .reproduce import run_seed_jobs, trained_model, write_atomic
 
@@ -194,7 +194,7 @@ def _error_over_time(system, path: np.ndarray, y_ref: np.ndarray) -> np.ndarray:
 
 
 def _references(plugin, config: ExperimentConfig):
-    refs = plugin.references(config)
+    refs = closed_loop_references(plugin, config)  # started from rest when closed_loop.lead_in says so
     wanted = config.adaptation.references
     if not wanted:
         return refs

@@ -27,7 +27,7 @@ from .. import __version__
 from ..config import ExperimentConfig, named_protocol, protocol_differences
 from ..files import write_atomic
 from ..flatmap import compose, is_lower_triangular
-from ..plugins import get_system, plant_cases, real_plant, true_residual_or_none
+from ..plugins import closed_loop_references, get_system, plant_cases, real_plant, true_residual_or_none
 from ..simulate import rollout_staged
 from .open_loop import evaluate_open_loop, open_loop_reference
 
@@ -127,7 +127,9 @@ def _seed_job(args):
         out[ref.name] = cell
     # the closed loops on every reference under every plant condition (``plant_conditions``: ``circle+wind``), as
     # the closed-loop part flies them
-    for ref, case_plant in plant_cases(plugin, config, plant, seed) if cl is not None else ():
+    cases = plant_cases(plugin, config, plant, seed, references=closed_loop_references(plugin, config)) \
+        if cl is not None else ()
+    for ref, case_plant in cases:
         xp0, up0 = system.pf_to_plant()(*start_map.flat(ref.jet(0.0, system.r)[0]))
         x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
         runs = {}
@@ -179,7 +181,7 @@ def run_baselines(system_name: str, config: ExperimentConfig, seeds: int, nmpc_s
     system = plugin.build(config)
     refs = plugin.references(config)
     differences = protocol_differences(config, named_protocol(plugin, config.name))
-    config = with_strong_nmpc(system, config, refs)
+    config = with_strong_nmpc(system, config, closed_loop_references(plugin, config))
     true = true_residual_or_none(plugin, config)
     args = [(system_name, config.model_dump_json(), s, s < nmpc_seeds, str(out / "models"), job_threads(threads))
             for s in range(seeds)]

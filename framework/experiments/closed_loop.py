@@ -37,7 +37,14 @@ from ..errors import DivergedError, NonFiniteError, UsageError
 from ..flatmap import compose, is_lower_triangular
 from ..integration import reference_substeps
 from ..plant import describe_plant, is_external, plant_sizes
-from ..plugins import get_system, plant_cases, real_plant, true_residual_or_none, true_rows_absent
+from ..plugins import (
+    closed_loop_references,
+    get_system,
+    plant_cases,
+    real_plant,
+    true_residual_or_none,
+    true_rows_absent,
+)
 from ..reference import Reference
 from ..residual import LowerTriangularResidual
 from ..simulate import rk4_step
@@ -462,7 +469,7 @@ def _seed_job(args):
     true_ref_map = true_fm if true_fm is not None else nominal  # the NMPC's references on the true model
     out = {}
     # each model's controllers are designed once, along all the references (the LQG design linearises along them)
-    refs = plugin.references(config)
+    refs = closed_loop_references(plugin, config)  # started from rest when closed_loop.lead_in says so
     designs = {}
 
     def design_for(model, model_fm, kind=None):
@@ -482,7 +489,7 @@ def _seed_job(args):
             return (e.run, "") if run_fn is run_flat else e.run
 
     baselines = plugin.baseline_controllers(config)
-    for ref, plant in plant_cases(plugin, config, base_plant, seed):
+    for ref, plant in plant_cases(plugin, config, base_plant, seed, references=refs):
         xp0, up0 = system.pf_to_plant()(*start_map.flat(ref.jet(0.0, system.r)[0]))
         x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
         cell = {}
@@ -638,7 +645,7 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
     system = plugin.build(config)
     if config.closed_loop.design == "paper":  # gains not defined at closed_loop.dt are refused before any training
         flat_design(system, config.closed_loop)
-    refs = plugin.references(config)
+    refs = closed_loop_references(plugin, config)
     differences = protocol_differences(config, named_protocol(plugin, config.name))
     config = with_strong_nmpc(system, config, refs)
     models_dir = out / "models"
@@ -649,7 +656,8 @@ def run_closed_loop(system_name: str, config: ExperimentConfig, seeds: int, nmpc
     results = run_seed_jobs(_seed_job, args, jobs, f"{system_name} {config.name}: closed loop", progress,
                             executor=executor)
     rows, true_rows, paths = [], [], {}
-    cases = [ref for ref, _ in plant_cases(plugin, config, real_plant(plugin, config, "the closed-loop experiment"))]
+    cases = [ref for ref, _ in plant_cases(plugin, config, real_plant(plugin, config, "the closed-loop experiment"),
+                                           references=refs)]
     extra = list(plugin.baseline_controllers(config))
     for ref in cases:
         backend = results[0][1][ref.name]["backend"]

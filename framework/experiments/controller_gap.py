@@ -32,7 +32,7 @@ from pydantic import BaseModel
 from .. import __version__
 from ..config import ExperimentConfig
 from ..flatmap import compose, is_lower_triangular
-from ..plugins import get_system, real_plant, true_residual_or_none
+from ..plugins import closed_loop_references, get_system, real_plant, true_residual_or_none
 from .reproduce import run_seed_jobs, trained_model, write_atomic
 
 #: the variants, in the order of the table
@@ -82,7 +82,7 @@ def _seed_job(args):
     fm, true_fm = compose(system, res), compose(system, true)
     # the same design without noise and at a tenth of the period: the paper's discrete poles moved to the shorter
     # period (z ↦ z^(1/10), the same continuous-time loop), the LQG design's bandwidth held at the configured one's
-    refs = plugin.references(config)
+    refs = closed_loop_references(plugin, config)
     quiet = cl.model_copy(update={"meas_noise_std": [], "input_noise_std": []})
     if cl.design == "lqg":
         d = flat_design(system, cl, residual=true, references=refs, flat_map=true_fm)
@@ -138,7 +138,7 @@ def run_controller_gap(system_name: str, config: ExperimentConfig, seeds: int, n
         raise ValueError(f"{system_name} {config.name}: the controller gap needs a lower-triangular true residual "
                          "(its 'true model' steps run the flatness controller on it)")
     system = plugin.build(config)
-    refs = plugin.references(config)
+    refs = closed_loop_references(plugin, config)
     config = with_strong_nmpc(system, config, refs)
     threads = job_threads(threads)
     args = [(system_name, config.model_dump_json(), s, s < nmpc_seeds, str(out / "models"), threads)

@@ -286,9 +286,9 @@ class Quad2D(SystemPlugin):
         mask = ca.DM([1.0, 0.0]) if mode == "x" else ca.DM([1.0, 1.0])
 
         def delta2(v):
-            """Δ_2(v) = −C_r v_a (masked to x for ``rotor_drag='x'``) − C_p ‖v_a‖ v_a (eq. 2d-quad-disturbance) on the
-            air-relative velocity ``v_a = v − w`` (``w`` = ``(params.wind_x, params.wind_y)``, zero by default): still a function of
-            ``v`` alone, so lower-triangular (Definition 1) for any constant wind."""
+            """Δ_2(v) = −C_r v_a (masked to x for ``rotor_drag='x'``) − C_p ‖v_a‖ v_a (eq. 2d-quad-disturbance) on
+            the air-relative velocity ``v_a = v − w`` (``w`` = ``(params.wind_x, params.wind_y)``, zero by default):
+            still a function of ``v`` alone, so lower-triangular (Definition 1) for any constant wind."""
             v = v - w
             return -C_r * mask * v - C_p * smooth_norm(v) * v
 

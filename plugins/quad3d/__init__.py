@@ -326,12 +326,16 @@ def _config(vehicle: str, description: str) -> ExperimentConfig:
             # holds the moment: in a sweep (seed 0, both references) 20 rad/s diverged with learned models and
             # 31 rad/s (the reference rule's floor) with the nominal one; 15 rad/s kept every run stable
             bandwidth_max=BANDWIDTH_MAX[vehicle],
-            # the Kalman filter's speed is the design's own pick (0.5 of the bandwidth).  Without wind the learned
-            # model tracks better with a filter as fast as the controller (closed_loop.estimator_speed = 1: 1.22 mm
-            # and 1.25 mm against 1.61 mm and 1.54 mm, 5 seeds, benchmarks/estimator_speed.py), but with it the
-            # learned flatness controller lost the Lissajous figure in the wind on 4 of 5 seeds (flatres reproduce
-            # quad3d --part all --seeds 5 at commit 7cf89e7; docs/quad3d.md, "The Kalman filter's speed")
-            estimator_speed=None,
+            # every closed loop starts at a hover and accelerates onto the reference over 2 s (Reference.from_rest).
+            # Started on the moving reference, the plant's state is the nominal model's (RotorPy has no analytic
+            # flat map), which RotorPy's drag does not hold: the learned model saw an acceleration error of about
+            # 0.8 m/s² at its first update, answered it with 150 rad/s² of angular acceleration, and with a filter
+            # as fast as the controller lost the Lissajous figure in the wind on 4 of 5 seeds
+            lead_in=2.0,
+            # the Kalman filter as fast as the controller (the design's own pick, 0.5 of the bandwidth, minimises
+            # the spread of the noise alone; the model's error, which a faster filter rejects sooner, sets the
+            # error here: docs/quad3d.md, "The Kalman filter's speed")
+            estimator_speed=1.0,
             # Gauss-Newton Hessian, the step and its Jacobian compiled to C with the network's weights as parameters
             # (one build for every seed): 79 ms per update (5 seeds, whole references) against 1.09 s for the exact
             # Hessian interpreted (one-second run; a scratch comparison on the circle's first 0.3 s gave the same
