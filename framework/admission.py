@@ -334,6 +334,19 @@ def admit_model(plugin, config, n: int = 2000, seed: int = 0) -> CheckReport:
                          f"({rep.n_points} points): " + " | ".join(parts), report=rep)
 
 
+def admitted_references(plugin, config) -> list:
+    """The references ``y_ref`` that a run checks: the configuration's, and, with ``closed_loop.lead_in``, each also
+    started from rest as the closed loops fly it (:meth:`flatres.reference.Reference.from_rest`), named
+    ``NAME (from rest)``."""
+    refs = list(plugin.references(config))
+    lead_in = config.closed_loop.lead_in if config.closed_loop is not None else None
+    if lead_in:
+        from dataclasses import replace
+
+        refs += [replace(r.from_rest(lead_in), name=f"{r.name} (from rest)", _jets={}) for r in refs]
+    return refs
+
+
 def admit_experiment(plugin, config, *, allow_infeasible: bool = False, warn: Callable[[str], None] | None = None,
                      check_model_region: bool = True) -> list[ReferenceReport]:
     """Everything a run checks before it starts: the model on its region (:func:`admit_model`), then every
@@ -351,13 +364,8 @@ def admit_experiment(plugin, config, *, allow_infeasible: bool = False, warn: Ca
 
     if true is not None and is_lower_triangular(true):  # a true residual beyond Definition 1 has no flat map
         maps["true"] = compose(system, true)
-    refs = list(plugin.references(config))
-    lead_in = config.closed_loop.lead_in if config.closed_loop is not None else None
-    if lead_in:  # the closed loops fly them started from rest (closed_loop.lead_in): the lead-in is checked too
-        from dataclasses import replace
-
-        refs += [replace(r.from_rest(lead_in), name=f"{r.name} (from rest)", _jets={}) for r in refs]
-    reports = [check_reference(fm, ref, model=label) for ref in refs for label, fm in maps.items()]
+    reports = [check_reference(fm, ref, model=label) for ref in admitted_references(plugin, config)
+               for label, fm in maps.items()]
     require_admitted(reports, allow_infeasible, warn)
     return reports
 

@@ -193,3 +193,25 @@ def test_measurement_noise_shapes_are_checked():
     with pytest.raises(ValueError, match="noise std shapes"):
         simulate_closed_loop(s, None, lambda m, a: np.zeros(2), [None] * 1400, ref, 0.01, np.zeros(6),
                              meas_noise_std=[1e-3] * 3)
+
+
+def test_the_lqg_design_predicts_the_input_spread_of_a_plant_with_a_mode_faster_than_the_control_rate():
+    """A servo 50 times faster than the control rate: one RK4 step of dt amplifies that mode by about 2e5, so the
+    input noise's effect on the chain must come from as many sub-steps as the stiffness needs, else the predicted
+    input spread (and the Kalman filter built on it) is blown up by the integrator."""
+    import casadi as ca
+
+    from flatres.reference import Reference
+    from flatres.system import PlantView, PureFeedbackSystem
+
+    tau = 0.002
+    s = PureFeedbackSystem(
+        name="servo", m=1, r=2, f_bar=(lambda xs: xs[1], lambda xs: (xs[2] - xs[1]) / tau),
+        h=(lambda xs, xd: xd, lambda xs, xd: xs[1] + tau * xd), substate_names=(("q",), ("qd",)),
+        input_names=("c",), plant=PlantView((0, 1), (("u", 0),), ("q", "qd"), ("c",), (-10.0,), (10.0,)))
+    ref = Reference("sine", 1, 20.0, lambda t: 0.5 * ca.sin(0.3 * t))
+    cl = ClosedLoopConfig(dt=0.1, meas_noise_std=[1e-4, 1e-4], input_noise_std=[1e-3])
+    d = flat_design(s, cl, references=[ref])
+    assert d.info["headroom_ok"]
+    # the input's predicted spread: the input noise itself and the feedback on the measurement noise, not 1e5 × more
+    assert 1e-4 < d.info["predicted_input_std"][0] < 0.1

@@ -254,3 +254,22 @@ def test_plugin_case_ids_and_failure():
     finally:
         unregister("testbike_regular_set")
         del plugin._REPORTS[n:]  # an expected failure: not in the session's table of the suite
+
+
+def test_a_property_that_rejects_past_its_budget_reports_instead_of_crashing(monkeypatch):
+    """Past the rejection budget the body stops drawing; hypothesis then sees fewer draws on a prefix it replays
+    (``FlakyStrategyDefinition``), which must not escape as a crash: the report says how many were rejected."""
+    from hypothesis import reject
+    from hypothesis import strategies as st
+
+    from flatres.testing import properties as P
+
+    def body(case, data, notes):
+        if data.draw(st.integers(0, 10**6)) > 0:
+            reject()
+        data.draw(st.floats(0, 1))
+
+    monkeypatch.setitem(P.PROPERTIES, "rejecting", P.Property("rejecting", "none", "rejects nearly every draw", body))
+    rep = P.run_property("rejecting", get_system("unicycle"), examples=5, seed=0, raise_on_failure=False)
+    assert rep.rejected > P.MAX_REJECTIONS_PER_EXAMPLE * 5
+    assert rep.status in ("failed", "passed") and rep.examples <= 5

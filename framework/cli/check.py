@@ -172,7 +172,7 @@ def _check_symmetries(plugin, cfg, system, seed: int):
 
 
 def _check_references(plugin, cfg, system, args) -> int:
-    from ..admission import _true_residual_or_none, check_reference
+    from ..admission import _true_residual_or_none, admitted_references, check_reference
     from ..flatmap import compose
 
     maps = {"nominal": compose(system, None)}
@@ -181,14 +181,16 @@ def _check_references(plugin, cfg, system, args) -> int:
 
     if true is not None and is_lower_triangular(true):
         maps["true"] = compose(system, true)
-    reports = [check_reference(fm, ref, model=label) for ref in plugin.references(cfg) for label, fm in maps.items()]
+    reports = [check_reference(fm, ref, model=label) for ref in admitted_references(plugin, cfg)
+               for label, fm in maps.items()]
     if args.json:
         print(json.dumps([r.model_dump(mode="json") for r in reports], indent=2))
     else:
         print(f"system {system.name}: reference admission along (Φ̂, Ψ̂)(jet_ref(t)) — regularity, declared "
               "singular sets, consistency, branch jumps, plant input bounds")
+        w = max([12] + [len(r.reference) for r in reports])
         for r in reports:
-            print(f"  {r.reference:12s} {r.model:8s} {r.n_points:6d} points  "
+            print(f"  {r.reference:{w}s} {r.model:8s} {r.n_points:6d} points  "
                   + ("admitted" if r.ok else f"FAILS at t = {r.first.t:.4f} s"))
             for f in r.failures:
                 print(f"      {f.condition} from t = {f.t:.4f} s: {f.detail}")

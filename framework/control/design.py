@@ -41,6 +41,7 @@ import numpy as np
 import scipy.linalg
 
 from ..flatmap import FlatMap, compose, measured_jet
+from ..integration import auto_substeps, local_stiffness
 from ..simulate import rk4_step
 from ..system import PureFeedbackSystem
 from .linear import ChainDesign, chain_flow, kalman_gain, lqr_gain
@@ -107,9 +108,19 @@ def _jacobians(system: PureFeedbackSystem, residual, fm: FlatMap, jets: np.ndarr
     w = sym.sym("w", up.numel())
     zeta = measured_jet(s, residual, s.observable_depth)(s.observe()(xp, up))[: q * m]
     J_zeta = ca.Function("J_zeta", [xp, up], [ca.jacobian(zeta, xp)])
-    # one held step of the model with a perturbed input; the controller's own states (the extension) stay
+    # one held step of the model with a perturbed input, in as many RK4 sub-steps as its stiffness along the
+    # references needs (one RK4 step of a mode much faster than dt amplifies instead of decaying, and the input
+    # noise would be predicted blown up by it); the controller's own states (the extension) stay
     f = s.plant_dynamics(residual)
-    xp_next = rk4_step(f, dt)(xp, up + w)
+    x_all, u_all = fm.flat.map(jets.shape[0])(jets.T)
+    pts = [tuple(np.asarray(v, float).ravel() for v in to_plant(xc, uc))
+           for xc, uc in zip(np.asarray(x_all).T, np.asarray(u_all).T)
+           if np.all(np.isfinite(xc)) and np.all(np.isfinite(uc))]
+    substeps = 1
+    if pts:
+        substeps = auto_substeps(local_stiffness(f, np.array([a for a, _ in pts]), np.array([b for _, b in pts])).rho,
+                                 dt)
+    xp_next = rk4_step(f, dt, substeps)(xp, up + w)
     x_pf = sym.sym("x_pf", s.n)
     if s.plant is not None:
         entries = [x_pf[j] for j in range(s.n)]
@@ -125,8 +136,7 @@ def _jacobians(system: PureFeedbackSystem, residual, fm: FlatMap, jets: np.ndarr
     _, u_plant = to_plant(xc, uc)
     J_u = ca.Function("J_u", [jet], [ca.jacobian(u_plant, jet)])
     A_p = ca.Function("A_p", [xp, up], [ca.jacobian(f(xp, up), xp)])
-    x, u = fm.flat.map(jets.shape[0])(jets.T)
-    X, U = np.asarray(x).T, np.asarray(u).T
+    X, U = np.asarray(x_all).T, np.asarray(u_all).T
     rows = []
     for jt, x, u in zip(jets, X, U):
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):

@@ -46,7 +46,7 @@ import numpy as np
 from hypothesis import HealthCheck, Phase, Verbosity, given, settings
 from hypothesis import seed as hypothesis_seed
 from hypothesis import strategies as st
-from hypothesis.errors import HypothesisException, Unsatisfiable
+from hypothesis.errors import FlakyStrategyDefinition, HypothesisException, Unsatisfiable
 from pydantic import BaseModel
 
 from ..angles import wrap
@@ -664,6 +664,11 @@ def run_property(name: str, plugin: SystemPlugin, config=None, *, examples: int 
         runner()
     except Unsatisfiable:
         pass
+    except FlakyStrategyDefinition:
+        # past the rejection budget the body returns before it draws, which hypothesis, replaying an earlier
+        # draw's prefix, reports as an inconsistent strategy: the draws were given up, as intended
+        if stats["rejected"] <= budget:
+            raise
     tried = stats["valid"] + stats["failed"]
     if tried == 0:
         last = case.rejections[-1] if case.rejections else "no reason recorded"
