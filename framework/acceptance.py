@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel
 
+from .integration import model_substeps
 from .residual import LowerTriangularResidual
 from .sampling import sample_data
 from .simulate import Dataset, rk4_step, rk4_step_dt
@@ -59,7 +60,8 @@ def one_step_errors(system: PureFeedbackSystem, data: Dataset, residual: LowerTr
     M = xk.shape[0]
     f = system.plant_dynamics(residual)
     if np.all(np.abs(dt - dt[0]) <= 1e-9 * dt[0]):
-        pred = np.asarray(rk4_step(f, float(dt[0])).map(M)(xk.T, uk.T)).T
+        S = model_substeps(f, float(dt[0]), xk, uk)  # a mode much faster than 1/dt: sub-steps
+        pred = np.asarray(rk4_step(f, float(dt[0]), S).map(M)(xk.T, uk.T)).T
     else:
         pred = np.asarray(rk4_step_dt(f).map(M)(xk.T, uk.T, dt[None, :])).T
     Op = np.asarray(system.observe().map(M)(pred.T, uk.T)).T

@@ -155,6 +155,22 @@ def auto_substeps(rho: float, dt: float, accuracy: float = ACCURACY) -> int:
     return max(1, int(math.ceil(dt * rho / accuracy - 1e-12)))
 
 
+def model_substeps(f: ca.Function, dt: float, X: np.ndarray, U: np.ndarray, max_points: int = 2048) -> int:
+    """The RK4 sub-steps that one step ``dt`` of a model ``ẋ = f(x, u)`` needs at the sample points ``(X, U)``
+    (:func:`auto_substeps` of :func:`local_stiffness`, on at most ``max_points`` of them, evenly spaced): for the
+    one-step predictions of eq. ``augment-dynamics-model`` (training targets, held-out errors, the LQG design's
+    input-noise step), where one RK4 step of a mode much faster than ``1/dt`` amplifies it instead of letting it
+    decay.  A non-finite Jacobian at some point: 1 (the prediction itself reports that point)."""
+    X, U = np.atleast_2d(np.asarray(X, float)), np.atleast_2d(np.asarray(U, float))
+    if X.shape[0] == 0:
+        return 1
+    idx = np.unique(np.linspace(0, X.shape[0] - 1, min(max_points, X.shape[0])).round().astype(int))
+    try:
+        return auto_substeps(local_stiffness(f, X[idx], U[idx]).rho, dt)
+    except FloatingPointError:
+        return 1
+
+
 def _fmt_lam(lam: complex) -> str:
     if abs(lam.imag) <= 1e-9:
         return f"{lam.real:.4g}"

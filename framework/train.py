@@ -20,6 +20,7 @@ from pydantic import BaseModel
 from .config import SmoothingConfig, TrainConfig, check_seed
 from .data import Dataset, local_polynomial, smoothing_spline
 from .errors import UsageError
+from .integration import model_substeps
 from .progress import Progress
 from .residual import NeuralResidual, ResidualStructure, periodic_inputs
 from .simulate import rk4_step, rk4_step_dt
@@ -176,7 +177,8 @@ def residual_targets(system: PureFeedbackSystem, data: Dataset, structure: Resid
     if method == "rk4":
         f = system.plant_dynamics(None)
         if np.all(np.abs(dt_flat - dt_flat[0]) <= 1e-9 * dt_flat[0]):  # one step for all: a constant RK4 step
-            pred = np.asarray(rk4_step(f, float(dt_flat[0])).map(M)(xk.T, uk.T)).T
+            S = model_substeps(f, float(dt_flat[0]), xk, uk)  # a mode much faster than 1/dt: sub-steps
+            pred = np.asarray(rk4_step(f, float(dt_flat[0]), S).map(M)(xk.T, uk.T)).T
         else:
             pred = np.asarray(rk4_step_dt(f).map(M)(xk.T, uk.T, dt_flat[None, :])).T
         Opred = np.asarray(obs(pred.T, uk.T)).T

@@ -195,6 +195,16 @@ def test_measurement_noise_shapes_are_checked():
                              meas_noise_std=[1e-3] * 3)
 
 
+def _servo(tau=0.002):
+    """``q̈ = (c − q̇)/τ``: a velocity servo whose mode ``1/τ`` is much faster than the control rate."""
+    from flatres.system import PlantView, PureFeedbackSystem
+
+    return PureFeedbackSystem(
+        name="servo", m=1, r=2, f_bar=(lambda xs: xs[1], lambda xs: (xs[2] - xs[1]) / tau),
+        h=(lambda xs, xd: xd, lambda xs, xd: xs[1] + tau * xd), substate_names=(("q",), ("qd",)),
+        input_names=("c",), plant=PlantView((0, 1), (("u", 0),), ("q", "qd"), ("c",), (-10.0,), (10.0,)))
+
+
 def test_the_lqg_design_predicts_the_input_spread_of_a_plant_with_a_mode_faster_than_the_control_rate():
     """A servo 50 times faster than the control rate: one RK4 step of dt amplifies that mode by about 2e5, so the
     input noise's effect on the chain must come from as many sub-steps as the stiffness needs, else the predicted
@@ -202,16 +212,43 @@ def test_the_lqg_design_predicts_the_input_spread_of_a_plant_with_a_mode_faster_
     import casadi as ca
 
     from flatres.reference import Reference
-    from flatres.system import PlantView, PureFeedbackSystem
 
-    tau = 0.002
-    s = PureFeedbackSystem(
-        name="servo", m=1, r=2, f_bar=(lambda xs: xs[1], lambda xs: (xs[2] - xs[1]) / tau),
-        h=(lambda xs, xd: xd, lambda xs, xd: xs[1] + tau * xd), substate_names=(("q",), ("qd",)),
-        input_names=("c",), plant=PlantView((0, 1), (("u", 0),), ("q", "qd"), ("c",), (-10.0,), (10.0,)))
+    s = _servo()
     ref = Reference("sine", 1, 20.0, lambda t: 0.5 * ca.sin(0.3 * t))
     cl = ClosedLoopConfig(dt=0.1, meas_noise_std=[1e-4, 1e-4], input_noise_std=[1e-3])
     d = flat_design(s, cl, references=[ref])
     assert d.info["headroom_ok"]
     # the input's predicted spread: the input noise itself and the feedback on the measurement noise, not 1e5 × more
     assert 1e-4 < d.info["predicted_input_std"][0] < 0.1
+
+
+def test_the_one_step_error_of_the_exact_model_on_its_own_stiff_data_is_its_integration_error():
+    """Held-out acceptance (eq. augment-dynamics-model) on data of the model itself, a servo 50 times faster than
+    the data's step: the one-step error is the integrator's, not one RK4 step's blow-up, and the training
+    targets of ``targets="rk4"`` are zero there too (nothing to learn)."""
+    import scipy.linalg
+
+    from flatres.acceptance import one_step_errors
+    from flatres.data import Dataset
+    from flatres.residual import ResidualStructure
+    from flatres.train import residual_targets
+
+    tau, dt = 0.002, 0.1
+    s = _servo(tau)
+    A = np.array([[0.0, 1.0], [0.0, -1 / tau]])
+    B = np.array([[0.0], [1 / tau]])
+    # the exact zero-order-hold step of the linear servo
+    E = scipy.linalg.expm(np.block([[A, B], [np.zeros((1, 3))]]) * dt)
+    Ad, Bd = E[:2, :2], E[:2, 2:]
+    rng = np.random.default_rng(0)
+    N, K = 4, 30
+    u = rng.uniform(-1, 1, (N, K, 1))
+    x = np.zeros((N, K + 1, 2))
+    x[:, 0] = rng.uniform(-1, 1, (N, 2))
+    for k in range(K):
+        x[:, k + 1] = x[:, k] @ Ad.T + u[:, k] @ Bd.T
+    data = Dataset(dt * np.arange(K + 1), x, u)
+    err = one_step_errors(s, data, None)
+    assert np.all(np.isfinite(err)) and np.abs(err).max() < 1e-3  # rates of order 1/τ · 1 = 500 without sub-steps
+    targets = residual_targets(s, data, ResidualStructure(r=2, blocks={2: (2,)}), method="rk4")
+    assert np.abs(np.concatenate([np.ravel(v[1]) for v in targets.values()])).max() < 1e-3

@@ -41,7 +41,7 @@ import numpy as np
 import scipy.linalg
 
 from ..flatmap import FlatMap, compose, measured_jet
-from ..integration import auto_substeps, local_stiffness
+from ..integration import model_substeps
 from ..simulate import rk4_step
 from ..system import PureFeedbackSystem
 from .linear import ChainDesign, chain_flow, kalman_gain, lqr_gain
@@ -116,10 +116,7 @@ def _jacobians(system: PureFeedbackSystem, residual, fm: FlatMap, jets: np.ndarr
     pts = [tuple(np.asarray(v, float).ravel() for v in to_plant(xc, uc))
            for xc, uc in zip(np.asarray(x_all).T, np.asarray(u_all).T)
            if np.all(np.isfinite(xc)) and np.all(np.isfinite(uc))]
-    substeps = 1
-    if pts:
-        substeps = auto_substeps(local_stiffness(f, np.array([a for a, _ in pts]), np.array([b for _, b in pts])).rho,
-                                 dt)
+    substeps = model_substeps(f, dt, np.array([a for a, _ in pts]), np.array([b for _, b in pts])) if pts else 1
     xp_next = rk4_step(f, dt, substeps)(xp, up + w)
     x_pf = sym.sym("x_pf", s.n)
     if s.plant is not None:
