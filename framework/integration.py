@@ -288,11 +288,15 @@ def data_substeps(plugin, config, warn: Callable[[str], None] | None = None) -> 
 
 
 def reference_substeps(plugin, config, dt: float, setting: int | str, what: str,
-                       warn: Callable[[str], None] | None = None, n: int = 401) -> int:
+                       warn: Callable[[str], None] | None = None, n: int = 401, references=None) -> int:
     """Sub-steps of the true plant per step ``dt`` of a simulation along the configuration's references (open or
-    closed loop): from its local stiffness along ``(Φ̂, Ψ̂)(jet_ref(t))`` of the true model (Theorem 3), the
-    largest over the references; ``setting`` is ``"auto"`` or a fixed number (:func:`choose_substeps`)."""
+    closed loop; ``references``: these instead, e.g. a plan's): from its local stiffness along
+    ``(Φ̂, Ψ̂)(jet_ref(t))`` of the true model (Theorem 3), the largest over the references; ``setting`` is
+    ``"auto"`` or a fixed number (:func:`choose_substeps`)."""
     key = ("ref", plugin.name, config.model_dump_json(), float(dt), setting)
+    if references is not None:  # given references (a plan): not cached, they are new each time
+        key = key + (id(references),)
+        _CHOSEN.pop(key, None)
     if key not in _CHOSEN:
         system = plugin.build(config)
         from .plugins import real_plant
@@ -301,7 +305,7 @@ def reference_substeps(plugin, config, dt: float, setting: int | str, what: str,
         plant = real_plant(plugin, config, what)
         names = system.plant_state_names
         Xs, Us, where = [], [], []
-        for ref in plugin.references(config):
+        for ref in plugin.references(config) if references is None else references:
             t = np.linspace(0.0, ref.duration, n)
             x, u = fm.along(ref, t)
             xp, up = system.pf_to_plant().map(t.size)(x.T, u.T)
@@ -315,4 +319,4 @@ def reference_substeps(plugin, config, dt: float, setting: int | str, what: str,
 
         _CHOSEN[key] = choose_substeps(plant, dt, X, U, setting, what=what, describe=describe, warn=warn,
                                        state_names=names)
-    return _CHOSEN[key]
+    return _CHOSEN.pop(key) if references is not None else _CHOSEN[key]

@@ -241,7 +241,7 @@ def cmd_plan(args) -> int:
 
 def _write_track(system, cfg, fm, result, label, out: Path, command: str) -> None:
     """``--track``: the plan closed loop on the true plant with the flatness controller, in the closed-loop schema."""
-    from ..experiments.closed_loop import ClosedLoopResults, _row, run_flat
+    from ..experiments.closed_loop import ClosedLoopResults, _row, closed_loop_substeps, run_flat
     from ..experiments.planning import execution_reference
     from ..experiments.report import closed_loop_figure, closed_loop_markdown
     from ..plugins import get_system, real_plant, true_residual_or_none
@@ -250,7 +250,8 @@ def _write_track(system, cfg, fm, result, label, out: Path, command: str) -> Non
     ref = execution_reference(result, cfg.closed_loop.dt)
     xp0, _ = system.pf_to_plant()(*fm.flat(ref.jet(0.0, system.r)[0]))
     run, backend = run_flat(system, fm.residual, true_residual_or_none(plugin, cfg), ref, cfg.closed_loop,
-                            np.asarray(xp0).ravel(), 0, plant=real_plant(plugin, cfg, "--track"), flat_map=fm)
+                            np.asarray(xp0).ravel(), 0, plant=real_plant(plugin, cfg, "--track"), flat_map=fm,
+                            substeps=closed_loop_substeps(plugin, cfg, references=[ref]))
     name = f"flat-{label}"
     cell = (run.error, run.path.tolist(), run.times_ns.tolist(), run.saturations, None, backend, run.nonfinite_events,
             getattr(run, "build_info", None))

@@ -595,12 +595,14 @@ def with_strong_nmpc(system, config: ExperimentConfig, references) -> Experiment
     return config.model_copy(update={"closed_loop": cl.model_copy(update={"nmpc_strong": strong})})
 
 
-def closed_loop_substeps(plugin, config, warn=None) -> int:
+def closed_loop_substeps(plugin, config, warn=None, references=None) -> int:
     """The true plant's RK4 sub-steps per control period (``ClosedLoopConfig.plant_substeps``): from its
-    stiffness along the references (:func:`flatres.integration.reference_substeps`)."""
+    stiffness along the references (``references``: these instead, e.g. a plan's;
+    :func:`flatres.integration.reference_substeps`)."""
     cl = config.closed_loop
     return reference_substeps(plugin, config, cl.dt, cl.plant_substeps,
-                              what=f"{plugin.name} {config.name}: closed loop at dt = {cl.dt:g} s", warn=warn)
+                              what=f"{plugin.name} {config.name}: closed loop at dt = {cl.dt:g} s", warn=warn,
+                              references=references)
 
 
 def _row(ref: str, name: str, cells: list, backend: str, ood: list | None = None) -> ClosedLoopRow:

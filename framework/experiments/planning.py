@@ -209,19 +209,27 @@ def execute(system, flat_map, true_residual, plant, result: PlanResult, config: 
     """Execute a plan on the true plant: open loop (the planning model's feed-forward, Section 6.1's protocol) and,
     with closed-loop settings, closed loop (the flatness controller of Section 6.2 on that model); final and mean
     errors of each.  A free final time is rounded up to whole steps (:func:`execution_reference`)."""
-    from .closed_loop import run_flat
+    from ..integration import reference_substeps
+    from ..plugins import get_system
+    from .closed_loop import closed_loop_substeps, run_flat
 
     periods = system.periods(list(system.substate_names[0]))
     goal = np.asarray(result.goal_jet[: system.m])
     out = {}
     ref = execution_reference(result, config.open_loop.dt)
-    ol = evaluate_open_loop(system, flat_map, true_residual, ref, config.open_loop.dt, plant=plant)
+    plugin = get_system(system.name)
+    ol_dt, ol_set = config.open_loop.dt, config.open_loop.plant_substeps
+    S_ol = reference_substeps(plugin, config, ol_dt, ol_set, what=f"{system.name}: the plan's open loop at dt = "
+                              f"{ol_dt:g} s", references=[ref])
+    ol = evaluate_open_loop(system, flat_map, true_residual, ref, ol_dt, plant=plant, substeps=S_ol)
     out["open-loop"] = (float(np.linalg.norm(wrap(ol.path[-1] - goal, periods))), ol.error, ol.path)
     if closed_loop and config.closed_loop is not None:
         ref = execution_reference(result, config.closed_loop.dt)
         xp0, _ = system.pf_to_plant()(*flat_map.flat(ref.jet(0.0, system.r)[0]))
+        # the true plant's sub-steps from its stiffness along the plan (a mode faster than the control rate)
+        S = closed_loop_substeps(plugin, config, references=[ref])
         run, _ = run_flat(system, flat_map.residual, true_residual, ref, config.closed_loop,
-                          np.asarray(xp0).ravel(), seed, plant=plant, flat_map=flat_map)
+                          np.asarray(xp0).ravel(), seed, plant=plant, flat_map=flat_map, substeps=S)
         out["closed-loop"] = (float(np.linalg.norm(wrap(run.path[-1] - goal, periods))), run.error, run.path)
     return out
 
