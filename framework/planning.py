@@ -47,6 +47,10 @@ from .system import PureFeedbackSystem
 
 _SOLVERS: dict[str, object] = {}
 
+#: the per-point constraints and their Jacobian are compiled with ``-O1`` up to this many SX instructions, and
+#: with ``-O0`` above it (the C compiler's time grows much faster than the code's speed at -O1 there)
+PLAN_FULL_OPT_MAX = 200_000
+
 
 # --------------------------------------------------------------------------- the spline
 class SplineBasis:
@@ -716,9 +720,14 @@ def _build(s: PureFeedbackSystem, req: PlanRequest, basis: SplineBasis, k: int, 
     if hessian == "limited-memory" and req.compiled and n_g:
         from .ccode import BuildError, with_jacobian
 
+        # -O1, or -O0 for a large expression (a 64×64 network through quad3d's flat map: 46 thousand SX
+        # instructions and 323 thousand in the Jacobian, which -O1 had not built after 20 minutes)
+        size = gfun.n_instructions() + gfun.jacobian().n_instructions() if gfun.is_a("SXFunction") else 0
+        level = 1 if size <= PLAN_FULL_OPT_MAX else 0
         try:
-            gcall, _ = with_jacobian(gfun, 1, "plan")
-            backend = f"IPOPT, {hessian} Hessian, per-point constraints and their Jacobian compiled to C"
+            gcall, _ = with_jacobian(gfun, level, "plan")
+            backend = (f"IPOPT, {hessian} Hessian, per-point constraints and their Jacobian compiled to C"
+                       + (f" (-O0: {size} SX instructions)" if level == 0 else ""))
         except BuildError as e:
             backend += f" (per-point constraints interpreted: {e})"
     c = ca.MX.sym("z", m * n_c)

@@ -1,6 +1,7 @@
 """Flat-space planning (flatres.planning) with the augmented model, and the python-control adapter."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -315,3 +316,22 @@ def test_a_plan_on_a_plant_faster_than_the_control_rate_is_tracked_with_its_subs
         assert e is not None and np.isfinite(e) and e < 0.01  # a diverged run is written as null
     finally:
         unregister(plugin.name)
+
+
+def test_large_per_point_constraints_are_compiled_at_O0_and_say_so(quad, tmp_path, monkeypatch):
+    """Above ``PLAN_FULL_OPT_MAX`` SX instructions (function and Jacobian) the per-point constraints are built with
+    ``-O0`` (quad3d's 64×64 network: 370 thousand, which -O1 had not built in 20 minutes), and the backend says so;
+    the plan is the same."""
+    import flatres.planning as planning
+
+    monkeypatch.setenv("FLATRES_CACHE", str(tmp_path))
+    monkeypatch.setattr(planning, "_SOLVERS", {})
+    fm = quad.compose(random_residual(quad.model, seed=3, scale=0.3))
+    req = PlanRequest(start={"px": 0.0, "py": 0.0}, goal={"px": 0.8, "py": 0.3}, duration=2.0)
+    small = plan(fm, req, "random")
+    assert "compiled to C" in small.backend and "-O0" not in small.backend
+    monkeypatch.setattr(planning, "PLAN_FULL_OPT_MAX", 1)
+    planning._SOLVERS.clear()
+    large = plan(fm, req, "random")
+    assert re.search(r"compiled to C \(-O0: \d+ SX instructions\)", large.backend), large.backend
+    assert abs(large.cost - small.cost) <= 1e-9 * abs(small.cost)
