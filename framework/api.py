@@ -624,7 +624,7 @@ class Experiment:
         NonFiniteError
             A non-finite value reached the controller (with ``on_nonfinite = "raise"``) or the plant diverged.
         """
-        from .experiments.closed_loop import run_flat, run_nmpc
+        from .experiments.closed_loop import closed_loop_substeps, run_flat, run_nmpc
 
         if controller not in ("flat", "nmpc"):
             raise UsageError(f"controller must be 'flat' or 'nmpc', got {_short(controller)}")
@@ -636,11 +636,13 @@ class Experiment:
         xp0, up0 = self.model.pf_to_plant()(*fm.flat(jet0))
         x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
         plant = plant if plant is not None else self.true_plant()
+        # the true plant's RK4 sub-steps from its stiffness along the reference, as the closed-loop part takes them
+        S = closed_loop_substeps(self.plugin, self.config, references=[ref])
         if controller == "flat":
             return run_flat(self.model, res, self.true_residual, ref, cl, x0, seed, plant=plant, sensor=sensor,
-                            flat_map=fm)[0]
+                            flat_map=fm, substeps=S)[0]
         return run_nmpc(self.model, res, self.true_residual, ref, cl, x0, u0, seed, plant=plant, sensor=sensor,
-                        flat_map=fm)
+                        flat_map=fm, substeps=S)
 
     def reproduce(self, part: str, seeds: int, out: str | Path, *, nmpc_seeds: int | None = None, jobs: int = 1,
                   allow_infeasible: bool = False, progress: bool | None = None,

@@ -290,33 +290,34 @@ def data_substeps(plugin, config, warn: Callable[[str], None] | None = None) -> 
 def reference_substeps(plugin, config, dt: float, setting: int | str, what: str,
                        warn: Callable[[str], None] | None = None, n: int = 401, references=None) -> int:
     """Sub-steps of the true plant per step ``dt`` of a simulation along the configuration's references (open or
-    closed loop; ``references``: these instead, e.g. a plan's): from its local stiffness along
+    closed loop; ``references``: these instead, e.g. a plan's, not cached): from its local stiffness along
     ``(Φ̂, Ψ̂)(jet_ref(t))`` of the true model (Theorem 3), the largest over the references; ``setting`` is
     ``"auto"`` or a fixed number (:func:`choose_substeps`)."""
+    if references is not None:
+        return _substeps_along(plugin, config, dt, setting, what, warn, n, references)
     key = ("ref", plugin.name, config.model_dump_json(), float(dt), setting)
-    if references is not None:  # given references (a plan): not cached, they are new each time
-        key = key + (id(references),)
-        _CHOSEN.pop(key, None)
     if key not in _CHOSEN:
-        system = plugin.build(config)
-        from .plugins import real_plant
+        _CHOSEN[key] = _substeps_along(plugin, config, dt, setting, what, warn, n, plugin.references(config))
+    return _CHOSEN[key]
 
-        fm = _true_map(plugin, config, system)
-        plant = real_plant(plugin, config, what)
-        names = system.plant_state_names
-        Xs, Us, where = [], [], []
-        for ref in plugin.references(config) if references is None else references:
-            t = np.linspace(0.0, ref.duration, n)
-            x, u = fm.along(ref, t)
-            xp, up = system.pf_to_plant().map(t.size)(x.T, u.T)
-            Xs.append(np.asarray(xp).T)
-            Us.append(np.asarray(up).T)
-            where += [(ref.name, float(tt)) for tt in t]
-        X, U = np.vstack(Xs), np.vstack(Us)
 
-        def describe(k: int) -> str:
-            return f"along {where[k][0]} at t = {where[k][1]:.3f} s"
+def _substeps_along(plugin, config, dt, setting, what, warn, n, references) -> int:
+    from .plugins import real_plant
 
-        _CHOSEN[key] = choose_substeps(plant, dt, X, U, setting, what=what, describe=describe, warn=warn,
-                                       state_names=names)
-    return _CHOSEN.pop(key) if references is not None else _CHOSEN[key]
+    system = plugin.build(config)
+    fm = _true_map(plugin, config, system)
+    plant = real_plant(plugin, config, what)
+    Xs, Us, where = [], [], []
+    for ref in references:
+        t = np.linspace(0.0, ref.duration, n)
+        x, u = fm.along(ref, t)
+        xp, up = system.pf_to_plant().map(t.size)(x.T, u.T)
+        Xs.append(np.asarray(xp).T)
+        Us.append(np.asarray(up).T)
+        where += [(ref.name, float(tt)) for tt in t]
+
+    def describe(k: int) -> str:
+        return f"along {where[k][0]} at t = {where[k][1]:.3f} s"
+
+    return choose_substeps(plant, dt, np.vstack(Xs), np.vstack(Us), setting, what=what, describe=describe,
+                           warn=warn, state_names=system.plant_state_names)

@@ -303,3 +303,21 @@ def test_public_api_docstrings_are_numpy_style_and_name_the_paper():
         params = [p for p in inspect.signature(fn).parameters if p != "self"]
         missing = [p for p in params if f"\n{p}" not in doc and f"\n*{p}" not in doc and f"\n**{p}" not in doc]
         assert not missing, (name, missing)
+
+
+def test_the_api_closed_loop_steps_a_stiff_plant_in_its_substeps():
+    """``Experiment.closed_loop`` takes the true plant's sub-steps from its stiffness along the reference, as the
+    closed-loop part does: the servo 50 times faster than the control rate diverged at the third step with one."""
+    import numpy as np
+
+    from flatres.plugins import register, unregister
+
+    from .systems.stiffservo import StiffServo
+
+    plugin = register(StiffServo())
+    try:
+        e = flatres.system(plugin.name)
+        run = e.closed_loop(residual=e.true_residual)
+        assert np.isfinite(run.error) and run.error < 0.05 and run.saturations == 0  # amplitude 0.5
+    finally:
+        unregister(plugin.name)

@@ -195,14 +195,12 @@ def test_measurement_noise_shapes_are_checked():
                              meas_noise_std=[1e-3] * 3)
 
 
-def _servo(tau=0.002):
-    """``q̈ = (c − q̇)/τ``: a velocity servo whose mode ``1/τ`` is much faster than the control rate."""
-    from flatres.system import PlantView, PureFeedbackSystem
+def _servo():
+    """The nominal model of the test-local stiff servo (``tests/systems/stiffservo.py``)."""
+    from .systems.stiffservo import StiffServo
 
-    return PureFeedbackSystem(
-        name="servo", m=1, r=2, f_bar=(lambda xs: xs[1], lambda xs: (xs[2] - xs[1]) / tau),
-        h=(lambda xs, xd: xd, lambda xs, xd: xs[1] + tau * xd), substate_names=(("q",), ("qd",)),
-        input_names=("c",), plant=PlantView((0, 1), (("u", 0),), ("q", "qd"), ("c",), (-10.0,), (10.0,)))
+    p = StiffServo()
+    return p.build(p.config())
 
 
 def test_the_lqg_design_predicts_the_input_spread_of_a_plant_with_a_mode_faster_than_the_control_rate():
@@ -233,8 +231,10 @@ def test_the_one_step_error_of_the_exact_model_on_its_own_stiff_data_is_its_inte
     from flatres.residual import ResidualStructure
     from flatres.train import residual_targets
 
-    tau, dt = 0.002, 0.1
-    s = _servo(tau)
+    from .systems.stiffservo import TAU as tau
+
+    dt = 0.1
+    s = _servo()
     A = np.array([[0.0, 1.0], [0.0, -1 / tau]])
     B = np.array([[0.0], [1 / tau]])
     # the exact zero-order-hold step of the linear servo

@@ -258,53 +258,14 @@ def test_a_learned_model_plans_with_compiled_constraints_and_reaches_the_exact_h
     assert sorted((tmp_path / "plan").glob("*.so")) == libs and abs(again.cost - auto.cost) <= 1e-9 * auto.cost
 
 
-def _stiff_servo_plugin():
-    """``q̈ = (c − q̇)/τ`` with ``τ = 2 ms`` under a control period of 0.1 s (a mode 50 times faster), real drag
-    ``Δ_2 = −0.1 q̇``: one RK4 step of the control period amplifies the servo's mode about 2e5 times."""
-    import casadi as ca
-
-    from flatres.config import ClosedLoopConfig, DataConfig, ExperimentConfig, ReferenceConfig
-    from flatres.plugins import SystemPlugin
-    from flatres.reference import Reference
-    from flatres.residual import AnalyticResidual, ResidualStructure
-    from flatres.system import PlantView, PureFeedbackSystem
-
-    tau = 0.002
-
-    class StiffServo(SystemPlugin):
-        name = "test_stiff_servo"
-        description = "velocity servo 50 times faster than the control rate"
-        default_config = "default"
-
-        def configs(self):
-            return {"default": ExperimentConfig(
-                system=self.name, name="default", residual={2: [2]},
-                data=DataConfig(n_trajectories=10, duration=1.0, dt=0.1, x0_low=[-1, -1], x0_high=[1, 1],
-                                u_low=[-1], u_high=[1]),
-                references=[ReferenceConfig(name="sine", period=6.0)],
-                closed_loop=ClosedLoopConfig(dt=0.1, meas_noise_std=[1e-4, 1e-4], input_noise_std=[1e-4]))}
-
-        def build(self, config):
-            return PureFeedbackSystem(
-                name=self.name, m=1, r=2, f_bar=(lambda xs: xs[1], lambda xs: (xs[2] - xs[1]) / tau),
-                h=(lambda xs, xd: xd, lambda xs, xd: xs[1] + tau * xd), substate_names=(("q",), ("qd",)),
-                input_names=("c",), plant=PlantView((0, 1), (("u", 0),), ("q", "qd"), ("c",), (-5.0,), (5.0,)))
-
-        def true_residual(self, config):
-            return AnalyticResidual(ResidualStructure(r=2, blocks={2: (2,)}), 1, {2: lambda v: -0.1 * v})
-
-        def reference(self, rc, config):
-            return Reference("sine", 1, rc.period, lambda t: 0.5 * ca.sin(2 * ca.pi * t / rc.period))
-
-    return StiffServo()
-
-
 def test_a_plan_on_a_plant_faster_than_the_control_rate_is_tracked_with_its_substeps(tmp_path, capsys):
     """``flatres plan --track`` and the plan's execution step the true plant in the sub-steps its stiffness along
     the plan needs, as the closed-loop part does (it diverged at the third step with one RK4 step per period)."""
     from flatres.plugins import register, unregister
 
-    plugin = register(_stiff_servo_plugin())
+    from .systems.stiffservo import StiffServo
+
+    plugin = register(StiffServo())
     try:
         out = tmp_path / "p"
         assert main(["plan", plugin.name, "--from", "q=0", "--to", "q=1", "--duration", "4", "--model", "true",

@@ -329,8 +329,8 @@ def _config(vehicle: str, description: str) -> ExperimentConfig:
             # every closed loop starts at a hover and accelerates onto the reference over 2 s (Reference.from_rest).
             # Started on the moving reference, the plant's state is the nominal model's (RotorPy has no analytic
             # flat map), which RotorPy's drag does not hold: the learned model saw an acceleration error of about
-            # 0.8 m/s² at its first update, answered it with 150 rad/s² of angular acceleration, and with a filter
-            # as fast as the controller lost the Lissajous figure in the wind on 4 of 5 seeds
+            # 0.8 m/s² at its first update, answered it with 150 rad/s² of angular acceleration (a scratch probe of
+            # seed 0), and with a filter as fast as the controller lost the Lissajous figure in the wind on 4 of 5 seeds
             lead_in=2.0,
             # the Kalman filter as fast as the controller (the design's own pick, 0.5 of the bandwidth, minimises
             # the spread of the noise alone; the model's error, which a faster filter rejects sooner, sets the
