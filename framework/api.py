@@ -624,7 +624,8 @@ class Experiment:
         NonFiniteError
             A non-finite value reached the controller (with ``on_nonfinite = "raise"``) or the plant diverged.
         """
-        from .experiments.closed_loop import closed_loop_substeps, run_flat, run_nmpc
+        from .experiments.closed_loop import run_flat, run_nmpc
+        from .integration import choose_substeps
 
         if controller not in ("flat", "nmpc"):
             raise UsageError(f"controller must be 'flat' or 'nmpc', got {_short(controller)}")
@@ -636,8 +637,14 @@ class Experiment:
         xp0, up0 = self.model.pf_to_plant()(*fm.flat(jet0))
         x0, u0 = np.asarray(xp0).ravel(), np.asarray(up0).ravel()
         plant = plant if plant is not None else self.true_plant()
-        # the true plant's RK4 sub-steps from its stiffness along the reference, as the closed-loop part takes them
-        S = closed_loop_substeps(self.plugin, self.config, references=[ref])
+        # the true plant's RK4 sub-steps from its stiffness along the reference (the points of this flat map, which
+        # is composed already), as the closed-loop part takes them
+        t = np.linspace(0.0, ref.duration, 401)
+        xs, us = fm.along(ref, t)
+        xp, up = self.model.pf_to_plant().map(t.size)(xs.T, us.T)
+        S = choose_substeps(plant, cl.dt, np.asarray(xp).T, np.asarray(up).T, cl.plant_substeps,
+                            what=f"{self.name}: closed loop at dt = {cl.dt:g} s",
+                            state_names=self.model.plant_state_names)
         if controller == "flat":
             return run_flat(self.model, res, self.true_residual, ref, cl, x0, seed, plant=plant, sensor=sensor,
                             flat_map=fm, substeps=S)[0]
